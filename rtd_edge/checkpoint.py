@@ -1,0 +1,211 @@
+"""Loading and saving the network's weights: the authors' checkpoints and our own.
+
+Two formats are read, both with ``torch.load(..., weights_only=True)`` so that no pickled
+code can run:
+
+* the authors' format: a raw ``state_dict`` of their ``Model`` (keys listed with shapes in
+  ``authors_state_dict_keys.json``, aliases included, optionally under a ``module.`` prefix
+  as DataParallel saves it). Their keys are mapped onto ours by ``AUTHORS_KEY_MAP``, the way
+  timm's checkpoint filters do;
+* ours: ``{"format": FORMAT, "config": {...}, "state_dict": {...}, "meta": {...}}``, written
+  atomically by ``save_checkpoint``. Training checkpoints add optimiser state and the like.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import pickle
+import re
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from rtd_edge.config import RTDConfig
+from rtd_edge.errors import InputError
+from rtd_edge.fileio import atomic_path
+from rtd_edge.model import RTDNet
+
+FORMAT = "rtd-edge-checkpoint/1"
+
+# Modules of the authors' Model that its forward pass never uses.
+AUTHORS_UNUSED = re.compile(
+    r"^(enc[12]_conv1|enc[12]_bn1|coat\.(tf2|tf4|dec_tf|decoder0|decoder00|patch_embed0|patch_embed00))\."
+)
+
+# (authors' pattern, our replacement), applied in order. Stage-level cpe{i}/crpe{i} and the
+# decoder's crpe are aliases of the tensors inside the blocks, so they map onto block 0.
+AUTHORS_KEY_MAP = [
+    (r"^coat\.enc1_serial\.", "encoder_goal."),
+    (r"^coat\.enc2_serial\.", "encoder_current."),
+    (r"^(encoder_\w+)\.cls_token(\d)$", lambda m: f"{m[1]}.stages.{int(m[2]) - 1}.cls_token"),
+    (r"^(encoder_\w+)\.patch_embed(\d)\.", lambda m: f"{m[1]}.stages.{int(m[2]) - 1}.patch_embed."),
+    (r"^(encoder_\w+)\.cpe(\d)\.", lambda m: f"{m[1]}.stages.{int(m[2]) - 1}.blocks.0.cpe."),
+    (r"^(encoder_\w+)\.crpe(\d)\.", lambda m: f"{m[1]}.stages.{int(m[2]) - 1}.blocks.0.factoratt_crpe.crpe."),
+    (r"^(encoder_\w+)\.serial_blocks(\d)\.", lambda m: f"{m[1]}.stages.{int(m[2]) - 1}.blocks."),
+    (r"^coat\.patch_embed(\d)\.", r"decoder.stage\1.patch_embed."),
+    (r"^coat\.decoder(\d)\.crpe\.", r"decoder.stage\1.block.factoratt_crpe.crpe."),
+    (r"^coat\.decoder(\d)\.", r"decoder.stage\1.block."),
+    (r"^coat\.down(\d)_1\.", r"fusion.down\1.mix."),
+    (r"^coat\.down(\d)_2\.", r"fusion.down\1.down."),
+    (r"^coat\.down4\.", "fusion.bottleneck."),
+    (r"^coat\.tf3\.", "fusion.cross_attention."),
+    (r"^dec_bn1\.", "head.norm."),
+    (r"^classifier\.", "head.classifier."),
+    (r"\.factoratt_crpe\.", ".attn."),
+    (r"\.ffn\.", ".mlp."),
+]
+
+
+def authors_schema() -> list[dict]:
+    """The authors' checkpoint keys, shapes, dtypes and aliases (from their released model)."""
+    text = resources.files("rtd_edge").joinpath("authors_state_dict_keys.json").read_text()
+    return json.loads(text)
+
+
+def map_authors_key(key: str) -> str | None:
+    """Our parameter name for one of the authors' keys; None for modules their forward ignores."""
+    if AUTHORS_UNUSED.match(key):
+        return None
+    for pattern, repl in AUTHORS_KEY_MAP:
+        key = re.sub(pattern, repl, key)
+    return key
+
+
+def is_authors_state_dict(obj: Any) -> bool:
+    return isinstance(obj, dict) and obj.get("format") != FORMAT and all(
+        isinstance(v, torch.Tensor) for v in obj.values()
+    )
+
+
+def convert_authors_state_dict(state: dict[str, torch.Tensor], source: str) -> tuple[dict, list[str]]:
+    """Check an authors'-format state_dict against their schema and map it onto our names.
+
+    Returns our state_dict and the authors' keys that the forward pass does not use.
+    """
+    state = {k.removeprefix("module."): v for k, v in state.items()}
+    schema = {e["key"]: e for e in authors_schema()}
+    for key in schema:
+        if key not in state:
+            raise InputError(f"{source}: missing key {key!r} for the authors' model")
+    for key, value in state.items():
+        if key not in schema:
+            raise InputError(f"{source}: unexpected key {key!r} for the authors' model")
+        if list(value.shape) != schema[key]["shape"]:
+            raise InputError(
+                f"{source}: key {key!r} has shape {list(value.shape)}, the authors' model needs {schema[key]['shape']}"
+            )
+        # An alias must hold the tensor it names; otherwise which one we read would matter.
+        alias_of = schema[key].get("alias_of")
+        if alias_of is not None and not torch.equal(value, state[alias_of]):
+            raise InputError(f"{source}: aliased key {key!r} differs from {alias_of!r}, the tensor it aliases")
+    ours: dict[str, torch.Tensor] = {}
+    unused = []
+    for key, value in state.items():
+        name = map_authors_key(key)
+        if name is None:
+            unused.append(key)
+        else:
+            ours[name] = value
+    return ours, unused
+
+
+def read_checkpoint(path: str | os.PathLike) -> Any:
+    """torch.load with weights_only=True, with one-line errors for every way a file can be bad."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such checkpoint file")
+    if path.stat().st_size == 0:
+        raise InputError(f"{path}: empty file, not a checkpoint")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as err:
+        if "Weights only load failed" in str(err):
+            raise InputError(
+                f"{path}: refused: the file holds pickled objects beyond tensors (it could run code when loaded)"
+            ) from None
+        raise InputError(f"{path}: not a PyTorch checkpoint ({str(err).splitlines()[0]})") from None
+    except Exception as err:  # torch.load fails on junk bytes in many ways (IndexError, EOFError, ...)
+        first = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise InputError(f"{path}: not a PyTorch checkpoint ({first})") from None
+
+
+def sha256_of(path: str | os.PathLike) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+class LoadedCheckpoint:
+    """What a checkpoint file holds, in our terms."""
+
+    def __init__(self, config: RTDConfig, state_dict: dict, meta: dict, unused_keys: list[str], fmt: str):
+        self.config = config
+        self.state_dict = state_dict
+        self.meta = meta
+        self.unused_keys = unused_keys
+        self.format = fmt
+
+
+def parse_checkpoint(obj: Any, source: str) -> LoadedCheckpoint:
+    if isinstance(obj, dict) and obj.get("format") == FORMAT:
+        try:
+            config = RTDConfig.from_dict(obj["config"])
+            state = obj["state_dict"]
+        except (KeyError, TypeError, ValueError) as err:
+            raise InputError(f"{source}: malformed rtd-edge checkpoint ({err})") from None
+        return LoadedCheckpoint(config, dict(state), dict(obj.get("meta", {})), [], "rtd-edge")
+    if is_authors_state_dict(obj) and obj:
+        state, unused = convert_authors_state_dict(obj, source)
+        return LoadedCheckpoint(RTDConfig(), state, {}, unused, "authors")
+    raise InputError(f"{source}: neither an rtd-edge checkpoint nor an authors' state_dict")
+
+
+def build_model(ckpt: LoadedCheckpoint, source: str) -> RTDNet:
+    try:
+        model = RTDNet(ckpt.config)
+    except ValueError as err:
+        raise InputError(f"{source}: bad network config ({err})") from None
+    expected = model.state_dict()
+    for key, value in ckpt.state_dict.items():
+        if key not in expected:
+            raise InputError(f"{source}: unexpected key {key!r} for this network config")
+        if value.shape != expected[key].shape:
+            raise InputError(
+                f"{source}: key {key!r} has shape {list(value.shape)}, the network needs {list(expected[key].shape)}"
+            )
+    for key in expected:
+        if key not in ckpt.state_dict:
+            raise InputError(f"{source}: missing key {key!r}")
+    # Weights may be shipped in float16; the network computes in float32.
+    state = {k: v.float() if v.is_floating_point() else v for k, v in ckpt.state_dict.items()}
+    model.load_state_dict(state, strict=True)
+    return model.eval()
+
+
+def load_checkpoint(path: str | os.PathLike) -> LoadedCheckpoint:
+    return parse_checkpoint(read_checkpoint(path), str(path))
+
+
+def load_model(path: str | os.PathLike) -> RTDNet:
+    """The network in eval mode from an authors' state_dict or an rtd-edge checkpoint."""
+    return build_model(load_checkpoint(path), str(path))
+
+
+def save_checkpoint(path: str | os.PathLike, model: RTDNet, meta: dict | None = None,
+                    half: bool = False, **extra: Any) -> None:
+    """Write our format atomically: weights, config and metadata (plus any ``extra`` entries).
+
+    ``half`` stores floating-point weights as float16 (for shipping); loading restores float32.
+    """
+    state = {k: (v.half() if half and v.is_floating_point() else v).detach().clone()
+             for k, v in model.state_dict().items()}
+    payload = {"format": FORMAT, "config": model.cfg.to_dict(), "state_dict": state,
+               "meta": dict(meta or {}), **extra}
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)

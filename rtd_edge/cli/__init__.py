@@ -1,0 +1,55 @@
+"""The ``rtd-edge`` command: one sub-command per module of this package.
+
+Each module here (``info.py``, ``infer.py``, ...) is a sub-command: its ``register(subparsers)``
+adds its parser and sets ``func`` to a function taking the parsed arguments. Heavy imports
+(torch, pybullet) happen inside those functions, so ``rtd-edge infer`` works in the base
+install without torch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from rtd_edge.errors import RTDError
+
+def build_parser() -> argparse.ArgumentParser:
+    import importlib
+    import pkgutil
+
+    parser = argparse.ArgumentParser(prog="rtd-edge", description="Rearrangement target detection on a CPU.")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks instead of one-line errors")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for command in pkgutil.iter_modules(__path__):
+        importlib.import_module(f"{__name__}.{command.name}").register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except RTDError as err:
+        if args.debug:
+            raise
+        print(f"rtd-edge {args.command}: error: {err}", file=sys.stderr)
+        return err.exit_code
+    except KeyboardInterrupt:
+        print(f"rtd-edge {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except MemoryError:
+        if args.debug:
+            raise
+        print(f"rtd-edge {args.command}: error: out of memory", file=sys.stderr)
+        return 1
+    except Exception as err:  # a bug of ours: still one line, with the way to see more
+        if args.debug:
+            raise
+        print(f"rtd-edge {args.command}: internal error: {type(err).__name__}: {err} (rerun with --debug)",
+              file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

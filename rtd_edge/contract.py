@@ -1,0 +1,35 @@
+"""The input/output contract of an rtd-edge ONNX model, as recorded in its ``metadata_props``.
+
+The exporter writes these keys; the runtime reads them and assumes nothing else. Values are
+strings (ONNX metadata is string-to-string); structured values are JSON.
+
+| key                       | example value                          | meaning                                   |
+|---------------------------|----------------------------------------|-------------------------------------------|
+| rtd_edge.format           | "1"                                    | version of this contract                  |
+| rtd_edge.inputs           | '["goal", "current"]'                  | graph input names, goal lane first        |
+| rtd_edge.output           | "logits"                               | graph output name, [1, 2, H, W] logits    |
+| rtd_edge.input_size       | "[256, 256]"                           | [height, width] the graph expects         |
+| rtd_edge.color_order      | "BGR"                                  | channel order of the 3-channel inputs     |
+| rtd_edge.normalization    | '{"scale": 0.0078125, "offset": -1.0}' | x = uint8 * scale + offset, per channel   |
+| rtd_edge.changed_class    | "1"                                    | class index of "rearrangement target"     |
+| rtd_edge.config           | JSON of RTDConfig                      | the network's hyperparameters             |
+| rtd_edge.source_sha256    | hex digest                             | SHA-256 of the checkpoint it came from    |
+| rtd_edge.precision        | "float32" or "int8"                    | what the graph computes in                |
+"""
+
+PREFIX = "rtd_edge."
+FORMAT_VERSION = "1"
+
+# The reference's contract (shared/reference/README.md): cv2.imread BGR uint8, x / 128 - 1.
+INPUT_SIZE = (256, 256)
+COLOR_ORDER = "BGR"
+SCALE = 1.0 / 128.0
+OFFSET = -1.0
+CHANGED_CLASS = 1
+INPUT_NAMES = ("goal", "current")
+OUTPUT_NAME = "logits"
+
+KEYS = (
+    "format", "inputs", "output", "input_size", "color_order",
+    "normalization", "changed_class", "config", "source_sha256", "precision",
+)

@@ -1,0 +1,23 @@
+"""The two kinds of failure a user sees, each with its exit code.
+
+Commands raise these with one line that names the file and the problem; the CLI prints
+that line and exits with the code, never a traceback (``--debug`` shows one).
+"""
+
+
+class RTDError(Exception):
+    """Base class: a failure the user should read as one line."""
+
+    exit_code = 1
+
+
+class InputError(RTDError):
+    """Bad usage or bad input (missing file, unreadable image, wrong model file): exit 2."""
+
+    exit_code = 2
+
+
+class RuntimeFailure(RTDError):
+    """The input was fine but the work failed (verification failed, out of memory): exit 1."""
+
+    exit_code = 1

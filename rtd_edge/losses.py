@@ -1,0 +1,22 @@
+"""The reference's training loss: cross-entropy plus soft Dice, weights 1 and 1."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+DICE_EPS = 1e-7
+
+
+def soft_dice_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """1 - mean over classes of 2 * sum(p_k y_k) / (sum(p_k + y_k) + eps), sums over batch and pixels."""
+    probs = logits.float().softmax(dim=1)                                  # [B, K, H, W]
+    onehot = F.one_hot(target, logits.shape[1]).permute(0, 3, 1, 2).to(probs.dtype)
+    dims = (0, 2, 3)
+    dice = 2 * (probs * onehot).sum(dims) / ((probs + onehot).sum(dims) + DICE_EPS)
+    return 1 - dice.mean()
+
+
+def rtd_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """logits [B, 2, H, W], target [B, H, W] int64 in {0, 1}."""
+    return F.cross_entropy(logits.float(), target) + soft_dice_loss(logits, target)

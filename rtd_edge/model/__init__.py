@@ -1,0 +1,5 @@
+"""The network, one module per part of the paper's figure."""
+
+from rtd_edge.model.rtd import RTDNet
+
+__all__ = ["RTDNet"]

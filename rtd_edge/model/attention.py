@@ -1,0 +1,136 @@
+"""Conv-Attention, the building block of CoaT (Xu et al. 2021) that the paper's encoder and decoder use.
+
+Tokens are [B, N, C] with N = P + H*W: P prefix tokens (the CLS token in the encoder, none
+in the decoder) followed by the image tokens in row-major order.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def tokens_to_map(tokens: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """[B, H*W, C] image tokens -> [B, C, H, W] map."""
+    B, _, C = tokens.shape
+    return tokens.transpose(1, 2).reshape(B, C, size[0], size[1])
+
+
+def map_to_tokens(feat: torch.Tensor) -> torch.Tensor:
+    """[B, C, H, W] map -> [B, H*W, C] tokens."""
+    return feat.flatten(2).transpose(1, 2)
+
+
+class ConvPosEnc(nn.Module):
+    """Convolutional position encoding: a depthwise conv on the image tokens, added to them."""
+
+    def __init__(self, dim: int, kernel: int = 3, num_prefix_tokens: int = 1):
+        super().__init__()
+        self.num_prefix_tokens = num_prefix_tokens
+        self.proj = nn.Conv2d(dim, dim, kernel, 1, kernel // 2, groups=dim)
+
+    def forward(self, x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+        p = self.num_prefix_tokens
+        prefix, img = x[:, :p], x[:, p:]                 # [B, P, C], [B, H*W, C]
+        feat = tokens_to_map(img, size)                  # [B, C, H, W]
+        img = map_to_tokens(self.proj(feat) + feat)
+        return torch.cat([prefix, img], dim=1) if p else img
+
+
+class ConvRelPosEnc(nn.Module):
+    """Convolutional relative position encoding: q * depthwise-conv(v), heads split over windows.
+
+    The heads are split into groups (2, 3, 3 by default) whose values are convolved with
+    kernels 3, 5 and 7. Prefix tokens get a zero term.
+    """
+
+    def __init__(self, head_dim: int, windows: tuple[tuple[int, int], ...], num_prefix_tokens: int = 1):
+        super().__init__()
+        self.num_prefix_tokens = num_prefix_tokens
+        self.splits = [heads * head_dim for _, heads in windows]
+        self.conv_list = nn.ModuleList(
+            nn.Conv2d(ch, ch, kernel, 1, kernel // 2, groups=ch)
+            for (kernel, _), ch in zip(windows, self.splits)
+        )
+
+    def forward(self, q: torch.Tensor, v: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+        B, h, N, Ch = q.shape
+        p = self.num_prefix_tokens
+        q_img, v_img = q[:, :, p:], v[:, :, p:]                           # [B, h, H*W, Ch]
+        v_map = v_img.transpose(2, 3).reshape(B, h * Ch, size[0], size[1])  # channel = head*Ch + c
+        groups = torch.split(v_map, self.splits, dim=1)
+        conv_v = torch.cat([conv(g) for conv, g in zip(self.conv_list, groups)], dim=1)
+        conv_v = conv_v.reshape(B, h, Ch, size[0] * size[1]).transpose(2, 3)  # [B, h, H*W, Ch]
+        ev = q_img * conv_v
+        return F.pad(ev, (0, 0, p, 0)) if p else ev                         # zero rows for prefix
+
+
+class FactorAttnConvRelPosEnc(nn.Module):
+    """Factorized attention q @ (softmax_N(k)^T @ v), linear in N, plus the crpe term."""
+
+    def __init__(self, dim: int, num_heads: int, crpe: ConvRelPosEnc, drop: float = 0.0):
+        super().__init__()
+        self.num_heads = num_heads
+        self.scale = (dim // num_heads) ** -0.5
+        self.qkv = nn.Linear(dim, dim * 3)
+        self.proj = nn.Linear(dim, dim)
+        self.proj_drop = nn.Dropout(drop)
+        self.crpe = crpe
+
+    def forward(self, x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+        B, N, C = x.shape
+        qkv = self.qkv(x).reshape(B, N, 3, self.num_heads, C // self.num_heads).permute(2, 0, 3, 1, 4)
+        q, k, v = qkv[0], qkv[1], qkv[2]                 # [B, h, N, Ch]
+        kv = k.softmax(dim=2).transpose(2, 3) @ v        # [B, h, Ch, Ch]
+        x = self.scale * (q @ kv) + self.crpe(q, v, size)  # [B, h, N, Ch]
+        x = x.transpose(1, 2).reshape(B, N, C)           # heads merged head-major
+        return self.proj_drop(self.proj(x))
+
+
+class Mlp(nn.Module):
+    def __init__(self, dim: int, hidden: int, drop: float = 0.0):
+        super().__init__()
+        self.fc1 = nn.Linear(dim, hidden)
+        self.act = nn.GELU()                             # exact (erf) GELU, as the reference
+        self.fc2 = nn.Linear(hidden, dim)
+        self.drop = nn.Dropout(drop)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.drop(self.fc2(self.drop(self.act(self.fc1(x)))))
+
+
+class ConvAttentionBlock(nn.Module):
+    """CoaT's serial block: cpe, then pre-norm factorized attention with crpe, then pre-norm MLP.
+
+    ``cpe`` and ``crpe`` are passed in because the encoder shares one instance of each between
+    the blocks of a stage (as the reference does); the decoder gives each block its own.
+    """
+
+    def __init__(self, dim: int, num_heads: int, mlp_ratio: int, cpe: ConvPosEnc,
+                 crpe: ConvRelPosEnc, norm_eps: float = 1e-6, drop: float = 0.0):
+        super().__init__()
+        self.cpe = cpe
+        self.norm1 = nn.LayerNorm(dim, eps=norm_eps)
+        self.attn = FactorAttnConvRelPosEnc(dim, num_heads, crpe, drop)
+        self.norm2 = nn.LayerNorm(dim, eps=norm_eps)
+        self.mlp = Mlp(dim, dim * mlp_ratio, drop)
+
+    def forward(self, x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+        x = self.cpe(x, size)
+        x = x + self.attn(self.norm1(x), size)
+        return x + self.mlp(self.norm2(x))
+
+
+class PatchEmbed(nn.Module):
+    """Conv with kernel = stride = patch (1 in the decoder), then tokens and LayerNorm."""
+
+    def __init__(self, in_chans: int, dim: int, patch: int, norm_eps: float = 1e-5):
+        super().__init__()
+        self.proj = nn.Conv2d(in_chans, dim, patch, patch)
+        self.norm = nn.LayerNorm(dim, eps=norm_eps)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, tuple[int, int]]:
+        x = self.proj(x)                                 # [B, C, H/p, W/p]
+        size = (x.shape[2], x.shape[3])
+        return self.norm(map_to_tokens(x)), size         # [B, H*W/p^2, C]

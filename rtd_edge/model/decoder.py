@@ -1,0 +1,52 @@
+"""Decoder: from 8x8 back to full resolution, one Conv-Attention block per scale.
+
+Each stage embeds its input map (the upsampled previous stage, the fused map of its scale
+and, at 8x8 and 32x32, the correlation) into tokens with a 1x1 conv + LayerNorm, runs one
+Conv-Attention block without CLS token, and is upsampled bilinearly (align_corners=True).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from rtd_edge.config import RTDConfig
+from rtd_edge.model.attention import ConvAttentionBlock, ConvPosEnc, ConvRelPosEnc, PatchEmbed, tokens_to_map
+from rtd_edge.model.fusion import FusedMaps, fused_channels
+
+
+def upsample(x: torch.Tensor, factor: int) -> torch.Tensor:
+    return F.interpolate(x, scale_factor=factor, mode="bilinear", align_corners=True)
+
+
+class DecoderStage(nn.Module):
+    def __init__(self, in_chans: int, dim: int, mlp_ratio: int, cfg: RTDConfig):
+        super().__init__()
+        self.patch_embed = PatchEmbed(in_chans, dim, 1, cfg.patch_norm_eps)
+        cpe = ConvPosEnc(dim, 3, num_prefix_tokens=0)
+        crpe = ConvRelPosEnc(dim // cfg.num_heads, cfg.crpe_window, num_prefix_tokens=0)
+        self.block = ConvAttentionBlock(dim, cfg.num_heads, mlp_ratio, cpe, crpe, cfg.block_norm_eps, cfg.drop_rate)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        tokens, size = self.patch_embed(x)               # [B, H*W, dim]
+        return tokens_to_map(self.block(tokens, size), size)
+
+
+class Decoder(nn.Module):
+    def __init__(self, cfg: RTDConfig):
+        super().__init__()
+        c1, c2, c3, c4 = fused_channels(cfg)
+        d, r, corr = cfg.decoder_dims, cfg.decoder_mlp_ratios, cfg.corr_channels
+        self.final_upsample = cfg.patch_size
+        self.stage4 = DecoderStage(cfg.bottleneck_dim + c4 + corr, d[0], r[0], cfg)   # 8x8
+        self.stage3 = DecoderStage(d[0] + c3, d[1], r[1], cfg)                        # 16x16
+        self.stage2 = DecoderStage(d[1] + c2 + corr, d[2], r[2], cfg)                 # 32x32
+        self.stage1 = DecoderStage(d[2] + c1, d[3], r[3], cfg)                        # 64x64
+
+    def forward(self, fused: FusedMaps, corr4: torch.Tensor, corr2: torch.Tensor) -> torch.Tensor:
+        t = self.stage4(torch.cat([fused.z, fused.x4, corr4], dim=1))
+        t = self.stage3(torch.cat([upsample(t, 2), fused.x3], dim=1))
+        t = self.stage2(torch.cat([upsample(t, 2), fused.x2, corr2], dim=1))
+        t = self.stage1(torch.cat([upsample(t, 2), fused.x1], dim=1))
+        return upsample(t, self.final_upsample)          # [B, 32, 256, 256]

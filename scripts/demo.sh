@@ -1,0 +1,9 @@
+#!/usr/bin/env bash
+# Set up, then detect what changed in the bundled example pair with the bundled default model.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+mkdir -p out
+.venv/bin/rtd-edge infer examples/kitchen_goal.png examples/kitchen_cur.png \
+    -o out/mask.png --overlay out/overlay.png --json out/regions.json
+echo "wrote out/mask.png, out/overlay.png, out/regions.json"

@@ -1,0 +1,98 @@
+"""The network's parts: the correlation against its definition, the ablations, one training step."""
+
+import pytest
+import torch
+
+from rtd_edge.config import VARIANTS, RTDConfig
+from rtd_edge.losses import rtd_loss, soft_dice_loss
+from rtd_edge.model import RTDNet
+from rtd_edge.model.correlation import Correlation
+
+
+def correlation_by_definition(a, b, radius, stride):
+    """out[(j+R)*D + (i+R), y, x] = mean_c a[c, y, x] * b[c, y + s*j, x + s*i], zero outside."""
+    B, C, H, W = a.shape
+    D = 2 * radius + 1
+    out = torch.zeros(B, D * D, H, W, dtype=a.dtype)
+    for j in range(-radius, radius + 1):
+        for i in range(-radius, radius + 1):
+            for y in range(H):
+                for x in range(W):
+                    yy, xx = y + stride * j, x + stride * i
+                    if 0 <= yy < H and 0 <= xx < W:
+                        out[:, (j + radius) * D + (i + radius), y, x] = (a[:, :, y, x] * b[:, :, yy, xx]).sum(1) / C
+    return out
+
+
+@pytest.mark.parametrize("size", [(8, 8), (5, 7)])
+def test_correlation_matches_definition(size):
+    torch.manual_seed(0)
+    a, b = torch.randn(2, 6, *size, dtype=torch.float64), torch.randn(2, 6, *size, dtype=torch.float64)
+    corr = Correlation(max_displacement=6, stride=2, negative_slope=0.1)
+    expected = torch.nn.functional.leaky_relu(correlation_by_definition(a, b, 3, 2), 0.1)
+    assert torch.allclose(corr(a, b), expected, atol=1e-12)
+
+
+def test_correlation_of_paper_size_has_441_channels():
+    a = torch.randn(1, 16, 8, 8)
+    assert Correlation()(a, a).shape == (1, 441, 8, 8)
+
+
+def tiny(variant: str) -> RTDConfig:
+    return RTDConfig.for_variant(variant, input_size=(64, 64), embed_dims=(16, 32, 40, 64),
+                                 serial_depths=(1, 1, 1, 1), fusion_dims=(16, 32, 40), bottleneck_dim=64,
+                                 decoder_dims=(40, 32, 16, 16))
+
+
+@pytest.mark.parametrize("variant", list(VARIANTS))
+def test_variant_runs_forward_and_backward(variant):
+    torch.manual_seed(0)
+    model = RTDNet(tiny(variant))
+    x = torch.randn(2, 6, 64, 64)
+    target = (torch.rand(2, 64, 64) > 0.8).long()
+    logits = model(x)
+    assert logits.shape == (2, 2, 64, 64)
+    rtd_loss(logits, target).backward()
+    grads = [p.grad for p in model.parameters()]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads)
+
+
+def test_variants_differ_in_structure():
+    names = {v: set(RTDNet(tiny(v)).state_dict()) for v in VARIANTS}
+    assert not any("cross_attention" in k for k in names["no-ca"])
+    assert any("self_attention" in k for k in names["ca-sa"])
+    assert any("bn1" in k for k in names["resblock"]) and not any("bn1" in k for k in names["paper"])
+
+
+def test_unknown_variant_is_refused():
+    with pytest.raises(ValueError, match="unknown variant"):
+        RTDConfig.for_variant("transformer-xl")
+
+
+def test_one_optimiser_step_lowers_the_loss():
+    torch.manual_seed(0)
+    model = RTDNet(tiny("paper")).train()
+    x = torch.randn(4, 6, 64, 64)
+    target = torch.zeros(4, 64, 64, dtype=torch.long)
+    target[:, 16:40, 20:44] = 1
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3, betas=(0.5, 0.999))
+    model.eval()  # no dropout, so the two losses differ only by the step
+    before = rtd_loss(model(x), target)
+    opt.zero_grad()
+    before.backward()
+    opt.step()
+    with torch.no_grad():
+        after = rtd_loss(model(x), target)
+    assert after < before
+
+
+def test_soft_dice_by_hand():
+    logits = torch.tensor([[[[0.0, 0.0]], [[0.0, 0.0]]]])      # p = 0.5 everywhere, [1, 2, 1, 2]
+    target = torch.tensor([[[0, 1]]])
+    # class 0: 2 * 0.5 / (1 + 1) = 0.5; class 1 likewise; loss = 1 - 0.5
+    assert soft_dice_loss(logits, target).item() == pytest.approx(0.5, abs=1e-6)
+
+
+def test_config_json_round_trip():
+    cfg = RTDConfig.for_variant("ca-sa")
+    assert RTDConfig.from_dict(__import__("json").loads(cfg.to_json())) == cfg
