@@ -62,7 +62,7 @@ AUTHORS_KEY_MAP = [
 
 def authors_schema() -> list[dict]:
     """The authors' checkpoint keys, shapes, dtypes and aliases (from their released model)."""
-    text = resources.files("rtd_edge").joinpath("authors_state_dict_keys.json").read_text()
+    text = resources.files("rtd_edge").joinpath("reference", "authors_state_dict_keys.json").read_text()
     return json.loads(text)
 
 

@@ -33,3 +33,11 @@ KEYS = (
     "format", "inputs", "output", "input_size", "color_order",
     "normalization", "changed_class", "config", "source_sha256", "precision",
 )
+
+
+def reference_pair():
+    """Paths of the authors' fixture pair (goal.png, current.png) shipped in the package."""
+    from importlib import resources
+
+    folder = resources.files("rtd_edge").joinpath("reference")
+    return folder.joinpath("goal.png"), folder.joinpath("current.png")

@@ -16,10 +16,10 @@ import torch
 
 from rtd_edge.checkpoint import authors_schema
 
-FIXTURE = Path(__file__).parent / "fixtures" / "reference"
-GOAL = FIXTURE / "goal.png"
-CURRENT = FIXTURE / "current.png"
-EXPECTED_LOGITS = FIXTURE / "expected_logits.npy"
+from rtd_edge.contract import reference_pair
+
+GOAL, CURRENT = reference_pair()
+EXPECTED_LOGITS = Path(__file__).parent / "fixtures" / "reference" / "expected_logits.npy"
 
 
 def seeded_value(key: str, shape: list[int]) -> np.ndarray:

@@ -55,36 +55,38 @@ class ConvRelPosEnc(nn.Module):
         )
 
     def forward(self, q: torch.Tensor, v: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-        B, h, N, Ch = q.shape
+        """q, v [B, N, C] with channel = head * Ch + c -> [B, N, C]."""
         p = self.num_prefix_tokens
-        q_img, v_img = q[:, :, p:], v[:, :, p:]                           # [B, h, H*W, Ch]
-        v_map = v_img.transpose(2, 3).reshape(B, h * Ch, size[0], size[1])  # channel = head*Ch + c
+        v_map = tokens_to_map(v[:, p:], size)                               # [B, C, H, W]
         groups = torch.split(v_map, self.splits, dim=1)
         conv_v = torch.cat([conv(g) for conv, g in zip(self.conv_list, groups)], dim=1)
-        conv_v = conv_v.reshape(B, h, Ch, size[0] * size[1]).transpose(2, 3)  # [B, h, H*W, Ch]
-        ev = q_img * conv_v
+        ev = q[:, p:] * map_to_tokens(conv_v)                               # [B, H*W, C]
         return F.pad(ev, (0, 0, p, 0)) if p else ev                         # zero rows for prefix
 
 
 class FactorAttnConvRelPosEnc(nn.Module):
-    """Factorized attention q @ (softmax_N(k)^T @ v), linear in N, plus the crpe term."""
+    """Factorized attention q @ (softmax_N(k)^T @ v) per head, linear in N, plus the crpe term.
+
+    The heads are never split out: softmax over the tokens acts on each channel alone, so
+    k^T v is taken for all channels at once ([C, C]) and a block-diagonal mask keeps each
+    head's own Ch x Ch block. The result equals the per-head computation (the masked terms
+    are exact zeros) and needs no head transposes, which cost more than the extra products.
+    """
 
     def __init__(self, dim: int, num_heads: int, crpe: ConvRelPosEnc, drop: float = 0.0):
         super().__init__()
-        self.num_heads = num_heads
         self.scale = (dim // num_heads) ** -0.5
         self.qkv = nn.Linear(dim, dim * 3)
         self.proj = nn.Linear(dim, dim)
         self.proj_drop = nn.Dropout(drop)
         self.crpe = crpe
+        head = torch.arange(dim) // (dim // num_heads)
+        self.register_buffer("head_mask", (head[:, None] == head[None, :]).float(), persistent=False)
 
     def forward(self, x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-        B, N, C = x.shape
-        qkv = self.qkv(x).reshape(B, N, 3, self.num_heads, C // self.num_heads).permute(2, 0, 3, 1, 4)
-        q, k, v = qkv[0], qkv[1], qkv[2]                 # [B, h, N, Ch]
-        kv = k.softmax(dim=2).transpose(2, 3) @ v        # [B, h, Ch, Ch]
-        x = self.scale * (q @ kv) + self.crpe(q, v, size)  # [B, h, N, Ch]
-        x = x.transpose(1, 2).reshape(B, N, C)           # heads merged head-major
+        q, k, v = self.qkv(x).chunk(3, dim=-1)                   # [B, N, C] each, channel = head*Ch + c
+        kv = (k.transpose(1, 2).softmax(dim=-1) @ v) * self.head_mask   # [B, C, C], block-diagonal
+        x = self.scale * (q @ kv) + self.crpe(q, v, size)        # [B, N, C], heads merged head-major
         return self.proj_drop(self.proj(x))
 
 

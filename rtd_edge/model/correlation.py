@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import functools
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -20,14 +21,17 @@ from torch import nn
 
 @functools.lru_cache(maxsize=16)
 def displacement_index(height: int, width: int, radius: int, stride: int) -> torch.Tensor:
-    """[H*W, D*D] column of the Gram matrix for each position and displacement; H*W = outside."""
-    steps = torch.arange(-radius, radius + 1) * stride
-    dy, dx = torch.meshgrid(steps, steps, indexing="ij")          # [D, D], j rows, i columns
-    y, x = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
-    ty = y.reshape(-1, 1) + dy.reshape(1, -1)                      # [H*W, D*D]
+    """[H*W, D*D] column of the Gram matrix for each position and displacement; H*W = outside.
+
+    Built in NumPy so that an exported graph holds it as one constant, not as the ops that made it.
+    """
+    steps = np.arange(-radius, radius + 1) * stride
+    dy, dx = np.meshgrid(steps, steps, indexing="ij")                  # [D, D], j rows, i columns
+    y, x = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
+    ty = y.reshape(-1, 1) + dy.reshape(1, -1)                           # [H*W, D*D]
     tx = x.reshape(-1, 1) + dx.reshape(1, -1)
     inside = (ty >= 0) & (ty < height) & (tx >= 0) & (tx < width)
-    return torch.where(inside, ty * width + tx, torch.full_like(ty, height * width))
+    return torch.from_numpy(np.where(inside, ty * width + tx, height * width).astype(np.int64))
 
 
 class Correlation(nn.Module):

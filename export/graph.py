@@ -1,0 +1,22 @@
+"""The graph that is exported: two image inputs (goal lane first) and the logits."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from rtd_edge.model import RTDNet
+
+
+class PairGraph(nn.Module):
+    """goal [1, 3, H, W], current [1, 3, H, W] (normalised) -> logits [1, 2, H, W].
+
+    Two inputs instead of one 6-channel tensor, so the goal lane can be run on its own later.
+    """
+
+    def __init__(self, model: RTDNet):
+        super().__init__()
+        self.model = model
+
+    def forward(self, goal: torch.Tensor, current: torch.Tensor) -> torch.Tensor:
+        return self.model.detect(self.model.encode_goal(goal), current)

@@ -1,0 +1,127 @@
+"""``rtd-edge export``: a checkpoint to a verified, self-describing ONNX model.
+
+The graph is traced at a static input size with torch's ONNX exporter, its input contract
+and provenance are written into ``metadata_props``, and it is checked (onnx.checker, then
+ONNX Runtime against PyTorch) before it is renamed into place. A failed check leaves no file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import logging
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from rtd_edge import contract
+from rtd_edge.checkpoint import build_model, load_checkpoint, sha256_of
+from rtd_edge.errors import InputError, RuntimeFailure
+from rtd_edge.fileio import atomic_path
+from rtd_edge.export.graph import PairGraph
+from rtd_edge.export.verify import PairCheck, check_onnx_file, compare, run_onnxruntime, verification_pairs
+
+# torch's ONNX exporter implements opset 18 and newer; an older request would silently come out as 18.
+MIN_OPSET = 18
+
+
+@dataclass
+class ExportReport:
+    output: Path
+    checks: list[PairCheck] = field(default_factory=list)
+
+    @property
+    def passed(self) -> bool:
+        return all(c.passed for c in self.checks)
+
+    def table(self) -> str:
+        lines = [f"{'pair':<10} {'max |diff|':>12} {'mask agreement':>15}  result"]
+        for c in self.checks:
+            lines.append(f"{c.name:<10} {c.max_abs_diff:>12.2e} {100 * c.mask_agreement:>14.4f}%  "
+                         f"{'ok' if c.passed else 'FAIL'}")
+        return "\n".join(lines)
+
+
+def metadata(cfg, source_sha256: str, precision: str = "float32") -> dict[str, str]:
+    values = {
+        "format": contract.FORMAT_VERSION,
+        "inputs": json.dumps(list(contract.INPUT_NAMES)),
+        "output": contract.OUTPUT_NAME,
+        "input_size": json.dumps(list(cfg.input_size)),
+        "color_order": contract.COLOR_ORDER,
+        "normalization": json.dumps({"scale": contract.SCALE, "offset": contract.OFFSET}),
+        "changed_class": str(contract.CHANGED_CLASS),
+        "config": cfg.to_json(),
+        "source_sha256": source_sha256,
+        "precision": precision,
+    }
+    return {contract.PREFIX + k: v for k, v in values.items()}
+
+
+@contextlib.contextmanager
+def quiet_exporter():
+    """The exporter reports progress on stdout, and warnings through logging: hide both."""
+    logger = logging.getLogger("torch.onnx")
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            yield
+    finally:
+        logger.setLevel(level)
+
+
+def trace_to_onnx(model, path: Path, opset: int) -> None:
+    """torch.onnx (dynamo exporter) at the config's static size."""
+    h, w = model.cfg.input_size
+    example = (torch.zeros(1, model.cfg.in_chans, h, w), torch.zeros(1, model.cfg.in_chans, h, w))
+    try:
+        with quiet_exporter(), torch.no_grad():
+            program = torch.onnx.export(PairGraph(model).eval(), example, dynamo=True, opset_version=opset,
+                                        input_names=list(contract.INPUT_NAMES),
+                                        output_names=[contract.OUTPUT_NAME], optimize=True)
+    except Exception as err:
+        raise RuntimeFailure(f"{path.name}: the ONNX exporter failed ({type(err).__name__}: {err})") from None
+    program.save(str(path))
+
+
+def write_metadata(path: Path, props: dict[str, str]) -> None:
+    import onnx
+
+    model = onnx.load(str(path))
+    del model.metadata_props[:]
+    for key, value in props.items():
+        model.metadata_props.add(key=key, value=value)
+    onnx.save(model, str(path))
+
+
+def export_onnx(checkpoint: str | Path, output: str | Path, opset: int = MIN_OPSET,
+                random_pairs: int = 3) -> ExportReport:
+    if opset < MIN_OPSET:
+        raise InputError(f"--opset {opset}: rtd-edge exports opset {MIN_OPSET} or newer")
+    checkpoint, output = Path(checkpoint), Path(output)
+    if output.resolve() == checkpoint.resolve():
+        raise InputError(f"{output}: the output would overwrite the checkpoint")
+    model = build_model(load_checkpoint(checkpoint), str(checkpoint))
+    pairs = verification_pairs(model.cfg.input_size, random_pairs)
+    with torch.no_grad():   # the reference outputs, before tracing touches the model
+        expected = {name: model(torch.from_numpy(np.concatenate([g, c], 1))).numpy()
+                    for name, (g, c) in pairs.items()}
+    report = ExportReport(output)
+    with atomic_path(output) as tmp:
+        trace_to_onnx(model, tmp, opset)
+        write_metadata(tmp, metadata(model.cfg, sha256_of(checkpoint)))
+        try:
+            check_onnx_file(tmp)
+        except Exception as err:
+            raise RuntimeFailure(f"{output}: onnx.checker rejected the export ({err})") from None
+        got = run_onnxruntime(tmp, pairs)
+        report.checks = [compare(name, expected[name], got[name]) for name in pairs]
+        if not report.passed:
+            raise RuntimeFailure(f"{output}: ONNX Runtime disagrees with PyTorch; nothing written\n{report.table()}")
+    return report

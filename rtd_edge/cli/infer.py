@@ -1,0 +1,218 @@
+"""``rtd-edge infer``: mark what was moved between a goal image and a current image.
+
+    rtd-edge infer goal.png now.png                      one line: regions, % changed, time
+    rtd-edge infer goal.png now.png -o moved.png         the mask, 0/255, at now.png's size
+    rtd-edge infer goals/ nows/ -o masks/                every file name found in both folders
+
+In folder mode every output option names a folder: ``-o`` and ``--overlay`` get NAME.png,
+``--probs`` NAME.npy and ``--json`` NAME.json, NAME being the image's name without its suffix.
+One model session serves all pairs. A pair that fails is reported and skipped; the command then
+exits non-zero after the others are done.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+from rtd_edge.detectors import open_detector
+from rtd_edge.errors import InputError, RuntimeFailure
+
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "infer",
+        help="mark what was moved between a goal image and a current image",
+        description="Mark what was moved between a goal image and a current image (or two folders of them).",
+        epilog="Without an output option, prints a one-line summary. Given two folders, pairs their files by "
+               "name, and each output option names a folder that gets NAME.png (mask, overlay), NAME.npy or NAME.json.",
+    )
+    parser.add_argument("goal", metavar="GOAL", type=Path, help="the room as it should be (image or folder)")
+    parser.add_argument("current", metavar="CUR", type=Path, help="the room as it is now (image or folder)")
+    parser.add_argument("--model", "-m", metavar="M", type=Path,
+                        help="an .onnx model (default: the bundled one) or a .pt/.pth checkpoint "
+                             "(needs the [train] extra)")
+    parser.add_argument("-o", "--output", metavar="MASK.png", type=Path,
+                        help="write the mask: one-channel PNG, 255 where something was moved, at CUR's size")
+    parser.add_argument("--probs", metavar="P.npy", type=Path,
+                        help="write the float32 change probabilities at the model's resolution")
+    parser.add_argument("--overlay", metavar="O.png", type=Path,
+                        help="write CUR with the mask and region boxes drawn on it")
+    parser.add_argument("--json", metavar="R.json", type=Path, help="write the regions and timings as JSON")
+    parser.add_argument("--threshold", metavar="T", type=float,
+                        help="changed where the change probability exceeds T (default: the argmax of the logits)")
+    parser.add_argument("--threads", metavar="N", type=int, help="CPU threads for one inference (default: all cores)")
+    parser.set_defaults(func=run)
+
+
+@dataclass(frozen=True)
+class Outputs:
+    """Where each output goes (files in pair mode, folders in folder mode); None: not wanted."""
+
+    mask: Path | None = None
+    probs: Path | None = None
+    overlay: Path | None = None
+    json: Path | None = None
+
+    def given(self) -> dict[str, Path]:
+        return {f.name: getattr(self, f.name) for f in fields(self) if getattr(self, f.name) is not None}
+
+    def for_pair(self, stem: str) -> "Outputs":
+        """The files a pair named ``stem`` writes into these folders."""
+        suffixes = {"mask": ".png", "probs": ".npy", "overlay": ".png", "json": ".json"}
+        return Outputs(**{kind: folder / (stem + suffixes[kind]) for kind, folder in self.given().items()})
+
+
+def run(args: argparse.Namespace) -> int:
+    from rtd_edge.runtime.detector import check_threads, check_threshold
+
+    check_threshold(args.threshold)
+    check_threads(args.threads)
+    outputs = Outputs(mask=args.output, probs=args.probs, overlay=args.overlay, json=args.json)
+    if args.goal.is_dir() or args.current.is_dir():
+        return _run_folders(args, outputs)
+    return _run_pair(args, outputs)
+
+
+def _run_pair(args: argparse.Namespace, outputs: Outputs) -> int:
+    from rtd_edge.runtime.images import load_image
+
+    _check_output_files(outputs, (args.goal, args.current))
+    goal = load_image(args.goal)
+    current = load_image(args.current)
+    detector = open_detector(args.model, args.threads)
+    result = detector.detect(goal, current, threshold=args.threshold)
+    if outputs.given():
+        _save(outputs, current, result, goal=str(args.goal), current=str(args.current),
+              model=detector.name, threshold=args.threshold)
+    else:
+        print(summary(result))
+    return 0
+
+
+def _run_folders(args: argparse.Namespace, outputs: Outputs) -> int:
+    from tqdm import tqdm
+
+    from rtd_edge.runtime.images import load_image
+
+    goal_dir, current_dir = args.goal, args.current
+    for folder in (goal_dir, current_dir):
+        if not folder.is_dir():
+            raise InputError(f"{folder}: is not a folder (GOAL and CUR must both be images or both be folders)")
+    names, unpaired = pair_names(goal_dir, current_dir)
+    for path, other in unpaired:
+        print(f"rtd-edge infer: warning: {path} has no file of the same name in {other}", file=sys.stderr)
+    if not names:
+        raise InputError(f"no file name is in both {goal_dir} and {current_dir}")
+    _check_output_folders(outputs, (goal_dir, current_dir), names)
+    detector = open_detector(args.model, args.threads)
+    for folder in outputs.given().values():
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise InputError(f"{folder}: cannot create the output folder ({err.strerror or err})") from None
+
+    failures: list[Exception] = []
+    # The bar goes to stderr and only on a terminal; warnings are written above it.
+    for name in tqdm(names, desc="pairs", unit="pair", disable=None):
+        try:
+            current = load_image(current_dir / name)
+            result = detector.detect(load_image(goal_dir / name), current, threshold=args.threshold)
+            if outputs.given():
+                _save(outputs.for_pair(Path(name).stem), current, result, goal=str(goal_dir / name),
+                      current=str(current_dir / name), model=detector.name, threshold=args.threshold)
+            else:
+                tqdm.write(f"{name}: {summary(result)}", file=sys.stdout)
+        except (InputError, RuntimeFailure) as err:
+            failures.append(err)
+            tqdm.write(f"rtd-edge infer: warning: skipped {name}: {err}", file=sys.stderr)
+    if failures:
+        kind = RuntimeFailure if any(isinstance(err, RuntimeFailure) for err in failures) else InputError
+        raise kind(f"{len(failures)} of {len(names)} pairs failed (see the warnings above)")
+    return 0
+
+
+def pair_names(goal_dir: Path, current_dir: Path) -> tuple[list[str], list[tuple[Path, Path]]]:
+    """Image file names in both folders (sorted), and (file, other folder) for those in one only."""
+    goal_names, current_names = _image_names(goal_dir), _image_names(current_dir)
+    unpaired = [(goal_dir / n, current_dir) for n in sorted(goal_names - current_names)]
+    unpaired += [(current_dir / n, goal_dir) for n in sorted(current_names - goal_names)]
+    return sorted(goal_names & current_names), unpaired
+
+
+def _image_names(folder: Path) -> set[str]:
+    from rtd_edge.runtime.images import IMAGE_SUFFIXES
+
+    return {
+        p.name for p in folder.iterdir()
+        if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in IMAGE_SUFFIXES
+    }
+
+
+def summary(result) -> str:
+    t = result.timings
+    count = len(result.regions)
+    return (
+        f"{count} region{'s' if count != 1 else ''}, {100 * result.changed_fraction:.1f}% changed, "
+        f"{sum(t.values()):.0f} ms (preprocess {t['preprocess']:.0f}, inference {t['inference']:.0f}, "
+        f"postprocess {t['postprocess']:.0f})"
+    )
+
+
+def _save(outputs: Outputs, current_image, result, **report_extra) -> None:
+    from rtd_edge.runtime import outputs as save
+
+    if outputs.mask:
+        save.save_mask(outputs.mask, result.mask)
+    if outputs.probs:
+        save.save_probability(outputs.probs, result.probability)
+    if outputs.overlay:
+        save.save_overlay(outputs.overlay, current_image, result)
+    if outputs.json:
+        save.save_report(outputs.json, result, **report_extra)
+
+
+def _check_output_files(outputs: Outputs, inputs: tuple[Path, ...]) -> None:
+    """Before any work: every output is writable, a PNG where it must be, and clobbers no input."""
+    from rtd_edge.fileio import check_output_path
+
+    seen: dict[Path, str] = {}
+    for kind, path in outputs.given().items():
+        check_output_path(path)
+        if kind in ("mask", "overlay") and path.suffix.lower() != ".png":
+            raise InputError(f"{path}: the {kind} is written as PNG; give it a .png name")
+        _refuse_inputs(path, inputs)
+        key = path.resolve()
+        if key in seen:
+            raise InputError(f"{path}: given for both the {seen[key]} and the {kind}")
+        seen[key] = kind
+
+
+def _check_output_folders(outputs: Outputs, inputs: tuple[Path, ...], names: list[str]) -> None:
+    """Before any work: output folders are folders (or can be made), apart from the inputs, and names do not clash."""
+    for kind, folder in outputs.given().items():
+        if folder.exists() and not folder.is_dir():
+            raise InputError(f"{folder}: exists and is not a folder (in folder mode --{kind} names a folder)")
+        _refuse_inputs(folder, inputs)
+    if outputs.mask and outputs.overlay and outputs.mask.resolve() == outputs.overlay.resolve():
+        raise InputError(f"{outputs.mask}: masks and overlays would overwrite each other; give two folders")
+    stems: dict[str, str] = {}
+    for name in names if outputs.given() else ():
+        stem = Path(name).stem
+        if stem in stems:
+            raise InputError(f"{name} and {stems[stem]} would both be written as {stem}.*; rename one")
+        stems[stem] = name
+
+
+def _refuse_inputs(path: Path, inputs: tuple[Path, ...]) -> None:
+    for source in inputs:
+        if path.exists() and source.exists():
+            same = os.path.samefile(path, source)  # also sees through hard links
+        else:
+            same = path.resolve() == source.resolve()
+        if same:
+            raise InputError(f"{path}: is an input ({source}); refusing to overwrite it")

@@ -1,0 +1,66 @@
+"""Opening a detector for any model a user names: ONNX through the runtime, checkpoints through PyTorch.
+
+Both kinds share the runtime's pipeline (``PairDetector``): reading, preprocessing, deciding and
+region finding are written once; only the function that turns inputs into logits differs.
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+
+from rtd_edge.errors import InputError, RuntimeFailure
+
+DEFAULT_MODEL = "models/default.onnx"  # inside the rtd_edge package
+CHECKPOINT_SUFFIXES = (".pt", ".pth")
+
+
+def default_model_path() -> Path:
+    resource = resources.files("rtd_edge").joinpath(*DEFAULT_MODEL.split("/"))
+    if not resource.is_file():
+        raise InputError("no default model is bundled yet; pass --model MODEL.onnx")
+    return Path(str(resource))
+
+
+def open_detector(model: Path | None, threads: int | None):
+    """A detector for ``model``: ONNX via the runtime, .pt/.pth via PyTorch, None: the bundled model."""
+    from rtd_edge.runtime.detector import Detector, PairDetector, check_model_file
+    from rtd_edge.runtime.model_info import REFERENCE
+
+    if model is None:
+        return Detector(default_model_path(), threads)
+    if model.suffix.lower() in CHECKPOINT_SUFFIXES:
+        check_model_file(model)
+        # A checkpoint carries no metadata: it is the reference network, with the reference's contract.
+        return PairDetector(REFERENCE, str(model), CheckpointBackend(model, threads))
+    return Detector(model, threads)
+
+
+class CheckpointBackend:
+    """Logits from a PyTorch checkpoint, for the runtime's shared pipeline (needs the [train] extra)."""
+
+    def __init__(self, path: Path, threads: int | None = None):
+        try:
+            import torch
+        except ImportError:
+            raise InputError(
+                f"{path}: a PyTorch checkpoint needs the [train] extra (pip install 'rtd-edge[train]'); "
+                "or export it to ONNX first (rtd-edge export) and pass the .onnx file"
+            ) from None
+        from rtd_edge.checkpoint import load_model
+
+        if threads:
+            torch.set_num_threads(threads)
+        self.name = str(path)
+        self._torch = torch
+        self.model = load_model(path)
+
+    def __call__(self, goal, current):
+        torch = self._torch
+        # The checkpoint's forward takes goal then current stacked as 6 channels.
+        x = torch.cat([torch.from_numpy(goal), torch.from_numpy(current)], dim=1)
+        try:
+            with torch.inference_mode():
+                return self.model(x).float().numpy()
+        except RuntimeError as err:
+            raise RuntimeFailure(f"{self.name}: inference failed ({str(err).splitlines()[0]})") from None

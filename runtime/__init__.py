@@ -1,0 +1,23 @@
+"""The torch-free runtime: an rtd-edge ONNX model on the robot's CPU.
+
+    from rtd_edge.runtime import Detector, save_mask
+    detector = Detector("model.onnx", threads=2)
+    result = detector.detect("goal.png", "current.png")
+    save_mask("moved.png", result.mask)
+
+Imports onnxruntime, numpy, opencv and the torch-free parts of rtd_edge only.
+"""
+
+from rtd_edge.runtime.detector import DetectionResult, Detector, PairDetector, decide
+from rtd_edge.runtime.images import IMAGE_SUFFIXES, MAX_PIXELS, load_image, preprocess, read_image
+from rtd_edge.runtime.model_info import REFERENCE, ModelInfo, read_model_info
+from rtd_edge.runtime.outputs import render_overlay, save_mask, save_overlay, save_probability, save_report
+from rtd_edge.runtime.regions import Region, find_regions
+
+__all__ = [
+    "DetectionResult", "Detector", "PairDetector", "decide",
+    "IMAGE_SUFFIXES", "MAX_PIXELS", "load_image", "preprocess", "read_image",
+    "REFERENCE", "ModelInfo", "read_model_info",
+    "render_overlay", "save_mask", "save_overlay", "save_probability", "save_report",
+    "Region", "find_regions",
+]

@@ -1,0 +1,172 @@
+"""Detecting what was moved between a goal image and a current image of a room."""
+
+from __future__ import annotations
+
+import os
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import onnxruntime as ort
+from onnxruntime.capi.onnxruntime_pybind11_state import InvalidArgument, InvalidProtobuf
+
+from rtd_edge.errors import InputError, RuntimeFailure
+from rtd_edge.runtime.images import ImageSource, load_image, preprocess, resize_nearest
+from rtd_edge.runtime.model_info import ModelInfo, read_model_info
+from rtd_edge.runtime.regions import Region, find_regions
+
+
+@dataclass
+class DetectionResult:
+    mask: np.ndarray  # bool, H x W of the current image: True where something was moved
+    probability: np.ndarray  # float32 change probability at the model's resolution (e.g. 256 x 256)
+    regions: list[Region]  # connected regions of the mask, largest first
+    timings: dict[str, float] = field(default_factory=dict)  # milliseconds: preprocess, inference, postprocess
+
+    @property
+    def changed_fraction(self) -> float:
+        return float(self.mask.mean())
+
+    def to_dict(self) -> dict:
+        return {
+            "image_size": list(self.mask.shape),
+            "changed_fraction": self.changed_fraction,
+            "regions": [region.to_dict() for region in self.regions],
+            "timings_ms": dict(self.timings),
+        }
+
+
+class PairDetector:
+    """The pipeline every backend shares: read, preprocess, run the network, decide, find regions.
+
+    ``logits`` is the backend: float32 [1, 3, h, w] goal and current tensors -> [1, 2, h', w']
+    logits. ``name`` is what error messages call the model (its path).
+    """
+
+    def __init__(self, info: ModelInfo, name: str, logits: Callable[[np.ndarray, np.ndarray], np.ndarray]):
+        self.info = info
+        self.name = name
+        self._logits = logits
+
+    def detect(self, goal: ImageSource, current: ImageSource, threshold: float | None = None) -> DetectionResult:
+        """Mask of what was moved in ``current`` compared with ``goal`` (paths or arrays, any sizes).
+
+        Pixels are changed where the changed class wins the argmax of the logits (a tie goes to
+        the lower class index, as with ``numpy.argmax``), or, given ``threshold``, where the
+        change probability is above it.
+        """
+        check_threshold(threshold)
+        start = time.perf_counter()
+        goal_image = load_image(goal, "goal image")
+        current_image = load_image(current, "current image")
+        goal_x = preprocess(goal_image, self.info)
+        current_x = preprocess(current_image, self.info)
+        preprocessed = time.perf_counter()
+        logits = self._logits(goal_x, current_x)
+        inferred = time.perf_counter()
+        probability, model_mask = decide(logits, self.info.changed_class, threshold, self.name)
+        mask = resize_nearest(model_mask.view(np.uint8), current_image.shape[:2]).view(bool)
+        regions = find_regions(mask, probability)
+        done = time.perf_counter()
+        timings = {
+            "preprocess": (preprocessed - start) * 1e3,
+            "inference": (inferred - preprocessed) * 1e3,
+            "postprocess": (done - inferred) * 1e3,
+        }
+        return DetectionResult(mask=mask, probability=probability, regions=regions, timings=timings)
+
+
+class Detector(PairDetector):
+    """An rtd-edge ONNX model in one onnxruntime session on the CPU.
+
+    ``threads`` sets the threads one inference may use (default: onnxruntime's choice, one
+    per physical core); the graph runs its nodes one after another, so it uses no more.
+    """
+
+    def __init__(self, model_path: str | os.PathLike, threads: int | None = None):
+        check_threads(threads)
+        self.model_path = Path(model_path)
+        self.session = _open_session(self.model_path, threads)
+        name = str(model_path)
+        info = read_model_info(
+            name,
+            self.session.get_modelmeta().custom_metadata_map,
+            self.session.get_inputs(),
+            self.session.get_outputs(),
+        )
+        super().__init__(info, name, self._run)
+
+    def _run(self, goal: np.ndarray, current: np.ndarray) -> np.ndarray:
+        goal_name, current_name = self.info.inputs
+        try:
+            (logits,) = self.session.run([self.info.output], {goal_name: goal, current_name: current})
+        except MemoryError:
+            raise
+        except Exception as err:  # onnxruntime's own error types carry no common base
+            raise RuntimeFailure(f"{self.name}: inference failed ({_ort_reason(err)})") from None
+        return logits
+
+
+def decide(
+    logits: np.ndarray, changed_class: int, threshold: float | None = None, name: str = "model"
+) -> tuple[np.ndarray, np.ndarray]:
+    """[1, 2, h, w] logits -> (float32 change probability h x w, bool change mask h x w)."""
+    if logits.ndim != 4 or logits.shape[:2] != (1, 2):
+        raise RuntimeFailure(f"{name}: produced logits of shape {list(logits.shape)}, expected [1, 2, H, W]")
+    logits = logits[0].astype(np.float32, copy=False)
+    if not np.isfinite(logits).all():
+        raise RuntimeFailure(f"{name}: produced non-finite logits")
+    # Softmax over the two classes, shifted by the max so exp never overflows.
+    exp = np.exp(logits - logits.max(axis=0))
+    probability = exp[changed_class] / exp.sum(axis=0)
+    if threshold is None:
+        mask = np.argmax(logits, axis=0) == changed_class
+    else:
+        mask = probability > threshold
+    return probability, mask
+
+
+def check_threshold(threshold: float | None) -> None:
+    if threshold is not None and not (0.0 <= threshold <= 1.0):
+        raise InputError(f"threshold must be between 0 and 1, got {threshold}")
+
+
+def check_threads(threads: int | None) -> None:
+    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+        raise InputError(f"threads must be a positive integer, got {threads!r}")
+
+
+def check_model_file(path: str | os.PathLike) -> Path:
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{path}: is a folder, expected a model file")
+    if not path.exists():
+        raise InputError(f"{path}: no such model file")
+    return path
+
+
+def _open_session(path: Path, threads: int | None) -> ort.InferenceSession:
+    if check_model_file(path).stat().st_size == 0:
+        raise InputError(f"{path}: not an ONNX model (empty file)")
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads or 0
+    options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.log_severity_level = 3  # errors only: the caller reports failures in one line
+    try:
+        return ort.InferenceSession(str(path), sess_options=options, providers=["CPUExecutionProvider"])
+    except (InvalidProtobuf, InvalidArgument) as err:
+        raise InputError(f"{path}: not an ONNX model ({_ort_reason(err)})") from None
+    except MemoryError:
+        raise
+    except Exception as err:  # a valid protobuf that onnxruntime cannot run (bad graph, unknown op)
+        raise InputError(f"{path}: cannot load ONNX model ({_ort_reason(err)})") from None
+
+
+def _ort_reason(err: Exception) -> str:
+    """onnxruntime's first line without its '[ONNXRuntimeError] : 7 : INVALID_PROTOBUF : Load model from X failed:'."""
+    lines = str(err).strip().splitlines() or [type(err).__name__]
+    return re.sub(r"^\[ONNXRuntimeError\] : \d+ : \w+ : (Load model from .* failed:)?", "", lines[0])

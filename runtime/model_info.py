@@ -1,0 +1,131 @@
+"""The input/output contract of a model, read from its ONNX metadata (see ``rtd_edge.contract``).
+
+The runtime assumes nothing about a model that its metadata does not say: a future export
+with another input size, normalisation or class order runs unchanged, and a file that does
+not carry the contract is refused with one line naming it.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+from rtd_edge import contract
+from rtd_edge.errors import InputError
+
+REQUIRED_KEYS = ("format", "inputs", "output", "input_size", "color_order", "normalization", "changed_class")
+COLOR_ORDERS = ("BGR", "RGB")
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """What a caller must know to feed the model and read its output."""
+
+    inputs: tuple[str, str]  # graph input names, goal first
+    output: str
+    input_size: tuple[int, int]  # (height, width)
+    color_order: str
+    scale: float
+    offset: float
+    changed_class: int
+    precision: str = "float32"
+
+
+# The reference network's contract, for a checkpoint that carries no metadata of its own.
+REFERENCE = ModelInfo(
+    inputs=contract.INPUT_NAMES,
+    output=contract.OUTPUT_NAME,
+    input_size=contract.INPUT_SIZE,
+    color_order=contract.COLOR_ORDER,
+    scale=contract.SCALE,
+    offset=contract.OFFSET,
+    changed_class=contract.CHANGED_CLASS,
+)
+
+
+def read_model_info(
+    model_name: str,
+    metadata: Mapping[str, str],
+    graph_inputs: Sequence,
+    graph_outputs: Sequence,
+) -> ModelInfo:
+    """Parse the contract from ``metadata`` and check it against the graph's own inputs and outputs.
+
+    ``graph_inputs`` and ``graph_outputs`` are onnxruntime's NodeArgs (``name``, ``shape`` with
+    symbolic dimensions as strings or None, ``type``).
+    """
+
+    def fail(problem: str) -> InputError:
+        return InputError(f"{model_name}: {problem}")
+
+    missing = [contract.PREFIX + key for key in REQUIRED_KEYS if contract.PREFIX + key not in metadata]
+    if missing:
+        raise fail(f"not an rtd-edge model: metadata lacks {', '.join(missing)} (export it with rtd-edge export)")
+
+    def value(key: str) -> str:
+        return metadata[contract.PREFIX + key]
+
+    def json_value(key: str):
+        try:
+            return json.loads(value(key))
+        except json.JSONDecodeError:
+            raise fail(f"metadata {contract.PREFIX}{key} is not JSON: {value(key)!r}") from None
+
+    if value("format") != contract.FORMAT_VERSION:
+        raise fail(f"contract format {value('format')!r} is not supported "
+                   f"(this runtime reads {contract.FORMAT_VERSION!r})")
+
+    inputs = json_value("inputs")
+    if not (isinstance(inputs, list) and len(inputs) == 2 and all(isinstance(n, str) for n in inputs)):
+        raise fail(f"metadata {contract.PREFIX}inputs must list two input names, got {value('inputs')!r}")
+    size = json_value("input_size")
+    if not (isinstance(size, list) and len(size) == 2 and all(isinstance(n, int) and n > 0 for n in size)):
+        raise fail(f"metadata {contract.PREFIX}input_size must be [height, width], got {value('input_size')!r}")
+    norm = json_value("normalization")
+    if not (isinstance(norm, dict) and all(isinstance(norm.get(k), (int, float)) for k in ("scale", "offset"))):
+        raise fail(f"metadata {contract.PREFIX}normalization must hold numbers scale and offset, "
+                   f"got {value('normalization')!r}")
+    color_order = value("color_order")
+    if color_order not in COLOR_ORDERS:
+        raise fail(f"colour order {color_order!r} is not supported (expected one of {', '.join(COLOR_ORDERS)})")
+    if value("changed_class") not in ("0", "1"):
+        raise fail(f"metadata {contract.PREFIX}changed_class must be 0 or 1, got {value('changed_class')!r}")
+
+    info = ModelInfo(
+        inputs=(inputs[0], inputs[1]),
+        output=value("output"),
+        input_size=(size[0], size[1]),
+        color_order=color_order,
+        scale=float(norm["scale"]),
+        offset=float(norm["offset"]),
+        changed_class=int(value("changed_class")),
+        precision=metadata.get(contract.PREFIX + "precision", "float32"),
+    )
+    _check_graph(info, graph_inputs, graph_outputs, fail)
+    return info
+
+
+def _check_graph(info: ModelInfo, graph_inputs, graph_outputs, fail) -> None:
+    """The metadata must describe this graph: same names, float inputs of [1, 3, H, W], 2-class output."""
+    by_name = {spec.name: spec for spec in graph_inputs}
+    if sorted(by_name) != sorted(info.inputs):
+        raise fail(f"graph inputs {sorted(by_name)} do not match the metadata's {list(info.inputs)}")
+    for name in info.inputs:
+        spec = by_name[name]
+        if spec.type != "tensor(float)":
+            raise fail(f"input {name!r} is {spec.type}, expected tensor(float)")
+        if not _shape_fits(spec.shape, (1, 3, *info.input_size)):
+            height, width = info.input_size
+            raise fail(f"input {name!r} has shape {list(spec.shape)}, expected [1, 3, {height}, {width}]")
+    outputs = {spec.name: spec for spec in graph_outputs}
+    if info.output not in outputs:
+        raise fail(f"graph has no output {info.output!r} (it has {sorted(outputs)})")
+    shape = outputs[info.output].shape
+    if len(shape) != 4 or not _shape_fits(shape[1:2], (2,)):
+        raise fail(f"output {info.output!r} has shape {list(shape)}, expected [1, 2, H, W] logits")
+
+
+def _shape_fits(shape: Sequence[int | str | None], expected: Sequence[int]) -> bool:
+    """Symbolic dimensions (strings or None) fit any size; fixed ones must be equal."""
+    return len(shape) == len(expected) and all(not isinstance(d, int) or d == e for d, e in zip(shape, expected))

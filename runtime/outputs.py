@@ -1,0 +1,71 @@
+"""Saving a detection: mask, overlay, probabilities, report.
+
+Every file is encoded in memory first and then written with ``rtd_edge.fileio``, so a
+failure leaves any existing file at that path as it was and never half a file.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+
+import cv2
+import numpy as np
+
+from rtd_edge.errors import RuntimeFailure
+from rtd_edge.fileio import write_bytes_atomic
+from rtd_edge.runtime.detector import DetectionResult
+
+TINT_BGR = (0, 0, 255)  # red over what was moved
+BOX_BGR = (0, 255, 0)
+TINT_ALPHA = 0.5
+
+
+def save_mask(path: str | os.PathLike, mask: np.ndarray) -> None:
+    """One-channel 8-bit PNG: 255 where something was moved, 0 elsewhere."""
+    _write(path, _png(mask.astype(bool).astype(np.uint8) * 255, path))
+
+
+def render_overlay(image: np.ndarray, result: DetectionResult) -> np.ndarray:
+    """The current image (BGR uint8) with the mask tinted on it and a box around each region."""
+    if image.shape[:2] != result.mask.shape:
+        raise ValueError(f"image is {image.shape[:2]} but the mask is {result.mask.shape}")
+    tinted = cv2.addWeighted(image, 1.0 - TINT_ALPHA, np.full_like(image, TINT_BGR), TINT_ALPHA, 0.0)
+    overlay = np.where(result.mask[:, :, None], tinted, image)
+    # Boxes stay visible on large images: about 1 pixel per 256 of the shorter side.
+    thickness = max(1, round(min(image.shape[:2]) / 256))
+    for region in result.regions:
+        x, y, w, h = region.bbox
+        cv2.rectangle(overlay, (x, y), (x + w - 1, y + h - 1), BOX_BGR, thickness)
+    return overlay
+
+
+def save_overlay(path: str | os.PathLike, image: np.ndarray, result: DetectionResult) -> None:
+    _write(path, _png(render_overlay(image, result), path))
+
+
+def save_probability(path: str | os.PathLike, probability: np.ndarray) -> None:
+    """float32 change probabilities at the model's resolution, as a .npy file."""
+    buffer = io.BytesIO()
+    np.save(buffer, probability.astype(np.float32, copy=False), allow_pickle=False)
+    _write(path, buffer.getvalue())
+
+
+def save_report(path: str | os.PathLike, result: DetectionResult, **extra) -> None:
+    """JSON of the regions and timings; ``extra`` items (e.g. the input paths) are added on top."""
+    _write(path, (json.dumps({**extra, **result.to_dict()}, indent=2) + "\n").encode("utf-8"))
+
+
+def _png(image: np.ndarray, path: str | os.PathLike) -> bytes:
+    ok, encoded = cv2.imencode(".png", image)
+    if not ok:
+        raise RuntimeFailure(f"{path}: could not encode PNG")
+    return encoded.tobytes()
+
+
+def _write(path: str | os.PathLike, data: bytes) -> None:
+    try:
+        write_bytes_atomic(path, data)
+    except OSError as err:  # disk full, folder removed meanwhile: the old file, if any, is intact
+        raise RuntimeFailure(f"{path}: cannot write ({err.strerror or err})") from None

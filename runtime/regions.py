@@ -1,0 +1,53 @@
+"""The moved objects as connected regions of the change mask."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from rtd_edge.runtime.images import resize_nearest
+
+
+@dataclass(frozen=True)
+class Region:
+    """One 8-connected component of the mask, in the current image's pixel coordinates."""
+
+    bbox: tuple[int, int, int, int]  # x, y, width, height
+    area: int  # pixels
+    centroid: tuple[float, float]  # x, y
+    mean_probability: float  # mean change probability over the region's pixels
+
+    def to_dict(self) -> dict:
+        return {
+            "bbox": list(self.bbox),
+            "area": self.area,
+            "centroid": list(self.centroid),
+            "mean_probability": self.mean_probability,
+        }
+
+
+def find_regions(mask: np.ndarray, probability: np.ndarray) -> list[Region]:
+    """Regions of ``mask`` (H x W, at image size), largest first; ties keep raster order.
+
+    ``probability`` may be at the model's resolution: it is upsampled with the same
+    nearest-neighbour mapping that produced the mask, so each pixel is averaged with the
+    probability that decided it.
+    """
+    count, labels, stats, centroids = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    if count == 1:
+        return []
+    probability = resize_nearest(probability, mask.shape)
+    sums = np.bincount(labels.ravel(), weights=probability.ravel().astype(np.float64), minlength=count)
+    regions = [
+        Region(
+            bbox=(int(x), int(y), int(w), int(h)),
+            area=int(area),
+            centroid=(float(cx), float(cy)),
+            mean_probability=float(total / area),
+        )
+        # Label 0 is the background.
+        for (x, y, w, h, area), (cx, cy), total in zip(stats[1:], centroids[1:], sums[1:])
+    ]
+    return sorted(regions, key=lambda region: -region.area)

@@ -1,0 +1,149 @@
+"""Shared fixtures: tiny hand-built ONNX models that follow rtd_edge.contract, and image helpers."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rtd_edge import contract
+
+# A pixel is "changed" when goal and current differ by more than this (normalised units, mean over
+# channels): 0.1 * 128 = 12.8 grey levels.
+DIFF_MARGIN = 0.1
+
+
+def contract_metadata(input_size=(256, 256), changed_class=1, overrides=None) -> dict[str, str]:
+    """The metadata_props an exporter writes, as strings; ``overrides`` replace keys (None drops one)."""
+    values = {
+        "format": contract.FORMAT_VERSION,
+        "inputs": json.dumps(list(contract.INPUT_NAMES)),
+        "output": contract.OUTPUT_NAME,
+        "input_size": json.dumps(list(input_size)),
+        "color_order": contract.COLOR_ORDER,
+        "normalization": json.dumps({"scale": contract.SCALE, "offset": contract.OFFSET}),
+        "changed_class": str(changed_class),
+        "config": "{}",
+        "source_sha256": "0" * 64,
+        "precision": "float32",
+    }
+    values.update(overrides or {})
+    return {contract.PREFIX + k: v for k, v in values.items() if v is not None}
+
+
+def build_model(
+    path: Path,
+    *,
+    graph: str = "diff",
+    input_size=(256, 256),
+    changed_class: int = 1,
+    input_names=contract.INPUT_NAMES,
+    output_name=contract.OUTPUT_NAME,
+    metadata: dict[str, str] | None = None,
+) -> Path:
+    """Write a tiny model to ``path``.
+
+    graph "diff":    change logit = mean over channels of |goal - current| - DIFF_MARGIN, other logit 0.
+    graph "channel0": change logit = current's first input channel (tells the colour order apart).
+    graph "nan":      change logit = sqrt(-1 - |goal - current|): NaN everywhere, a broken network.
+    The change logit sits at index ``changed_class``.
+    """
+    import onnx
+    from onnx import TensorProto, helper
+
+    h, w = input_size
+    goal_name, current_name = input_names
+    nodes = []
+    initializers = [helper.make_tensor("margin", TensorProto.FLOAT, [], [DIFF_MARGIN])]
+    if graph in ("diff", "nan"):
+        nodes += [
+            helper.make_node("Sub", [goal_name, current_name], ["d"]),
+            helper.make_node("Abs", ["d"], ["ad"]),
+            helper.make_node("ReduceMean", ["ad"], ["md"], axes=[1], keepdims=1),
+        ]
+        if graph == "diff":
+            nodes.append(helper.make_node("Sub", ["md", "margin"], ["change"]))
+        else:
+            initializers.append(helper.make_tensor("minus_one", TensorProto.FLOAT, [], [-1.0]))
+            nodes += [
+                helper.make_node("Sub", ["minus_one", "md"], ["negative"]),
+                helper.make_node("Sqrt", ["negative"], ["change"]),
+            ]
+    elif graph == "channel0":
+        initializers += [helper.make_tensor(n, TensorProto.INT64, [1], [v]) for n, v in
+                         (("s0", 0), ("s1", 1), ("ax", 1))]
+        # Keep goal in the graph so that both inputs exist: add goal - goal.
+        nodes += [
+            helper.make_node("Slice", [current_name, "s0", "s1", "ax"], ["change0"]),
+            helper.make_node("Slice", [goal_name, "s0", "s1", "ax"], ["g0"]),
+            helper.make_node("Sub", ["g0", "g0"], ["gz"]),
+            helper.make_node("Add", ["change0", "gz"], ["change"]),
+        ]
+    else:
+        raise ValueError(graph)
+    nodes.append(helper.make_node("Sub", ["change", "change"], ["zero"]))
+    order = ["zero", "change"] if changed_class == 1 else ["change", "zero"]
+    nodes.append(helper.make_node("Concat", order, [output_name], axis=1))
+    inputs = [helper.make_tensor_value_info(n, TensorProto.FLOAT, [1, 3, h, w]) for n in input_names]
+    output = helper.make_tensor_value_info(output_name, TensorProto.FLOAT, [1, 2, h, w])
+    model = helper.make_model(
+        helper.make_graph(nodes, "tiny_rtd", inputs, [output], initializers),
+        opset_imports=[helper.make_opsetid("", 17)],
+    )
+    model.ir_version = 8
+    if metadata is None:
+        metadata = contract_metadata(input_size=input_size, changed_class=changed_class)
+    helper.set_model_props(model, metadata)
+    onnx.checker.check_model(model)
+    onnx.save(model, str(path))
+    return path
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tmp_path_factory) -> Path:
+    """The contract's default model: 256 x 256, BGR, x / 128 - 1, class 1 = changed."""
+    return build_model(tmp_path_factory.mktemp("models") / "tiny.onnx")
+
+
+@pytest.fixture
+def make_model(tmp_path):
+    """make_model(name, meta={key: value or None}, **build_model options) -> path of a variant model."""
+
+    def make(name="variant.onnx", meta=None, **options):
+        if meta is not None:
+            options["metadata"] = contract_metadata(
+                input_size=options.get("input_size", (256, 256)),
+                changed_class=options.get("changed_class", 1),
+                overrides=meta,
+            )
+        return build_model(tmp_path / name, **options)
+
+    return make
+
+
+@pytest.fixture
+def scene():
+    """A 256 x 256 goal and a current image with two moved boxes; returns (goal, current, boxes).
+
+    Boxes are (x, y, w, h). The goal is textured so that nothing else differs.
+    """
+    rng = np.random.default_rng(0)
+    goal = rng.integers(60, 120, size=(256, 256, 3), dtype=np.uint8)
+    current = goal.copy()
+    boxes = [(40, 50, 30, 20), (200, 180, 10, 12)]
+    for x, y, w, h in boxes:
+        current[y:y + h, x:x + w] = 250
+    return goal, current, boxes
+
+
+@pytest.fixture
+def torch_blocked_env(tmp_path) -> dict:
+    """Environment for a subprocess in which ``import torch`` fails, as on a robot's base install."""
+    import os
+
+    blocker = tmp_path / "torch-blocker" / "torch"
+    blocker.mkdir(parents=True)
+    (blocker / "__init__.py").write_text("raise ImportError('torch is blocked in this test')\n")
+    return {**os.environ, "PYTHONPATH": os.pathsep.join([str(blocker.parent), os.environ.get("PYTHONPATH", "")])}

@@ -1,0 +1,98 @@
+"""ONNX export of the reference network: operators, contract metadata, verification, and parity in the runtime."""
+
+import json
+import subprocess
+import sys
+from collections import Counter
+
+import numpy as np
+import onnx
+import pytest
+
+from reference_fixture import CURRENT, EXPECTED_LOGITS, GOAL, authors_checkpoint  # noqa: F401
+from rtd_edge.checkpoint import sha256_of
+from rtd_edge.errors import InputError, RuntimeFailure
+from rtd_edge.export import onnx_export
+
+# What a portable runtime (onnxruntime, OpenVINO, TensorRT) runs natively; nothing custom or contrib.
+PORTABLE_OPS = {
+    "Add", "BatchNormalization", "Concat", "Conv", "Div", "Erf", "Expand", "Gather", "GatherElements",
+    "LayerNormalization", "LeakyRelu", "MatMul", "Mul", "Pad", "Relu", "Reshape", "Resize", "Slice",
+    "Softmax", "Split", "Sub", "Transpose", "Gelu", "Constant", "Squeeze", "Unsqueeze",
+}
+
+
+@pytest.fixture(scope="module")
+def exported(authors_checkpoint, tmp_path_factory):
+    out = tmp_path_factory.mktemp("export") / "fixture.onnx"
+    report = onnx_export.export_onnx(authors_checkpoint, out)
+    return out, report
+
+
+def test_export_verifies_against_pytorch(exported):
+    _, report = exported
+    assert [c.name for c in report.checks] == ["fixture", "random0", "random1", "random2"]
+    for check in report.checks:
+        assert check.max_abs_diff <= 1e-4 and check.mask_agreement >= 0.9999
+
+
+def test_graph_uses_portable_ops_and_static_shapes(exported):
+    path, _ = exported
+    model = onnx.load(str(path))
+    ops = Counter(n.op_type for n in model.graph.node)
+    assert set(ops) <= PORTABLE_OPS, set(ops) - PORTABLE_OPS
+    assert "Einsum" not in ops and all(n.domain in ("", "ai.onnx") for n in model.graph.node)
+    assert max(o.version for o in model.opset_import if o.domain in ("", "ai.onnx")) >= 17
+    dims = {i.name: [d.dim_value for d in i.type.tensor_type.shape.dim] for i in model.graph.input}
+    assert dims == {"goal": [1, 3, 256, 256], "current": [1, 3, 256, 256]}
+    out = model.graph.output[0]
+    assert out.name == "logits" and [d.dim_value for d in out.type.tensor_type.shape.dim] == [1, 2, 256, 256]
+
+
+def test_metadata_records_contract_and_provenance(exported, authors_checkpoint):
+    path, _ = exported
+    meta = {p.key: p.value for p in onnx.load(str(path), load_external_data=False).metadata_props}
+    assert meta["rtd_edge.color_order"] == "BGR"
+    assert json.loads(meta["rtd_edge.normalization"]) == {"scale": 1 / 128, "offset": -1.0}
+    assert json.loads(meta["rtd_edge.input_size"]) == [256, 256]
+    assert meta["rtd_edge.changed_class"] == "1"
+    assert json.loads(meta["rtd_edge.config"])["embed_dims"] == [64, 128, 320, 512]
+    assert meta["rtd_edge.source_sha256"] == sha256_of(authors_checkpoint)
+
+
+def test_failed_verification_writes_nothing(authors_checkpoint, tmp_path, monkeypatch):
+    out = tmp_path / "bad.onnx"
+    out.write_bytes(b"the previous model")
+    broken = onnx_export.compare
+
+    def disagreeing(name, reference, candidate):
+        return broken(name, reference, candidate + 1e-3)   # a graph 1e-3 off must be refused
+
+    monkeypatch.setattr(onnx_export, "compare", disagreeing)
+    with pytest.raises(RuntimeFailure, match="disagrees with PyTorch"):
+        onnx_export.export_onnx(authors_checkpoint, out, random_pairs=0)
+    assert out.read_bytes() == b"the previous model"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.onnx"]
+
+
+def test_old_opset_is_refused(authors_checkpoint, tmp_path):
+    with pytest.raises(InputError, match="opset 18 or newer"):
+        onnx_export.export_onnx(authors_checkpoint, tmp_path / "m.onnx", opset=16)
+
+
+def test_runtime_without_torch_reproduces_the_reference(exported, tmp_path, torch_blocked_env):
+    """The issue's acceptance: torch-free `rtd-edge infer --probs` on the fixture pair = reference softmax."""
+    path, _ = exported
+    probs, mask = tmp_path / "p.npy", tmp_path / "mask.png"
+    done = subprocess.run([sys.executable, "-m", "rtd_edge", "infer", str(GOAL), str(CURRENT), "--model", str(path),
+                           "--probs", str(probs), "-o", str(mask)],
+                          env=torch_blocked_env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    logits = np.load(EXPECTED_LOGITS)[0].astype(np.float64)
+    expected = np.exp(logits[1]) / np.exp(logits).sum(0)
+    got = np.load(probs)
+    assert got.dtype == np.float32 and got.shape == (256, 256)
+    assert np.abs(got - expected).max() <= 1e-4
+    import cv2
+
+    assert np.array_equal(cv2.imread(str(mask), cv2.IMREAD_UNCHANGED) == 255, logits[1] > logits[0])
