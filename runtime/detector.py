@@ -49,7 +49,7 @@ class PairDetector:
     def __init__(self, info: ModelInfo, name: str, logits: Callable[[np.ndarray, np.ndarray], np.ndarray]):
         self.info = info
         self.name = name
-        self._logits = logits
+        self.logits = logits  # the backend alone, e.g. for timing inference without pre- and postprocessing
 
     def detect(self, goal: ImageSource, current: ImageSource, threshold: float | None = None) -> DetectionResult:
         """Mask of what was moved in ``current`` compared with ``goal`` (paths or arrays, any sizes).
@@ -65,7 +65,7 @@ class PairDetector:
         goal_x = preprocess(goal_image, self.info)
         current_x = preprocess(current_image, self.info)
         preprocessed = time.perf_counter()
-        logits = self._logits(goal_x, current_x)
+        logits = self.logits(goal_x, current_x)
         inferred = time.perf_counter()
         probability, model_mask = decide(logits, self.info.changed_class, threshold, self.name)
         mask = resize_nearest(model_mask.view(np.uint8), current_image.shape[:2]).view(bool)

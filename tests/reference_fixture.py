@@ -64,3 +64,10 @@ def authors_checkpoint(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("authors") / "ckpt.pth"
     torch.save(build_authors_state_dict(), path)
     return path
+
+
+if __name__ == "__main__":
+    # python tests/reference_fixture.py OUT.pth: the seeded checkpoint, for CI's benchmark run.
+    import sys
+
+    torch.save(build_authors_state_dict(), sys.argv[1])

@@ -1,0 +1,76 @@
+"""What ``rtd-edge bench`` measures: each configuration is a detector plus a label.
+
+A configuration's end-to-end time is ``detector.detect`` on a decoded image pair (preprocess,
+inference, decision, regions); its inference time is the backend alone on preprocessed inputs.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+from rtd_edge.detectors import CHECKPOINT_SUFFIXES, CheckpointBackend, default_model_path
+from rtd_edge.errors import InputError
+
+
+@dataclass
+class Configuration:
+    name: str
+    backend: str
+    precision: str
+    detector: object   # a runtime PairDetector
+
+
+def onnx_configuration(name: str, path: Path, threads: int) -> Configuration:
+    from rtd_edge.runtime.detector import Detector
+
+    detector = Detector(path, threads)
+    return Configuration(name, "onnxruntime", detector.info.precision, detector)
+
+
+def torch_configuration(checkpoint: Path, threads: int) -> Configuration:
+    from rtd_edge.runtime.detector import PairDetector
+    from rtd_edge.runtime.model_info import REFERENCE
+
+    backend = CheckpointBackend(checkpoint, threads)
+    return Configuration("pytorch eager", "torch", "float32", PairDetector(REFERENCE, str(checkpoint), backend))
+
+
+def torch_available() -> bool:
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+@contextlib.contextmanager
+def configurations(model: Path | None, checkpoint: Path | None, threads: int):
+    """The configurations for ``--model`` / ``--checkpoint`` (temporary exports live as long as the block)."""
+    with tempfile.TemporaryDirectory(prefix="rtd-bench-") as scratch:
+        configs = []
+        if model is None:
+            model = default_model_path()
+            checkpoint = checkpoint or bundled_weights(model)
+            configs.append(onnx_configuration("bundled default", model, threads))
+        elif model.suffix.lower() in CHECKPOINT_SUFFIXES:
+            if not torch_available():
+                raise InputError(f"{model}: benchmarking a checkpoint needs the [export] extra (torch, onnx)")
+            from rtd_edge.export.onnx_export import export_onnx
+
+            checkpoint, onnx_path = model, Path(scratch) / "model.onnx"
+            export_onnx(model, onnx_path)
+            configs.append(onnx_configuration("onnxruntime fp32", onnx_path, threads))
+        else:
+            configs.append(onnx_configuration(model.name, model, threads))
+        if checkpoint is not None and torch_available():
+            configs.append(torch_configuration(checkpoint, threads))
+        yield configs
+
+
+def bundled_weights(onnx_model: Path) -> Path | None:
+    """The PyTorch weights shipped beside the bundled ONNX model, if any."""
+    weights = onnx_model.with_suffix(".pt")
+    return weights if weights.is_file() else None

@@ -1,0 +1,97 @@
+"""Latency measurement: repeated timed calls, percentiles, the machine they ran on, a table.
+
+Figures are medians and percentiles of wall-clock time over repeated runs after warm-up;
+on a shared machine compare configurations measured in the same run, by their ratios.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+from dataclasses import asdict, dataclass
+from typing import Callable
+
+import numpy as np
+
+PAPER_GPU_MS = 18.0   # the paper's figure on an RTX 3090
+
+
+@dataclass
+class Stats:
+    p50_ms: float
+    p90_ms: float
+    p99_ms: float
+    mean_ms: float
+    pairs_per_s: float
+    runs: int
+
+
+def time_calls(fn: Callable[[], object], runs: int, warmup: int = 3) -> Stats:
+    for _ in range(warmup):
+        fn()
+    times = np.empty(runs)
+    for i in range(runs):
+        start = time.perf_counter()
+        fn()
+        times[i] = time.perf_counter() - start
+    ms = times * 1e3
+    return Stats(float(np.percentile(ms, 50)), float(np.percentile(ms, 90)), float(np.percentile(ms, 99)),
+                 float(ms.mean()), float(1e3 / np.median(ms)), runs)
+
+
+@dataclass
+class Result:
+    """One configuration: end-to-end figures at the top level, inference alone nested."""
+
+    name: str
+    backend: str
+    precision: str
+    threads: int
+    end_to_end: Stats
+    inference: Stats
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "backend": self.backend, "precision": self.precision,
+                "threads": self.threads, **asdict(self.end_to_end),
+                "inference": asdict(self.inference)}
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def machine() -> dict:
+    import onnxruntime
+
+    info = {"cpu": cpu_model(), "logical_cpus": os.cpu_count(), "platform": platform.platform(),
+            "python": platform.python_version(), "onnxruntime": onnxruntime.__version__}
+    try:
+        import torch
+
+        info["torch"] = torch.__version__
+    except ImportError:
+        pass
+    return info
+
+
+def table(results: list[Result], eager_p50: float | None) -> str:
+    head = (f"{'configuration':<28} {'backend':<12} {'prec':<8} {'thr':>3} {'e2e p50':>8} {'p90':>7} "
+            f"{'p99':>7} {'mean':>7} {'pairs/s':>7} {'infer p50':>9} {'/18ms':>6} {'/eager':>6}")
+    lines = [head, "-" * len(head)]
+    for r in results:
+        e = r.end_to_end
+        vs_eager = f"{e.p50_ms / eager_p50:6.2f}" if eager_p50 else f"{'-':>6}"
+        lines.append(f"{r.name:<28} {r.backend:<12} {r.precision:<8} {r.threads:>3} {e.p50_ms:8.1f} "
+                     f"{e.p90_ms:7.1f} {e.p99_ms:7.1f} {e.mean_ms:7.1f} {e.pairs_per_s:7.1f} "
+                     f"{r.inference.p50_ms:9.1f} {e.p50_ms / PAPER_GPU_MS:6.2f} {vs_eager}")
+    lines.append("times in ms; /18ms: end-to-end p50 over the paper's RTX 3090 figure; "
+                 "/eager: over PyTorch eager's end-to-end p50 in this run")
+    return "\n".join(lines)

@@ -1,0 +1,64 @@
+"""``rtd-edge bench``: latency of one goal/current pair, inference alone and end to end."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="measure latency against the paper's 18 ms and PyTorch eager")
+    p.add_argument("--model", type=Path, help=".onnx model, or a checkpoint (exported on the fly); "
+                                              "default: the bundled model")
+    p.add_argument("--checkpoint", type=Path, help="weights for the PyTorch eager row, when --model is .onnx")
+    p.add_argument("--pair", nargs=2, type=Path, metavar=("GOAL", "CUR"),
+                   help="images to time on (default: the reference fixture pair, 256x256)")
+    p.add_argument("--threads", type=int, default=2, help="threads per inference (default 2)")
+    p.add_argument("--runs", type=int, default=30, help="timed runs per configuration (default 30)")
+    p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--json", type=Path, help="write the results as JSON")
+    p.add_argument("--require-faster-than-eager", action="store_true",
+                   help="exit 1 unless every ONNX Runtime configuration beats PyTorch eager end to end")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from rtd_edge import contract
+    from rtd_edge.benchmarks.configurations import configurations
+    from rtd_edge.benchmarks.latency import PAPER_GPU_MS, Result, machine, table, time_calls
+    from rtd_edge.errors import InputError, RuntimeFailure
+    from rtd_edge.fileio import check_output_path, write_text_atomic
+    from rtd_edge.runtime.images import load_image, preprocess
+
+    if args.runs < 1 or args.threads < 1 or args.warmup < 0:
+        raise InputError("--runs and --threads must be at least 1, --warmup at least 0")
+    if args.json:
+        check_output_path(args.json)
+    goal_path, current_path = args.pair or contract.reference_pair()
+    goal, current = load_image(goal_path, "goal image"), load_image(current_path, "current image")
+
+    results = []
+    with configurations(args.model, args.checkpoint, args.threads) as configs:
+        for config in configs:
+            detector = config.detector
+            goal_x, current_x = preprocess(goal, detector.info), preprocess(current, detector.info)
+            inference = time_calls(lambda: detector.logits(goal_x, current_x), args.runs, args.warmup)
+            end_to_end = time_calls(lambda: detector.detect(goal, current), args.runs, args.warmup)
+            results.append(Result(config.name, config.backend, config.precision, args.threads, end_to_end, inference))
+
+    eager = next((r for r in results if r.backend == "torch"), None)
+    eager_p50 = eager.end_to_end.p50_ms if eager else None
+    print(table(results, eager_p50))
+    if args.json:
+        payload = {"machine": machine(), "pair": [str(goal_path), str(current_path)],
+                   "paper_gpu_ms": PAPER_GPU_MS, "results": [r.to_dict() for r in results]}
+        write_text_atomic(args.json, json.dumps(payload, indent=2) + "\n")
+    if args.require_faster_than_eager:
+        if eager is None:
+            raise InputError("--require-faster-than-eager needs a PyTorch eager row (torch and a checkpoint)")
+        slow = [r.name for r in results if r.backend == "onnxruntime" and r.end_to_end.p50_ms >= eager_p50]
+        if slow:
+            raise RuntimeFailure(f"not faster than PyTorch eager end to end: {', '.join(slow)}")
+        print("ok: every ONNX Runtime configuration is faster than PyTorch eager in this run")
+    return 0

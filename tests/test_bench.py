@@ -1,0 +1,37 @@
+"""``rtd-edge bench``: the JSON it promises, and the eager comparison (figures are not asserted: they are measured)."""
+
+import json
+
+
+
+import rtd_edge.cli
+from reference_fixture import authors_checkpoint  # noqa: F401
+
+FIELDS = {"name", "backend", "precision", "threads", "p50_ms", "p90_ms", "p99_ms", "mean_ms", "pairs_per_s"}
+
+
+def test_bench_of_a_checkpoint_runs_onnxruntime_and_eager(authors_checkpoint, tmp_path, capsys):
+    out = tmp_path / "b.json"
+    code = rtd_edge.cli.main(["bench", "--model", str(authors_checkpoint), "--runs", "2", "--warmup", "1",
+                              "--threads", "2", "--json", str(out)])
+    assert code == 0
+    report = json.loads(out.read_text())
+    assert {"cpu", "logical_cpus", "onnxruntime"} <= set(report["machine"])
+    backends = [r["backend"] for r in report["results"]]
+    assert backends == ["onnxruntime", "torch"]
+    for r in report["results"]:
+        assert FIELDS <= set(r) and r["threads"] == 2
+        assert 0 < r["inference"]["p50_ms"] and r["p50_ms"] <= r["p99_ms"]
+    table = capsys.readouterr().out
+    assert "/18ms" in table and "pytorch eager" in table
+
+
+def test_bench_refuses_bad_counts(capsys):
+    assert rtd_edge.cli.main(["bench", "--runs", "0"]) == 2
+    assert "at least 1" in capsys.readouterr().err
+
+
+def test_eager_requirement_needs_an_eager_row(tmp_path, tiny_model, capsys):
+    code = rtd_edge.cli.main(["bench", "--model", str(tiny_model), "--runs", "1", "--require-faster-than-eager"])
+    assert code == 2
+    assert "needs a PyTorch eager row" in capsys.readouterr().err
