@@ -147,3 +147,39 @@ def torch_blocked_env(tmp_path) -> dict:
     blocker.mkdir(parents=True)
     (blocker / "__init__.py").write_text("raise ImportError('torch is blocked in this test')\n")
     return {**os.environ, "PYTHONPATH": os.pathsep.join([str(blocker.parent), os.environ.get("PYTHONPATH", "")])}
+
+
+def write_toy_split(split_dir: Path, n: int, seed: int) -> None:
+    """n samples in the dataset layout: a textured room, one box moved; the mask covers both places."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    for folder in ("goal", "current", "mask", "meta"):
+        (split_dir / folder).mkdir(parents=True, exist_ok=True)
+    for i in range(n):
+        name = f"{i:06d}"
+        goal = rng.integers(60, 120, size=(256, 256, 3), dtype=np.uint8)
+        current = goal.copy()
+        mask = np.zeros((256, 256), np.uint8)
+        w, h = (int(v) for v in rng.integers(8, 40, 2))
+        (x0, y0), (x1, y1) = rng.integers(0, 200, (2, 2))
+        colour = rng.integers(150, 256, 3)
+        goal[y0:y0 + h, x0:x0 + w] = colour
+        current[y1:y1 + h, x1:x1 + w] = colour
+        current[y0:y0 + h, x0:x0 + w] = goal[y0:y0 + h, x0:x0 + w] // 2 + 30
+        mask[y0:y0 + h, x0:x0 + w] = mask[y1:y1 + h, x1:x1 + w] = 255
+        cv2.imwrite(str(split_dir / "goal" / f"{name}.png"), goal)
+        cv2.imwrite(str(split_dir / "current" / f"{name}.png"), current)
+        cv2.imwrite(str(split_dir / "mask" / f"{name}.png"), mask)
+        meta = {"targets": [{"kind": "object", "area_goal_px": w * h, "area_current_px": w * h,
+                             "out_of_view": False}], "distractors": []}
+        (split_dir / "meta" / f"{name}.json").write_text(json.dumps(meta))
+
+
+@pytest.fixture(scope="session")
+def toy_dataset(tmp_path_factory) -> Path:
+    """train (4), valid (2) and test (3) splits of toy samples."""
+    root = tmp_path_factory.mktemp("toy_dataset")
+    for split, n, seed in (("train", 4, 0), ("valid", 2, 1), ("test", 3, 2)):
+        write_toy_split(root / split, n, seed)
+    return root

@@ -1,0 +1,42 @@
+"""``rtd-edge eval``: the paper's metrics on a dataset split, beside the pixel-difference baseline."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval", help="mIoU and F1 on a dataset split, beside the pixel-difference baseline")
+    p.add_argument("--model", type=Path, help=".onnx model (no torch needed) or checkpoint; default: the bundled one")
+    p.add_argument("--data", type=Path, required=True, help="dataset folder (SPLIT/{goal,current,mask}/)")
+    p.add_argument("--split", default="test", help="split to evaluate (default test)")
+    p.add_argument("--json", type=Path, help="write the figures as JSON")
+    p.add_argument("--report", type=Path, help="folder for report.md, samples.png and per_sample.csv")
+    p.add_argument("--threshold", type=float, help="changed where the probability exceeds T (default: argmax)")
+    p.add_argument("--threads", type=int, help="CPU threads for one inference")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from rtd_edge.detectors import open_detector
+    from rtd_edge.errors import InputError
+    from rtd_edge.evaluation import evaluate, markdown, write_report
+    from rtd_edge.fileio import check_output_path, write_text_atomic
+
+    if not args.data.is_dir():
+        raise InputError(f"{args.data}: no such dataset folder")
+    if args.json:
+        check_output_path(args.json)
+    detector = open_detector(args.model, args.threads)
+    model_name = str(args.model) if args.model else "bundled default"
+    ev = evaluate(detector, args.data, args.split, args.threshold)
+    print(markdown(ev, model_name))
+    if args.json:
+        payload = {**ev.to_dict(), "model_path": model_name, "data": str(args.data), "threshold": args.threshold}
+        write_text_atomic(args.json, json.dumps(payload, indent=2) + "\n")
+    if args.report:
+        write_report(ev, detector, args.data, args.report, model_name, args.threshold)
+        print(f"report in {args.report}")
+    return 0

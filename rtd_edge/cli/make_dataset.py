@@ -1,0 +1,42 @@
+"""``rtd-edge make-dataset OUT``: generate the simulated rearrangement dataset (needs ``[sim]``)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from rtd_edge.errors import InputError
+
+# The paper's split sizes.
+DEFAULT_COUNTS = {"train": 10000, "valid": 1000, "test": 1000}
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "make-dataset", help="render a simulated rearrangement dataset (pybullet)",
+        description="Render rooms in their goal state, rearrange them, render again from a yaw "
+                    "perturbed by +-2 degrees, and write the change masks. Re-running completes a "
+                    "partial output; the same seed gives the same bytes.")
+    parser.add_argument("out", type=Path, help="output folder")
+    for split, n in DEFAULT_COUNTS.items():
+        parser.add_argument(f"--{split}", type=int, default=n, metavar="N",
+                            help=f"samples in the {split} split (default {n}; 0 skips it)")
+    parser.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
+    parser.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    parser.add_argument("--preview", action="store_true", help="also write OUT/preview.png, a contact sheet")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        import pybullet  # noqa: F401
+    except ImportError:
+        raise InputError("pybullet is not installed: install the simulator extra, pip install 'rtd-edge[sim]'") from None
+    from rtd_edge.sim import make_dataset
+
+    counts = {split: getattr(args, split) for split in DEFAULT_COUNTS}
+    stats = make_dataset(args.out, counts, seed=args.seed, workers=args.workers, preview=args.preview)
+    print(f"{args.out}: {sum(counts.values())} samples; statistics in {args.out / 'dataset.json'}")
+    all_stats = stats["statistics"]["all"]
+    print(f"targets per kind: {all_stats['targets_per_kind']}; mean mask cover {all_stats['mask_cover']['mean']:.4f}")
+    return 0

@@ -1,0 +1,89 @@
+"""The dataset layout: SPLIT/{goal,current,mask}/NAME.png (+ optional meta/NAME.json).
+
+This is the authors' layout; ours adds mask_goal/, mask_current/ and meta/, which the
+reader does not need. A mask pixel is foreground where its value is above 128.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from rtd_edge.contract import INPUT_SIZE
+from rtd_edge.errors import InputError
+
+FOLDERS = ("goal", "current", "mask")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
+MASK_THRESHOLD = 128
+
+
+def _files(folder: Path) -> dict[str, Path]:
+    if not folder.is_dir():
+        raise InputError(f"{folder}: folder missing (a split needs {'/, '.join(FOLDERS)}/)")
+    found: dict[str, Path] = {}
+    for path in sorted(folder.iterdir()):
+        if path.suffix.lower() not in IMAGE_SUFFIXES or path.name.startswith("."):
+            continue  # temporary files of an interrupted write, notes, etc.
+        if path.stem in found:
+            raise InputError(f"{path}: two images named {path.stem} (also {found[path.stem].name})")
+        found[path.stem] = path
+    return found
+
+
+def sample_names(split_dir: str | Path) -> list[str]:
+    """Sorted names of the samples in a split; every name has a goal, current and mask image."""
+    split_dir = Path(split_dir)
+    if not split_dir.is_dir():
+        raise InputError(f"{split_dir}: split folder missing")
+    files = {folder: _files(split_dir / folder) for folder in FOLDERS}
+    names = set().union(*files.values())
+    for name in sorted(names):
+        for folder in FOLDERS:
+            if name not in files[folder]:
+                other = next(files[f][name] for f in FOLDERS if name in files[f])
+                raise InputError(f"{other}: unpaired, no {folder}/{name}.* beside it")
+    if not names:
+        raise InputError(f"{split_dir}: no samples (goal/, current/ and mask/ are empty)")
+    return sorted(names)
+
+
+def _find(split_dir: Path, folder: str, name: str) -> Path:
+    for suffix in IMAGE_SUFFIXES:
+        path = split_dir / folder / f"{name}{suffix}"
+        if path.exists():
+            return path
+    raise InputError(f"{split_dir / folder / name}.png: missing")
+
+
+def _read(path: Path, flags: int) -> np.ndarray:
+    image = cv2.imread(str(path), flags)
+    if image is None:
+        raise InputError(f"{path}: not a readable image")
+    if image.shape[:2] != INPUT_SIZE:
+        raise InputError(f"{path}: is {image.shape[1]}x{image.shape[0]}, expected {INPUT_SIZE[1]}x{INPUT_SIZE[0]}")
+    return image
+
+
+def load_sample(split_dir: str | Path, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(goal BGR uint8 HxWx3, current BGR uint8 HxWx3, mask bool HxW) of one sample."""
+    split_dir = Path(split_dir)
+    goal = _read(_find(split_dir, "goal", name), cv2.IMREAD_COLOR)
+    current = _read(_find(split_dir, "current", name), cv2.IMREAD_COLOR)
+    mask = _read(_find(split_dir, "mask", name), cv2.IMREAD_UNCHANGED)
+    if mask.ndim == 3:  # a colour mask: foreground where any channel is bright
+        mask = mask[:, :, :3].max(axis=2)
+    return goal, current, mask > MASK_THRESHOLD
+
+
+def load_meta(split_dir: str | Path, name: str) -> dict | None:
+    """The sample's meta record, or None where the layout has none (the authors' dataset)."""
+    path = Path(split_dir) / "meta" / f"{name}.json"
+    if not path.exists():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise InputError(f"{path}: unreadable meta ({err})") from None

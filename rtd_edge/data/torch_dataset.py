@@ -1,0 +1,76 @@
+"""The torch Dataset: a sample as the model's input [6, H, W] float32 and its mask [H, W] int64."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from rtd_edge.contract import OFFSET, SCALE
+from rtd_edge.data.layout import load_sample, sample_names
+
+MAX_SHIFT_PX = 8
+BRIGHTNESS = 20.0  # +- levels of 255
+CONTRAST = (0.8, 1.2)
+
+
+def to_input(goal: np.ndarray, current: np.ndarray) -> np.ndarray:
+    """The model-input contract: BGR uint8 * SCALE + OFFSET, goal channels then current, CHW."""
+    pair = np.concatenate([goal, current], axis=2).astype(np.float32) * SCALE + OFFSET
+    return np.ascontiguousarray(pair.transpose(2, 0, 1))
+
+
+def _jitter(rng: np.random.Generator, image: np.ndarray) -> np.ndarray:
+    gain = rng.uniform(*CONTRAST)
+    bias = rng.uniform(-BRIGHTNESS, BRIGHTNESS)
+    channel = rng.uniform(0.95, 1.05, 3)
+    mean = image.mean()
+    out = (image.astype(np.float32) - mean) * gain + mean + bias
+    return np.clip(out * channel, 0, 255).astype(np.uint8)
+
+
+def _shift(image: np.ndarray, dx: int, dy: int, border: int) -> np.ndarray:
+    h, w = image.shape[:2]
+    matrix = np.float32([[1, 0, dx], [0, 1, dy]])
+    return cv2.warpAffine(image, matrix, (w, h), flags=cv2.INTER_NEAREST, borderMode=border)
+
+
+def augment(rng: np.random.Generator, goal, current, mask):
+    """Photometric jitter (each image its own), then one shift and maybe a horizontal flip for all three."""
+    goal, current = _jitter(rng, goal), _jitter(rng, current)
+    dx, dy = (int(v) for v in rng.integers(-MAX_SHIFT_PX, MAX_SHIFT_PX + 1, 2))
+    goal = _shift(goal, dx, dy, cv2.BORDER_REFLECT)
+    current = _shift(current, dx, dy, cv2.BORDER_REFLECT)
+    mask = _shift(mask.astype(np.uint8), dx, dy, cv2.BORDER_CONSTANT).astype(bool)
+    if rng.random() < 0.5:
+        goal, current, mask = goal[:, ::-1], current[:, ::-1], mask[:, ::-1]
+    return goal, current, mask
+
+
+class RTDDataset(Dataset):
+    """One split folder. ``augment`` turns on the training augmentations, drawn from
+    (seed, epoch, index) so a run is repeatable; call ``set_epoch`` to vary them."""
+
+    def __init__(self, split_dir: str | Path, augment: bool = False, seed: int = 0):
+        self.split_dir = Path(split_dir)
+        self.names = sample_names(self.split_dir)
+        self.augment = augment
+        self.seed = seed
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
+        goal, current, mask = load_sample(self.split_dir, self.names[index])
+        if self.augment:
+            rng = np.random.default_rng([self.seed, self.epoch, index])
+            goal, current, mask = augment(rng, goal, current, mask)
+        x = torch.from_numpy(to_input(goal, current))
+        return x, torch.from_numpy(np.ascontiguousarray(mask).astype(np.int64))

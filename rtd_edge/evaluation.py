@@ -1,0 +1,179 @@
+"""``rtd-edge eval``: the paper's metrics, its pixel-difference baseline and its error analysis.
+
+Works with any detector (ONNX in the torch-free base install, or a checkpoint), on any split
+in the dataset layout. Metrics are the paper's (``rtd_edge.metrics``), in percent.
+
+Pixel difference: a pixel is changed where the mean over channels of |goal - current| exceeds
+a threshold in grey levels. The threshold is the one with the best mIoU on the valid split
+when the dataset has one (searched over PIXEL_THRESHOLDS), else DEFAULT_PIXEL_THRESHOLD.
+
+Error analysis (the paper's Table 3, from the dataset's metadata) over the samples whose IoU
+is below 10 %; one sample can count in several rows:
+- too_small: a target smaller than 1 % of the image in both views;
+- out_of_view: a target wholly out of one view, or cut by the image border;
+- below_threshold: a distractor (moved < 30 cm, or a door/drawer < 60 %) predicted as changed
+  (at least 10 % of its pixels; needs the dataset's mask_distractor/ folder);
+- door_drawer / moved_object: the kinds of the targets in those samples.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from rtd_edge.data.layout import load_meta, load_sample, sample_names
+from rtd_edge.fileio import atomic_path, write_text_atomic
+from rtd_edge.metrics import Metrics, sample_iou
+
+IOU_FAILURE = 10.0                 # percent, as the paper's analysis
+SMALL_TARGET = 0.01                # fraction of the image
+DISTRACTOR_HIT = 0.10              # fraction of a distractor's pixels predicted as changed
+PIXEL_THRESHOLDS = tuple(range(5, 125, 5))
+DEFAULT_PIXEL_THRESHOLD = 30
+DOOR_KINDS = ("door", "drawer", "room_door")
+
+
+def pixel_difference(goal: np.ndarray, current: np.ndarray) -> np.ndarray:
+    """Mean absolute difference over channels, float32 H x W, in grey levels."""
+    return np.abs(goal.astype(np.int16) - current.astype(np.int16)).mean(axis=2, dtype=np.float32)
+
+
+def choose_pixel_threshold(split_dir: Path, progress: bool = True) -> int:
+    """The pixel-difference threshold with the best mIoU on ``split_dir``."""
+    from tqdm import tqdm
+
+    metrics = {t: Metrics() for t in PIXEL_THRESHOLDS}
+    for name in tqdm(sample_names(split_dir), desc="pixel-difference threshold (valid)", disable=not progress):
+        goal, current, mask = load_sample(split_dir, name)
+        diff = pixel_difference(goal, current)
+        for t, m in metrics.items():
+            m.update((diff > t)[None], mask[None])
+    return max(PIXEL_THRESHOLDS, key=lambda t: metrics[t].result()["miou"])
+
+
+@dataclass
+class SampleRecord:
+    name: str
+    iou: float
+    errors: list[str] = field(default_factory=list)
+
+
+def failure_causes(meta: dict, pred: np.ndarray, split_dir: Path, name: str) -> list[str]:
+    image_px = pred.size
+    causes = []
+    targets = meta.get("targets", [])
+    areas = [(t.get("area_goal_px", 0), t.get("area_current_px", 0)) for t in targets]
+    if any(max(a) < SMALL_TARGET * image_px for a in areas):
+        causes.append("too_small")
+    if any(t.get("out_of_view") or t.get("truncated") or min(a) == 0 for t, a in zip(targets, areas)):
+        causes.append("out_of_view")
+    distractor_mask = split_dir / "mask_distractor" / f"{name}.png"
+    if meta.get("distractors") and distractor_mask.is_file():
+        d = cv2.imread(str(distractor_mask), cv2.IMREAD_GRAYSCALE) > 128
+        if d.any() and (pred & d).sum() >= DISTRACTOR_HIT * d.sum():
+            causes.append("below_threshold")
+    kinds = {t.get("kind") for t in targets}
+    if kinds & set(DOOR_KINDS):
+        causes.append("door_drawer")
+    if "object" in kinds:
+        causes.append("moved_object")
+    return causes
+
+
+@dataclass
+class Evaluation:
+    split: str
+    model: dict
+    pixel_difference: dict
+    records: list[SampleRecord]
+
+    def errors(self) -> dict:
+        failed = [r for r in self.records if r.iou < IOU_FAILURE]
+        counts = {k: 0 for k in ("too_small", "out_of_view", "below_threshold", "door_drawer", "moved_object")}
+        for r in failed:
+            for cause in r.errors:
+                counts[cause] += 1
+        return {"iou_below_percent": IOU_FAILURE, "failed_samples": len(failed), **counts}
+
+    def to_dict(self) -> dict:
+        return {"split": self.split, "samples": len(self.records), "model": self.model,
+                "pixel_difference": self.pixel_difference, "errors": self.errors()}
+
+
+def summarise(metrics: Metrics) -> dict:
+    result = metrics.result()
+    return {k: round(result[k], 3) for k in ("miou", "f1", "precision", "recall", "change_f1")}
+
+
+def evaluate(detector, data: Path, split: str = "test", threshold: float | None = None,
+             progress: bool = True) -> Evaluation:
+    """Run ``detector`` over ``data/split``."""
+    from tqdm import tqdm
+
+    split_dir = data / split
+    names = sample_names(split_dir)
+    valid = data / "valid"
+    if split != "valid" and valid.is_dir():
+        pixel_threshold, source = choose_pixel_threshold(valid, progress), "valid split"
+    else:
+        pixel_threshold, source = DEFAULT_PIXEL_THRESHOLD, "default"
+    model_metrics, diff_metrics, records = Metrics(), Metrics(), []
+    for name in tqdm(names, desc=f"evaluating {split}", disable=not progress):
+        goal, current, mask = load_sample(split_dir, name)
+        pred = detector.detect(goal, current, threshold).mask
+        model_metrics.update(pred[None], mask[None])
+        diff_metrics.update((pixel_difference(goal, current) > pixel_threshold)[None], mask[None])
+        iou = 100.0 * float(sample_iou(pred[None], mask[None])[0])
+        meta = load_meta(split_dir, name) or {}
+        causes = failure_causes(meta, pred, split_dir, name) if iou < IOU_FAILURE else []
+        records.append(SampleRecord(name, iou, causes))
+    diff = {**summarise(diff_metrics), "threshold": pixel_threshold, "threshold_from": source}
+    return Evaluation(split, summarise(model_metrics), diff, records)
+
+
+def markdown(ev: Evaluation, model_name: str) -> str:
+    rows = [("rtd-edge: " + model_name, ev.model), (f"pixel difference (> {ev.pixel_difference['threshold']}, "
+                                                   f"from {ev.pixel_difference['threshold_from']})", ev.pixel_difference)]
+    lines = [f"# Evaluation on the {ev.split} split ({len(ev.records)} samples)", "",
+             "| method | mIoU | F1 (macro, per sample) | precision | recall | change F1 |",
+             "|---|---:|---:|---:|---:|---:|"]
+    lines += [f"| {label} | {m['miou']:.1f} | {m['f1']:.1f} | {m['precision']:.1f} | {m['recall']:.1f} | "
+              f"{m['change_f1']:.1f} |" for label, m in rows]
+    errors = ev.errors()
+    lines += ["", f"## Error analysis: {errors['failed_samples']} samples with IoU below {IOU_FAILURE:.0f} %", "",
+              "| cause | samples |", "|---|---:|"]
+    lines += [f"| {k.replace('_', ' ')} | {v} |" for k, v in errors.items()
+              if k not in ("iou_below_percent", "failed_samples")]
+    return "\n".join(lines) + "\n"
+
+
+def sample_grid(detector, split_dir: Path, records: list[SampleRecord], threshold: float | None) -> np.ndarray:
+    """Rows goal | current | ground truth | prediction, labelled with name and IoU."""
+    rows = []
+    for r in records:
+        goal, current, mask = load_sample(split_dir, r.name)
+        pred = detector.detect(goal, current, threshold).mask
+        tiles = [goal, current, np.repeat(mask[:, :, None] * 255, 3, 2).astype(np.uint8),
+                 np.repeat(pred[:, :, None] * 255, 3, 2).astype(np.uint8)]
+        row = np.concatenate(tiles, axis=1)
+        cv2.putText(row, f"{r.name}  IoU {r.iou:.1f}", (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 255, 255), 1)
+        rows.append(row)
+    return np.concatenate(rows, axis=0)
+
+
+def write_report(ev: Evaluation, detector, data: Path, out: Path, model_name: str,
+                 threshold: float | None, per_end: int = 4) -> None:
+    """OUT/report.md (tables), OUT/samples.png (best and worst samples), OUT/per_sample.csv."""
+    out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(out / "report.md", markdown(ev, model_name))
+    write_text_atomic(out / "per_sample.csv", "name,iou,errors\n" + "".join(
+        f"{r.name},{r.iou:.3f},{' '.join(r.errors)}\n" for r in ev.records))
+    ranked = sorted(ev.records, key=lambda r: r.iou, reverse=True)
+    chosen = ranked[:per_end] + [r for r in ranked[-per_end:] if r not in ranked[:per_end]]
+    grid = sample_grid(detector, data / ev.split, chosen, threshold)
+    ok, png = cv2.imencode(".png", grid)
+    with atomic_path(out / "samples.png") as tmp:
+        tmp.write_bytes(png.tobytes())

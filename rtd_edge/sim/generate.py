@@ -1,0 +1,150 @@
+"""Orchestration: which samples are missing, a pool of pybullet workers, dataset.json, preview."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from rtd_edge.contract import INPUT_SIZE
+from rtd_edge.errors import InputError
+from rtd_edge.fileio import write_bytes_atomic, write_text_atomic
+from rtd_edge.sim import GENERATOR_VERSION
+from rtd_edge.sim.seeding import SPLITS
+from rtd_edge.sim.stats import split_statistics
+from rtd_edge.sim.writer import is_finished, make_folders, meta_path
+
+PREVIEW_ROWS_PER_SPLIT = 4
+
+# Per worker process: (builder, output folder, seed), set by _init_worker.
+_worker = None
+
+
+def _init_worker(cache: str, out: str, seed: int) -> None:
+    global _worker
+    import pybullet as p
+
+    from rtd_edge.sim.assets import AssetCache
+    from rtd_edge.sim.bodies import Builder
+
+    _worker = (Builder(p.connect(p.DIRECT), AssetCache(Path(cache))), Path(out), seed)
+
+
+def _make_one(task: tuple[str, int]) -> str:
+    from rtd_edge.sim.sample import make_sample, sample_name
+    from rtd_edge.sim.writer import write_sample
+
+    split, index = task
+    builder, out, seed = _worker
+    write_sample(out / split, sample_name(index), make_sample(builder, seed, split, index))
+    return split
+
+
+def _check(out: Path, counts: dict[str, int], workers: int) -> None:
+    unknown = set(counts) - set(SPLITS)
+    if unknown:
+        raise InputError(f"{out}: unknown split(s) {sorted(unknown)}; expected {list(SPLITS)}")
+    for split, n in counts.items():
+        if not isinstance(n, int) or n < 0:
+            raise InputError(f"{out}: --{split} must be a count >= 0, got {n!r}")
+    if workers < 1:
+        raise InputError(f"{out}: --workers must be >= 1, got {workers}")
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: exists and is not a folder")
+
+
+def _run_tasks(tasks: list[tuple[str, int]], out: Path, seed: int, workers: int) -> None:
+    global _worker
+    from tqdm import tqdm
+
+    with tempfile.TemporaryDirectory(prefix="rtd-sim-assets-") as cache, \
+            tqdm(total=len(tasks), unit="sample", desc="make-dataset") as bar:
+        if workers == 1 or len(tasks) < 2:
+            _init_worker(cache, str(out), seed)
+            try:
+                for task in tasks:
+                    _make_one(task)
+                    bar.update()
+            finally:
+                import pybullet as p
+
+                p.disconnect(_worker[0].client)
+                _worker = None
+            return
+        # spawn, not fork: workers start clean whatever threads the parent runs (tqdm has one).
+        ctx = multiprocessing.get_context("spawn")
+        with ctx.Pool(workers, initializer=_init_worker, initargs=(cache, str(out), seed)) as pool:
+            for _ in pool.imap_unordered(_make_one, tasks, chunksize=4):
+                bar.update()
+
+
+def _metas(out: Path, split: str, count: int) -> list[dict]:
+    from rtd_edge.sim.sample import sample_name
+
+    return [json.loads(meta_path(out / split, sample_name(i)).read_text()) for i in range(count)]
+
+
+def _preview(out: Path, counts: dict[str, int]) -> Path:
+    """A contact sheet: one row per sample, goal | current | mask, a few samples per split."""
+    from rtd_edge.sim.sample import sample_name
+
+    rows = []
+    for split in SPLITS:
+        for i in range(min(counts.get(split, 0), PREVIEW_ROWS_PER_SPLIT)):
+            name = sample_name(i)
+            goal = cv2.imread(str(out / split / "goal" / f"{name}.png"), cv2.IMREAD_COLOR)
+            current = cv2.imread(str(out / split / "current" / f"{name}.png"), cv2.IMREAD_COLOR)
+            mask = cv2.imread(str(out / split / "mask" / f"{name}.png"), cv2.IMREAD_COLOR)
+            row = np.hstack([goal, current, mask])
+            cv2.putText(row, f"{split}/{name}", (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1,
+                        cv2.LINE_AA)
+            rows.append(row)
+    path = out / "preview.png"
+    if rows:
+        ok, data = cv2.imencode(".png", np.vstack(rows))
+        write_bytes_atomic(path, data.tobytes())
+    return path
+
+
+def make_dataset(out: Path, counts: dict[str, int], seed: int = 0, workers: int = 2,
+                 preview: bool = False) -> dict:
+    counts = {split: counts.get(split, 0) for split in SPLITS}
+    _check(out, counts, workers)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise InputError(f"{out}: cannot create the output folder ({err.strerror})") from None
+    from rtd_edge.sim.sample import sample_name
+
+    tasks = []
+    for split, n in counts.items():
+        if n:
+            make_folders(out / split)
+        tasks += [(split, i) for i in range(n) if not is_finished(out / split, sample_name(i))]
+    start = time.perf_counter()
+    _run_tasks(tasks, out, seed, workers)
+    elapsed = time.perf_counter() - start
+    metas = {split: _metas(out, split, n) for split, n in counts.items()}
+    dataset = {
+        "generator_version": GENERATOR_VERSION,
+        "seed": seed,
+        "counts": counts,
+        "image_size": list(INPUT_SIZE),
+        "layout": "SPLIT/{goal,current,mask,mask_goal,mask_current}/NAME.png, SPLIT/meta/NAME.json",
+        "statistics": {**{s: split_statistics(m) for s, m in metas.items() if m},
+                       "all": split_statistics([x for m in metas.values() for x in m])},
+    }
+    write_text_atomic(out / "dataset.json", json.dumps(dataset, indent=1, sort_keys=True) + "\n")
+    if preview:
+        _preview(out, counts)
+    total = sum(counts.values())
+    rate = len(tasks) / elapsed if tasks and elapsed > 0 else 0.0
+    print(f"make-dataset: {len(tasks)} new sample(s), {total - len(tasks)} already there; "
+          f"{rate:.2f} samples/s with {workers} worker(s)", file=sys.stderr)
+    return dataset

@@ -1,0 +1,170 @@
+"""The simulated dataset engine: determinism, resume, masks, meta, split separation."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+pytest.importorskip("pybullet")
+
+from rtd_edge.errors import InputError  # noqa: E402
+from rtd_edge.sim import make_dataset  # noqa: E402
+
+COUNTS = {"train": 6, "valid": 2, "test": 2}
+SEED = 11
+
+
+def hashes(root: Path) -> dict[str, str]:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("ds") / "out"
+    make_dataset(out, COUNTS, seed=SEED, workers=2, preview=True)
+    return out
+
+
+def samples(out: Path):
+    for split, n in COUNTS.items():
+        for i in range(n):
+            yield out / split, f"{i:06d}"
+
+
+def test_layout_complete(built):
+    for split_dir, name in samples(built):
+        for folder in ("goal", "current", "mask", "mask_goal", "mask_current"):
+            assert (split_dir / folder / f"{name}.png").is_file()
+        assert (split_dir / "meta" / f"{name}.json").is_file()
+    assert (built / "preview.png").is_file()
+    assert not list(built.rglob("*.tmp*")), "temporary files left behind"
+
+
+def test_same_seed_same_bytes_whatever_the_workers(built, tmp_path):
+    again = tmp_path / "again"
+    make_dataset(again, COUNTS, seed=SEED, workers=1, preview=True)
+    assert hashes(again) == hashes(built)
+
+
+def test_other_seed_differs(built, tmp_path):
+    other = tmp_path / "other"
+    make_dataset(other, {"train": 1}, seed=SEED + 1, workers=1)
+    name = "train/goal/000000.png"
+    assert hashes(other)[name] != hashes(built)[name]
+
+
+def test_resume_completes_without_rewriting(built, tmp_path):
+    partial = tmp_path / "partial"
+    shutil.copytree(built, partial)
+    (partial / "train/meta/000002.json").unlink()  # interrupted before its meta: not finished
+    (partial / "train/goal/000004.png").unlink()
+    (partial / "train/meta/000004.json").unlink()
+    (partial / "dataset.json").unlink()
+    kept = partial / "train/goal/000001.png"
+    before = kept.stat()
+    make_dataset(partial, COUNTS, seed=SEED, workers=1, preview=True)
+    after = kept.stat()
+    assert (after.st_ino, after.st_mtime_ns) == (before.st_ino, before.st_mtime_ns)
+    assert hashes(partial) == hashes(built)
+
+
+def test_images_and_masks(built):
+    for split_dir, name in samples(built):
+        goal = cv2.imread(str(split_dir / "goal" / f"{name}.png"), cv2.IMREAD_UNCHANGED)
+        current = cv2.imread(str(split_dir / "current" / f"{name}.png"), cv2.IMREAD_UNCHANGED)
+        assert goal.shape == current.shape == (256, 256, 3) and goal.dtype == np.uint8
+        assert not np.array_equal(goal, current)
+        masks = {f: cv2.imread(str(split_dir / f / f"{name}.png"), cv2.IMREAD_UNCHANGED)
+                 for f in ("mask", "mask_goal", "mask_current")}
+        for m in masks.values():
+            assert m.shape == (256, 256) and set(np.unique(m)) <= {0, 255}
+        assert np.array_equal(masks["mask"], masks["mask_goal"] | masks["mask_current"])
+        assert masks["mask"].any(), f"{name}: empty mask"
+
+
+def test_meta_follows_the_paper_definitions(built):
+    door_or_drawer = distractors = 0
+    for split_dir, name in samples(built):
+        meta = json.loads((split_dir / "meta" / f"{name}.json").read_text())
+        mask_goal = cv2.imread(str(split_dir / "mask_goal" / f"{name}.png"), cv2.IMREAD_UNCHANGED) > 0
+        mask = cv2.imread(str(split_dir / "mask" / f"{name}.png"), cv2.IMREAD_UNCHANGED) > 0
+        assert 1 <= len(meta["targets"]) <= 4
+        assert any(max(t["area_goal_px"], t["area_current_px"]) > 0 for t in meta["targets"])
+        for t in meta["targets"]:
+            if t["kind"] == "object":
+                assert t["displacement_m"] > 0.30
+            else:
+                assert t["opening_change"] > 0.60
+        for d in meta["distractors"]:
+            if d["kind"] == "object":
+                assert d["displacement_m"] < 0.30
+            else:
+                assert d["opening_change"] < 0.60
+        # Target pixels overlap (occlusion aside) so the union is at most their sum.
+        assert mask_goal.sum() <= sum(t["area_goal_px"] for t in meta["targets"])
+        assert mask_goal.sum() >= max(t["area_goal_px"] for t in meta["targets"])
+        assert meta["mask_cover"] == pytest.approx(mask.mean(), abs=1e-6)
+        assert abs(meta["yaw_perturbation_deg"]) == 2.0
+        cam = meta["camera_goal"]
+        assert 0.8 <= cam["eye"][2] <= 1.5 and 60 <= cam["hfov_deg"] <= 90
+        assert meta["camera_current"]["yaw_deg"] == pytest.approx(cam["yaw_deg"] + meta["yaw_perturbation_deg"], abs=1e-2)
+        door_or_drawer += any(t["kind"] != "object" for t in meta["targets"])
+        distractors += bool(meta["distractors"])
+    assert door_or_drawer > 0 and distractors > 0
+
+
+def test_dataset_json(built):
+    info = json.loads((built / "dataset.json").read_text())
+    assert info["seed"] == SEED and info["counts"] == COUNTS
+    stats = info["statistics"]["all"]
+    assert stats["samples"] == 10
+    assert sum(stats["targets_per_kind"].values()) == stats["targets"]
+    assert 0 < stats["mask_cover"]["mean"] < 1
+
+
+def test_splits_never_share_environments_or_test_only_shapes():
+    from rtd_edge.sim.objects import kinds_for
+    from rtd_edge.sim.scene import environment
+
+    named, shapes = kinds_for("train")
+    test_named, test_shapes = kinds_for("test")
+    assert not any(k.test_only for k in named + shapes)
+    assert {k.name for k in test_named + test_shapes} - {k.name for k in named + shapes}
+    assert len(test_named) + len(test_shapes) >= 30
+
+    def looks(split):
+        keys = set()
+        for i in range(5):
+            env = environment(0, split, i)
+            keys |= {env.floor.texture.key} | {w.texture.key for w in env.walls}
+        return keys
+
+    assert not looks("train") & looks("test") and not looks("train") & looks("valid")
+
+
+def test_bad_counts_are_one_line_errors(tmp_path):
+    with pytest.raises(InputError, match="--train"):
+        make_dataset(tmp_path / "x", {"train": -1})
+    with pytest.raises(InputError, match="workers"):
+        make_dataset(tmp_path / "x", {"train": 1}, workers=0)
+
+
+def test_cli_without_pybullet_says_install_sim(monkeypatch, tmp_path):
+    import argparse
+    import sys
+
+    from rtd_edge.cli import make_dataset as cli
+
+    parser = argparse.ArgumentParser()
+    cli.register(parser.add_subparsers())
+    args = parser.parse_args(["make-dataset", str(tmp_path / "o"), "--train", "1"])
+    monkeypatch.setitem(sys.modules, "pybullet", None)
+    with pytest.raises(InputError, match=r"\[sim\]"):
+        args.func(args)

@@ -1,0 +1,79 @@
+"""``rtd-edge train``: the run folder, exact resumption, and DistributedDataParallel over two processes."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+import rtd_edge.cli
+from rtd_edge.checkpoint import load_checkpoint, load_model
+
+
+def train(data, out, *extra):
+    return rtd_edge.cli.main(["train", "--data", str(data), "--out", str(out), "--batch-size", "2",
+                              "--val-batch-size", "2", "--workers", "0", *map(str, extra)])
+
+
+def test_a_run_writes_state_best_log_and_curves(toy_dataset, tmp_path):
+    out = tmp_path / "run"
+    assert train(toy_dataset, out, "--epochs", "1") == 0
+    assert {p.name for p in out.iterdir()} == {"state.pt", "best.pt", "log.jsonl", "curves.png"}
+    row = json.loads((out / "log.jsonl").read_text().splitlines()[0])
+    assert row["epoch"] == 1 and row["samples_seen"] == 4
+    assert {"train_loss", "val_loss", "val_miou", "val_f1", "lr"} <= set(row)
+    best = load_checkpoint(out / "best.pt")
+    assert best.meta["epoch"] == 1 and best.meta["variant"] == "paper"
+    assert best.meta["metrics"]["val_loss"] == pytest.approx(row["val_loss"])
+    load_model(out / "best.pt")
+
+
+def test_resume_continues_exactly(toy_dataset, tmp_path):
+    straight, resumed = tmp_path / "straight", tmp_path / "resumed"
+    assert train(toy_dataset, straight, "--epochs", "2") == 0
+    assert train(toy_dataset, resumed, "--epochs", "1") == 0
+    assert train(toy_dataset, resumed, "--epochs", "2", "--resume") == 0
+    a = torch.load(straight / "state.pt", weights_only=True)
+    b = torch.load(resumed / "state.pt", weights_only=True)
+    assert a["epoch"] == b["epoch"] == 2
+    for key in a["model"]:
+        assert torch.equal(a["model"][key], b["model"][key]), key
+    assert [r["train_loss"] for r in a["progress"]["history"]] == [r["train_loss"] for r in b["progress"]["history"]]
+
+
+def test_a_second_run_into_the_same_folder_is_refused(toy_dataset, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert train(toy_dataset, out, "--epochs", "1") == 0
+    before = (out / "state.pt").read_bytes()
+    assert train(toy_dataset, out, "--epochs", "1") == 2
+    assert "pass --resume" in capsys.readouterr().err
+    assert (out / "state.pt").read_bytes() == before
+
+
+def test_early_stopping_after_patience(toy_dataset, tmp_path):
+    out = tmp_path / "run"
+    # A learning rate of 1e-12 cannot lower the validation loss: it stops after 1 + patience epochs.
+    assert train(toy_dataset, out, "--epochs", "10", "--patience", "1", "--lr", "1e-12") == 0
+    history = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert len(history) <= 3
+
+
+def test_two_process_distributed_training(toy_dataset, tmp_path):
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    done = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29531",
+         "-m", "rtd_edge", "train", "--data", str(toy_dataset), "--out", str(out), "--epochs", "1",
+         "--batch-size", "2", "--val-batch-size", "2", "--workers", "0"],
+        env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    history = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert len(history) == 1 and history[0]["samples_seen"] == 4
+    assert load_checkpoint(out / "best.pt").meta["processes"] == 2
+
+
+def test_missing_dataset_is_one_line(tmp_path, capsys):
+    assert train(tmp_path / "nope", tmp_path / "run", "--epochs", "1") == 2
+    assert "no such dataset folder" in capsys.readouterr().err
