@@ -22,11 +22,14 @@ from rtd_edge import contract
 from rtd_edge.checkpoint import build_model, load_checkpoint, sha256_of
 from rtd_edge.errors import InputError, RuntimeFailure
 from rtd_edge.fileio import atomic_path
+from rtd_edge.model.inference import for_inference
 from rtd_edge.export.graph import PairGraph
 from rtd_edge.export.verify import PairCheck, check_onnx_file, compare, run_onnxruntime, verification_pairs
 
 # torch's ONNX exporter implements opset 18 and newer; an older request would silently come out as 18.
 MIN_OPSET = 18
+# Opset 20 has a Gelu operator: one node where 18 needs Div, Erf, Add and two Muls.
+DEFAULT_OPSET = 20
 
 
 @dataclass
@@ -100,8 +103,9 @@ def write_metadata(path: Path, props: dict[str, str]) -> None:
     onnx.save(model, str(path))
 
 
-def export_onnx(checkpoint: str | Path, output: str | Path, opset: int = MIN_OPSET,
-                random_pairs: int = 3) -> ExportReport:
+def export_onnx(checkpoint: str | Path, output: str | Path, opset: int = DEFAULT_OPSET,
+                random_pairs: int = 3, fuse: bool = True) -> ExportReport:
+    """Export, verify, then rename into place. ``fuse`` applies the exact inference rewrites first."""
     if opset < MIN_OPSET:
         raise InputError(f"--opset {opset}: rtd-edge exports opset {MIN_OPSET} or newer")
     checkpoint, output = Path(checkpoint), Path(output)
@@ -114,7 +118,7 @@ def export_onnx(checkpoint: str | Path, output: str | Path, opset: int = MIN_OPS
                     for name, (g, c) in pairs.items()}
     report = ExportReport(output)
     with atomic_path(output) as tmp:
-        trace_to_onnx(model, tmp, opset)
+        trace_to_onnx(for_inference(model) if fuse else model, tmp, opset)
         write_metadata(tmp, metadata(model.cfg, sha256_of(checkpoint)))
         try:
             check_onnx_file(tmp)

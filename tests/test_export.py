@@ -18,7 +18,7 @@ from rtd_edge.export import onnx_export
 PORTABLE_OPS = {
     "Add", "BatchNormalization", "Concat", "Conv", "Div", "Erf", "Expand", "Gather", "GatherElements",
     "LayerNormalization", "LeakyRelu", "MatMul", "Mul", "Pad", "Relu", "Reshape", "Resize", "Slice",
-    "Softmax", "Split", "Sub", "Transpose", "Gelu", "Constant", "Squeeze", "Unsqueeze",
+    "Softmax", "Split", "Sub", "Transpose", "Gelu", "Constant", "Squeeze", "Unsqueeze", "Where", "Not",
 }
 
 

@@ -96,3 +96,17 @@ def test_soft_dice_by_hand():
 def test_config_json_round_trip():
     cfg = RTDConfig.for_variant("ca-sa")
     assert RTDConfig.from_dict(__import__("json").loads(cfg.to_json())) == cfg
+
+
+def test_inference_rewrites_are_exact():
+    from rtd_edge.model.inference import for_inference
+
+    torch.manual_seed(0)
+    model = RTDNet(tiny("paper")).eval()
+    fused = for_inference(model)
+    crpe = fused.encoder_goal.stages[0].blocks[0].attn.crpe
+    assert len(crpe.conv_list) == 1 and crpe.conv_list[0].kernel_size == (7, 7)
+    x = torch.randn(2, 6, 64, 64)
+    with torch.no_grad():
+        assert torch.allclose(fused(x), model(x), atol=1e-5)
+    assert len(model.encoder_goal.stages[0].blocks[0].attn.crpe.conv_list) == 3   # the original is untouched

@@ -10,7 +10,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("export", help="export a checkpoint to a verified ONNX model")
     p.add_argument("checkpoint", help="authors' state_dict or rtd-edge checkpoint")
     p.add_argument("-o", "--output", help="ONNX file to write (default: CKPT with .onnx)")
-    p.add_argument("--opset", type=int, default=18, help="ONNX opset, 18 or newer (default 18)")
+    p.add_argument("--opset", type=int, default=20, help="ONNX opset, 18 or newer (default 20)")
+    p.add_argument("--no-fuse", dest="fuse", action="store_false",
+                   help="export the network as trained, without the exact inference rewrites")
+    p.add_argument("--int8", action="store_true",
+                   help="also write an int8 model (OUTPUT with .int8.onnx), calibrated on --calib")
+    p.add_argument("--calib", type=Path, help="dataset folder whose pairs calibrate the int8 model")
+    p.add_argument("--calib-samples", type=int, default=64, help="calibration pairs (default 64)")
     p.set_defaults(func=run)
 
 
@@ -18,10 +24,23 @@ def run(args: argparse.Namespace) -> int:
     from rtd_edge.torch_support import require_torch
 
     require_torch("export")
+    from rtd_edge.errors import InputError
     from rtd_edge.export.onnx_export import export_onnx
 
     output = Path(args.output) if args.output else Path(args.checkpoint).with_suffix(".onnx")
-    report = export_onnx(args.checkpoint, output, opset=args.opset)
+    if args.int8 and (args.calib is None or not args.calib.is_dir()):
+        raise InputError(f"--int8 needs --calib DATA_DIR, a dataset folder ({args.calib} is not one)")
+    if args.calib_samples < 1:
+        raise InputError(f"--calib-samples must be at least 1, got {args.calib_samples}")
+    report = export_onnx(args.checkpoint, output, opset=args.opset, fuse=args.fuse)
     print(report.table())
     print(f"wrote {output} (verified against PyTorch on {len(report.checks)} pairs)")
+    if args.int8:
+        from rtd_edge.export.quantize import quantize_int8
+        from rtd_edge.runtime.detector import Detector
+
+        int8_path = output.with_suffix(".int8.onnx")
+        q = quantize_int8(output, int8_path, args.calib, Detector(output, threads=2).info, args.calib_samples)
+        print(f"wrote {int8_path}: {q.quantized} layers int8, {len(q.kept_float)} kept float; mask agreement "
+              f"with the float model {100 * q.agreement:.3f} % on held-out pairs (max |dp| {q.max_prob_diff:.3f})")
     return 0

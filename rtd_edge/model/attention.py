@@ -58,10 +58,35 @@ class ConvRelPosEnc(nn.Module):
         """q, v [B, N, C] with channel = head * Ch + c -> [B, N, C]."""
         p = self.num_prefix_tokens
         v_map = tokens_to_map(v[:, p:], size)                               # [B, C, H, W]
-        groups = torch.split(v_map, self.splits, dim=1)
-        conv_v = torch.cat([conv(g) for conv, g in zip(self.conv_list, groups)], dim=1)
+        if len(self.conv_list) == 1:                                        # windows merged for inference
+            conv_v = self.conv_list[0](v_map)
+        else:
+            groups = torch.split(v_map, self.splits, dim=1)
+            conv_v = torch.cat([conv(g) for conv, g in zip(self.conv_list, groups)], dim=1)
         ev = q[:, p:] * map_to_tokens(conv_v)                               # [B, H*W, C]
         return F.pad(ev, (0, 0, p, 0)) if p else ev                         # zero rows for prefix
+
+
+    @torch.no_grad()
+    def merge_windows(self) -> None:
+        """Replace the per-window convs by one depthwise conv of the largest kernel (for inference).
+
+        Smaller kernels are zero-padded to the largest, centred: every output is the same sum
+        (plus exact zeros), computed by one Conv instead of Split, three Convs and a Concat.
+        """
+        kernel = max(conv.kernel_size[0] for conv in self.conv_list)
+        channels = sum(self.splits)
+        merged = nn.Conv2d(channels, channels, kernel, 1, kernel // 2, groups=channels)
+        merged.weight.zero_()
+        start = 0
+        for conv in self.conv_list:
+            n, k = conv.out_channels, conv.kernel_size[0]
+            o = (kernel - k) // 2
+            merged.weight[start:start + n, :, o:o + k, o:o + k] = conv.weight
+            merged.bias[start:start + n] = conv.bias
+            start += n
+        self.conv_list = nn.ModuleList([merged])
+        self.splits = [channels]
 
 
 class FactorAttnConvRelPosEnc(nn.Module):
@@ -81,11 +106,12 @@ class FactorAttnConvRelPosEnc(nn.Module):
         self.proj_drop = nn.Dropout(drop)
         self.crpe = crpe
         head = torch.arange(dim) // (dim // num_heads)
-        self.register_buffer("head_mask", (head[:, None] == head[None, :]).float(), persistent=False)
+        # bool, not float: an exported graph stores it in a quarter of the bytes
+        self.register_buffer("head_mask", head[:, None] == head[None, :], persistent=False)
 
     def forward(self, x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
         q, k, v = self.qkv(x).chunk(3, dim=-1)                   # [B, N, C] each, channel = head*Ch + c
-        kv = (k.transpose(1, 2).softmax(dim=-1) @ v) * self.head_mask   # [B, C, C], block-diagonal
+        kv = (k.transpose(1, 2).softmax(dim=-1) @ v).masked_fill(~self.head_mask, 0.0)  # [B, C, C], block-diagonal
         x = self.scale * (q @ kv) + self.crpe(q, v, size)        # [B, N, C], heads merged head-major
         return self.proj_drop(self.proj(x))
 

@@ -1,0 +1,57 @@
+"""Int8 export: calibrated on dataset pairs, checked on another split, refused under the agreement floor."""
+
+import json
+
+import onnx
+import pytest
+import torch
+
+import rtd_edge.cli
+from rtd_edge.checkpoint import save_checkpoint
+from rtd_edge.errors import RuntimeFailure
+from rtd_edge.export import quantize
+from rtd_edge.model import RTDNet
+from test_model import tiny
+
+
+@pytest.fixture(scope="module")
+def tiny_float_model(tmp_path_factory):
+    torch.manual_seed(0)
+    folder = tmp_path_factory.mktemp("int8")
+    save_checkpoint(folder / "tiny.pt", RTDNet(tiny("paper")))
+    assert rtd_edge.cli.main(["export", str(folder / "tiny.pt"), "-o", str(folder / "tiny.onnx")]) == 0
+    return folder / "tiny.onnx"
+
+
+def test_int8_model_is_calibrated_checked_and_labelled(tiny_float_model, toy_dataset, tmp_path):
+    from rtd_edge.runtime import Detector
+
+    out = tmp_path / "tiny.int8.onnx"
+    report = quantize.quantize_int8(tiny_float_model, out, toy_dataset, Detector(tiny_float_model).info,
+                                    calib_samples=4, check_samples=2)
+    assert report.agreement >= quantize.MIN_AGREEMENT
+    model = onnx.load(str(out))
+    ops = {n.op_type for n in model.graph.node}
+    assert {"QuantizeLinear", "DequantizeLinear"} <= ops
+    meta = {p.key: p.value for p in model.metadata_props}
+    assert meta["rtd_edge.precision"] == "int8"
+    assert json.loads(meta["rtd_edge.int8"])["calibration"] == "train/ x4"   # calibration split != check split
+    assert Detector(out).info.precision == "int8"
+
+
+def test_int8_under_the_floor_writes_nothing(tiny_float_model, toy_dataset, tmp_path, monkeypatch):
+    from rtd_edge.runtime import Detector
+
+    monkeypatch.setattr(quantize, "MIN_AGREEMENT", 1.01)       # no model can agree on 101 % of pixels
+    monkeypatch.setattr(quantize, "EXCLUSION_ROUNDS", (0, 2))
+    out = tmp_path / "never.int8.onnx"
+    with pytest.raises(RuntimeFailure, match="stays under"):
+        quantize.quantize_int8(tiny_float_model, out, toy_dataset, Detector(tiny_float_model).info,
+                               calib_samples=2, check_samples=2)
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_int8_without_calibration_data_is_a_usage_error(tiny_float_model, tmp_path, capsys):
+    checkpoint = tiny_float_model.with_suffix(".pt")
+    assert rtd_edge.cli.main(["export", str(checkpoint), "-o", str(tmp_path / "m.onnx"), "--int8"]) == 2
+    assert "--int8 needs --calib" in capsys.readouterr().err
