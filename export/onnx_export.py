@@ -21,7 +21,7 @@ import torch
 from rtd_edge import contract
 from rtd_edge.checkpoint import build_model, load_checkpoint, sha256_of
 from rtd_edge.errors import InputError, RuntimeFailure
-from rtd_edge.fileio import atomic_path
+from rtd_edge.fileio import atomic_path, check_output_path
 from rtd_edge.model.inference import for_inference
 from rtd_edge.export.graph import PairGraph
 from rtd_edge.export.verify import PairCheck, check_onnx_file, compare, run_onnxruntime, verification_pairs
@@ -108,7 +108,7 @@ def export_onnx(checkpoint: str | Path, output: str | Path, opset: int = DEFAULT
     """Export, verify, then rename into place. ``fuse`` applies the exact inference rewrites first."""
     if opset < MIN_OPSET:
         raise InputError(f"--opset {opset}: rtd-edge exports opset {MIN_OPSET} or newer")
-    checkpoint, output = Path(checkpoint), Path(output)
+    checkpoint, output = Path(checkpoint), check_output_path(output)   # fail before the slow part
     if output.resolve() == checkpoint.resolve():
         raise InputError(f"{output}: the output would overwrite the checkpoint")
     model = build_model(load_checkpoint(checkpoint), str(checkpoint))
