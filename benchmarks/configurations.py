@@ -55,19 +55,27 @@ def configurations(model: Path | None, checkpoint: Path | None, threads: int):
             model = default_model_path()
             checkpoint = checkpoint or bundled_weights(model)
             configs.append(onnx_configuration("bundled default", model, threads))
+            if checkpoint is not None and torch_available():   # the float graph of the same weights
+                configs.append(exported_configuration(checkpoint, Path(scratch), threads))
         elif model.suffix.lower() in CHECKPOINT_SUFFIXES:
             if not torch_available():
                 raise InputError(f"{model}: benchmarking a checkpoint needs the [export] extra (torch, onnx)")
-            from rtd_edge.export.onnx_export import export_onnx
-
-            checkpoint, onnx_path = model, Path(scratch) / "model.onnx"
-            export_onnx(model, onnx_path)
-            configs.append(onnx_configuration("onnxruntime fp32", onnx_path, threads))
+            checkpoint = model
+            configs.append(exported_configuration(checkpoint, Path(scratch), threads))
         else:
             configs.append(onnx_configuration(model.name, model, threads))
         if checkpoint is not None and torch_available():
             configs.append(torch_configuration(checkpoint, threads))
         yield configs
+
+
+def exported_configuration(checkpoint: Path, scratch: Path, threads: int) -> Configuration:
+    """The float ONNX graph of ``checkpoint``, exported (and verified) into ``scratch``."""
+    from rtd_edge.export.onnx_export import export_onnx
+
+    onnx_path = scratch / "float.onnx"
+    export_onnx(checkpoint, onnx_path)
+    return onnx_configuration("onnxruntime fp32", onnx_path, threads)
 
 
 def bundled_weights(onnx_model: Path) -> Path | None:
