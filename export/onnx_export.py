@@ -79,7 +79,7 @@ def quiet_exporter():
         logger.setLevel(level)
 
 
-def trace_to_onnx(model, path: Path, opset: int) -> None:
+def trace_to_onnx(model, path: Path, opset: int, name: str) -> None:
     """torch.onnx (dynamo exporter) at the config's static size."""
     h, w = model.cfg.input_size
     example = (torch.zeros(1, model.cfg.in_chans, h, w), torch.zeros(1, model.cfg.in_chans, h, w))
@@ -89,7 +89,7 @@ def trace_to_onnx(model, path: Path, opset: int) -> None:
                                         input_names=list(contract.INPUT_NAMES),
                                         output_names=[contract.OUTPUT_NAME], optimize=True)
     except Exception as err:
-        raise RuntimeFailure(f"{path.name}: the ONNX exporter failed ({type(err).__name__}: {err})") from None
+        raise RuntimeFailure(f"{name}: the ONNX exporter failed ({type(err).__name__}: {err})") from None
     program.save(str(path))
 
 
@@ -118,7 +118,7 @@ def export_onnx(checkpoint: str | Path, output: str | Path, opset: int = DEFAULT
                     for name, (g, c) in pairs.items()}
     report = ExportReport(output)
     with atomic_path(output) as tmp:
-        trace_to_onnx(for_inference(model) if fuse else model, tmp, opset)
+        trace_to_onnx(for_inference(model) if fuse else model, tmp, opset, str(output))
         write_metadata(tmp, metadata(model.cfg, sha256_of(checkpoint)))
         try:
             check_onnx_file(tmp)
