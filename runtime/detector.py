@@ -119,11 +119,13 @@ def decide(
     logits = logits[0].astype(np.float32, copy=False)
     if not np.isfinite(logits).all():
         raise RuntimeFailure(f"{name}: produced non-finite logits")
-    # Softmax over the two classes, shifted by the max so exp never overflows.
-    exp = np.exp(logits - logits.max(axis=0))
-    probability = exp[changed_class] / exp.sum(axis=0)
+    # Softmax over two classes is the logistic of their difference: one exp instead of two.
+    margin = logits[changed_class] - logits[1 - changed_class]
+    with np.errstate(over="ignore"):                      # exp(+large) = inf gives probability 0, as it should
+        probability = (1.0 / (1.0 + np.exp(-margin))).astype(np.float32)
     if threshold is None:
-        mask = np.argmax(logits, axis=0) == changed_class
+        # argmax: the changed class wins only with the larger logit, or on a tie as the lower index
+        mask = margin > 0 if changed_class == 1 else margin >= 0
     else:
         mask = probability > threshold
     return probability, mask
