@@ -20,14 +20,20 @@ class Configuration:
     name: str
     backend: str
     precision: str
-    detector: object   # a runtime PairDetector
+    detector: object            # a runtime PairDetector
+    goal_cached: bool = False   # time detect(goal features, current): the goal encoded beforehand
 
 
-def onnx_configuration(name: str, path: Path, threads: int) -> Configuration:
+def onnx_configurations(name: str, path: Path, threads: int) -> list[Configuration]:
+    """The model, and the model with its goal encoded once where it was exported --goal-cache."""
     from rtd_edge.runtime.detector import Detector
 
     detector = Detector(path, threads)
-    return Configuration(name, "onnxruntime", detector.info.precision, detector)
+    configs = [Configuration(name, "onnxruntime", detector.info.precision, detector)]
+    if detector.caches_goals:
+        configs.append(Configuration(f"{name}, goal cached", "onnxruntime", detector.info.precision, detector,
+                                     goal_cached=True))
+    return configs
 
 
 def torch_configuration(checkpoint: Path, threads: int) -> Configuration:
@@ -54,28 +60,28 @@ def configurations(model: Path | None, checkpoint: Path | None, threads: int):
         if model is None:
             model = default_model_path()
             checkpoint = checkpoint or bundled_weights(model)
-            configs.append(onnx_configuration("bundled default", model, threads))
+            configs += onnx_configurations("bundled default", model, threads)
             if checkpoint is not None and torch_available():   # the float graph of the same weights
-                configs.append(exported_configuration(checkpoint, Path(scratch), threads))
+                configs += exported_configurations(checkpoint, Path(scratch), threads)
         elif model.suffix.lower() in CHECKPOINT_SUFFIXES:
             if not torch_available():
                 raise InputError(f"{model}: benchmarking a checkpoint needs the [export] extra (torch, onnx)")
             checkpoint = model
-            configs.append(exported_configuration(checkpoint, Path(scratch), threads))
+            configs += exported_configurations(checkpoint, Path(scratch), threads)
         else:
-            configs.append(onnx_configuration(model.name, model, threads))
+            configs += onnx_configurations(model.name, model, threads)
         if checkpoint is not None and torch_available():
             configs.append(torch_configuration(checkpoint, threads))
         yield configs
 
 
-def exported_configuration(checkpoint: Path, scratch: Path, threads: int) -> Configuration:
+def exported_configurations(checkpoint: Path, scratch: Path, threads: int) -> list[Configuration]:
     """The float ONNX graph of ``checkpoint``, exported (and verified) into ``scratch``."""
     from rtd_edge.export.onnx_export import export_onnx
 
     onnx_path = scratch / "float.onnx"
-    export_onnx(checkpoint, onnx_path)
-    return onnx_configuration("onnxruntime fp32", onnx_path, threads)
+    export_onnx(checkpoint, onnx_path, goal_cache=True)
+    return onnx_configurations("onnxruntime fp32", onnx_path, threads)
 
 
 def bundled_weights(onnx_model: Path) -> Path | None:

@@ -83,13 +83,13 @@ def machine() -> dict:
 
 
 def table(results: list[Result], eager_p50: float | None) -> str:
-    head = (f"{'configuration':<28} {'backend':<12} {'prec':<8} {'thr':>3} {'e2e p50':>8} {'p90':>7} "
+    head = (f"{'configuration':<34} {'backend':<12} {'prec':<8} {'thr':>3} {'e2e p50':>8} {'p90':>7} "
             f"{'p99':>7} {'mean':>7} {'pairs/s':>7} {'infer p50':>9} {'/18ms':>6} {'/eager':>6}")
     lines = [head, "-" * len(head)]
     for r in results:
         e = r.end_to_end
         vs_eager = f"{e.p50_ms / eager_p50:6.2f}" if eager_p50 else f"{'-':>6}"
-        lines.append(f"{r.name:<28} {r.backend:<12} {r.precision:<8} {r.threads:>3} {e.p50_ms:8.1f} "
+        lines.append(f"{r.name:<34} {r.backend:<12} {r.precision:<8} {r.threads:>3} {e.p50_ms:8.1f} "
                      f"{e.p90_ms:7.1f} {e.p99_ms:7.1f} {e.mean_ms:7.1f} {e.pairs_per_s:7.1f} "
                      f"{r.inference.p50_ms:9.1f} {e.p50_ms / PAPER_GPU_MS:6.2f} {vs_eager}")
     lines.append("times in ms; /18ms: end-to-end p50 over the paper's RTX 3090 figure; "

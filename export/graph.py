@@ -20,3 +20,25 @@ class PairGraph(nn.Module):
 
     def forward(self, goal: torch.Tensor, current: torch.Tensor) -> torch.Tensor:
         return self.model.detect(self.model.encode_goal(goal), current)
+
+
+class GoalLaneGraph(nn.Module):
+    """goal [1, 3, H, W] -> the goal lane's four maps: what a robot can compute once per viewpoint."""
+
+    def __init__(self, model: RTDNet):
+        super().__init__()
+        self.model = model
+
+    def forward(self, goal: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        return tuple(self.model.encode_goal(goal))
+
+
+class DetectFromGoalGraph(nn.Module):
+    """(goal maps h1..h4, current [1, 3, H, W]) -> logits: the current lane and the fusion only."""
+
+    def __init__(self, model: RTDNet):
+        super().__init__()
+        self.model = model
+
+    def forward(self, h1, h2, h3, h4, current):
+        return self.model.detect([h1, h2, h3, h4], current)

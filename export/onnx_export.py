@@ -23,8 +23,10 @@ from rtd_edge.checkpoint import build_model, load_checkpoint, sha256_of
 from rtd_edge.errors import InputError, RuntimeFailure
 from rtd_edge.fileio import atomic_path, check_output_path
 from rtd_edge.model.inference import for_inference
-from rtd_edge.export.graph import PairGraph
-from rtd_edge.export.verify import PairCheck, check_onnx_file, compare, run_onnxruntime, verification_pairs
+from rtd_edge.export.graph import DetectFromGoalGraph, GoalLaneGraph, PairGraph
+from rtd_edge.export.verify import (
+    MAX_LOGIT_DIFF, PairCheck, check_onnx_file, compare, run_onnxruntime, verification_pairs,
+)
 
 # torch's ONNX exporter implements opset 18 and newer; an older request would silently come out as 18.
 MIN_OPSET = 18
@@ -36,6 +38,7 @@ DEFAULT_OPSET = 20
 class ExportReport:
     output: Path
     checks: list[PairCheck] = field(default_factory=list)
+    goal_cache_diff: float | None = None      # goal lane + detect graph vs PyTorch, when written
 
     @property
     def passed(self) -> bool:
@@ -79,18 +82,54 @@ def quiet_exporter():
         logger.setLevel(level)
 
 
-def trace_to_onnx(model, path: Path, opset: int, name: str) -> None:
-    """torch.onnx (dynamo exporter) at the config's static size."""
-    h, w = model.cfg.input_size
-    example = (torch.zeros(1, model.cfg.in_chans, h, w), torch.zeros(1, model.cfg.in_chans, h, w))
+def trace_graph(graph, example: tuple, inputs: list[str], outputs: list[str], path: Path, opset: int,
+                name: str) -> None:
+    """torch.onnx (dynamo exporter) at the example's static shapes."""
     try:
         with quiet_exporter(), torch.no_grad():
-            program = torch.onnx.export(PairGraph(model).eval(), example, dynamo=True, opset_version=opset,
-                                        input_names=list(contract.INPUT_NAMES),
-                                        output_names=[contract.OUTPUT_NAME], optimize=True)
+            program = torch.onnx.export(graph.eval(), example, dynamo=True, opset_version=opset,
+                                        input_names=inputs, output_names=outputs, optimize=True)
     except Exception as err:
         raise RuntimeFailure(f"{name}: the ONNX exporter failed ({type(err).__name__}: {err})") from None
     program.save(str(path))
+
+
+def image_example(model) -> torch.Tensor:
+    return torch.zeros(1, model.cfg.in_chans, *model.cfg.input_size)
+
+
+def trace_to_onnx(model, path: Path, opset: int, name: str) -> None:
+    trace_graph(PairGraph(model), (image_example(model), image_example(model)), list(contract.INPUT_NAMES),
+                [contract.OUTPUT_NAME], path, opset, name)
+
+
+def export_goal_cache(model, output: Path, opset: int, props: dict[str, str],
+                      fixture: tuple[np.ndarray, np.ndarray], expected: np.ndarray) -> float:
+    """Write the two graphs of goal caching beside ``output``, verified on the fixture pair.
+
+    Returns the max |logit difference| of goal lane + detect graph against PyTorch.
+    """
+    import onnxruntime as ort
+
+    goal_path, detect_path = contract.goal_cache_paths(output)
+    with torch.no_grad():
+        maps = tuple(model.encode_goal(image_example(model)))
+    with atomic_path(goal_path) as goal_tmp, atomic_path(detect_path) as detect_tmp:
+        trace_graph(GoalLaneGraph(model), (image_example(model),), [contract.INPUT_NAMES[0]],
+                    list(contract.GOAL_FEATURES), goal_tmp, opset, str(goal_path))
+        trace_graph(DetectFromGoalGraph(model), (*maps, image_example(model)),
+                    [*contract.GOAL_FEATURES, contract.INPUT_NAMES[1]], [contract.OUTPUT_NAME], detect_tmp, opset,
+                    str(detect_path))
+        write_metadata(goal_tmp, {**props, contract.PREFIX + "role": "goal_lane"})
+        write_metadata(detect_tmp, {**props, contract.PREFIX + "role": "detect_from_goal"})
+        goal_session = ort.InferenceSession(str(goal_tmp), providers=["CPUExecutionProvider"])
+        detect_session = ort.InferenceSession(str(detect_tmp), providers=["CPUExecutionProvider"])
+        features = goal_session.run(list(contract.GOAL_FEATURES), {contract.INPUT_NAMES[0]: fixture[0]})
+        feeds = {**dict(zip(contract.GOAL_FEATURES, features)), contract.INPUT_NAMES[1]: fixture[1]}
+        diff = float(np.abs(detect_session.run([contract.OUTPUT_NAME], feeds)[0] - expected).max())
+        if diff > MAX_LOGIT_DIFF:
+            raise RuntimeFailure(f"{output}: goal-cached graphs disagree with PyTorch by {diff:.2e}; nothing written")
+    return diff
 
 
 def write_metadata(path: Path, props: dict[str, str]) -> None:
@@ -104,8 +143,9 @@ def write_metadata(path: Path, props: dict[str, str]) -> None:
 
 
 def export_onnx(checkpoint: str | Path, output: str | Path, opset: int = DEFAULT_OPSET,
-                random_pairs: int = 3, fuse: bool = True) -> ExportReport:
-    """Export, verify, then rename into place. ``fuse`` applies the exact inference rewrites first."""
+                random_pairs: int = 3, fuse: bool = True, goal_cache: bool = False) -> ExportReport:
+    """Export, verify, then rename into place. ``fuse`` applies the exact inference rewrites first;
+    ``goal_cache`` also writes the goal-lane and detect-from-goal graphs beside the output."""
     if opset < MIN_OPSET:
         raise InputError(f"--opset {opset}: rtd-edge exports opset {MIN_OPSET} or newer")
     checkpoint, output = Path(checkpoint), check_output_path(output)   # fail before the slow part
@@ -117,9 +157,11 @@ def export_onnx(checkpoint: str | Path, output: str | Path, opset: int = DEFAULT
         expected = {name: model(torch.from_numpy(np.concatenate([g, c], 1))).numpy()
                     for name, (g, c) in pairs.items()}
     report = ExportReport(output)
+    graph_model = for_inference(model) if fuse else model
+    props = metadata(model.cfg, sha256_of(checkpoint))
     with atomic_path(output) as tmp:
-        trace_to_onnx(for_inference(model) if fuse else model, tmp, opset, str(output))
-        write_metadata(tmp, metadata(model.cfg, sha256_of(checkpoint)))
+        trace_to_onnx(graph_model, tmp, opset, str(output))
+        write_metadata(tmp, props)
         try:
             check_onnx_file(tmp)
         except Exception as err:
@@ -128,4 +170,7 @@ def export_onnx(checkpoint: str | Path, output: str | Path, opset: int = DEFAULT
         report.checks = [compare(name, expected[name], got[name]) for name in pairs]
         if not report.passed:
             raise RuntimeFailure(f"{output}: ONNX Runtime disagrees with PyTorch; nothing written\n{report.table()}")
+        if goal_cache:
+            report.goal_cache_diff = export_goal_cache(graph_model, output, opset, props, pairs["fixture"],
+                                                       expected["fixture"])
     return report

@@ -41,3 +41,16 @@ def reference_pair():
 
     folder = resources.files("rtd_edge").joinpath("reference")
     return folder.joinpath("goal.png"), folder.joinpath("current.png")
+
+
+# Goal caching: the goal lane and the rest of the network as two graphs beside the pair model
+# (metadata rtd_edge.role "goal_lane" and "detect_from_goal"), joined by the goal lane's maps.
+GOAL_FEATURES = ("goal_h1", "goal_h2", "goal_h3", "goal_h4")
+
+
+def goal_cache_paths(model_path):
+    """(goal-lane graph, detect-from-goal graph) beside an exported pair model."""
+    from pathlib import Path
+
+    model_path = Path(model_path)
+    return model_path.with_suffix(".goal.onnx"), model_path.with_suffix(".detect.onnx")

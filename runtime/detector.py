@@ -13,6 +13,7 @@ import numpy as np
 import onnxruntime as ort
 from onnxruntime.capi.onnxruntime_pybind11_state import InvalidArgument, InvalidProtobuf
 
+from rtd_edge import contract
 from rtd_edge.errors import InputError, RuntimeFailure
 from rtd_edge.runtime.images import ImageSource, load_image, preprocess, resize_nearest
 from rtd_edge.runtime.model_info import ModelInfo, read_model_info
@@ -39,6 +40,14 @@ class DetectionResult:
         }
 
 
+@dataclass(frozen=True)
+class GoalFeatures:
+    """The goal lane's maps for one goal image (``Detector.encode_goal``): encode once, detect often."""
+
+    maps: tuple[np.ndarray, ...]
+    model: str                          # the model file that made them
+
+
 class PairDetector:
     """The pipeline every backend shares: read, preprocess, run the network, decide, find regions.
 
@@ -60,9 +69,8 @@ class PairDetector:
         """
         check_threshold(threshold)
         start = time.perf_counter()
-        goal_image = load_image(goal, "goal image")
         current_image = load_image(current, "current image")
-        goal_x = preprocess(goal_image, self.info)
+        goal_x = goal if isinstance(goal, GoalFeatures) else preprocess(load_image(goal, "goal image"), self.info)
         current_x = preprocess(current_image, self.info)
         preprocessed = time.perf_counter()
         logits = self.logits(goal_x, current_x)
@@ -98,11 +106,44 @@ class Detector(PairDetector):
             self.session.get_outputs(),
         )
         super().__init__(info, name, self._run)
+        self._goal_lane = self._detect_from_goal = None
+        goal_path, detect_path = contract.goal_cache_paths(self.model_path)
+        if goal_path.is_file() and detect_path.is_file():
+            self._goal_lane = self._sibling(goal_path, threads)
+            self._detect_from_goal = self._sibling(detect_path, threads)
 
-    def _run(self, goal: np.ndarray, current: np.ndarray) -> np.ndarray:
+    def _sibling(self, path: Path, threads: int | None) -> ort.InferenceSession:
+        """A goal-caching graph, which must come from the same checkpoint as the pair model."""
+        session = _open_session(path, threads)
+        key = contract.PREFIX + "source_sha256"
+        ours = self.session.get_modelmeta().custom_metadata_map.get(key)
+        if session.get_modelmeta().custom_metadata_map.get(key) != ours:
+            raise InputError(f"{path}: comes from another checkpoint than {self.name}; re-export both")
+        return session
+
+    @property
+    def caches_goals(self) -> bool:
+        return self._goal_lane is not None
+
+    def encode_goal(self, goal: ImageSource) -> GoalFeatures:
+        """The goal lane's maps, to pass to ``detect`` in place of the goal image."""
+        if self._goal_lane is None:
+            raise InputError(f"{self.name}: no goal-lane graph beside it (export with --goal-cache)")
+        x = preprocess(load_image(goal, "goal image"), self.info)
+        maps = self._goal_lane.run(list(contract.GOAL_FEATURES), {self.info.inputs[0]: x})
+        return GoalFeatures(tuple(maps), self.name)
+
+    def _run(self, goal: np.ndarray | GoalFeatures, current: np.ndarray) -> np.ndarray:
         goal_name, current_name = self.info.inputs
+        if isinstance(goal, GoalFeatures):
+            if goal.model != self.name or self._detect_from_goal is None:
+                raise InputError(f"{self.name}: goal features from {goal.model} do not fit this model")
+            session, feeds = self._detect_from_goal, {**dict(zip(contract.GOAL_FEATURES, goal.maps)),
+                                                      current_name: current}
+        else:
+            session, feeds = self.session, {goal_name: goal, current_name: current}
         try:
-            (logits,) = self.session.run([self.info.output], {goal_name: goal, current_name: current})
+            (logits,) = session.run([self.info.output], feeds)
         except MemoryError:
             raise
         except Exception as err:  # onnxruntime's own error types carry no common base

@@ -18,7 +18,8 @@ def test_bench_of_a_checkpoint_runs_onnxruntime_and_eager(authors_checkpoint, tm
     report = json.loads(out.read_text())
     assert {"cpu", "logical_cpus", "onnxruntime"} <= set(report["machine"])
     backends = [r["backend"] for r in report["results"]]
-    assert backends == ["onnxruntime", "torch"]
+    assert backends == ["onnxruntime", "onnxruntime", "torch"]   # pair, goal cached, eager
+    assert "goal cached" in report["results"][1]["name"]
     for r in report["results"]:
         assert FIELDS <= set(r) and r["threads"] == 2
         assert 0 < r["inference"]["p50_ms"] and r["p50_ms"] <= r["p99_ms"]

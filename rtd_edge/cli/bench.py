@@ -42,9 +42,12 @@ def run(args: argparse.Namespace) -> int:
     with configurations(args.model, args.checkpoint, args.threads) as configs:
         for config in configs:
             detector = config.detector
-            goal_x, current_x = preprocess(goal, detector.info), preprocess(current, detector.info)
+            # Goal cached: the goal's features are made once, before timing, as a robot would.
+            goal_in = detector.encode_goal(goal) if config.goal_cached else goal
+            goal_x = goal_in if config.goal_cached else preprocess(goal, detector.info)
+            current_x = preprocess(current, detector.info)
             inference = time_calls(lambda: detector.logits(goal_x, current_x), args.runs, args.warmup)
-            end_to_end = time_calls(lambda: detector.detect(goal, current), args.runs, args.warmup)
+            end_to_end = time_calls(lambda: detector.detect(goal_in, current), args.runs, args.warmup)
             results.append(Result(config.name, config.backend, config.precision, args.threads, end_to_end, inference))
 
     eager = next((r for r in results if r.backend == "torch"), None)

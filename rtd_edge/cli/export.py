@@ -13,6 +13,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--opset", type=int, default=20, help="ONNX opset, 18 or newer (default 20)")
     p.add_argument("--no-fuse", dest="fuse", action="store_false",
                    help="export the network as trained, without the exact inference rewrites")
+    p.add_argument("--goal-cache", action="store_true",
+                   help="also write OUTPUT.goal.onnx (goal lane) and OUTPUT.detect.onnx (current lane and "
+                        "fusion), so a known goal view is encoded once")
     p.add_argument("--int8", action="store_true",
                    help="also write an int8 model (OUTPUT with .int8.onnx), calibrated on --calib")
     p.add_argument("--calib", type=Path, help="dataset folder whose pairs calibrate the int8 model")
@@ -32,9 +35,12 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--int8 needs --calib DATA_DIR, a dataset folder ({args.calib} is not one)")
     if args.calib_samples < 1:
         raise InputError(f"--calib-samples must be at least 1, got {args.calib_samples}")
-    report = export_onnx(args.checkpoint, output, opset=args.opset, fuse=args.fuse)
+    report = export_onnx(args.checkpoint, output, opset=args.opset, fuse=args.fuse, goal_cache=args.goal_cache)
     print(report.table())
     print(f"wrote {output} (verified against PyTorch on {len(report.checks)} pairs)")
+    if report.goal_cache_diff is not None:
+        print(f"wrote {output.with_suffix('.goal.onnx')} and {output.with_suffix('.detect.onnx')} "
+              f"(goal-cached logits within {report.goal_cache_diff:.2e} of PyTorch on the fixture pair)")
     if args.int8:
         from rtd_edge.export.quantize import quantize_int8
         from rtd_edge.runtime.detector import Detector
