@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import contextlib
 import io
-import json
 import logging
 import warnings
 from dataclasses import dataclass, field
@@ -50,22 +49,6 @@ class ExportReport:
             lines.append(f"{c.name:<10} {c.max_abs_diff:>12.2e} {100 * c.mask_agreement:>14.4f}%  "
                          f"{'ok' if c.passed else 'FAIL'}")
         return "\n".join(lines)
-
-
-def metadata(cfg, source_sha256: str, precision: str = "float32") -> dict[str, str]:
-    values = {
-        "format": contract.FORMAT_VERSION,
-        "inputs": json.dumps(list(contract.INPUT_NAMES)),
-        "output": contract.OUTPUT_NAME,
-        "input_size": json.dumps(list(cfg.input_size)),
-        "color_order": contract.COLOR_ORDER,
-        "normalization": json.dumps({"scale": contract.SCALE, "offset": contract.OFFSET}),
-        "changed_class": str(contract.CHANGED_CLASS),
-        "config": cfg.to_json(),
-        "source_sha256": source_sha256,
-        "precision": precision,
-    }
-    return {contract.PREFIX + k: v for k, v in values.items()}
 
 
 @contextlib.contextmanager
@@ -158,7 +141,7 @@ def export_onnx(checkpoint: str | Path, output: str | Path, opset: int = DEFAULT
                     for name, (g, c) in pairs.items()}
     report = ExportReport(output)
     graph_model = for_inference(model) if fuse else model
-    props = metadata(model.cfg, sha256_of(checkpoint))
+    props = contract.metadata_props(model.cfg.input_size, model.cfg.to_json(), sha256_of(checkpoint))
     with atomic_path(output) as tmp:
         trace_to_onnx(graph_model, tmp, opset, str(output))
         write_metadata(tmp, props)

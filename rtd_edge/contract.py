@@ -54,3 +54,23 @@ def goal_cache_paths(model_path):
 
     model_path = Path(model_path)
     return model_path.with_suffix(".goal.onnx"), model_path.with_suffix(".detect.onnx")
+
+
+def metadata_props(input_size, config_json: str, source_sha256: str, precision: str = "float32",
+                   changed_class: int = CHANGED_CLASS) -> dict[str, str]:
+    """The metadata_props of an exported model: this module's contract, as ONNX's strings."""
+    import json
+
+    values = {
+        "format": FORMAT_VERSION,
+        "inputs": json.dumps(list(INPUT_NAMES)),
+        "output": OUTPUT_NAME,
+        "input_size": json.dumps(list(input_size)),
+        "color_order": COLOR_ORDER,
+        "normalization": json.dumps({"scale": SCALE, "offset": OFFSET}),
+        "changed_class": str(changed_class),
+        "config": config_json,
+        "source_sha256": source_sha256,
+        "precision": precision,
+    }
+    return {PREFIX + k: v for k, v in values.items()}

@@ -16,21 +16,10 @@ DIFF_MARGIN = 0.1
 
 
 def contract_metadata(input_size=(256, 256), changed_class=1, overrides=None) -> dict[str, str]:
-    """The metadata_props an exporter writes, as strings; ``overrides`` replace keys (None drops one)."""
-    values = {
-        "format": contract.FORMAT_VERSION,
-        "inputs": json.dumps(list(contract.INPUT_NAMES)),
-        "output": contract.OUTPUT_NAME,
-        "input_size": json.dumps(list(input_size)),
-        "color_order": contract.COLOR_ORDER,
-        "normalization": json.dumps({"scale": contract.SCALE, "offset": contract.OFFSET}),
-        "changed_class": str(changed_class),
-        "config": "{}",
-        "source_sha256": "0" * 64,
-        "precision": "float32",
-    }
-    values.update(overrides or {})
-    return {contract.PREFIX + k: v for k, v in values.items() if v is not None}
+    """The metadata_props an exporter writes; ``overrides`` replace keys (None drops one)."""
+    props = contract.metadata_props(input_size, "{}", "0" * 64, changed_class=changed_class)
+    props.update({contract.PREFIX + k: v for k, v in (overrides or {}).items()})
+    return {k: v for k, v in props.items() if v is not None}
 
 
 def build_model(
