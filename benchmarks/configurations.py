@@ -75,13 +75,25 @@ def configurations(model: Path | None, checkpoint: Path | None, threads: int):
         yield configs
 
 
+def openvino_configurations(path: Path, threads: int) -> list[Configuration]:
+    """The float ONNX graph on OpenVINO in float32 and bfloat16, where the [openvino] extra is installed."""
+    try:
+        import openvino  # noqa: F401
+    except ImportError:
+        return []
+    from rtd_edge.openvino_backend import open_openvino
+
+    return [Configuration(f"openvino {p}", "openvino", "float32" if p == "fp32" else "bfloat16",
+                          open_openvino(path, threads, p)) for p in ("fp32", "bf16")]
+
+
 def exported_configurations(checkpoint: Path, scratch: Path, threads: int) -> list[Configuration]:
-    """The float ONNX graph of ``checkpoint``, exported (and verified) into ``scratch``."""
+    """The float ONNX graph of ``checkpoint``, exported (and verified) into ``scratch``, on each backend."""
     from rtd_edge.export.onnx_export import export_onnx
 
     onnx_path = scratch / "float.onnx"
     export_onnx(checkpoint, onnx_path, goal_cache=True)
-    return onnx_configurations("onnxruntime fp32", onnx_path, threads)
+    return onnx_configurations("onnxruntime fp32", onnx_path, threads) + openvino_configurations(onnx_path, threads)
 
 
 def bundled_weights(onnx_model: Path) -> Path | None:

@@ -24,11 +24,31 @@ def default_model_path() -> Path:
     return Path(str(resource))
 
 
-def open_detector(model: Path | None, threads: int | None):
+BACKENDS = ("onnxruntime", "openvino")
+
+
+def add_backend_arguments(parser) -> None:
+    """--backend and --precision, for the commands that run a model."""
+    parser.add_argument("--backend", choices=BACKENDS, default="onnxruntime",
+                        help="what runs an .onnx model (openvino needs the [openvino] extra)")
+    parser.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
+                        help="with --backend openvino: bf16 uses the CPU's AMX (not bit-exact)")
+
+
+def open_detector(model: Path | None, threads: int | None, backend: str = "onnxruntime",
+                  precision: str = "fp32"):
     """A detector for ``model``: ONNX via the runtime, .pt/.pth via PyTorch, None: the bundled model."""
     from rtd_edge.runtime.detector import Detector, PairDetector, check_model_file
     from rtd_edge.runtime.model_info import REFERENCE
 
+    if backend == "openvino":
+        if model is not None and model.suffix.lower() in CHECKPOINT_SUFFIXES:
+            raise InputError(f"{model}: --backend openvino runs .onnx models; export the checkpoint first")
+        from rtd_edge.openvino_backend import open_openvino
+
+        return open_openvino(model or default_model_path(), threads, precision)
+    if precision != "fp32":
+        raise InputError(f"--precision {precision} needs --backend openvino")
     if model is None:
         return Detector(default_model_path(), threads)
     if model.suffix.lower() in CHECKPOINT_SUFFIXES:

@@ -18,7 +18,7 @@ def test_bench_of_a_checkpoint_runs_onnxruntime_and_eager(authors_checkpoint, tm
     report = json.loads(out.read_text())
     assert {"cpu", "logical_cpus", "onnxruntime"} <= set(report["machine"])
     backends = [r["backend"] for r in report["results"]]
-    assert backends == ["onnxruntime", "onnxruntime", "torch"]   # pair, goal cached, eager
+    assert backends == ["onnxruntime", "onnxruntime", "openvino", "openvino", "torch"]   # pair, goal cached, OV fp32, bf16, eager
     assert "goal cached" in report["results"][1]["name"]
     for r in report["results"]:
         assert FIELDS <= set(r) and r["threads"] == 2

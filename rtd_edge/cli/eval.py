@@ -16,6 +16,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--report", type=Path, help="folder for report.md, samples.png and per_sample.csv")
     p.add_argument("--threshold", type=float, help="changed where the probability exceeds T (default: argmax)")
     p.add_argument("--threads", type=int, help="CPU threads for one inference")
+    from rtd_edge.detectors import add_backend_arguments
+
+    add_backend_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -29,7 +32,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"{args.data}: no such dataset folder")
     if args.json:
         check_output_path(args.json)
-    detector = open_detector(args.model, args.threads)
+    detector = open_detector(args.model, args.threads, args.backend, args.precision)
     model_name = str(args.model) if args.model else "bundled default"
     ev = evaluate(detector, args.data, args.split, args.threshold)
     print(markdown(ev, model_name))

@@ -18,7 +18,7 @@ import sys
 from dataclasses import dataclass, fields
 from pathlib import Path
 
-from rtd_edge.detectors import open_detector
+from rtd_edge.detectors import add_backend_arguments, open_detector
 from rtd_edge.errors import InputError, RuntimeFailure
 
 
@@ -46,6 +46,7 @@ def register(subparsers) -> None:
     parser.add_argument("--threshold", metavar="T", type=float,
                         help="changed where the change probability exceeds T (default: the argmax of the logits)")
     parser.add_argument("--threads", metavar="N", type=int, help="CPU threads for one inference (default: all cores)")
+    add_backend_arguments(parser)
     parser.set_defaults(func=run)
 
 
@@ -84,7 +85,7 @@ def _run_pair(args: argparse.Namespace, outputs: Outputs) -> int:
     _check_output_files(outputs, (args.goal, args.current))
     goal = load_image(args.goal)
     current = load_image(args.current)
-    detector = open_detector(args.model, args.threads)
+    detector = open_detector(args.model, args.threads, args.backend, args.precision)
     result = detector.detect(goal, current, threshold=args.threshold)
     if outputs.given():
         _save(outputs, current, result, goal=str(args.goal), current=str(args.current),
@@ -109,7 +110,7 @@ def _run_folders(args: argparse.Namespace, outputs: Outputs) -> int:
     if not names:
         raise InputError(f"no file name is in both {goal_dir} and {current_dir}")
     _check_output_folders(outputs, (goal_dir, current_dir), names)
-    detector = open_detector(args.model, args.threads)
+    detector = open_detector(args.model, args.threads, args.backend, args.precision)
     for folder in outputs.given().values():
         try:
             folder.mkdir(parents=True, exist_ok=True)

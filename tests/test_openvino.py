@@ -1,0 +1,46 @@
+"""The OpenVINO backend: the same ONNX file, the same pipeline, the same masks in float32."""
+
+import numpy as np
+import pytest
+
+import rtd_edge.cli
+from rtd_edge.errors import InputError
+from rtd_edge.openvino_backend import open_openvino
+from rtd_edge.runtime import Detector
+
+
+def test_float32_matches_onnxruntime(tiny_model, scene):
+    goal, current, boxes = scene
+    ours, reference = open_openvino(tiny_model, 1, "fp32"), Detector(tiny_model, threads=1)
+    a, b = ours.detect(goal, current), reference.detect(goal, current)
+    assert np.abs(a.probability - b.probability).max() < 1e-5
+    assert np.array_equal(a.mask, b.mask)
+    assert [r.bbox for r in a.regions] == [tuple(b) for b in boxes]
+    assert ours.info == reference.info
+
+
+def test_bfloat16_runs_and_keeps_the_regions(tiny_model, scene):
+    goal, current, boxes = scene
+    detector = open_openvino(tiny_model, 1, "bf16")
+    assert detector.info.precision == "bfloat16"
+    assert [r.bbox for r in detector.detect(goal, current).regions] == [tuple(b) for b in boxes]
+
+
+def test_cli_runs_on_openvino(tiny_model, scene, tmp_path):
+    import cv2
+
+    goal, current, _ = scene
+    cv2.imwrite(str(tmp_path / "g.png"), goal)
+    cv2.imwrite(str(tmp_path / "c.png"), current)
+    assert rtd_edge.cli.main(["infer", str(tmp_path / "g.png"), str(tmp_path / "c.png"), "--model", str(tiny_model),
+                              "--backend", "openvino", "-o", str(tmp_path / "m.png")]) == 0
+    assert (tmp_path / "m.png").is_file()
+
+
+def test_bf16_needs_openvino_and_checkpoints_need_export(tiny_model, tmp_path):
+    from rtd_edge.detectors import open_detector
+
+    with pytest.raises(InputError, match="needs --backend openvino"):
+        open_detector(tiny_model, 1, precision="bf16")
+    with pytest.raises(InputError, match="export the checkpoint first"):
+        open_detector(tmp_path / "m.pt", 1, backend="openvino")
