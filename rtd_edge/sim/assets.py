@@ -30,7 +30,8 @@ class AssetCache:
     def texture_file(self, spec: TextureSpec) -> Path:
         path = self.folder / f"tex-{spec.key}.png"
         if not path.exists():
-            ok, png = cv2.imencode(".png", render_texture(spec, self.root))
+            # Uncompressed: the file lives only for this run and pybullet decodes the same pixels.
+            ok, png = cv2.imencode(".png", render_texture(spec, self.root), [cv2.IMWRITE_PNG_COMPRESSION, 0])
             write_bytes_atomic(path, png.tobytes())
         return path
 
