@@ -175,15 +175,17 @@ def save_state(path: Path, model, optimizer, scheduler, epoch: int, progress: di
         torch.save(payload, tmp)
 
 
-def train(settings: TrainSettings, resume: bool = False) -> dict:
+def train(settings: TrainSettings, resume: bool = False, new_lr: float | None = None) -> dict:
+    """Train, or with ``resume`` continue the run in ``settings.out``; ``new_lr`` then replaces the
+    run's base learning rate from the next epoch on (the decay schedule continues)."""
     d = Distributed()
     try:
-        return _train(settings, resume, d)
+        return _train(settings, resume, d, new_lr)
     finally:
         d.close()
 
 
-def _train(s: TrainSettings, resume: bool, d: Distributed) -> dict:
+def _train(s: TrainSettings, resume: bool, d: Distributed, new_lr: float | None = None) -> dict:
     data, out = Path(s.data), Path(s.out)
     if not data.is_dir():
         raise InputError(f"{data}: no such dataset folder")
@@ -215,6 +217,11 @@ def _train(s: TrainSettings, resume: bool, d: Distributed) -> dict:
         scheduler.load_state_dict(state["scheduler"])
         torch.set_rng_state(state["torch_rng"])
         start_epoch, progress = state["epoch"], state["progress"]
+        if new_lr is not None:
+            scheduler.base_lrs = [new_lr for _ in scheduler.base_lrs]
+            for group in optimizer.param_groups:
+                group["initial_lr"], group["lr"] = new_lr, new_lr * lr_lambda(start_epoch)
+            progress.setdefault("lr_changes", []).append({"from_epoch": start_epoch + 1, "lr": new_lr})
 
     train_set, train_base = split_dataset(data, "train", s.max_train_samples, augment=True, seed=s.seed)
     val_set, _ = split_dataset(data, "valid", s.max_val_samples, augment=False, seed=s.seed)

@@ -77,3 +77,14 @@ def test_two_process_distributed_training(toy_dataset, tmp_path):
 def test_missing_dataset_is_one_line(tmp_path, capsys):
     assert train(tmp_path / "nope", tmp_path / "run", "--epochs", "1") == 2
     assert "no such dataset folder" in capsys.readouterr().err
+
+
+def test_resume_with_a_new_learning_rate(toy_dataset, tmp_path):
+    out = tmp_path / "run"
+    assert train(toy_dataset, out, "--epochs", "1") == 0
+    assert train(toy_dataset, out, "--epochs", "2", "--resume", "--lr", "5e-4") == 0
+    state = torch.load(out / "state.pt", weights_only=True)
+    history = state["progress"]["history"]
+    assert history[0]["lr"] == pytest.approx(1e-4 * 0.99)          # epoch 1 at the default, decayed once
+    assert history[1]["lr"] == pytest.approx(5e-4 * 0.98)          # epoch 2 at the new base, decayed twice
+    assert state["progress"]["lr_changes"] == [{"from_epoch": 2, "lr": 5e-4}]

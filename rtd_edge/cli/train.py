@@ -15,7 +15,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--epochs", type=int, default=100)
     p.add_argument("--batch-size", type=int, default=16, help="global batch (split over torchrun processes)")
     p.add_argument("--val-batch-size", type=int, default=16)
-    p.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (default: the authors' code's 1e-4)")
+    p.add_argument("--lr", type=float, help="Adam learning rate (default: the authors' code's 1e-4); with "
+                                            "--resume, the new base rate from the next epoch on")
     p.add_argument("--patience", type=int, default=5, help="stop after this many epochs without a better val loss")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-train-samples", type=int, help="use only the first N training samples")
@@ -38,15 +39,15 @@ def run(args: argparse.Namespace) -> int:
         value = getattr(args, name)
         if value is not None and value < 1:
             raise InputError(f"--{name.replace('_', '-')} must be at least 1, got {value}")
-    if args.lr <= 0:
+    if args.lr is not None and args.lr <= 0:
         raise InputError(f"--lr must be positive, got {args.lr}")
     settings = TrainSettings(
         data=args.data, out=args.out, variant=args.variant, epochs=args.epochs, batch_size=args.batch_size,
-        val_batch_size=args.val_batch_size, lr=args.lr, patience=args.patience, seed=args.seed,
+        val_batch_size=args.val_batch_size, lr=args.lr or 1e-4, patience=args.patience, seed=args.seed,
         max_train_samples=args.max_train_samples, max_val_samples=args.max_val_samples,
         bf16=args.bf16, workers=args.workers,
     )
-    summary = train(settings, resume=args.resume)
+    summary = train(settings, resume=args.resume, new_lr=args.lr if args.resume else None)
     if summary["main"]:
         print(f"stopped ({summary['stopped']}) after {len(summary['history'])} epochs; best epoch "
               f"{summary['best_epoch']} (val loss {summary['best_val_loss']:.4f}); best.pt in {args.out}")

@@ -90,29 +90,25 @@ class ConvRelPosEnc(nn.Module):
 
 
 class FactorAttnConvRelPosEnc(nn.Module):
-    """Factorized attention q @ (softmax_N(k)^T @ v) per head, linear in N, plus the crpe term.
-
-    The heads are never split out: softmax over the tokens acts on each channel alone, so
-    k^T v is taken for all channels at once ([C, C]) and a block-diagonal mask keeps each
-    head's own Ch x Ch block. The result equals the per-head computation (the masked terms
-    are exact zeros) and needs no head transposes, which cost more than the extra products.
-    """
+    """Factorized attention q @ (softmax_N(k)^T @ v) per head, linear in N, plus the crpe term."""
 
     def __init__(self, dim: int, num_heads: int, crpe: ConvRelPosEnc, drop: float = 0.0):
         super().__init__()
+        self.num_heads = num_heads
         self.scale = (dim // num_heads) ** -0.5
         self.qkv = nn.Linear(dim, dim * 3)
         self.proj = nn.Linear(dim, dim)
         self.proj_drop = nn.Dropout(drop)
         self.crpe = crpe
-        head = torch.arange(dim) // (dim // num_heads)
-        # bool, not float: an exported graph stores it in a quarter of the bytes
-        self.register_buffer("head_mask", head[:, None] == head[None, :], persistent=False)
 
     def forward(self, x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-        q, k, v = self.qkv(x).chunk(3, dim=-1)                   # [B, N, C] each, channel = head*Ch + c
-        kv = (k.transpose(1, 2).softmax(dim=-1) @ v).masked_fill(~self.head_mask, 0.0)  # [B, C, C], block-diagonal
-        x = self.scale * (q @ kv) + self.crpe(q, v, size)        # [B, N, C], heads merged head-major
+        B, N, C = x.shape
+        q, k, v = self.qkv(x).chunk(3, dim=-1)                         # [B, N, C], channel = head*Ch + c
+        heads = lambda t: t.reshape(B, N, self.num_heads, C // self.num_heads).transpose(1, 2)  # noqa: E731
+        # softmax over the N tokens, taken on k^T so that it runs along the last axis (fast in ONNX Runtime)
+        kv = heads(k).transpose(2, 3).softmax(dim=-1) @ heads(v)       # [B, h, Ch, Ch]
+        factor_att = (heads(q) @ kv).transpose(1, 2).reshape(B, N, C)  # heads merged head-major
+        x = self.scale * factor_att + self.crpe(q, v, size)            # crpe works on [B, N, C]
         return self.proj_drop(self.proj(x))
 
 

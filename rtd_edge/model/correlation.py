@@ -11,27 +11,24 @@ MatMul + GatherElements.
 
 from __future__ import annotations
 
-import functools
-
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 
-@functools.lru_cache(maxsize=16)
-def displacement_index(height: int, width: int, radius: int, stride: int) -> torch.Tensor:
+def displacement_index(height: int, width: int, radius: int, stride: int, device=None) -> torch.Tensor:
     """[H*W, D*D] column of the Gram matrix for each position and displacement; H*W = outside.
 
-    Built in NumPy so that an exported graph holds it as one constant, not as the ops that made it.
+    Built with tensor ops from aranges, not stored: an exported graph then carries a few
+    small constants instead of a 3.6 MB index table (ONNX Runtime folds it once at load).
     """
-    steps = np.arange(-radius, radius + 1) * stride
-    dy, dx = np.meshgrid(steps, steps, indexing="ij")                  # [D, D], j rows, i columns
-    y, x = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
-    ty = y.reshape(-1, 1) + dy.reshape(1, -1)                           # [H*W, D*D]
-    tx = x.reshape(-1, 1) + dx.reshape(1, -1)
+    steps = torch.arange(-radius, radius + 1, device=device) * stride
+    y = torch.arange(height, device=device).repeat_interleave(width)            # [H*W]
+    x = torch.arange(width, device=device).repeat(height)
+    ty = y[:, None] + steps.repeat_interleave(2 * radius + 1)[None, :]           # [H*W, D*D], j rows
+    tx = x[:, None] + steps.repeat(2 * radius + 1)[None, :]                      # i columns
     inside = (ty >= 0) & (ty < height) & (tx >= 0) & (tx < width)
-    return torch.from_numpy(np.where(inside, ty * width + tx, height * width).astype(np.int64))
+    return torch.where(inside, ty * width + tx, torch.full_like(ty, height * width))
 
 
 class Correlation(nn.Module):
@@ -47,7 +44,7 @@ class Correlation(nn.Module):
         B, C, H, W = goal.shape
         gram = goal.flatten(2).transpose(1, 2) @ current.flatten(2) / C   # [B, H*W, H*W]
         gram = F.pad(gram, (0, 1))                                        # [B, H*W, H*W + 1]
-        index = displacement_index(H, W, self.radius, self.stride).to(gram.device)
+        index = displacement_index(H, W, self.radius, self.stride, gram.device)
         out = gram.gather(2, index.expand(B, -1, -1))                     # [B, H*W, D*D]
         out = out.transpose(1, 2).reshape(B, -1, H, W)                    # [B, D*D, H, W]
         return F.leaky_relu(out, self.negative_slope)
