@@ -19,6 +19,7 @@ PORTABLE_OPS = {
     "Add", "BatchNormalization", "Concat", "Conv", "Div", "Erf", "Expand", "Gather", "GatherElements",
     "LayerNormalization", "LeakyRelu", "MatMul", "Mul", "Pad", "Relu", "Reshape", "Resize", "Slice",
     "Softmax", "Split", "Sub", "Transpose", "Gelu", "Constant", "Squeeze", "Unsqueeze", "Where", "Not",
+    "And", "GreaterOrEqual", "Less",   # the correlation index, built from aranges, folded by ORT at load
 }
 
 
