@@ -25,8 +25,9 @@ import cv2
 import numpy as np
 
 from rtd_edge.data.layout import load_meta, load_sample, sample_names
-from rtd_edge.fileio import atomic_path, write_text_atomic
+from rtd_edge.fileio import write_text_atomic
 from rtd_edge.metrics import Metrics, sample_iou
+from rtd_edge.runtime.outputs import save_image
 
 IOU_FAILURE = 10.0                 # percent, as the paper's analysis
 SMALL_TARGET = 0.01                # fraction of the image
@@ -174,6 +175,4 @@ def write_report(ev: Evaluation, detector, data: Path, out: Path, model_name: st
     ranked = sorted(ev.records, key=lambda r: r.iou, reverse=True)
     chosen = ranked[:per_end] + [r for r in ranked[-per_end:] if r not in ranked[:per_end]]
     grid = sample_grid(detector, data / ev.split, chosen, threshold)
-    ok, png = cv2.imencode(".png", grid)
-    with atomic_path(out / "samples.png") as tmp:
-        tmp.write_bytes(png.tobytes())
+    save_image(out / "samples.png", grid)

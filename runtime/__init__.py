@@ -14,13 +14,15 @@ Imports onnxruntime, numpy, opencv and the torch-free parts of rtd_edge only.
 from rtd_edge.runtime.detector import DetectionResult, Detector, GoalFeatures, PairDetector, decide
 from rtd_edge.runtime.images import IMAGE_SUFFIXES, MAX_PIXELS, load_image, preprocess, read_image
 from rtd_edge.runtime.model_info import REFERENCE, ModelInfo, read_model_info
-from rtd_edge.runtime.outputs import render_overlay, save_mask, save_overlay, save_probability, save_report
+from rtd_edge.runtime.outputs import (
+    render_overlay, save_image, save_mask, save_overlay, save_probability, save_report,
+)
 from rtd_edge.runtime.regions import Region, find_regions
 
 __all__ = [
     "DetectionResult", "Detector", "GoalFeatures", "PairDetector", "decide",
     "IMAGE_SUFFIXES", "MAX_PIXELS", "load_image", "preprocess", "read_image",
     "REFERENCE", "ModelInfo", "read_model_info",
-    "render_overlay", "save_mask", "save_overlay", "save_probability", "save_report",
+    "render_overlay", "save_image", "save_mask", "save_overlay", "save_probability", "save_report",
     "Region", "find_regions",
 ]

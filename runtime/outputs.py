@@ -42,7 +42,12 @@ def render_overlay(image: np.ndarray, result: DetectionResult) -> np.ndarray:
 
 
 def save_overlay(path: str | os.PathLike, image: np.ndarray, result: DetectionResult) -> None:
-    _write(path, _png(render_overlay(image, result), path))
+    save_image(path, render_overlay(image, result))
+
+
+def save_image(path: str | os.PathLike, image: np.ndarray) -> None:
+    """Any BGR or grey uint8 image as PNG, written atomically."""
+    _write(path, _png(image, path))
 
 
 def save_probability(path: str | os.PathLike, probability: np.ndarray) -> None:

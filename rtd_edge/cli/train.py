@@ -41,11 +41,12 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(f"--{name.replace('_', '-')} must be at least 1, got {value}")
     if args.lr is not None and args.lr <= 0:
         raise InputError(f"--lr must be positive, got {args.lr}")
+    chosen_lr = {} if args.lr is None else {"lr": args.lr}   # else TrainSettings' default, the authors' 1e-4
     settings = TrainSettings(
         data=args.data, out=args.out, variant=args.variant, epochs=args.epochs, batch_size=args.batch_size,
-        val_batch_size=args.val_batch_size, lr=args.lr or 1e-4, patience=args.patience, seed=args.seed,
+        val_batch_size=args.val_batch_size, patience=args.patience, seed=args.seed,
         max_train_samples=args.max_train_samples, max_val_samples=args.max_val_samples,
-        bf16=args.bf16, workers=args.workers,
+        bf16=args.bf16, workers=args.workers, **chosen_lr,
     )
     summary = train(settings, resume=args.resume, new_lr=args.lr if args.resume else None)
     if summary["main"]:
