@@ -15,6 +15,7 @@ pytest.importorskip("pybullet")
 
 from rtd_edge.errors import InputError  # noqa: E402
 from rtd_edge.sim import make_dataset  # noqa: E402
+from rtd_edge.sim.rearrange import MIN_VISIBLE_PX  # noqa: E402
 
 COUNTS = {"train": 6, "valid": 2, "test": 2}
 SEED = 11
@@ -96,7 +97,8 @@ def test_meta_follows_the_paper_definitions(built):
         mask_goal = cv2.imread(str(split_dir / "mask_goal" / f"{name}.png"), cv2.IMREAD_UNCHANGED) > 0
         mask = cv2.imread(str(split_dir / "mask" / f"{name}.png"), cv2.IMREAD_UNCHANGED) > 0
         assert 1 <= len(meta["targets"]) <= 4
-        assert any(max(t["area_goal_px"], t["area_current_px"]) > 0 for t in meta["targets"])
+        # Only what shows in the goal view is changed: every target and distractor is visible there.
+        assert all(c["area_goal_px"] >= MIN_VISIBLE_PX for c in meta["targets"] + meta["distractors"])
         for t in meta["targets"]:
             if t["kind"] == "object":
                 assert t["displacement_m"] > 0.30

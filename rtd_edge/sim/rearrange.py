@@ -26,6 +26,7 @@ TARGET_MIN_OPENING = 0.65
 DISTRACTOR_MOVE = (0.05, 0.22)
 DISTRACTOR_OPENING = (0.10, 0.40)
 HINGE_TARGET_CHANCE = 0.35
+MIN_VISIBLE_PX = 20  # what changes must show in the goal view; fewer pixels are not a fair label
 DISTRACTOR_CHANCE = 0.4
 
 
@@ -103,17 +104,22 @@ def _move_hinge(b: Builder, rng, hinge: Hinge, role: str) -> Change | None:
 
 def rearrange(b: Builder, rng: np.random.Generator, scene: Scene, goal_areas: dict, current_camera: Camera) -> list[Change]:
     """Apply 1 to 4 targets and maybe distractors to the scene; ``goal_areas`` maps body or
-    (body, links) to its visible pixels in the goal view, so targets start out visible."""
-    items = [i for i in scene.items if goal_areas.get(i.uid, 0) > 0]
-    hinges = [h for h in scene.hinges if goal_areas.get((h.uid, h.links), 0) > 0]
+    (body, links) to its visible pixels in the goal view: only what shows at least
+    MIN_VISIBLE_PX pixels there is changed, so every target is visible in the goal view."""
+    items = [i for i in scene.items if goal_areas.get(i.uid, 0) >= MIN_VISIBLE_PX]
+    hinges = [h for h in scene.hinges if goal_areas.get((h.uid, h.links), 0) >= MIN_VISIBLE_PX]
     rng.shuffle(items)
     rng.shuffle(hinges)
     changes: list[Change] = []
     n_targets = int(rng.choice([1, 2, 3, 4], p=[0.35, 0.3, 0.2, 0.15]))
     for _ in range(n_targets):
         change = None
-        if hinges and rng.random() < HINGE_TARGET_CHANCE:
+        # With no object in view a door or drawer is the only possible target: try each
+        # visible one rather than throw away a built room (a retry costs a whole new room).
+        if hinges and (not items or rng.random() < HINGE_TARGET_CHANCE):
             change = _move_hinge(b, rng, hinges.pop(), "target")
+            while change is None and hinges and not items:
+                change = _move_hinge(b, rng, hinges.pop(), "target")
         while change is None and items:
             change = _move_item(b, rng, scene, items.pop(), "target", current_camera)
         if change is not None:

@@ -48,18 +48,32 @@ def render(client: int, camera: Camera, light: Light) -> tuple[np.ndarray, np.nd
     return np.ascontiguousarray(rgba[:, :, 2::-1]), np.asarray(seg, np.int32).reshape(h, w)
 
 
-def body_areas(seg: np.ndarray) -> dict[int, int]:
-    """Visible pixels per body id."""
-    ids, counts = np.unique(seg[seg >= 0] & ((1 << LINK_SHIFT) - 1), return_counts=True)
-    return dict(zip(ids.tolist(), counts.tolist()))
+def label_counts(seg: np.ndarray) -> dict[int, int]:
+    """Visible pixels per packed (body, link) label, counted in one pass over the render."""
+    labels, counts = np.unique(seg[seg >= 0], return_counts=True)
+    return dict(zip(labels.tolist(), counts.tolist()))
+
+
+def _labels(uid: int, links: tuple[int, ...]) -> list[int]:
+    return [uid + ((link + 1) << LINK_SHIFT) for link in links]
+
+
+def body_areas(counts: dict[int, int]) -> dict[int, int]:
+    """Visible pixels per body id, from ``label_counts``."""
+    areas: dict[int, int] = {}
+    for label, n in counts.items():
+        uid = label & ((1 << LINK_SHIFT) - 1)
+        areas[uid] = areas.get(uid, 0) + n
+    return areas
+
+
+def area_of(counts: dict[int, int], uid: int, links: tuple[int, ...]) -> int:
+    """Visible pixels of some of a body's links (-1 is the base), from ``label_counts``."""
+    return sum(counts.get(label, 0) for label in _labels(uid, links))
 
 
 def pixels_of(seg: np.ndarray, uid: int, links: tuple[int, ...] | None = None) -> np.ndarray:
     """Boolean mask of a body's pixels, or of some of its links (-1 is the base)."""
-    valid = seg >= 0
-    body = np.where(valid, seg & ((1 << LINK_SHIFT) - 1), -1)
-    mask = body == uid
     if links is not None:
-        link = (seg >> LINK_SHIFT) - 1
-        mask &= np.isin(link, links)
-    return mask
+        return np.isin(seg, _labels(uid, links))
+    return (seg >= 0) & ((seg & ((1 << LINK_SHIFT) - 1)) == uid)

@@ -12,13 +12,12 @@ from rtd_edge.sim import GENERATOR_VERSION
 from rtd_edge.sim.bodies import Builder
 from rtd_edge.sim.placement import populate
 from rtd_edge.sim.rearrange import rearrange
-from rtd_edge.sim.render import Light, body_areas, pixels_of, render
+from rtd_edge.sim.render import Light, area_of, body_areas, label_counts, pixels_of, render
 from rtd_edge.sim.scene import ENVIRONMENTS, build, environment
 from rtd_edge.sim.seeding import TAG_SAMPLE, rng_for
 from rtd_edge.sim.viewpoint import choose_camera
 
 YAW_NOISE_DEG = 2.0  # the paper's delta
-MIN_VISIBLE_PX = 20  # a sample needs a target with at least this many pixels in a view
 ATTEMPTS = 20
 
 
@@ -53,9 +52,10 @@ def make_sample(b: Builder, seed: int, split: str, index: int) -> Sample:
 
 def _areas(seg: np.ndarray, scene) -> dict:
     """Visible pixels per object body and per hinge (keyed (uid, links)), for picking targets."""
-    areas = body_areas(seg)
+    counts = label_counts(seg)
+    areas = body_areas(counts)
     for h in scene.hinges:
-        areas[(h.uid, h.links)] = int(pixels_of(seg, h.uid, h.links).sum())
+        areas[(h.uid, h.links)] = area_of(counts, h.uid, h.links)
     return areas
 
 
@@ -87,9 +87,6 @@ def _attempt(b: Builder, rng, seed, split, index, env_index, attempt) -> Sample 
         # Out of view: seen in one state only (moved out of or into the picture, or hidden).
         record["out_of_view"] = record["area_current_px"] == 0 or record["area_goal_px"] == 0
         records.append(record)
-    if not any(max(r["area_goal_px"], r["area_current_px"]) >= MIN_VISIBLE_PX
-               for r in records if r["role"] == "target"):
-        return None
     meta = {
         "generator_version": GENERATOR_VERSION, "seed": seed, "split": split, "index": index,
         "name": sample_name(index), "environment": env_index, "attempt": attempt,
