@@ -98,14 +98,19 @@ def test_config_json_round_trip():
     assert RTDConfig.from_dict(__import__("json").loads(cfg.to_json())) == cfg
 
 
-def test_inference_rewrites_are_exact():
-    from rtd_edge.model.inference import for_inference
+def test_inference_rewrites_are_exact(monkeypatch):
+    from rtd_edge.model import inference
 
+    # Merge the heads of the stages up to 32 channels only, so both attention paths run.
+    monkeypatch.setattr(inference, "MERGE_HEADS_MAX_DIM", 32)
     torch.manual_seed(0)
     model = RTDNet(tiny("paper")).eval()
-    fused = for_inference(model)
+    fused = inference.for_inference(model)
     crpe = fused.encoder_goal.stages[0].blocks[0].attn.crpe
     assert len(crpe.conv_list) == 1 and crpe.conv_list[0].kernel_size == (7, 7)
+    stages = fused.encoder_goal.stages
+    assert stages[1].blocks[0].attn.head_mask is not None         # 32 channels: one product
+    assert stages[3].blocks[0].attn.head_mask is None             # 64 channels: per head
     x = torch.randn(2, 6, 64, 64)
     with torch.no_grad():
         assert torch.allclose(fused(x), model(x), atol=1e-5)

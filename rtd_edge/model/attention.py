@@ -11,15 +11,19 @@ import torch.nn.functional as F
 from torch import nn
 
 
+# Both layout changes are written as 4-D NHWC <-> NCHW permutes (not 3-D transposes): ONNX
+# Runtime then folds the map -> tokens Transpose after a convolution into the convolution's
+# own output reorder (one pass over the tensor instead of two).
 def tokens_to_map(tokens: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     """[B, H*W, C] image tokens -> [B, C, H, W] map."""
     B, _, C = tokens.shape
-    return tokens.transpose(1, 2).reshape(B, C, size[0], size[1])
+    return tokens.reshape(B, size[0], size[1], C).permute(0, 3, 1, 2)
 
 
 def map_to_tokens(feat: torch.Tensor) -> torch.Tensor:
     """[B, C, H, W] map -> [B, H*W, C] tokens."""
-    return feat.flatten(2).transpose(1, 2)
+    B, C, H, W = feat.shape
+    return feat.permute(0, 2, 3, 1).reshape(B, H * W, C)
 
 
 class ConvPosEnc(nn.Module):
@@ -33,8 +37,8 @@ class ConvPosEnc(nn.Module):
     def forward(self, x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
         p = self.num_prefix_tokens
         prefix, img = x[:, :p], x[:, p:]                 # [B, P, C], [B, H*W, C]
-        feat = tokens_to_map(img, size)                  # [B, C, H, W]
-        img = map_to_tokens(self.proj(feat) + feat)
+        # The residual is added in token layout: the same sum, one layout change fewer.
+        img = img + map_to_tokens(self.proj(tokens_to_map(img, size)))
         return torch.cat([prefix, img], dim=1) if p else img
 
 
@@ -100,16 +104,34 @@ class FactorAttnConvRelPosEnc(nn.Module):
         self.proj = nn.Linear(dim, dim)
         self.proj_drop = nn.Dropout(drop)
         self.crpe = crpe
+        self.head_mask: torch.Tensor | None = None     # set by merge_heads (inference only)
 
     def forward(self, x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
         B, N, C = x.shape
         q, k, v = self.qkv(x).chunk(3, dim=-1)                         # [B, N, C], channel = head*Ch + c
-        heads = lambda t: t.reshape(B, N, self.num_heads, C // self.num_heads).transpose(1, 2)  # noqa: E731
-        # softmax over the N tokens, taken on k^T so that it runs along the last axis (fast in ONNX Runtime)
-        kv = heads(k).transpose(2, 3).softmax(dim=-1) @ heads(v)       # [B, h, Ch, Ch]
-        factor_att = (heads(q) @ kv).transpose(1, 2).reshape(B, N, C)  # heads merged head-major
+        if self.head_mask is None:
+            heads = lambda t: t.reshape(B, N, self.num_heads, C // self.num_heads).transpose(1, 2)  # noqa: E731
+            # softmax over the N tokens, taken on k^T so that it runs along the last axis (fast in ONNX Runtime)
+            kv = heads(k).transpose(2, 3).softmax(dim=-1) @ heads(v)       # [B, h, Ch, Ch]
+            factor_att = (heads(q) @ kv).transpose(1, 2).reshape(B, N, C)  # heads merged head-major
+        else:
+            # All heads in one product: the softmax is per channel anyway, and the block-diagonal
+            # mask zeroes the cross-head terms, so each output sums exactly the same products.
+            kv = (k.transpose(1, 2).softmax(dim=-1) @ v) * self.head_mask  # [B, C, C]
+            factor_att = q @ kv                                            # [B, N, C]
         x = self.scale * factor_att + self.crpe(q, v, size)            # crpe works on [B, N, C]
         return self.proj_drop(self.proj(x))
+
+    @torch.no_grad()
+    def merge_heads(self) -> None:
+        """Compute all heads with [C, C] products and a block-diagonal mask (for inference).
+
+        h times the multiply-adds of the two small products, but no head split or merge: where
+        the maps are large and the channels few, the saved layout shuffles cost more.
+        """
+        C = self.proj.in_features
+        head = torch.arange(C, device=self.proj.weight.device) // (C // self.num_heads)
+        self.head_mask = (head[:, None] == head[None, :]).to(self.proj.weight.dtype)
 
 
 class Mlp(nn.Module):

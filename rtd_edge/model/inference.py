@@ -7,15 +7,25 @@ from __future__ import annotations
 
 import copy
 
-from rtd_edge.model.attention import ConvRelPosEnc
+from rtd_edge.model.attention import ConvRelPosEnc, FactorAttnConvRelPosEnc
 from rtd_edge.model.rtd import RTDNet
 
 
+# Attention of at most this many channels computes its heads in one product (merge_heads).
+# Measured on 2 cores (fixture weights, OpenVINO bfloat16, p50): 39.7 ms unmerged, 37.8 ms up
+# to 64 channels, 37.2 ms up to 128 (the 64x64 and 32x32 maps), 39.3 ms up to 320; ONNX
+# Runtime float32 is within noise of unmerged at 64 and 128 and slower at 320.
+MERGE_HEADS_MAX_DIM = 128
+
+
 def for_inference(model: RTDNet) -> RTDNet:
-    """A copy of ``model`` in eval mode with every crpe's windows merged into one conv."""
+    """A copy of ``model`` in eval mode with every crpe's windows merged into one conv and the
+    attention heads of the narrow stages merged into one product."""
     fused = copy.deepcopy(model).eval()
     for module in fused.modules():
         # A stage's blocks share one crpe: merge each instance once.
         if isinstance(module, ConvRelPosEnc) and len(module.conv_list) > 1:
             module.merge_windows()
+        if isinstance(module, FactorAttnConvRelPosEnc) and module.proj.in_features <= MERGE_HEADS_MAX_DIM:
+            module.merge_heads()
     return fused
