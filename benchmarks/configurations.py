@@ -24,16 +24,19 @@ class Configuration:
     goal_cached: bool = False   # time detect(goal features, current): the goal encoded beforehand
 
 
+def with_goal_cached(name: str, backend: str, precision: str, detector) -> list[Configuration]:
+    """The detector, and the detector with its goal encoded once where it has the goal-caching graphs."""
+    configs = [Configuration(name, backend, precision, detector)]
+    if detector.caches_goals:
+        configs.append(Configuration(f"{name}, goal cached", backend, precision, detector, goal_cached=True))
+    return configs
+
+
 def onnx_configurations(name: str, path: Path, threads: int) -> list[Configuration]:
-    """The model, and the model with its goal encoded once where it was exported --goal-cache."""
     from rtd_edge.runtime.detector import Detector
 
     detector = Detector(path, threads)
-    configs = [Configuration(name, "onnxruntime", detector.info.precision, detector)]
-    if detector.caches_goals:
-        configs.append(Configuration(f"{name}, goal cached", "onnxruntime", detector.info.precision, detector,
-                                     goal_cached=True))
-    return configs
+    return with_goal_cached(name, "onnxruntime", detector.info.precision, detector)
 
 
 def torch_configuration(checkpoint: Path, threads: int) -> Configuration:
@@ -83,8 +86,9 @@ def openvino_configurations(path: Path, threads: int) -> list[Configuration]:
         return []
     from rtd_edge.openvino_backend import open_openvino
 
-    return [Configuration(f"openvino {p}", "openvino", "float32" if p == "fp32" else "bfloat16",
-                          open_openvino(path, threads, p)) for p in ("fp32", "bf16")]
+    return [config for p in ("fp32", "bf16")
+            for config in with_goal_cached(f"openvino {p}", "openvino", "float32" if p == "fp32" else "bfloat16",
+                                           open_openvino(path, threads, p))]
 
 
 def exported_configurations(checkpoint: Path, scratch: Path, threads: int) -> list[Configuration]:

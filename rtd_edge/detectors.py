@@ -78,8 +78,6 @@ class CheckpointBackend:
         self.model = load_model(path)
 
     def __call__(self, goal, current):
-        if not isinstance(goal, np.ndarray):
-            raise InputError(f"{self.name}: goal features need an ONNX model exported with --goal-cache")
         torch = self._torch
         # The checkpoint's forward takes goal then current stacked as 6 channels.
         x = torch.cat([torch.from_numpy(goal), torch.from_numpy(current)], dim=1)

@@ -15,8 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
+from rtd_edge import contract
 from rtd_edge.errors import InputError, RuntimeFailure
-from rtd_edge.runtime.detector import PairDetector, check_model_file
+from rtd_edge.runtime.detector import GoalCache, PairDetector, check_model_file
 from rtd_edge.runtime.model_info import read_model_info
 
 PRECISIONS = {"fp32": "f32", "bf16": "bf16"}
@@ -36,26 +37,35 @@ def _ports(ports) -> list[_Port]:
             for p in ports]
 
 
-class OpenVINOBackend:
-    """Logits from an OpenVINO compiled model; one infer request, used under a lock (requests are not shared)."""
+class _CompiledGraph:
+    """One compiled graph with its infer request, used under a lock (a request is not shared)."""
 
-    def __init__(self, compiled, inputs: tuple[str, str], output: str, name: str):
+    def __init__(self, compiled, outputs: list[str], name: str):
         self._request = compiled.create_infer_request()
         self._lock = threading.Lock()
-        self._inputs, self._output, self.name = inputs, output, name
+        self._outputs, self.name = outputs, name
 
-    def __call__(self, goal: np.ndarray, current: np.ndarray) -> np.ndarray:
-        if not isinstance(goal, np.ndarray):
-            raise InputError(f"{self.name}: goal features need the onnxruntime backend")
+    def __call__(self, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
         try:
             with self._lock:
-                result = self._request.infer({self._inputs[0]: goal, self._inputs[1]: current})
-                return np.array(result[self._output])
+                result = self._request.infer(feeds)
+                return [np.array(result[name]) for name in self._outputs]
         except RuntimeError as err:
             raise RuntimeFailure(f"{self.name}: OpenVINO inference failed ({str(err).splitlines()[0]})") from None
 
 
+def _read(core, path: Path):
+    """(OpenVINO model, the ONNX metadata_props) of an ONNX file."""
+    try:
+        model = core.read_model(str(path))
+    except RuntimeError as err:
+        raise InputError(f"{path}: not an ONNX model OpenVINO can read ({str(err).splitlines()[0]})") from None
+    framework = model.get_rt_info()["framework"] if "framework" in model.get_rt_info() else {}
+    return model, {key: str(value.astype(str)) for key, value in framework.items()}
+
+
 def open_openvino(path: Path, threads: int | None, precision: str = "fp32") -> PairDetector:
+    """The pair model on OpenVINO's CPU plugin, and its goal-caching graphs where they lie beside it."""
     try:
         import openvino as ov
     except ImportError:
@@ -64,17 +74,33 @@ def open_openvino(path: Path, threads: int | None, precision: str = "fp32") -> P
         raise InputError(f"--precision {precision!r}: choose from {', '.join(PRECISIONS)}")
     path = check_model_file(path)
     core = ov.Core()
-    try:
-        model = core.read_model(str(path))
-    except RuntimeError as err:
-        raise InputError(f"{path}: not an ONNX model OpenVINO can read ({str(err).splitlines()[0]})") from None
-    framework = model.get_rt_info()["framework"] if "framework" in model.get_rt_info() else {}
-    metadata = {key: str(value.astype(str)) for key, value in framework.items()}
+    model, metadata = _read(core, path)
     info = read_model_info(str(path), metadata, _ports(model.inputs), _ports(model.outputs))
     config = {"INFERENCE_PRECISION_HINT": PRECISIONS[precision], "PERFORMANCE_HINT": "LATENCY"}
     if threads:
         config["INFERENCE_NUM_THREADS"] = threads
-    compiled = core.compile_model(model, "CPU", config)
-    backend = OpenVINOBackend(compiled, info.inputs, info.output, str(path))
+    goal_name, current_name = info.inputs
+
+    def compile_graph(model, outputs: list[str], graph_path: Path) -> _CompiledGraph:
+        return _CompiledGraph(core.compile_model(model, "CPU", config), outputs, str(graph_path))
+
+    pair = compile_graph(model, [info.output], path)
+    goal_cache = None
+    goal_path, detect_path = contract.goal_cache_paths(path)
+    if goal_path.is_file() and detect_path.is_file():
+        graphs = []
+        for sibling, outputs in ((goal_path, list(contract.GOAL_FEATURES)), (detect_path, [info.output])):
+            sibling_model, sibling_metadata = _read(core, sibling)
+            key = contract.PREFIX + "source_sha256"
+            if sibling_metadata.get(key) != metadata.get(key):
+                raise InputError(f"{sibling}: comes from another checkpoint than {path}; re-export both")
+            graphs.append(compile_graph(sibling_model, outputs, sibling))
+        goal_lane, detect_from_goal = graphs
+        goal_cache = GoalCache(
+            encode=lambda x: tuple(goal_lane({goal_name: x})),
+            detect=lambda maps, current: detect_from_goal(
+                {**dict(zip(contract.GOAL_FEATURES, maps)), current_name: current})[0],
+        )
     label = "bfloat16" if precision == "bf16" else info.precision
-    return PairDetector(dataclasses.replace(info, precision=label), str(path), backend)
+    return PairDetector(dataclasses.replace(info, precision=label), str(path),
+                        lambda goal, current: pair({goal_name: goal, current_name: current})[0], goal_cache)

@@ -42,25 +42,58 @@ class DetectionResult:
 
 @dataclass(frozen=True)
 class GoalFeatures:
-    """The goal lane's maps for one goal image (``Detector.encode_goal``): encode once, detect often."""
+    """The goal lane's maps for one goal image (``encode_goal``): encode once, detect often."""
 
     maps: tuple[np.ndarray, ...]
     model: str                          # the model file that made them
 
 
+Logits = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class GoalCache:
+    """A backend's two goal-caching graphs (exported with --goal-cache)."""
+
+    encode: Callable[[np.ndarray], tuple[np.ndarray, ...]]  # preprocessed goal -> the goal lane's maps
+    detect: Callable[[tuple[np.ndarray, ...], np.ndarray], np.ndarray]  # maps, preprocessed current -> logits
+
+
 class PairDetector:
     """The pipeline every backend shares: read, preprocess, run the network, decide, find regions.
 
-    ``logits`` is the backend: float32 [1, 3, h, w] goal and current tensors -> [1, 2, h', w']
-    logits. ``name`` is what error messages call the model (its path).
+    ``pair_logits`` is the backend: float32 [1, 3, h, w] goal and current tensors -> [1, 2, h', w']
+    logits; ``goal_cache`` its goal-caching graphs, if it has them. ``name`` is what error
+    messages call the model (its path).
     """
 
-    def __init__(self, info: ModelInfo, name: str, logits: Callable[[np.ndarray, np.ndarray], np.ndarray]):
+    def __init__(self, info: ModelInfo, name: str, pair_logits: Logits, goal_cache: GoalCache | None = None):
         self.info = info
         self.name = name
-        self.logits = logits  # the backend alone, e.g. for timing inference without pre- and postprocessing
+        self._pair_logits = pair_logits
+        self._goal_cache = goal_cache
 
-    def detect(self, goal: ImageSource, current: ImageSource, threshold: float | None = None) -> DetectionResult:
+    @property
+    def caches_goals(self) -> bool:
+        return self._goal_cache is not None
+
+    def encode_goal(self, goal: ImageSource) -> GoalFeatures:
+        """The goal lane's maps, to pass to ``detect`` in place of the goal image."""
+        if self._goal_cache is None:
+            raise InputError(f"{self.name}: no goal-lane graph beside it (export with --goal-cache)")
+        x = preprocess(load_image(goal, "goal image"), self.info)
+        return GoalFeatures(tuple(self._goal_cache.encode(x)), self.name)
+
+    def logits(self, goal: np.ndarray | GoalFeatures, current: np.ndarray) -> np.ndarray:
+        """The backend alone on preprocessed inputs (e.g. for timing without pre- and postprocessing)."""
+        if not isinstance(goal, GoalFeatures):
+            return self._pair_logits(goal, current)
+        if goal.model != self.name or self._goal_cache is None:
+            raise InputError(f"{self.name}: goal features from {goal.model} do not fit this model")
+        return self._goal_cache.detect(goal.maps, current)
+
+    def detect(self, goal: ImageSource | GoalFeatures, current: ImageSource,
+               threshold: float | None = None) -> DetectionResult:
         """Mask of what was moved in ``current`` compared with ``goal`` (paths or arrays, any sizes).
 
         Pixels are changed where the changed class wins the argmax of the logits (a tie goes to
@@ -92,6 +125,7 @@ class Detector(PairDetector):
 
     ``threads`` sets the threads one inference may use (default: onnxruntime's choice, one
     per physical core); the graph runs its nodes one after another, so it uses no more.
+    With the goal-caching graphs beside the model (``--goal-cache``), ``encode_goal`` works.
     """
 
     def __init__(self, model_path: str | os.PathLike, threads: int | None = None):
@@ -105,12 +139,23 @@ class Detector(PairDetector):
             self.session.get_inputs(),
             self.session.get_outputs(),
         )
-        super().__init__(info, name, self._run)
-        self._goal_lane = self._detect_from_goal = None
+        goal_name, current_name = info.inputs
+        self.name = name
+
+        def pair_logits(goal: np.ndarray, current: np.ndarray) -> np.ndarray:
+            return self._run(self.session, [info.output], {goal_name: goal, current_name: current})[0]
+
+        goal_cache = None
         goal_path, detect_path = contract.goal_cache_paths(self.model_path)
         if goal_path.is_file() and detect_path.is_file():
-            self._goal_lane = self._sibling(goal_path, threads)
-            self._detect_from_goal = self._sibling(detect_path, threads)
+            goal_lane, detect_from_goal = self._sibling(goal_path, threads), self._sibling(detect_path, threads)
+            goal_cache = GoalCache(
+                encode=lambda x: tuple(self._run(goal_lane, list(contract.GOAL_FEATURES), {goal_name: x})),
+                detect=lambda maps, current: self._run(
+                    detect_from_goal, [info.output],
+                    {**dict(zip(contract.GOAL_FEATURES, maps)), current_name: current})[0],
+            )
+        super().__init__(info, name, pair_logits, goal_cache)
 
     def _sibling(self, path: Path, threads: int | None) -> ort.InferenceSession:
         """A goal-caching graph, which must come from the same checkpoint as the pair model."""
@@ -121,34 +166,13 @@ class Detector(PairDetector):
             raise InputError(f"{path}: comes from another checkpoint than {self.name}; re-export both")
         return session
 
-    @property
-    def caches_goals(self) -> bool:
-        return self._goal_lane is not None
-
-    def encode_goal(self, goal: ImageSource) -> GoalFeatures:
-        """The goal lane's maps, to pass to ``detect`` in place of the goal image."""
-        if self._goal_lane is None:
-            raise InputError(f"{self.name}: no goal-lane graph beside it (export with --goal-cache)")
-        x = preprocess(load_image(goal, "goal image"), self.info)
-        maps = self._goal_lane.run(list(contract.GOAL_FEATURES), {self.info.inputs[0]: x})
-        return GoalFeatures(tuple(maps), self.name)
-
-    def _run(self, goal: np.ndarray | GoalFeatures, current: np.ndarray) -> np.ndarray:
-        goal_name, current_name = self.info.inputs
-        if isinstance(goal, GoalFeatures):
-            if goal.model != self.name or self._detect_from_goal is None:
-                raise InputError(f"{self.name}: goal features from {goal.model} do not fit this model")
-            session, feeds = self._detect_from_goal, {**dict(zip(contract.GOAL_FEATURES, goal.maps)),
-                                                      current_name: current}
-        else:
-            session, feeds = self.session, {goal_name: goal, current_name: current}
+    def _run(self, session: ort.InferenceSession, outputs: list[str], feeds: dict) -> list[np.ndarray]:
         try:
-            (logits,) = session.run([self.info.output], feeds)
+            return session.run(outputs, feeds)
         except MemoryError:
             raise
         except Exception as err:  # onnxruntime's own error types carry no common base
             raise RuntimeFailure(f"{self.name}: inference failed ({_ort_reason(err)})") from None
-        return logits
 
 
 def decide(

@@ -18,8 +18,11 @@ def test_bench_of_a_checkpoint_runs_onnxruntime_and_eager(authors_checkpoint, tm
     report = json.loads(out.read_text())
     assert {"cpu", "logical_cpus", "onnxruntime"} <= set(report["machine"])
     backends = [r["backend"] for r in report["results"]]
-    assert backends == ["onnxruntime", "onnxruntime", "openvino", "openvino", "torch"]   # pair, goal cached, OV fp32, bf16, eager
-    assert "goal cached" in report["results"][1]["name"]
+    # each backend and precision: the pair, then goal cached; eager last
+    assert backends == ["onnxruntime"] * 2 + ["openvino"] * 4 + ["torch"]
+    names = [r["name"] for r in report["results"]]
+    assert all("goal cached" in n for n in names[1:6:2]) and not any("goal cached" in n for n in names[0:6:2])
+    assert [r["precision"] for r in report["results"][2:6]] == ["float32", "float32", "bfloat16", "bfloat16"]
     for r in report["results"]:
         assert FIELDS <= set(r) and r["threads"] == 2
         assert 0 < r["inference"]["p50_ms"] and r["p50_ms"] <= r["p99_ms"]

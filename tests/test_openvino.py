@@ -7,6 +7,7 @@ import rtd_edge.cli
 from rtd_edge.errors import InputError
 from rtd_edge.openvino_backend import open_openvino
 from rtd_edge.runtime import Detector
+from test_goal_cache import cached_model  # noqa: F401
 
 
 def test_float32_matches_onnxruntime(tiny_model, scene):
@@ -17,6 +18,36 @@ def test_float32_matches_onnxruntime(tiny_model, scene):
     assert np.array_equal(a.mask, b.mask)
     assert [r.bbox for r in a.regions] == [tuple(b) for b in boxes]
     assert ours.info == reference.info
+
+
+def test_goal_caching_matches_the_pair_graph_and_onnxruntime(cached_model, scene):  # noqa: F811
+    goal, current, _ = scene
+    ours, reference = open_openvino(cached_model, 1, "fp32"), Detector(cached_model, threads=1)
+    assert ours.caches_goals
+    direct, cached = ours.detect(goal, current), ours.detect(ours.encode_goal(goal), current)
+    onnxruntime_cached = reference.detect(reference.encode_goal(goal), current)
+    for other in (direct, onnxruntime_cached):
+        assert np.abs(cached.probability - other.probability).max() < 1e-5
+        assert np.array_equal(cached.mask, other.mask)
+    # Features are tied to the model file, not to the backend that made them.
+    assert np.array_equal(ours.detect(reference.encode_goal(goal), current).mask, cached.mask)
+
+
+def test_goal_graphs_of_another_checkpoint_are_refused(cached_model, tmp_path):  # noqa: F811
+    import shutil
+
+    from rtd_edge.checkpoint import save_checkpoint
+    from rtd_edge.model import RTDNet
+    from test_model import tiny
+
+    shutil.copy(cached_model, tmp_path / "m.onnx")
+    shutil.copy(cached_model.with_suffix(".detect.onnx"), tmp_path / "m.detect.onnx")
+    save_checkpoint(tmp_path / "other.pt", RTDNet(tiny("paper")))
+    assert rtd_edge.cli.main(["export", str(tmp_path / "other.pt"), "-o", str(tmp_path / "o.onnx"),
+                              "--goal-cache"]) == 0
+    shutil.copy(tmp_path / "o.goal.onnx", tmp_path / "m.goal.onnx")
+    with pytest.raises(InputError, match="another checkpoint"):
+        open_openvino(tmp_path / "m.onnx", 1, "fp32")
 
 
 def test_bfloat16_runs_and_keeps_the_regions(tiny_model, scene):
