@@ -1,9 +1,10 @@
 """A second backend, OpenVINO (extra ``[openvino]``): the same ONNX file on OpenVINO's CPU plugin.
 
-Measured on this machine's CPU (AMX), 2 threads, fixture weights: float32 99 ms, like ONNX
-Runtime; bfloat16 49 ms, with 99.8 % of the mask unchanged (benchmarks/results.md). ONNX
-Runtime stays the default; ``--backend openvino`` picks this one and ``--precision bf16`` its
-AMX path. The pipeline (reading, preprocessing, decision, regions) is the runtime's own.
+On this machine's CPU (AMX, 2 threads, bundled weights) bfloat16 is the fastest path: 44 ms a
+pair, 30 ms with the goal encoded once (benchmarks/results.md). ONNX Runtime stays the
+default; ``--backend openvino`` picks this one and ``--precision bf16`` its AMX path. Goal
+caching works as with ONNX Runtime, from the graphs ``--goal-cache`` writes beside the model.
+The pipeline (reading, preprocessing, decision, regions) is the runtime's own.
 """
 
 from __future__ import annotations

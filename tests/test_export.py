@@ -20,6 +20,7 @@ PORTABLE_OPS = {
     "LayerNormalization", "LeakyRelu", "MatMul", "Mul", "Pad", "Relu", "Reshape", "Resize", "Slice",
     "Softmax", "Split", "Sub", "Transpose", "Gelu", "Constant", "Squeeze", "Unsqueeze", "Where", "Not",
     "And", "GreaterOrEqual", "Less",   # the correlation index, built from aranges, folded by ORT at load
+    "Cast",                            # the merged-heads block-diagonal mask, bool -> float
 }
 
 

@@ -109,8 +109,9 @@ def test_inference_rewrites_are_exact(monkeypatch):
     crpe = fused.encoder_goal.stages[0].blocks[0].attn.crpe
     assert len(crpe.conv_list) == 1 and crpe.conv_list[0].kernel_size == (7, 7)
     stages = fused.encoder_goal.stages
-    assert stages[1].blocks[0].attn.head_mask is not None         # 32 channels: one product
-    assert stages[3].blocks[0].attn.head_mask is None             # 64 channels: per head
+    assert stages[1].blocks[0].attn.heads_merged                  # 32 channels: one product
+    assert not stages[3].blocks[0].attn.heads_merged              # 64 channels: per head
+    assert all(len(s.blocks[0].attn.qkv_split) == 3 for s in stages)  # q, k, v as three Linear layers
     x = torch.randn(2, 6, 64, 64)
     with torch.no_grad():
         assert torch.allclose(fused(x), model(x), atol=1e-5)

@@ -93,6 +93,16 @@ class ConvRelPosEnc(nn.Module):
         self.splits = [channels]
 
 
+def block_diagonal(size: int, block: int, device=None, dtype=None) -> torch.Tensor:
+    """[size, size]: ones in the diagonal blocks of ``block`` x ``block``, zeros elsewhere.
+
+    Built from aranges, not stored: an exported graph carries no [C, C] constants (ONNX
+    Runtime folds the few small ops once at load).
+    """
+    group = torch.arange(size, device=device) // block
+    return (group[:, None] == group[None, :]).to(dtype)
+
+
 class FactorAttnConvRelPosEnc(nn.Module):
     """Factorized attention q @ (softmax_N(k)^T @ v) per head, linear in N, plus the crpe term."""
 
@@ -104,12 +114,16 @@ class FactorAttnConvRelPosEnc(nn.Module):
         self.proj = nn.Linear(dim, dim)
         self.proj_drop = nn.Dropout(drop)
         self.crpe = crpe
-        self.head_mask: torch.Tensor | None = None     # set by merge_heads (inference only)
+        self.heads_merged = False                       # set by merge_heads (inference only)
+        self.qkv_split: nn.ModuleList | None = None     # set by split_qkv (inference only)
 
     def forward(self, x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
         B, N, C = x.shape
-        q, k, v = self.qkv(x).chunk(3, dim=-1)                         # [B, N, C], channel = head*Ch + c
-        if self.head_mask is None:
+        if self.qkv_split is None:
+            q, k, v = self.qkv(x).chunk(3, dim=-1)                     # [B, N, C], channel = head*Ch + c
+        else:
+            q, k, v = (linear(x) for linear in self.qkv_split)
+        if not self.heads_merged:
             heads = lambda t: t.reshape(B, N, self.num_heads, C // self.num_heads).transpose(1, 2)  # noqa: E731
             # softmax over the N tokens, taken on k^T so that it runs along the last axis (fast in ONNX Runtime)
             kv = heads(k).transpose(2, 3).softmax(dim=-1) @ heads(v)       # [B, h, Ch, Ch]
@@ -117,21 +131,32 @@ class FactorAttnConvRelPosEnc(nn.Module):
         else:
             # All heads in one product: the softmax is per channel anyway, and the block-diagonal
             # mask zeroes the cross-head terms, so each output sums exactly the same products.
-            kv = (k.transpose(1, 2).softmax(dim=-1) @ v) * self.head_mask  # [B, C, C]
+            mask = block_diagonal(C, C // self.num_heads, x.device, x.dtype)
+            kv = (k.transpose(1, 2).softmax(dim=-1) @ v) * mask            # [B, C, C]
             factor_att = q @ kv                                            # [B, N, C]
         x = self.scale * factor_att + self.crpe(q, v, size)            # crpe works on [B, N, C]
         return self.proj_drop(self.proj(x))
 
     @torch.no_grad()
+    def split_qkv(self) -> None:
+        """Three Linear layers of the qkv weight's thirds (for inference): the same products,
+        written by three matrix multiplies into their own tensors instead of one and a Split."""
+        C = self.proj.in_features
+        self.qkv_split = nn.ModuleList()
+        for i in range(3):
+            linear = nn.Linear(C, C).to(self.qkv.weight)
+            linear.weight.copy_(self.qkv.weight[i * C:(i + 1) * C])
+            linear.bias.copy_(self.qkv.bias[i * C:(i + 1) * C])
+            self.qkv_split.append(linear)
+        del self.qkv
+
     def merge_heads(self) -> None:
         """Compute all heads with [C, C] products and a block-diagonal mask (for inference).
 
         h times the multiply-adds of the two small products, but no head split or merge: where
         the maps are large and the channels few, the saved layout shuffles cost more.
         """
-        C = self.proj.in_features
-        head = torch.arange(C, device=self.proj.weight.device) // (C // self.num_heads)
-        self.head_mask = (head[:, None] == head[None, :]).to(self.proj.weight.dtype)
+        self.heads_merged = True
 
 
 class Mlp(nn.Module):

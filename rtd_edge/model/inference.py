@@ -26,6 +26,8 @@ def for_inference(model: RTDNet) -> RTDNet:
         # A stage's blocks share one crpe: merge each instance once.
         if isinstance(module, ConvRelPosEnc) and len(module.conv_list) > 1:
             module.merge_windows()
-        if isinstance(module, FactorAttnConvRelPosEnc) and module.proj.in_features <= MERGE_HEADS_MAX_DIM:
-            module.merge_heads()
+        if isinstance(module, FactorAttnConvRelPosEnc):
+            module.split_qkv()
+            if module.proj.in_features <= MERGE_HEADS_MAX_DIM:
+                module.merge_heads()
     return fused
