@@ -140,7 +140,7 @@ class Detector(PairDetector):
             self.session.get_outputs(),
         )
         goal_name, current_name = info.inputs
-        self.name = name
+        self.name = name  # before super().__init__: the sibling checks below name the model
 
         def pair_logits(goal: np.ndarray, current: np.ndarray) -> np.ndarray:
             return self._run(self.session, [info.output], {goal_name: goal, current_name: current})[0]
