@@ -27,17 +27,36 @@ class Stats:
     runs: int
 
 
-def time_calls(fn: Callable[[], object], runs: int, warmup: int = 3) -> Stats:
-    for _ in range(warmup):
-        fn()
-    times = np.empty(runs)
-    for i in range(runs):
-        start = time.perf_counter()
-        fn()
-        times[i] = time.perf_counter() - start
-    ms = times * 1e3
+ROUNDS = 5  # blocks per configuration, taken in turn (see time_interleaved)
+
+
+def _stats(ms: np.ndarray) -> Stats:
     return Stats(float(np.percentile(ms, 50)), float(np.percentile(ms, 90)), float(np.percentile(ms, 99)),
-                 float(ms.mean()), float(1e3 / np.median(ms)), runs)
+                 float(ms.mean()), float(1e3 / np.median(ms)), len(ms))
+
+
+def time_interleaved(fns: list[Callable[[], object]], runs: int, warmup: int = 3,
+                     rounds: int = ROUNDS) -> list[Stats]:
+    """Time each call ``runs`` times, in ``rounds`` blocks taken in turn (fn 1, fn 2, ..., fn 1, ...).
+
+    On a shared machine a burst of load then slows one block of each configuration at most,
+    not all of one configuration's runs, so medians measured side by side stay comparable.
+    Each block is consecutive calls of one configuration: backends that keep their threads
+    spinning after a call (OpenMP, onnxruntime) disturb only the first call of the next block.
+    """
+    for fn in fns:
+        for _ in range(warmup):
+            fn()
+    rounds = max(1, min(rounds, runs))
+    blocks = [len(b) for b in np.array_split(np.arange(runs), rounds)]
+    times: list[list[float]] = [[] for _ in fns]
+    for size in blocks:
+        for fn, samples in zip(fns, times):
+            for _ in range(size):
+                start = time.perf_counter()
+                fn()
+                samples.append(time.perf_counter() - start)
+    return [_stats(np.asarray(samples) * 1e3) for samples in times]
 
 
 @dataclass

@@ -39,3 +39,13 @@ def test_eager_requirement_needs_an_eager_row(tmp_path, tiny_model, capsys):
     code = rtd_edge.cli.main(["bench", "--model", str(tiny_model), "--runs", "1", "--require-faster-than-eager"])
     assert code == 2
     assert "needs a PyTorch eager row" in capsys.readouterr().err
+
+
+def test_configurations_are_timed_in_turns():
+    from rtd_edge.benchmarks.latency import time_interleaved
+
+    calls = []
+    stats = time_interleaved([lambda: calls.append("a"), lambda: calls.append("b")], runs=5, warmup=1, rounds=2)
+    # warm-up once each, then blocks of 3 and 2 runs, each configuration in turn
+    assert "".join(calls) == "ab" + "aaabbb" + "aabb"
+    assert [s.runs for s in stats] == [5, 5] and all(s.p50_ms <= s.p99_ms for s in stats)

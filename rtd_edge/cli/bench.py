@@ -26,7 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from rtd_edge import contract
     from rtd_edge.benchmarks.configurations import configurations
-    from rtd_edge.benchmarks.latency import PAPER_GPU_MS, Result, machine, table, time_calls
+    from rtd_edge.benchmarks.latency import PAPER_GPU_MS, Result, machine, table, time_interleaved
     from rtd_edge.errors import InputError, RuntimeFailure
     from rtd_edge.fileio import check_output_path, write_text_atomic
     from rtd_edge.runtime.images import load_image, preprocess
@@ -38,17 +38,19 @@ def run(args: argparse.Namespace) -> int:
     goal_path, current_path = args.pair or contract.reference_pair()
     goal, current = load_image(goal_path, "goal image"), load_image(current_path, "current image")
 
-    results = []
     with configurations(args.model, args.checkpoint, args.threads) as configs:
+        calls = []
         for config in configs:
             detector = config.detector
             # Goal cached: the goal's features are made once, before timing, as a robot would.
             goal_in = detector.encode_goal(goal) if config.goal_cached else goal
             goal_x = goal_in if config.goal_cached else preprocess(goal, detector.info)
             current_x = preprocess(current, detector.info)
-            inference = time_calls(lambda: detector.logits(goal_x, current_x), args.runs, args.warmup)
-            end_to_end = time_calls(lambda: detector.detect(goal_in, current), args.runs, args.warmup)
-            results.append(Result(config.name, config.backend, config.precision, args.threads, end_to_end, inference))
+            calls += [lambda d=detector, g=goal_x, c=current_x: d.logits(g, c),
+                      lambda d=detector, g=goal_in: d.detect(g, current)]
+        stats = time_interleaved(calls, args.runs, args.warmup)
+        results = [Result(config.name, config.backend, config.precision, args.threads, end_to_end, inference)
+                   for config, inference, end_to_end in zip(configs, stats[0::2], stats[1::2])]
 
     eager = next((r for r in results if r.backend == "torch"), None)
     eager_p50 = eager.end_to_end.p50_ms if eager else None
