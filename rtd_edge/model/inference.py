@@ -19,10 +19,10 @@ MERGE_HEADS_MAX_DIM = 128
 
 
 def for_inference(model: RTDNet) -> RTDNet:
-    """A copy of ``model`` in eval mode with every crpe's windows merged into one conv and the
-    attention heads of the narrow stages merged into one product."""
+    """A copy of ``model`` in eval mode: every crpe's windows merged into one conv, q, k and v
+    as three Linear layers, and the attention heads of the narrow stages in one product."""
     fused = copy.deepcopy(model).eval()
-    for module in fused.modules():
+    for module in list(fused.modules()):   # a list: split_qkv replaces submodules as we go
         # A stage's blocks share one crpe: merge each instance once.
         if isinstance(module, ConvRelPosEnc) and len(module.conv_list) > 1:
             module.merge_windows()
