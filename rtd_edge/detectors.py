@@ -9,8 +9,6 @@ from __future__ import annotations
 from importlib import resources
 from pathlib import Path
 
-import numpy as np
-
 from rtd_edge.errors import InputError, RuntimeFailure
 
 DEFAULT_MODEL = "models/default.onnx"  # inside the rtd_edge package

@@ -2,8 +2,6 @@
 
 import json
 
-
-
 import rtd_edge.cli
 from reference_fixture import authors_checkpoint  # noqa: F401
 

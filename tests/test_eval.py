@@ -5,7 +5,6 @@ import subprocess
 import sys
 
 import cv2
-import numpy as np
 
 import rtd_edge.cli
 from rtd_edge.data import load_sample, sample_names
