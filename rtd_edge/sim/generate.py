@@ -14,7 +14,8 @@ import numpy as np
 
 from rtd_edge.contract import INPUT_SIZE
 from rtd_edge.errors import InputError
-from rtd_edge.fileio import write_bytes_atomic, write_text_atomic
+from rtd_edge.fileio import write_text_atomic
+from rtd_edge.runtime.outputs import save_image
 from rtd_edge.sim import GENERATOR_VERSION
 from rtd_edge.sim.seeding import SPLITS
 from rtd_edge.sim.stats import split_statistics
@@ -107,8 +108,7 @@ def _preview(out: Path, counts: dict[str, int]) -> Path:
             rows.append(row)
     path = out / "preview.png"
     if rows:
-        ok, data = cv2.imencode(".png", np.vstack(rows))
-        write_bytes_atomic(path, data.tobytes())
+        save_image(path, np.vstack(rows))
     return path
 
 

@@ -9,11 +9,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from rtd_edge.errors import RuntimeFailure
-from rtd_edge.fileio import write_bytes_atomic, write_text_atomic
+from rtd_edge.fileio import write_text_atomic
+from rtd_edge.runtime.outputs import save_image
 from rtd_edge.sim.sample import Sample
 
 IMAGE_FOLDERS = ("goal", "current", "mask", "mask_goal", "mask_current")
@@ -32,18 +31,11 @@ def make_folders(split_dir: Path) -> None:
         (split_dir / folder).mkdir(parents=True, exist_ok=True)
 
 
-def _png(path: Path, image: np.ndarray) -> None:
-    ok, data = cv2.imencode(".png", image)
-    if not ok:
-        raise RuntimeFailure(f"{path}: PNG encoding failed")
-    write_bytes_atomic(path, data.tobytes())
-
-
 def write_sample(split_dir: Path, name: str, sample: Sample) -> None:
     to_png = lambda mask: mask.astype(np.uint8) * 255  # noqa: E731
     images = {"goal": sample.goal, "current": sample.current,
               "mask": to_png(sample.mask_goal | sample.mask_current),
               "mask_goal": to_png(sample.mask_goal), "mask_current": to_png(sample.mask_current)}
     for folder in IMAGE_FOLDERS:
-        _png(split_dir / folder / f"{name}.png", images[folder])
+        save_image(split_dir / folder / f"{name}.png", images[folder])
     write_text_atomic(meta_path(split_dir, name), json.dumps(sample.meta, indent=1, sort_keys=True) + "\n")
