@@ -18,7 +18,7 @@ import numpy as np
 
 from rtd_edge import contract
 from rtd_edge.errors import InputError, RuntimeFailure
-from rtd_edge.runtime.detector import GoalCache, PairDetector, check_model_file
+from rtd_edge.runtime.detector import GoalCache, PairDetector, check_model_file, check_same_source
 from rtd_edge.runtime.model_info import read_model_info
 
 PRECISIONS = {"fp32": "f32", "bf16": "bf16"}
@@ -92,16 +92,9 @@ def open_openvino(path: Path, threads: int | None, precision: str = "fp32") -> P
         graphs = []
         for sibling, outputs in ((goal_path, list(contract.GOAL_FEATURES)), (detect_path, [info.output])):
             sibling_model, sibling_metadata = _read(core, sibling)
-            key = contract.PREFIX + "source_sha256"
-            if sibling_metadata.get(key) != metadata.get(key):
-                raise InputError(f"{sibling}: comes from another checkpoint than {path}; re-export both")
+            check_same_source(sibling, sibling_metadata, metadata, str(path))
             graphs.append(compile_graph(sibling_model, outputs, sibling))
-        goal_lane, detect_from_goal = graphs
-        goal_cache = GoalCache(
-            encode=lambda x: tuple(goal_lane({goal_name: x})),
-            detect=lambda maps, current: detect_from_goal(
-                {**dict(zip(contract.GOAL_FEATURES, maps)), current_name: current})[0],
-        )
+        goal_cache = GoalCache(*graphs)
     label = "bfloat16" if precision == "bf16" else info.precision
     return PairDetector(dataclasses.replace(info, precision=label), str(path),
                         lambda goal, current: pair({goal_name: goal, current_name: current})[0], goal_cache)

@@ -51,12 +51,22 @@ class GoalFeatures:
 Logits = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
+Run = Callable[[dict[str, np.ndarray]], list[np.ndarray]]   # one graph: named inputs -> its outputs
+
+
 @dataclass(frozen=True)
 class GoalCache:
-    """A backend's two goal-caching graphs (exported with --goal-cache)."""
+    """A backend's two goal-caching graphs (exported with --goal-cache), named as the contract says."""
 
-    encode: Callable[[np.ndarray], tuple[np.ndarray, ...]]  # preprocessed goal -> the goal lane's maps
-    detect: Callable[[tuple[np.ndarray, ...], np.ndarray], np.ndarray]  # maps, preprocessed current -> logits
+    goal_lane: Run          # {goal input: x} -> the maps contract.GOAL_FEATURES
+    detect_from_goal: Run   # {GOAL_FEATURES..., current input: x} -> [logits]
+
+
+def check_same_source(sibling: Path, sibling_metadata: dict, metadata: dict, model: str) -> None:
+    """A goal-caching graph must come from the same checkpoint as its pair model."""
+    key = contract.PREFIX + "source_sha256"
+    if sibling_metadata.get(key) != metadata.get(key):
+        raise InputError(f"{sibling}: comes from another checkpoint than {model}; re-export both")
 
 
 class PairDetector:
@@ -82,7 +92,7 @@ class PairDetector:
         if self._goal_cache is None:
             raise InputError(f"{self.name}: no goal-lane graph beside it (export with --goal-cache)")
         x = preprocess(load_image(goal, "goal image"), self.info)
-        return GoalFeatures(tuple(self._goal_cache.encode(x)), self.name)
+        return GoalFeatures(tuple(self._goal_cache.goal_lane({self.info.inputs[0]: x})), self.name)
 
     def logits(self, goal: np.ndarray | GoalFeatures, current: np.ndarray) -> np.ndarray:
         """The backend alone on preprocessed inputs (e.g. for timing without pre- and postprocessing)."""
@@ -90,7 +100,8 @@ class PairDetector:
             return self._pair_logits(goal, current)
         if goal.model != self.name or self._goal_cache is None:
             raise InputError(f"{self.name}: goal features from {goal.model} do not fit this model")
-        return self._goal_cache.detect(goal.maps, current)
+        feeds = {**dict(zip(contract.GOAL_FEATURES, goal.maps)), self.info.inputs[1]: current}
+        return self._goal_cache.detect_from_goal(feeds)[0]
 
     def detect(self, goal: ImageSource | GoalFeatures, current: ImageSource,
                threshold: float | None = None) -> DetectionResult:
@@ -140,7 +151,7 @@ class Detector(PairDetector):
             self.session.get_outputs(),
         )
         goal_name, current_name = info.inputs
-        self.name = name  # before super().__init__: the sibling checks below name the model
+        self.name = name  # before super().__init__: _run's errors name the model
 
         def pair_logits(goal: np.ndarray, current: np.ndarray) -> np.ndarray:
             return self._run(self.session, [info.output], {goal_name: goal, current_name: current})[0]
@@ -148,23 +159,14 @@ class Detector(PairDetector):
         goal_cache = None
         goal_path, detect_path = contract.goal_cache_paths(self.model_path)
         if goal_path.is_file() and detect_path.is_file():
-            goal_lane, detect_from_goal = self._sibling(goal_path, threads), self._sibling(detect_path, threads)
-            goal_cache = GoalCache(
-                encode=lambda x: tuple(self._run(goal_lane, list(contract.GOAL_FEATURES), {goal_name: x})),
-                detect=lambda maps, current: self._run(
-                    detect_from_goal, [info.output],
-                    {**dict(zip(contract.GOAL_FEATURES, maps)), current_name: current})[0],
-            )
+            metadata = self.session.get_modelmeta().custom_metadata_map
+            runs = []
+            for sibling, outputs in ((goal_path, list(contract.GOAL_FEATURES)), (detect_path, [info.output])):
+                session = _open_session(sibling, threads)
+                check_same_source(sibling, session.get_modelmeta().custom_metadata_map, metadata, name)
+                runs.append(lambda feeds, session=session, outputs=outputs: self._run(session, outputs, feeds))
+            goal_cache = GoalCache(*runs)
         super().__init__(info, name, pair_logits, goal_cache)
-
-    def _sibling(self, path: Path, threads: int | None) -> ort.InferenceSession:
-        """A goal-caching graph, which must come from the same checkpoint as the pair model."""
-        session = _open_session(path, threads)
-        key = contract.PREFIX + "source_sha256"
-        ours = self.session.get_modelmeta().custom_metadata_map.get(key)
-        if session.get_modelmeta().custom_metadata_map.get(key) != ours:
-            raise InputError(f"{path}: comes from another checkpoint than {self.name}; re-export both")
-        return session
 
     def _run(self, session: ort.InferenceSession, outputs: list[str], feeds: dict) -> list[np.ndarray]:
         try:
