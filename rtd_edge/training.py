@@ -1,14 +1,15 @@
-"""``rtd-edge train``: the reference's recipe, resumable, on a CPU, a GPU, or several processes.
+"""``rtd-edge train``: a recipe (rtd_edge/recipes.py), resumable to the step, on a CPU, a GPU,
+or several processes.
 
-Recipe (ARCHITECTURE.md): cross-entropy + soft Dice, Adam betas (0.5, 0.999), batch 16, early
-stopping after 5 epochs without a lower validation loss, the best-validation checkpoint kept.
-Learning rate: 1e-4 with the released code's linear decay lr * (101 - epoch) / 100, not the
-1e-3 of the paper's table: the authors' released checkpoint came from the code, so the code's
-value is the one known to produce the paper's model. ``--lr`` overrides it.
+Loss: cross-entropy + soft Dice; optimizer Adam; batch 16. ``--recipe paper`` is the authors'
+released code (learning rate 1e-4 with its linear decay, dropout 0.1, 256x256, early stopping
+after 5 epochs without a lower validation loss); ``--recipe cpu`` is the small-budget recipe
+this project measured (warm-up plus cosine at 1e-3, no dropout, 128x128, best validation mIoU).
 
 Run folder: ``state.pt`` (everything ``--resume`` needs, written atomically at each epoch's
-end), ``best.pt`` (our checkpoint format, loadable by ``load_model``), ``log.jsonl`` (one line
-per epoch) and ``curves.png`` (losses and validation mIoU).
+end and every ``checkpoint_every_s`` seconds inside an epoch, so that a killed run loses
+minutes), ``best.pt`` (our checkpoint format, loadable by ``load_model``), ``log.jsonl``
+(one line per epoch) and ``curves.png`` (losses and validation mIoU).
 
 Under ``torchrun --nproc-per-node N`` the same command trains with DistributedDataParallel
 (gloo on CPU, nccl on GPU); ``--batch-size`` stays the global batch.
@@ -20,17 +21,17 @@ import contextlib
 import json
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
-from torch.utils.data import DataLoader, Subset
+from torch.utils.data import DataLoader, Sampler, Subset
 from torch.utils.data.distributed import DistributedSampler
 from tqdm import tqdm
 
-from rtd_edge.checkpoint import read_checkpoint, save_checkpoint
+from rtd_edge.checkpoint import load_model, read_checkpoint, save_checkpoint
 from rtd_edge.config import RTDConfig
 from rtd_edge.data import RTDDataset
 from rtd_edge.errors import InputError
@@ -38,26 +39,52 @@ from rtd_edge.fileio import atomic_path, write_text_atomic
 from rtd_edge.losses import rtd_loss
 from rtd_edge.metrics import Metrics
 from rtd_edge.model import RTDNet
+from rtd_edge.recipes import RECIPES, lr_factor
 
 STATE_FORMAT = "rtd-edge-train-state/1"
 
 
+# Settings a resumed run keeps from its state (the rest, such as --epochs, may change).
+RUN_IDENTITY = ("variant", "recipe", "batch_size", "size", "drop_rate", "warmup_steps", "schedule",
+                "select", "betas", "seed", "max_train_samples", "init", "bf16")
+
+
 @dataclass
 class TrainSettings:
+    """One run. Fields left None take the recipe's value (rtd_edge/recipes.py)."""
+
     data: str
     out: str
     variant: str = "paper"
+    recipe: str = "paper"
     epochs: int = 100
     batch_size: int = 16
     val_batch_size: int = 16
-    lr: float = 1e-4
-    betas: tuple[float, float] = (0.5, 0.999)
-    patience: int = 5
+    lr: float | None = None
+    size: int | None = None
+    drop_rate: float | None = None
+    patience: int | None = None
+    warmup_steps: int | None = None
+    schedule: str | None = None
+    select: str | None = None
+    betas: tuple[float, float] | None = None
     seed: int = 0
     max_train_samples: int | None = None
     max_val_samples: int | None = None
+    init: str | None = None               # weights to start from, e.g. a 128x128 run's best.pt
     bf16: bool = True
     workers: int = 1
+    checkpoint_every_s: float = 600.0     # state.pt inside an epoch at least this often
+    stop_after_steps: int | None = None   # checkpoint and stop after this many steps (this call)
+
+    def __post_init__(self):
+        if self.recipe not in RECIPES:
+            raise InputError(f"unknown recipe {self.recipe!r}; choose from {', '.join(RECIPES)}")
+        recipe = asdict(RECIPES[self.recipe])
+        for name, value in recipe.items():
+            if getattr(self, name) is None:
+                setattr(self, name, value)
+        self.betas = tuple(self.betas)
 
 
 class Distributed:
@@ -100,19 +127,14 @@ def autocast(device: torch.device, bf16: bool):
     return torch.autocast(device.type, dtype=torch.bfloat16)
 
 
-def split_dataset(data: Path, split: str, limit: int | None, augment: bool, seed: int):
+def split_dataset(data: Path, split: str, limit: int | None, augment: bool, seed: int, size: int):
     folder = data / split
     if not folder.is_dir():
         raise InputError(f"{folder}: no '{split}' split in the dataset folder")
-    dataset = RTDDataset(folder, augment=augment, seed=seed)
+    dataset = RTDDataset(folder, augment=augment, seed=seed, size=size)
     if limit is not None and limit < len(dataset):
         return Subset(dataset, range(limit)), dataset
     return dataset, dataset
-
-
-def lr_lambda(epoch: int) -> float:
-    """The released code's linear decay, lr * (101 - epoch) / 100 for epoch 1..100 (epoch here from 0)."""
-    return max(0.0, (100 - epoch) / 100)
 
 
 def evaluate(model, loader, device, bf16: bool) -> dict:
@@ -135,13 +157,15 @@ def plot_curves(history: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    epochs = [h["epoch"] for h in history]
+    seen = [h["samples_seen"] / 1000 for h in history]
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
-    a.plot(epochs, [h["train_loss"] for h in history], "o-", label="train")
-    a.plot(epochs, [h["val_loss"] for h in history], "o-", label="valid")
-    a.set_xlabel("epoch"), a.set_ylabel("CE + Dice loss"), a.legend(), a.grid(alpha=0.3)
-    b.plot(epochs, [h["val_miou"] for h in history], "o-", color="tab:green")
-    b.set_xlabel("epoch"), b.set_ylabel("validation mIoU (%)"), b.grid(alpha=0.3)
+    a.plot(seen, [h["train_loss"] for h in history], "o-", label="train")
+    a.plot(seen, [h["val_loss"] for h in history], "o-", label="valid")
+    a.set_xlabel("training samples seen (thousands)"), a.set_ylabel("CE + Dice loss")
+    a.legend(), a.grid(alpha=0.3)
+    b.plot(seen, [h["val_miou"] for h in history], "o-", color="tab:green")
+    b.set_xlabel("training samples seen (thousands)"), b.set_ylabel("validation mIoU (%)")
+    b.grid(alpha=0.3)
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=100)
@@ -158,7 +182,60 @@ def dataset_provenance(data: Path) -> dict:
     return info
 
 
+class ResumableSampler(Sampler):
+    """The DistributedSampler's order for an epoch, from its ``skip``-th index on (mid-epoch resume)."""
+
+    def __init__(self, base: DistributedSampler):
+        self.base = base
+        self.skip = 0
+
+    def set_position(self, epoch: int, skip: int) -> None:
+        self.base.set_epoch(epoch)
+        self.skip = skip
+
+    def __iter__(self):
+        return iter(list(self.base)[self.skip:])
+
+    def __len__(self) -> int:
+        return len(self.base) - self.skip
+
+
+def build_model(s: TrainSettings) -> RTDNet:
+    """The network a run trains: the variant, with the recipe's dropout, from ``s.init`` if given."""
+    model = RTDNet(RTDConfig.for_variant(s.variant, drop_rate=s.drop_rate))
+    if s.init is not None:
+        start = load_model(s.init)
+        ours, theirs = model.cfg.to_dict(), start.cfg.to_dict()
+        differ = sorted(k for k in ours if k not in ("drop_rate", "input_size") and ours[k] != theirs[k])
+        if differ:
+            raise InputError(f"{s.init}: another network ({', '.join(differ)} differ from --variant {s.variant})")
+        model.load_state_dict(start.state_dict())
+    return model
+
+
+def build_optimizer(model: torch.nn.Module, s: TrainSettings) -> torch.optim.Optimizer:
+    # fused: one kernel for all parameters instead of ~10 small ops each (a third of the step's
+    # optimizer time on CPU; benchmarks/train_speed.md).
+    return torch.optim.Adam(model.parameters(), lr=s.lr, betas=s.betas, fused=True)
+
+
+def training_step(net, optimizer, x: torch.Tensor, y: torch.Tensor, device: torch.device, bf16: bool) -> torch.Tensor:
+    """One optimizer step on a batch; returns the (detached) loss."""
+    with autocast(device, bf16):
+        logits = net(x)
+    loss = rtd_loss(logits, y)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    return loss.detach()
+
+
+def use_bf16(s: TrainSettings, device: torch.device) -> bool:
+    return s.bf16 and (device.type == "cuda" or torch.backends.mkldnn.is_available())
+
+
 def save_state(path: Path, model, optimizer, scheduler, epoch: int, progress: dict, settings: TrainSettings):
+    """``epoch`` epochs completed, and ``progress["step_in_epoch"]`` steps of the next one."""
     payload = {
         "format": STATE_FORMAT,
         "settings": asdict(settings),
@@ -166,7 +243,7 @@ def save_state(path: Path, model, optimizer, scheduler, epoch: int, progress: di
         "model": model.state_dict(),
         "optimizer": optimizer.state_dict(),
         "scheduler": scheduler.state_dict(),
-        "epoch": epoch,                      # epochs completed
+        "epoch": epoch,
         "torch_rng": torch.get_rng_state(),
         "progress": progress,
     }
@@ -184,6 +261,27 @@ def train(settings: TrainSettings, resume: bool = False, new_lr: float | None = 
         d.close()
 
 
+def _resumed_settings(s: TrainSettings, state: dict, state_path: Path) -> TrainSettings:
+    """The stored run's identity with this call's epochs, workers and stopping options."""
+    stored = state["settings"]
+    kept = {k: (tuple(stored[k]) if k == "betas" else stored[k]) for k in RUN_IDENTITY if k in stored}
+    missing = [k for k in RUN_IDENTITY if k not in stored]
+    if missing:
+        raise InputError(f"{state_path}: written by an older rtd-edge (no {', '.join(missing)}); start a new run")
+    return TrainSettings(**{**asdict(s), **kept, "lr": stored["lr"], "patience": stored["patience"]})
+
+
+def _fresh_progress() -> dict:
+    return {"best_value": None, "bad_epochs": 0, "history": [], "samples_seen": 0, "wall_s": 0.0,
+            "cpu_s": 0.0, "best_epoch": None, "step_in_epoch": 0, "epoch_loss_sum": 0.0}
+
+
+def _improved(select: str, value: float, best: float | None) -> bool:
+    if best is None:
+        return True
+    return value > best if select == "val_miou" else value < best
+
+
 def _train(s: TrainSettings, resume: bool, d: Distributed, new_lr: float | None = None) -> dict:
     data, out = Path(s.data), Path(s.out)
     if not data.is_dir():
@@ -196,19 +294,37 @@ def _train(s: TrainSettings, resume: bool, d: Distributed, new_lr: float | None 
     state_path = out / "state.pt"
     if not resume and state_path.exists():
         raise InputError(f"{state_path}: a run is already there; pass --resume to continue it or choose another --out")
-
-    device = device_for(d)
-    torch.manual_seed(s.seed)
-    model = RTDNet(RTDConfig.for_variant(s.variant)).to(device)
-    optimizer = torch.optim.Adam(model.parameters(), lr=s.lr, betas=s.betas)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda)
-    progress = {"best_val_loss": float("inf"), "bad_epochs": 0, "history": [], "samples_seen": 0,
-                "wall_s": 0.0, "best_epoch": None}
-    start_epoch = 0
+    state = None
     if resume:
         state = read_checkpoint(state_path)
         if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
             raise InputError(f"{state_path}: not an rtd-edge training state")
+        s = _resumed_settings(s, state, state_path)
+
+    device = device_for(d)
+    torch.manual_seed(s.seed)
+    model = build_model(s if state is None else replace(s, init=None)).to(device)   # a state has weights
+    optimizer = build_optimizer(model, s)
+
+    train_set, train_base = split_dataset(data, "train", s.max_train_samples, augment=True, seed=s.seed, size=s.size)
+    val_set, _ = split_dataset(data, "valid", s.max_val_samples, augment=False, seed=s.seed, size=s.size)
+    per_rank = s.batch_size // d.world
+    sampler = ResumableSampler(DistributedSampler(train_set, d.world, d.rank, shuffle=True, seed=s.seed,
+                                                  drop_last=True))
+    # The loader's own generator: worker seeds are drawn from it, not from the global RNG that
+    # dropout uses, so a run resumed mid-epoch draws the same dropout masks as one that was not.
+    loader = DataLoader(train_set, batch_size=per_rank, sampler=sampler, num_workers=s.workers, drop_last=True,
+                        generator=torch.Generator().manual_seed(s.seed))
+    val_loader = DataLoader(val_set, batch_size=s.val_batch_size, num_workers=s.workers)
+    steps_per_epoch = len(sampler.base) // per_rank
+    if steps_per_epoch == 0:
+        raise InputError(f"{data / 'train'}: fewer training samples than one batch of {s.batch_size}")
+    total_steps = s.epochs * steps_per_epoch
+    factor = lambda step: lr_factor(s.schedule, step, steps_per_epoch, total_steps, s.warmup_steps)  # noqa: E731
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+
+    progress, start_epoch = _fresh_progress(), 0
+    if state is not None:
         if state["config"] != model.cfg.to_dict():
             raise InputError(f"{state_path}: was trained with another variant or config")
         model.load_state_dict(state["model"])
@@ -219,68 +335,87 @@ def _train(s: TrainSettings, resume: bool, d: Distributed, new_lr: float | None 
         if new_lr is not None:
             scheduler.base_lrs = [new_lr for _ in scheduler.base_lrs]
             for group in optimizer.param_groups:
-                group["initial_lr"], group["lr"] = new_lr, new_lr * lr_lambda(start_epoch)
+                group["initial_lr"], group["lr"] = new_lr, new_lr * factor(scheduler.last_epoch)
             progress.setdefault("lr_changes", []).append({"from_epoch": start_epoch + 1, "lr": new_lr})
-
-    train_set, train_base = split_dataset(data, "train", s.max_train_samples, augment=True, seed=s.seed)
-    val_set, _ = split_dataset(data, "valid", s.max_val_samples, augment=False, seed=s.seed)
-    sampler = DistributedSampler(train_set, d.world, d.rank, shuffle=True, seed=s.seed, drop_last=True)
-    loader = DataLoader(train_set, batch_size=s.batch_size // d.world, sampler=sampler,
-                        num_workers=s.workers, drop_last=True, persistent_workers=False)
-    val_loader = DataLoader(val_set, batch_size=s.val_batch_size, num_workers=s.workers)
+            s.lr = new_lr
     net = DistributedDataParallel(model) if d.world > 1 else model
-    bf16 = s.bf16 and (device.type == "cuda" or torch.backends.mkldnn.is_available())
+    bf16 = use_bf16(s, device)
+
+    def checkpoint(epoch_done: int) -> None:
+        if d.main:
+            save_state(state_path, model, optimizer, scheduler, epoch_done, progress, s)
+            if progress["step_in_epoch"]:
+                tqdm.write(f"epoch {epoch_done + 1}: step {progress['step_in_epoch']}/{steps_per_epoch}, train "
+                           f"{progress['epoch_loss_sum'] / progress['step_in_epoch']:.4f}, "
+                           f"{progress['samples_seen']} samples seen ({progress['wall_s']:.0f} s); state.pt saved")
 
     summary = {"stopped": "epochs", "main": d.main}
+    steps_this_call = 0
     for epoch in range(start_epoch, s.epochs):
         if progress["bad_epochs"] >= s.patience:
             summary["stopped"] = "early"
             break
-        sampler.set_epoch(epoch)
         train_base.set_epoch(epoch)
+        sampler.set_position(epoch, progress["step_in_epoch"] * per_rank)
         net.train()
-        started, loss_sum, batches = time.time(), 0.0, 0
-        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{s.epochs}", disable=not d.main, leave=False)
+        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{s.epochs}", disable=None if d.main else True, leave=False,
+                   initial=progress["step_in_epoch"], total=steps_per_epoch)
+        last_saved = wall = time.time()
+        cpu = time.process_time()
         for x, y in bar:
-            x, y = x.to(device), y.to(device)
-            with autocast(device, bf16):
-                logits = net(x)
-            loss = rtd_loss(logits, y)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            loss_sum, batches = loss_sum + float(loss.detach()), batches + 1
-            bar.set_postfix(loss=f"{loss_sum / batches:.4f}")
-        scheduler.step()
-        progress["samples_seen"] += batches * s.batch_size
-        progress["wall_s"] += time.time() - started
-
-        stop = False
-        if d.main:
-            row = {"epoch": epoch + 1, "train_loss": loss_sum / max(batches, 1),
-                   **evaluate(model, val_loader, device, bf16),
-                   "lr": optimizer.param_groups[0]["lr"], "samples_seen": progress["samples_seen"],
-                   "wall_s": round(progress["wall_s"], 1)}
-            progress["history"].append(row)
-            if row["val_loss"] < progress["best_val_loss"]:
-                progress.update(best_val_loss=row["val_loss"], bad_epochs=0, best_epoch=epoch + 1)
-                save_checkpoint(out / "best.pt", model, meta={
-                    "variant": s.variant, "epoch": epoch + 1, "data": dataset_provenance(data),
-                    "metrics": {k: row[k] for k in ("val_loss", "val_miou", "val_f1")},
-                    "samples_seen": progress["samples_seen"], "train_wall_s": round(progress["wall_s"], 1),
-                    "hardware": torch.cuda.get_device_name() if device.type == "cuda" else "cpu",
-                    "processes": d.world, "lr": s.lr, "bf16": bf16})
-            else:
-                progress["bad_epochs"] += 1
-            write_text_atomic(out / "log.jsonl", "".join(json.dumps(h) + "\n" for h in progress["history"]))
-            plot_curves(progress["history"], out / "curves.png")
-            save_state(out / "state.pt", model, optimizer, scheduler, epoch + 1, progress, s)
-            tqdm.write(f"epoch {epoch + 1}: train {row['train_loss']:.4f}  valid {row['val_loss']:.4f}  "
-                       f"mIoU {row['val_miou']:.1f}  F1 {row['val_f1']:.1f}  ({row['wall_s']:.0f} s)")
-            stop = progress["bad_epochs"] >= s.patience
+            if s.stop_after_steps is not None and steps_this_call >= s.stop_after_steps:
+                summary["stopped"] = "step limit"
+                break
+            loss = training_step(net, optimizer, x.to(device), y.to(device), device, bf16)
+            scheduler.step()
+            steps_this_call += 1
+            progress["step_in_epoch"] += 1
+            progress["epoch_loss_sum"] += float(loss)
+            progress["samples_seen"] += s.batch_size
+            now, now_cpu = time.time(), time.process_time()
+            progress["wall_s"] += now - wall
+            progress["cpu_s"] += now_cpu - cpu
+            wall, cpu = now, now_cpu
+            bar.set_postfix(loss=f"{progress['epoch_loss_sum'] / progress['step_in_epoch']:.4f}")
+            if now - last_saved >= s.checkpoint_every_s and progress["step_in_epoch"] < steps_per_epoch:
+                checkpoint(epoch)
+                last_saved = now
+        if summary["stopped"] == "step limit":
+            checkpoint(epoch)
+            break
+        stop = _end_epoch(s, d, epoch, model, val_loader, device, bf16, optimizer, progress, data, out)
+        checkpoint(epoch + 1)
         d.barrier()
         if d.broadcast_flag(stop):
             summary["stopped"] = "early"
             break
-    summary.update(progress)
+    summary.update(progress, select=s.select)
     return summary
+
+
+def _end_epoch(s, d, epoch, model, val_loader, device, bf16, optimizer, progress, data, out) -> bool:
+    """Validate, keep best.pt, log; True when patience has run out (main process only)."""
+    train_loss = progress["epoch_loss_sum"] / max(progress["step_in_epoch"], 1)
+    progress.update(step_in_epoch=0, epoch_loss_sum=0.0)
+    if not d.main:
+        return False
+    row = {"epoch": epoch + 1, "train_loss": train_loss, **evaluate(model, val_loader, device, bf16),
+           "lr": optimizer.param_groups[0]["lr"], "samples_seen": progress["samples_seen"],
+           "size": s.size, "wall_s": round(progress["wall_s"], 1), "cpu_s": round(progress["cpu_s"], 1)}
+    progress["history"].append(row)
+    if _improved(s.select, row[s.select], progress["best_value"]):
+        progress.update(best_value=row[s.select], bad_epochs=0, best_epoch=epoch + 1)
+        save_checkpoint(out / "best.pt", model, meta={
+            "variant": s.variant, "recipe": s.recipe, "epoch": epoch + 1, "data": dataset_provenance(data),
+            "metrics": {k: row[k] for k in ("val_loss", "val_miou", "val_f1")}, "select": s.select,
+            "size": s.size, "init": s.init, "samples_seen": progress["samples_seen"],
+            "train_wall_s": round(progress["wall_s"], 1), "train_cpu_s": round(progress["cpu_s"], 1),
+            "hardware": torch.cuda.get_device_name() if device.type == "cuda" else "cpu",
+            "processes": d.world, "lr": s.lr, "bf16": bf16})
+    else:
+        progress["bad_epochs"] += 1
+    write_text_atomic(out / "log.jsonl", "".join(json.dumps(h) + "\n" for h in progress["history"]))
+    plot_curves(progress["history"], out / "curves.png")
+    tqdm.write(f"epoch {epoch + 1}: train {row['train_loss']:.4f}  valid {row['val_loss']:.4f}  "
+               f"mIoU {row['val_miou']:.1f}  F1 {row['val_f1']:.1f}  ({row['wall_s']:.0f} s)")
+    return progress["bad_epochs"] >= s.patience

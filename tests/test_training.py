@@ -43,6 +43,45 @@ def test_resume_continues_exactly(toy_dataset, tmp_path):
     assert [r["train_loss"] for r in a["progress"]["history"]] == [r["train_loss"] for r in b["progress"]["history"]]
 
 
+def test_resume_from_a_mid_epoch_stop_continues_exactly(toy_dataset, tmp_path):
+    # Dropout on, so that the global RNG's state at the stop matters too.
+    straight, resumed = tmp_path / "straight", tmp_path / "resumed"
+    assert train(toy_dataset, straight, "--epochs", "2", "--workers", "1") == 0
+    assert train(toy_dataset, resumed, "--epochs", "2", "--workers", "1", "--stop-after-steps", "3") == 0
+    middle = torch.load(resumed / "state.pt", weights_only=True)
+    assert (middle["epoch"], middle["progress"]["step_in_epoch"]) == (1, 1)     # 2 steps an epoch
+    assert train(toy_dataset, resumed, "--epochs", "2", "--workers", "1", "--resume") == 0
+    a = torch.load(straight / "state.pt", weights_only=True)
+    b = torch.load(resumed / "state.pt", weights_only=True)
+    for key in a["model"]:
+        assert torch.equal(a["model"][key], b["model"][key]), key
+    assert a["progress"]["history"][-1]["train_loss"] == b["progress"]["history"][-1]["train_loss"]
+    assert a["progress"]["samples_seen"] == b["progress"]["samples_seen"] == 8
+
+
+def test_the_cpu_recipe_trains_at_its_size_without_dropout(toy_dataset, tmp_path):
+    out = tmp_path / "run"
+    assert train(toy_dataset, out, "--epochs", "2", "--recipe", "cpu", "--size", "64", "--warmup-steps", "2") == 0
+    state = torch.load(out / "state.pt", weights_only=True)
+    assert state["config"]["drop_rate"] == 0.0
+    history = state["progress"]["history"]
+    assert [r["size"] for r in history] == [64, 64]
+    assert history[0]["lr"] == pytest.approx(1e-3)              # warm-up over steps 1-2 done
+    assert history[1]["lr"] == pytest.approx(0.0, abs=1e-12)    # cosine to zero at the last step
+    best = load_checkpoint(out / "best.pt").meta
+    assert best["select"] == "val_miou" and best["recipe"] == "cpu"
+
+
+def test_init_starts_from_another_runs_weights(toy_dataset, tmp_path):
+    first, second = tmp_path / "first", tmp_path / "second"
+    assert train(toy_dataset, first, "--epochs", "1", "--recipe", "cpu", "--size", "64") == 0
+    assert train(toy_dataset, second, "--epochs", "1", "--init", first / "best.pt", "--lr", "1e-12") == 0
+    a, b = (dict(load_model(run / "best.pt").named_parameters()) for run in (first, second))
+    # With lr 1e-12 the parameters barely move (BatchNorm's running statistics do, so they are
+    # left out): the second run started from the first's weights.
+    assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
+
+
 def test_a_second_run_into_the_same_folder_is_refused(toy_dataset, tmp_path, capsys):
     out = tmp_path / "run"
     assert train(toy_dataset, out, "--epochs", "1") == 0

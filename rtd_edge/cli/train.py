@@ -1,4 +1,4 @@
-"""``rtd-edge train``: train a variant of the network on a dataset folder."""
+"""``rtd-edge train``: train a variant of the network on a dataset folder with a recipe."""
 
 from __future__ import annotations
 
@@ -7,25 +7,44 @@ import argparse
 
 def register(sub: argparse._SubParsersAction) -> None:
     from rtd_edge.config import VARIANTS
+    from rtd_edge.recipes import RECIPES
 
-    p = sub.add_parser("train", help="train the network (the reference recipe, resumable)")
+    p = sub.add_parser("train", help="train the network (a recipe; resumable to the step)",
+                       description="Train on a dataset folder. --recipe paper is the authors' released code; "
+                                   "--recipe cpu the small-budget recipe (rtd_edge/recipes.py). Options left "
+                                   "out take the recipe's value.",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--data", required=True, help="dataset folder with train/ and valid/ splits")
     p.add_argument("--out", required=True, help="run folder: state.pt, best.pt, log.jsonl, curves.png")
     p.add_argument("--variant", choices=list(VARIANTS), default="paper", help="the paper's Table 2 variants")
-    p.add_argument("--epochs", type=int, default=100)
+    p.add_argument("--recipe", choices=list(RECIPES), default="paper",
+                   help="learning rate, schedule, dropout, size and selection (rtd_edge/recipes.py)")
+    p.add_argument("--epochs", type=int, default=100, help="epochs in all (the cosine schedule spans them)")
     p.add_argument("--batch-size", type=int, default=16, help="global batch (split over torchrun processes)")
-    p.add_argument("--val-batch-size", type=int, default=16)
-    p.add_argument("--lr", type=float, help="Adam learning rate (default: the authors' code's 1e-4); with "
-                                            "--resume, the new base rate from the next epoch on")
-    p.add_argument("--patience", type=int, default=5, help="stop after this many epochs without a better val loss")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--val-batch-size", type=int, default=16, help="validation batch")
+    p.add_argument("--lr", type=float, help="Adam learning rate (default: the recipe's); with --resume, the "
+                                            "new base rate from the next step on")
+    p.add_argument("--size", type=int, help="train and validate at size x size (default: the recipe's)")
+    p.add_argument("--dropout", type=float, dest="drop_rate", help="dropout rate (default: the recipe's)")
+    p.add_argument("--warmup-steps", type=int, help="linear warm-up steps (default: the recipe's)")
+    p.add_argument("--patience", type=int, help="stop after this many epochs without a better validation "
+                                                "figure (default: the recipe's)")
+    p.add_argument("--init", help="start from these weights (a checkpoint), e.g. a 128x128 run's best.pt")
+    p.add_argument("--seed", type=int, default=0, help="seed of the weights, the order and the augmentations")
     p.add_argument("--max-train-samples", type=int, help="use only the first N training samples")
     p.add_argument("--max-val-samples", type=int, help="use only the first N validation samples")
     p.add_argument("--workers", type=int, default=1, help="data-loading processes")
     p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=True,
-                   help="bfloat16 autocast (default on; about 2x faster on CPUs with AMX/AVX-512)")
-    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last epoch")
+                   help="bfloat16 autocast (about 2x faster on CPUs with AMX/AVX-512)")
+    p.add_argument("--checkpoint-minutes", type=float, default=10.0,
+                   help="write state.pt inside an epoch at least this often")
+    p.add_argument("--stop-after-steps", type=int, help="write state.pt and stop after N steps (resume later)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last state.pt")
     p.set_defaults(func=run)
+
+
+POSITIVE = ("epochs", "batch_size", "val_batch_size", "patience", "max_train_samples", "max_val_samples",
+            "stop_after_steps", "size")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -35,21 +54,32 @@ def run(args: argparse.Namespace) -> int:
     from rtd_edge.errors import InputError
     from rtd_edge.training import TrainSettings, train
 
-    for name in ("epochs", "batch_size", "val_batch_size", "patience", "max_train_samples", "max_val_samples"):
+    for name in POSITIVE:
         value = getattr(args, name)
         if value is not None and value < 1:
             raise InputError(f"--{name.replace('_', '-')} must be at least 1, got {value}")
+    if args.size is not None and args.size % 32:
+        raise InputError(f"--size must be a multiple of 32 (the encoder's stride), got {args.size}")
     if args.lr is not None and args.lr <= 0:
         raise InputError(f"--lr must be positive, got {args.lr}")
-    chosen_lr = {} if args.lr is None else {"lr": args.lr}   # else TrainSettings' default, the authors' 1e-4
+    if args.drop_rate is not None and not 0 <= args.drop_rate < 1:
+        raise InputError(f"--dropout must be in [0, 1), got {args.drop_rate}")
+    if args.warmup_steps is not None and args.warmup_steps < 0:
+        raise InputError(f"--warmup-steps must be at least 0, got {args.warmup_steps}")
+    if args.checkpoint_minutes <= 0:
+        raise InputError(f"--checkpoint-minutes must be positive, got {args.checkpoint_minutes}")
     settings = TrainSettings(
-        data=args.data, out=args.out, variant=args.variant, epochs=args.epochs, batch_size=args.batch_size,
-        val_batch_size=args.val_batch_size, patience=args.patience, seed=args.seed,
-        max_train_samples=args.max_train_samples, max_val_samples=args.max_val_samples,
-        bf16=args.bf16, workers=args.workers, **chosen_lr,
+        data=args.data, out=args.out, variant=args.variant, recipe=args.recipe, epochs=args.epochs,
+        batch_size=args.batch_size, val_batch_size=args.val_batch_size, lr=args.lr, size=args.size,
+        drop_rate=args.drop_rate, warmup_steps=args.warmup_steps, patience=args.patience, init=args.init,
+        seed=args.seed, max_train_samples=args.max_train_samples, max_val_samples=args.max_val_samples,
+        bf16=args.bf16, workers=args.workers, checkpoint_every_s=60 * args.checkpoint_minutes,
+        stop_after_steps=args.stop_after_steps,
     )
     summary = train(settings, resume=args.resume, new_lr=args.lr if args.resume else None)
     if summary["main"]:
-        print(f"stopped ({summary['stopped']}) after {len(summary['history'])} epochs; best epoch "
-              f"{summary['best_epoch']} (val loss {summary['best_val_loss']:.4f}); best.pt in {args.out}")
+        best = "none yet" if summary["best_epoch"] is None else (
+            f"epoch {summary['best_epoch']} ({summary['select']} {summary['best_value']:.4f})")
+        print(f"stopped ({summary['stopped']}) after {len(summary['history'])} epochs, "
+              f"{summary['samples_seen']} samples; best {best}; run folder {args.out}")
     return 0

@@ -28,8 +28,11 @@ def _jitter(rng: np.random.Generator, image: np.ndarray) -> np.ndarray:
     bias = rng.uniform(-BRIGHTNESS, BRIGHTNESS)
     channel = rng.uniform(0.95, 1.05, 3)
     mean = image.mean()
-    out = (image.astype(np.float32) - mean) * gain + mean + bias
-    return np.clip(out * channel, 0, 255).astype(np.uint8)
+    # The same arithmetic on the 256 possible values, then a per-channel table lookup: the
+    # identical result for a fraction of the work on the image.
+    levels = np.arange(256, dtype=np.float32)[:, None]                   # [256, 1]
+    table = np.clip(((levels - mean) * gain + mean + bias) * channel, 0, 255).astype(np.uint8)  # [256, 3]
+    return cv2.LUT(np.ascontiguousarray(image), table.reshape(1, 256, 3))
 
 
 def _shift(image: np.ndarray, dx: int, dy: int, border: int) -> np.ndarray:
@@ -50,15 +53,26 @@ def augment(rng: np.random.Generator, goal, current, mask):
     return goal, current, mask
 
 
+def resize(goal, current, mask, size: int):
+    """Images by pixel-area averaging, the mask by nearest neighbour (it stays a set of labels)."""
+    if goal.shape[:2] == (size, size):
+        return goal, current, mask
+    area = lambda image: cv2.resize(np.ascontiguousarray(image), (size, size), interpolation=cv2.INTER_AREA)  # noqa: E731
+    mask = cv2.resize(np.ascontiguousarray(mask, dtype=np.uint8), (size, size), interpolation=cv2.INTER_NEAREST).astype(bool)
+    return area(goal), area(current), mask
+
+
 class RTDDataset(Dataset):
     """One split folder. ``augment`` turns on the training augmentations, drawn from
-    (seed, epoch, index) so a run is repeatable; call ``set_epoch`` to vary them."""
+    (seed, epoch, index) so a run is repeatable; call ``set_epoch`` to vary them. ``size``
+    resizes every sample to size x size (after augmenting) for training at another size."""
 
-    def __init__(self, split_dir: str | Path, augment: bool = False, seed: int = 0):
+    def __init__(self, split_dir: str | Path, augment: bool = False, seed: int = 0, size: int | None = None):
         self.split_dir = Path(split_dir)
         self.names = sample_names(self.split_dir)
         self.augment = augment
         self.seed = seed
+        self.size = size
         self.epoch = 0
 
     def set_epoch(self, epoch: int) -> None:
@@ -72,5 +86,7 @@ class RTDDataset(Dataset):
         if self.augment:
             rng = np.random.default_rng([self.seed, self.epoch, index])
             goal, current, mask = augment(rng, goal, current, mask)
+        if self.size is not None:
+            goal, current, mask = resize(goal, current, mask, self.size)
         x = torch.from_numpy(to_input(goal, current))
         return x, torch.from_numpy(np.ascontiguousarray(mask).astype(np.int64))

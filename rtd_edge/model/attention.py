@@ -26,13 +26,31 @@ def map_to_tokens(feat: torch.Tensor) -> torch.Tensor:
     return feat.permute(0, 2, 3, 1).reshape(B, H * W, C)
 
 
+class DepthwiseConv2d(nn.Conv2d):
+    """A depthwise conv that runs in float32 under autocast (training), unchanged otherwise.
+
+    On CPUs, bfloat16 depthwise kernels are 2 to 4 times slower forward and backward than
+    float32 on the channels-last maps that ``tokens_to_map`` already gives
+    (benchmarks/train_speed.md); eval-mode graphs and exports never see autocast.
+    ``autocast_float32 = False`` restores plain autocast (the benchmark's baseline).
+    """
+
+    autocast_float32 = True
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.autocast_float32 and torch.is_autocast_enabled(x.device.type):
+            with torch.autocast(x.device.type, enabled=False):
+                return super().forward(x.float())
+        return super().forward(x)
+
+
 class ConvPosEnc(nn.Module):
     """Convolutional position encoding: a depthwise conv on the image tokens, added to them."""
 
     def __init__(self, dim: int, kernel: int = 3, num_prefix_tokens: int = 1):
         super().__init__()
         self.num_prefix_tokens = num_prefix_tokens
-        self.proj = nn.Conv2d(dim, dim, kernel, 1, kernel // 2, groups=dim)
+        self.proj = DepthwiseConv2d(dim, dim, kernel, 1, kernel // 2, groups=dim)
 
     def forward(self, x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
         p = self.num_prefix_tokens
@@ -54,7 +72,7 @@ class ConvRelPosEnc(nn.Module):
         self.num_prefix_tokens = num_prefix_tokens
         self.splits = [heads * head_dim for _, heads in windows]
         self.conv_list = nn.ModuleList(
-            nn.Conv2d(ch, ch, kernel, 1, kernel // 2, groups=ch)
+            DepthwiseConv2d(ch, ch, kernel, 1, kernel // 2, groups=ch)
             for (kernel, _), ch in zip(windows, self.splits)
         )
 

@@ -23,6 +23,8 @@ FUSIONS = ("cross", "none", "cross+self")
 class MultiHeadAttention(nn.Module):
     """Attention without q/k/v projections: softmax(q k^T / sqrt(Ch)) v, heads merged, then proj.
 
+    Dropout on the attention weights and after the projection, as the authors' transformer.py.
+
     Queries come from the current image, keys and values from the goal: each current position
     looks up what the goal had, so an unmatched position (a rearranged object) stands out.
     """
@@ -32,7 +34,8 @@ class MultiHeadAttention(nn.Module):
         self.num_heads = num_heads
         self.scale = (dim // num_heads) ** -0.5
         self.proj = nn.Linear(dim, dim)
-        self.drop = nn.Dropout(drop)
+        self.attn_drop = nn.Dropout(drop)
+        self.proj_drop = nn.Dropout(drop)
 
     def split_heads(self, feat: torch.Tensor) -> torch.Tensor:
         tokens = map_to_tokens(feat)                                   # [B, N, C]
@@ -42,9 +45,9 @@ class MultiHeadAttention(nn.Module):
     def forward(self, query: torch.Tensor, key: torch.Tensor, value: torch.Tensor) -> torch.Tensor:
         B, C, H, W = query.shape
         q, k, v = self.split_heads(query), self.split_heads(key), self.split_heads(value)
-        attn = self.drop(((q * self.scale) @ k.transpose(2, 3)).softmax(dim=-1))   # [B, h, N, N]
+        attn = self.attn_drop(((q * self.scale) @ k.transpose(2, 3)).softmax(dim=-1))   # [B, h, N, N]
         x = (attn @ v).transpose(1, 2).reshape(B, H * W, C)                         # [B, N, C]
-        return tokens_to_map(self.proj(x), (H, W))
+        return tokens_to_map(self.proj_drop(self.proj(x)), (H, W))
 
 
 class Downsample(nn.Module):

@@ -1,0 +1,126 @@
+"""Training speed: milliseconds per training sample of the step ``rtd-edge train`` runs.
+
+    python -m rtd_edge.benchmarks.train_speed [--sizes 256 128] [--threads 2] [--json FILE]
+
+Each configuration builds its model and optimizer with the training code's own functions
+(``build_model``, ``build_optimizer``) and times ``training_step`` (forward under the same
+bfloat16 autocast, CE + Dice loss, backward, Adam step) on a synthetic batch. The
+configurations are timed in turns, a block of steps each, so that a machine whose speed drifts
+slows all of them alike; the figure is the median block. Rows:
+
+* ``baseline``: the paper recipe with the depthwise convolutions in bfloat16 under autocast,
+  which is what the code did before ``DepthwiseConv2d`` (the reference point for ratios);
+* ``paper``: the paper recipe as trained now (depthwise convolutions in float32);
+* ``cpu``: the small-budget recipe (no dropout), as trained now.
+
+Figures and their history: benchmarks/train_speed.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import torch
+from tqdm import tqdm
+
+from rtd_edge.model.attention import DepthwiseConv2d
+from rtd_edge.training import TrainSettings, build_model, build_optimizer, training_step, use_bf16
+
+CONFIGURATIONS = {
+    "baseline": ("paper", False),     # name: (recipe, depthwise convs in float32 under autocast)
+    "paper": ("paper", True),
+    "cpu": ("cpu", True),
+}
+
+
+class Configuration:
+    def __init__(self, name: str, size: int, batch: int, seed: int = 0):
+        recipe, depthwise_float32 = CONFIGURATIONS[name]
+        self.name, self.size, self.batch = name, size, batch
+        settings = TrainSettings(data="", out="", recipe=recipe, size=size, batch_size=batch, seed=seed)
+        torch.manual_seed(seed)
+        self.model = build_model(settings).train()
+        for m in self.model.modules():
+            if isinstance(m, DepthwiseConv2d):
+                m.autocast_float32 = depthwise_float32
+        self.optimizer = build_optimizer(self.model, settings)
+        self.device = torch.device("cpu")
+        self.bf16 = use_bf16(settings, self.device)
+        g = torch.Generator().manual_seed(seed)
+        self.x = torch.rand(batch, 6, size, size, generator=g) * 2 - 1
+        self.y = (torch.rand(batch, size, size, generator=g) < 0.06).long()
+        self.blocks_ms: list[float] = []
+
+    def step(self) -> None:
+        training_step(self.model, self.optimizer, self.x, self.y, self.device, self.bf16)
+
+    def time_block(self, steps: int) -> None:
+        started = time.perf_counter()
+        for _ in range(steps):
+            self.step()
+        self.blocks_ms.append((time.perf_counter() - started) * 1000 / (steps * self.batch))
+
+    def row(self, threads: int) -> dict:
+        return {"size": self.size, "batch": self.batch, "threads": threads, "configuration": self.name,
+                "recipe": CONFIGURATIONS[self.name][0], "bf16": self.bf16,
+                "ms_per_sample": round(statistics.median(self.blocks_ms), 1),
+                "blocks_ms_per_sample": [round(b, 1) for b in self.blocks_ms]}
+
+
+def measure(sizes, names, batch: int, threads: int, blocks: int, steps: int) -> list[dict]:
+    torch.set_num_threads(threads)
+    rows = []
+    for size in sizes:
+        configs = [Configuration(name, size, batch) for name in names]
+        for c in configs:
+            c.step()                                                  # warm-up: allocations, kernels
+        bar = tqdm(total=blocks * len(configs), desc=f"train step {size}x{size}", disable=None, leave=False)
+        for _ in range(blocks):
+            for c in configs:
+                c.time_block(steps)
+                bar.update()
+        bar.close()
+        rows += [c.row(threads) for c in configs]
+        del configs
+    return rows
+
+
+def table(rows: list[dict]) -> str:
+    lines = ["| size | configuration | ms per sample (median) | vs baseline |", "|---:|---|---:|---:|"]
+    for r in rows:
+        base = next((b for b in rows if b["size"] == r["size"] and b["configuration"] == "baseline"), None)
+        ratio = f"{base['ms_per_sample'] / r['ms_per_sample']:.2f}x faster" if base else ""
+        lines.append(f"| {r['size']} | {r['configuration']} | {r['ms_per_sample']:.1f} | {ratio} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m rtd_edge.benchmarks.train_speed", description=__doc__.split("\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--sizes", type=int, nargs="+", default=[256, 128], help="square training sizes")
+    p.add_argument("--configurations", nargs="+", choices=list(CONFIGURATIONS), default=list(CONFIGURATIONS))
+    p.add_argument("--batch", type=int, default=16, help="training batch")
+    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--blocks", type=int, default=3, help="timed blocks per configuration (in turns)")
+    p.add_argument("--steps", type=int, default=2, help="training steps per block")
+    p.add_argument("--json", help="write {'results': [...]} to this file")
+    args = p.parse_args(argv)
+    for name in ("batch", "threads", "blocks", "steps"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name} must be at least 1")
+    if any(size < 32 or size % 32 for size in args.sizes):
+        p.error("--sizes must be multiples of 32")
+    rows = measure(args.sizes, args.configurations, args.batch, args.threads, args.blocks, args.steps)
+    print(table(rows))
+    if args.json:
+        from rtd_edge.fileio import write_text_atomic
+
+        write_text_atomic(args.json, json.dumps({"results": rows}, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,53 @@
+"""Training recipes: every choice of ``rtd-edge train`` that is not the network, named once.
+
+``paper`` is the authors' released code (ARCHITECTURE.md): Adam 1e-4 with betas (0.5, 0.999),
+the linear decay lr * (101 - epoch) / 100, dropout 0.1, 256x256, the best validation loss kept.
+
+``cpu`` is for a small compute budget (two CPU cores, hours rather than the paper's GPU day),
+chosen by measurement (models/README.md, "How it was trained"): a ten times higher learning
+rate with a linear warm-up and a cosine decay to zero over the run, no dropout (a third of a
+CPU step is drawing dropout masks, and a short run underfits rather than overfits), training
+at 128x128 (four times cheaper; the network is size-agnostic) and the checkpoint with the best
+validation mIoU kept. Fine-tune at 256x256 afterwards with ``--init`` and ``--size 256``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+SCHEDULES = ("linear-decay", "warmup-cosine")
+SELECTIONS = ("val_loss", "val_miou")
+
+
+@dataclass(frozen=True)
+class Recipe:
+    lr: float
+    schedule: str               # one of SCHEDULES
+    warmup_steps: int           # warm-up optimizer steps (warmup-cosine only)
+    drop_rate: float            # dropout after attention projections and in the MLPs
+    size: int                   # square training (and validation) size in pixels
+    select: str                 # which validation figure picks best.pt and counts for patience
+    patience: int               # epochs without a better ``select`` figure before stopping
+    betas: tuple[float, float] = (0.5, 0.999)
+
+
+RECIPES = {
+    "paper": Recipe(lr=1e-4, schedule="linear-decay", warmup_steps=0, drop_rate=0.1, size=256,
+                    select="val_loss", patience=5),
+    "cpu": Recipe(lr=1e-3, schedule="warmup-cosine", warmup_steps=150, drop_rate=0.0, size=128,
+                  select="val_miou", patience=1000),
+}
+
+
+def lr_factor(schedule: str, step: int, steps_per_epoch: int, total_steps: int, warmup_steps: int) -> float:
+    """The learning rate's multiplier at optimizer step ``step`` (from 0)."""
+    if schedule == "linear-decay":
+        # The released code's lr * (101 - epoch) / 100 for epoch 1..100, stepped once an epoch.
+        return max(0.0, (100 - step // steps_per_epoch) / 100)
+    if schedule == "warmup-cosine":
+        if step < warmup_steps:
+            return (step + 1) / warmup_steps
+        span = max(1, total_steps - warmup_steps)
+        return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warmup_steps) / span)))
+    raise ValueError(f"unknown schedule {schedule!r}; choose from {', '.join(SCHEDULES)}")
