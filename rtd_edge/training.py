@@ -45,8 +45,9 @@ STATE_FORMAT = "rtd-edge-train-state/1"
 
 
 # Settings a resumed run keeps from its state (the rest, such as --epochs, may change).
-RUN_IDENTITY = ("variant", "recipe", "batch_size", "size", "drop_rate", "warmup_steps", "schedule",
-                "select", "betas", "seed", "max_train_samples", "init", "bf16")
+# --lr on resume is applied after this, as a new base rate.
+RUN_IDENTITY = ("variant", "recipe", "batch_size", "lr", "size", "drop_rate", "patience", "warmup_steps",
+                "schedule", "select", "betas", "seed", "max_train_samples", "init", "bf16")
 
 
 @dataclass
@@ -264,11 +265,10 @@ def train(settings: TrainSettings, resume: bool = False, new_lr: float | None = 
 def _resumed_settings(s: TrainSettings, state: dict, state_path: Path) -> TrainSettings:
     """The stored run's identity with this call's epochs, workers and stopping options."""
     stored = state["settings"]
-    kept = {k: (tuple(stored[k]) if k == "betas" else stored[k]) for k in RUN_IDENTITY if k in stored}
     missing = [k for k in RUN_IDENTITY if k not in stored]
     if missing:
         raise InputError(f"{state_path}: written by an older rtd-edge (no {', '.join(missing)}); start a new run")
-    return TrainSettings(**{**asdict(s), **kept, "lr": stored["lr"], "patience": stored["patience"]})
+    return TrainSettings(**{**asdict(s), **{k: stored[k] for k in RUN_IDENTITY}})
 
 
 def _fresh_progress() -> dict:
