@@ -20,7 +20,7 @@ import torch
 from rtd_edge import contract
 from rtd_edge.checkpoint import build_model, load_checkpoint, sha256_of
 from rtd_edge.errors import InputError, RuntimeFailure
-from rtd_edge.fileio import atomic_path, check_output_path
+from rtd_edge.fileio import OutputSet, atomic_path, check_outputs
 from rtd_edge.model.inference import for_inference
 from rtd_edge.export.graph import DetectFromGoalGraph, GoalLaneGraph, PairGraph
 from rtd_edge.export.verify import (
@@ -128,12 +128,13 @@ def write_metadata(path: Path, props: dict[str, str]) -> None:
 def export_onnx(checkpoint: str | Path, output: str | Path, opset: int = DEFAULT_OPSET,
                 random_pairs: int = 3, fuse: bool = True, goal_cache: bool = False) -> ExportReport:
     """Export, verify, then rename into place. ``fuse`` applies the exact inference rewrites first;
-    ``goal_cache`` also writes the goal-lane and detect-from-goal graphs beside the output."""
+    ``goal_cache`` also writes the goal-lane and detect-from-goal graphs beside the output.
+    Inside an open ``OutputSet`` the files wait for that set's commit."""
     if opset < MIN_OPSET:
         raise InputError(f"--opset {opset}: rtd-edge exports opset {MIN_OPSET} or newer")
-    checkpoint, output = Path(checkpoint), check_output_path(output)   # fail before the slow part
-    if output.resolve() == checkpoint.resolve():
-        raise InputError(f"{output}: the output would overwrite the checkpoint")
+    checkpoint, output = Path(checkpoint), Path(output)
+    written = [output, *contract.goal_cache_paths(output)] if goal_cache else [output]
+    check_outputs(written, inputs=[checkpoint])   # fail before the slow part
     model = build_model(load_checkpoint(checkpoint), str(checkpoint))
     pairs = verification_pairs(model.cfg.input_size, random_pairs)
     with torch.no_grad():   # the reference outputs, before tracing touches the model
@@ -142,7 +143,7 @@ def export_onnx(checkpoint: str | Path, output: str | Path, opset: int = DEFAULT
     report = ExportReport(output)
     graph_model = for_inference(model) if fuse else model
     props = contract.metadata_props(model.cfg.input_size, model.cfg.to_json(), sha256_of(checkpoint))
-    with atomic_path(output) as tmp:
+    with OutputSet(), atomic_path(output) as tmp:   # the model and its goal-caching graphs together
         trace_to_onnx(graph_model, tmp, opset, str(output))
         write_metadata(tmp, props)
         try:

@@ -41,17 +41,33 @@ class QuantReport:
     rounds: list[dict] = field(default_factory=list)
 
 
-def split_pairs(data: Path, preferred: tuple[str, ...], limit: int, info: ModelInfo, avoid: str | None = None):
-    """(split, list of {goal, current} feeds) from the first split of ``preferred`` that exists."""
+# The first of these splits that exists calibrates; the first other one checks the result.
+CALIBRATION_SPLITS = ("train", "valid", "test")
+CHECK_SPLITS = ("valid", "test", "train")
+
+
+def first_split(data: Path, preferred: tuple[str, ...], avoid: str | None = None) -> str:
     for split in preferred:
         if split != avoid and (data / split).is_dir():
-            names = sample_names(data / split)[:limit]
-            feeds = []
-            for name in names:
-                goal, current, _ = load_sample(data / split, name)
-                feeds.append({info.inputs[0]: preprocess(goal, info), info.inputs[1]: preprocess(current, info)})
-            return split, feeds
+            return split
     raise InputError(f"{data}: needs a {' or '.join(preferred)} split for int8 calibration")
+
+
+def check_calibration_data(data: Path) -> None:
+    """Before anything is written: ``data`` has both splits ``quantize_int8`` reads, each with samples."""
+    calib_split = first_split(data, CALIBRATION_SPLITS)
+    for split in (calib_split, first_split(data, CHECK_SPLITS, avoid=calib_split)):
+        sample_names(data / split)   # refuses a split without samples
+
+
+def split_pairs(data: Path, preferred: tuple[str, ...], limit: int, info: ModelInfo, avoid: str | None = None):
+    """(split, list of {goal, current} feeds) from the first split of ``preferred`` that exists."""
+    split = first_split(data, preferred, avoid)
+    feeds = []
+    for name in sample_names(data / split)[:limit]:
+        goal, current, _ = load_sample(data / split, name)
+        feeds.append({info.inputs[0]: preprocess(goal, info), info.inputs[1]: preprocess(current, info)})
+    return split, feeds
 
 
 class FeedReader(CalibrationDataReader):
@@ -121,8 +137,8 @@ def layer_sensitivity(float_path: Path, int8_path: Path, feeds: list[dict], scra
 def quantize_int8(float_path: Path, output: Path, data: Path, info: ModelInfo, calib_samples: int = 64,
                   check_samples: int = 24, log=print) -> QuantReport:
     """Write ``output``: the int8 model, or raise RuntimeFailure (nothing written) under 99 % agreement."""
-    calib_split, calib = split_pairs(data, ("train", "valid", "test"), calib_samples, info)
-    check_split, check = split_pairs(data, ("valid", "test", "train"), check_samples, info, avoid=calib_split)
+    calib_split, calib = split_pairs(data, CALIBRATION_SPLITS, calib_samples, info)
+    check_split, check = split_pairs(data, CHECK_SPLITS, check_samples, info, avoid=calib_split)
     log(f"int8: calibrating on {len(calib)} pairs of {calib_split}/, checking on {len(check)} pairs of {check_split}/")
     nodes = quantisable_nodes(onnx.load(str(float_path), load_external_data=False))
     report = QuantReport()

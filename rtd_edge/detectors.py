@@ -22,6 +22,21 @@ def default_model_path() -> Path:
     return Path(str(resource))
 
 
+def model_files(model: Path | None) -> list[Path]:
+    """The files opening ``model`` reads (None: the bundled one), to keep outputs off them:
+    the model, and beside an ONNX model its goal-caching graphs."""
+    from rtd_edge.contract import goal_cache_paths
+
+    if model is None:
+        try:
+            model = default_model_path()
+        except InputError:   # open_detector says so, in its turn
+            return []
+    if model.suffix.lower() in CHECKPOINT_SUFFIXES:
+        return [model]
+    return [model, *goal_cache_paths(model)]
+
+
 BACKENDS = ("onnxruntime", "openvino")
 
 

@@ -32,7 +32,9 @@ def files(tmp_path):
     torch.save({"backbone.conv1.weight": torch.zeros(8, 3, 3, 3)}, other_arch)
     not_onnx = tmp_path / "model.onnx"
     not_onnx.write_bytes(b"\x00\x01garbage")
-    return {"text": text, "empty": empty, "hostile": hostile, "other": other_arch, "not_onnx": not_onnx,
+    empty_dir = tmp_path / "empty_dir"
+    empty_dir.mkdir()
+    return {"text": text, "empty": empty, "empty_dir": empty_dir, "hostile": hostile, "other": other_arch, "not_onnx": not_onnx,
             "missing": tmp_path / "missing.pt", "dir": tmp_path}
 
 
@@ -54,7 +56,7 @@ CASES = [
     ("train missing data", lambda f: ["train", "--data", f["missing"], "--out", f["dir"] / "r"], 2, "no such"),
     ("train bad batch", lambda f: ["train", "--data", f["dir"], "--out", f["dir"] / "r", "--batch-size", "0"], 2,
      "at least 1"),
-    ("train no splits", lambda f: ["train", "--data", f["dir"], "--out", f["dir"] / "r"], 2, "no 'train' split"),
+    ("train no splits", lambda f: ["train", "--data", f["empty_dir"], "--out", f["dir"] / "r"], 2, "no 'train' split"),
     ("make-dataset onto a file", lambda f: ["make-dataset", f["text"], "--train", "1", "--valid", "0", "--test", "0"],
      2, "notes.txt"),
     ("make-dataset negative count", lambda f: ["make-dataset", f["dir"] / "d", "--train", "-1"], 2, ""),

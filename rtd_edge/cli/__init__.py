@@ -9,9 +9,27 @@ install without torch.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 
 from rtd_edge.errors import RTDError
+
+
+class Terminated(BaseException):
+    """SIGTERM, raised where the command is, so that its ``finally`` blocks remove temporary files."""
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated
+
+
+def _sigterm_raises():
+    """Install the SIGTERM handler; returns the one it replaced (None off the main thread: no signals there)."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.signal(signal.SIGTERM, _raise_terminated)
+
 
 def build_parser() -> argparse.ArgumentParser:
     import importlib
@@ -28,6 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    previous_sigterm = _sigterm_raises()
     try:
         return int(args.func(args) or 0)
     except RTDError as err:
@@ -38,6 +57,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"rtd-edge {args.command}: interrupted", file=sys.stderr)
         return 130
+    except Terminated:
+        print(f"rtd-edge {args.command}: terminated", file=sys.stderr)
+        return 143
     except MemoryError:
         if args.debug:
             raise
@@ -49,6 +71,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"rtd-edge {args.command}: internal error: {type(err).__name__}: {err} (rerun with --debug)",
               file=sys.stderr)
         return 1
+    finally:
+        if previous_sigterm is not None:
+            signal.signal(signal.SIGTERM, previous_sigterm)
 
 
 if __name__ == "__main__":

@@ -28,14 +28,15 @@ def run(args: argparse.Namespace) -> int:
     from rtd_edge.benchmarks.configurations import configurations
     from rtd_edge.benchmarks.latency import PAPER_GPU_MS, Result, machine, table, time_interleaved
     from rtd_edge.errors import InputError, RuntimeFailure
-    from rtd_edge.fileio import check_output_path, write_text_atomic
+    from rtd_edge.detectors import model_files
+    from rtd_edge.fileio import check_outputs, write_text_atomic
     from rtd_edge.runtime.images import load_image, preprocess
 
     if args.runs < 1 or args.threads < 1 or args.warmup < 0:
         raise InputError("--runs and --threads must be at least 1, --warmup at least 0")
-    if args.json:
-        check_output_path(args.json)
     goal_path, current_path = args.pair or contract.reference_pair()
+    check_outputs([args.json] if args.json else [],
+                  inputs=[*model_files(args.model), args.checkpoint, *(args.pair or ())])
     goal, current = load_image(goal_path, "goal image"), load_image(current_path, "current image")
 
     with configurations(args.model, args.checkpoint, args.threads) as configs:

@@ -23,23 +23,25 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rtd_edge.detectors import open_detector
+    from rtd_edge.detectors import model_files, open_detector
     from rtd_edge.errors import InputError
     from rtd_edge.evaluation import evaluate, markdown, write_report
-    from rtd_edge.fileio import check_output_path, write_text_atomic
+    from rtd_edge.fileio import OutputSet, check_outputs, write_text_atomic
 
     if not args.data.is_dir():
         raise InputError(f"{args.data}: no such dataset folder")
-    if args.json:
-        check_output_path(args.json)
+    check_outputs([args.json] if args.json else [], folders=[args.report] if args.report else [],
+                  inputs=model_files(args.model), input_dirs=[args.data])
     detector = open_detector(args.model, args.threads, args.backend, args.precision)
     model_name = str(args.model) if args.model else "bundled default"
     ev = evaluate(detector, args.data, args.split, args.threshold)
     print(markdown(ev, model_name))
-    if args.json:
-        payload = {**ev.to_dict(), "model_path": model_name, "data": str(args.data), "threshold": args.threshold}
-        write_text_atomic(args.json, json.dumps(payload, indent=2) + "\n")
+    with OutputSet():   # the JSON and the report, both or neither
+        if args.json:
+            payload = {**ev.to_dict(), "model_path": model_name, "data": str(args.data), "threshold": args.threshold}
+            write_text_atomic(args.json, json.dumps(payload, indent=2) + "\n")
+        if args.report:
+            write_report(ev, detector, args.data, args.report, model_name, args.threshold)
     if args.report:
-        write_report(ev, detector, args.data, args.report, model_name, args.threshold)
         print(f"report in {args.report}")
     return 0

@@ -27,26 +27,41 @@ def run(args: argparse.Namespace) -> int:
     from rtd_edge.torch_support import require_torch
 
     require_torch("export")
+    from rtd_edge.contract import goal_cache_paths
     from rtd_edge.errors import InputError
     from rtd_edge.export.onnx_export import export_onnx
+    from rtd_edge.fileio import OutputSet, check_outputs
 
     output = Path(args.output) if args.output else Path(args.checkpoint).with_suffix(".onnx")
+    int8_path = output.with_suffix(".int8.onnx")
     if args.int8 and (args.calib is None or not args.calib.is_dir()):
         raise InputError(f"--int8 needs --calib DATA_DIR, a dataset folder ({args.calib} is not one)")
     if args.calib_samples < 1:
         raise InputError(f"--calib-samples must be at least 1, got {args.calib_samples}")
-    report = export_onnx(args.checkpoint, output, opset=args.opset, fuse=args.fuse, goal_cache=args.goal_cache)
+    if args.int8:
+        from rtd_edge.export.quantize import check_calibration_data
+
+        check_calibration_data(args.calib)
+    written = [output, *(goal_cache_paths(output) if args.goal_cache else ()), *([int8_path] if args.int8 else ())]
+    check_outputs(written, inputs=[args.checkpoint], input_dirs=[args.calib] if args.int8 else [])
+    with OutputSet() as staged:   # the float model is written only with its int8 model, when asked for
+        report = export_onnx(args.checkpoint, output, opset=args.opset, fuse=args.fuse, goal_cache=args.goal_cache)
+        q = _quantize(staged.staged(output), int8_path, args) if args.int8 else None
     print(report.table())
     print(f"wrote {output} (verified against PyTorch on {len(report.checks)} pairs)")
     if report.goal_cache_diff is not None:
         print(f"wrote {output.with_suffix('.goal.onnx')} and {output.with_suffix('.detect.onnx')} "
               f"(goal-cached logits within {report.goal_cache_diff:.2e} of PyTorch on the fixture pair)")
-    if args.int8:
-        from rtd_edge.export.quantize import quantize_int8
-        from rtd_edge.runtime.detector import Detector
-
-        int8_path = output.with_suffix(".int8.onnx")
-        q = quantize_int8(output, int8_path, args.calib, Detector(output, threads=2).info, args.calib_samples)
+    if q is not None:
         print(f"wrote {int8_path}: {q.quantized} layers int8, {len(q.kept_float)} kept float; mask agreement "
               f"with the float model {100 * q.agreement:.3f} % on held-out pairs (max |dp| {q.max_prob_diff:.3f})")
     return 0
+
+
+def _quantize(float_model: Path, int8_path: Path, args: argparse.Namespace):
+    """The int8 model of ``float_model`` (not yet in its place) into ``int8_path``."""
+    from rtd_edge.export.quantize import quantize_int8
+    from rtd_edge.runtime.detector import Detector
+
+    return quantize_int8(float_model, int8_path, args.calib, Detector(float_model, threads=2).info,
+                         args.calib_samples)

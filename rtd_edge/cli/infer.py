@@ -13,12 +13,11 @@ exits non-zero after the others are done.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from dataclasses import dataclass, fields
 from pathlib import Path
 
-from rtd_edge.detectors import add_backend_arguments, open_detector
+from rtd_edge.detectors import add_backend_arguments, model_files, open_detector
 from rtd_edge.errors import InputError, RuntimeFailure
 
 
@@ -82,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
 def _run_pair(args: argparse.Namespace, outputs: Outputs) -> int:
     from rtd_edge.runtime.images import load_image
 
-    _check_output_files(outputs, (args.goal, args.current))
+    _check_output_files(outputs, [args.goal, args.current, *model_files(args.model)])
     goal = load_image(args.goal)
     current = load_image(args.current)
     detector = open_detector(args.model, args.threads, args.backend, args.precision)
@@ -109,7 +108,7 @@ def _run_folders(args: argparse.Namespace, outputs: Outputs) -> int:
         print(f"rtd-edge infer: warning: {path} has no file of the same name in {other}", file=sys.stderr)
     if not names:
         raise InputError(f"no file name is in both {goal_dir} and {current_dir}")
-    _check_output_folders(outputs, (goal_dir, current_dir), names)
+    _check_output_folders(outputs, (goal_dir, current_dir), names, model_files(args.model))
     detector = open_detector(args.model, args.threads, args.backend, args.precision)
     for folder in outputs.given().values():
         try:
@@ -165,40 +164,44 @@ def summary(result) -> str:
 
 
 def _save(outputs: Outputs, current_image, result, **report_extra) -> None:
+    """Write the outputs of one pair, all or none."""
+    from rtd_edge.fileio import OutputSet
     from rtd_edge.runtime import outputs as save
 
-    if outputs.mask:
-        save.save_mask(outputs.mask, result.mask)
-    if outputs.probs:
-        save.save_probability(outputs.probs, result.probability)
-    if outputs.overlay:
-        save.save_overlay(outputs.overlay, current_image, result)
-    if outputs.json:
-        save.save_report(outputs.json, result, **report_extra)
+    with OutputSet():
+        if outputs.mask:
+            save.save_mask(outputs.mask, result.mask)
+        if outputs.probs:
+            save.save_probability(outputs.probs, result.probability)
+        if outputs.overlay:
+            save.save_overlay(outputs.overlay, current_image, result)
+        if outputs.json:
+            save.save_report(outputs.json, result, **report_extra)
 
 
-def _check_output_files(outputs: Outputs, inputs: tuple[Path, ...]) -> None:
+def _check_output_files(outputs: Outputs, inputs: list[Path]) -> None:
     """Before any work: every output is writable, a PNG where it must be, and clobbers no input."""
-    from rtd_edge.fileio import check_output_path
+    from rtd_edge.fileio import check_outputs
 
     seen: dict[Path, str] = {}
     for kind, path in outputs.given().items():
-        check_output_path(path)
         if kind in ("mask", "overlay") and path.suffix.lower() != ".png":
             raise InputError(f"{path}: the {kind} is written as PNG; give it a .png name")
-        _refuse_inputs(path, inputs)
         key = path.resolve()
         if key in seen:
             raise InputError(f"{path}: given for both the {seen[key]} and the {kind}")
         seen[key] = kind
+    check_outputs(outputs.given().values(), inputs=inputs)
 
 
-def _check_output_folders(outputs: Outputs, inputs: tuple[Path, ...], names: list[str]) -> None:
+def _check_output_folders(outputs: Outputs, input_dirs: tuple[Path, ...], names: list[str],
+                          inputs: list[Path]) -> None:
     """Before any work: output folders are folders (or can be made), apart from the inputs, and names do not clash."""
+    from rtd_edge.fileio import check_outputs
+
     for kind, folder in outputs.given().items():
         if folder.exists() and not folder.is_dir():
             raise InputError(f"{folder}: exists and is not a folder (in folder mode --{kind} names a folder)")
-        _refuse_inputs(folder, inputs)
     if outputs.mask and outputs.overlay and outputs.mask.resolve() == outputs.overlay.resolve():
         raise InputError(f"{outputs.mask}: masks and overlays would overwrite each other; give two folders")
     stems: dict[str, str] = {}
@@ -207,13 +210,5 @@ def _check_output_folders(outputs: Outputs, inputs: tuple[Path, ...], names: lis
         if stem in stems:
             raise InputError(f"{name} and {stems[stem]} would both be written as {stem}.*; rename one")
         stems[stem] = name
-
-
-def _refuse_inputs(path: Path, inputs: tuple[Path, ...]) -> None:
-    for source in inputs:
-        if path.exists() and source.exists():
-            same = os.path.samefile(path, source)  # also sees through hard links
-        else:
-            same = path.resolve() == source.resolve()
-        if same:
-            raise InputError(f"{path}: is an input ({source}); refusing to overwrite it")
+    files = [path for stem in stems for path in outputs.for_pair(stem).given().values()]
+    check_outputs(files, folders=outputs.given().values(), inputs=inputs, input_dirs=input_dirs)

@@ -43,6 +43,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+# The files training.py writes into the run folder.
+RUN_FILES = ("state.pt", "best.pt", "log.jsonl", "curves.png")
+
 POSITIVE = ("epochs", "batch_size", "val_batch_size", "patience", "max_train_samples", "max_val_samples",
             "stop_after_steps", "size")
 
@@ -68,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--warmup-steps must be at least 0, got {args.warmup_steps}")
     if args.checkpoint_minutes <= 0:
         raise InputError(f"--checkpoint-minutes must be positive, got {args.checkpoint_minutes}")
+    check_run_folder(args)
     settings = TrainSettings(
         data=args.data, out=args.out, variant=args.variant, recipe=args.recipe, epochs=args.epochs,
         batch_size=args.batch_size, val_batch_size=args.val_batch_size, lr=args.lr, size=args.size,
@@ -83,3 +87,20 @@ def run(args: argparse.Namespace) -> int:
         print(f"stopped ({summary['stopped']}) after {len(summary['history'])} epochs, "
               f"{summary['samples_seen']} samples; best {best}; run folder {args.out}")
     return 0
+
+
+def check_run_folder(args: argparse.Namespace) -> None:
+    """Before any work: --out can be written, lies outside --data and is not --init; without --resume it
+    holds no run files (with state.pt, training itself says to resume)."""
+    from pathlib import Path
+
+    from rtd_edge.errors import InputError
+    from rtd_edge.fileio import check_outputs
+
+    out = Path(args.out)
+    check_outputs([out / name for name in RUN_FILES], folders=[out], inputs=[args.init], input_dirs=[args.data])
+    if args.resume or (out / "state.pt").exists():
+        return
+    for name in RUN_FILES:
+        if (out / name).exists():
+            raise InputError(f"{out / name}: is there without a state.pt to resume from; choose another --out")

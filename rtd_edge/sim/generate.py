@@ -14,12 +14,12 @@ import numpy as np
 
 from rtd_edge.contract import INPUT_SIZE
 from rtd_edge.errors import InputError
-from rtd_edge.fileio import write_text_atomic
+from rtd_edge.fileio import check_output_folder, temp_file_pattern, write_text_atomic
 from rtd_edge.runtime.outputs import save_image
 from rtd_edge.sim import GENERATOR_VERSION
 from rtd_edge.sim.seeding import SPLITS
 from rtd_edge.sim.stats import split_statistics
-from rtd_edge.sim.writer import is_finished, make_folders, meta_path
+from rtd_edge.sim.writer import IMAGE_FOLDERS, is_finished, make_folders, meta_path
 
 PREVIEW_ROWS_PER_SPLIT = 4
 
@@ -56,8 +56,30 @@ def _check(out: Path, counts: dict[str, int], workers: int) -> None:
             raise InputError(f"{out}: --{split} must be a count >= 0, got {n!r}")
     if workers < 1:
         raise InputError(f"{out}: --workers must be >= 1, got {workers}")
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{out}: exists and is not a folder")
+    check_output_folder(out)
+    if out.is_dir() and any(out.iterdir()) and not _is_our_dataset(out):
+        raise InputError(f"{out}: holds files of something other than an rtd-edge dataset (no dataset.json "
+                         "of ours); choose a new or empty folder")
+
+
+def _is_our_dataset(out: Path) -> bool:
+    """A dataset this command wrote: by its dataset.json, or, interrupted before writing one, by holding
+    nothing but split folders of sample folders."""
+    record = out / "dataset.json"
+    if record.exists():
+        # A record of ours is a few kilobytes; a FIFO or a huge file is not one (and is not read).
+        if not record.is_file() or record.stat().st_size > 2**20:
+            return False
+        try:
+            content = json.loads(record.read_text())
+        except (OSError, ValueError, RecursionError):
+            return False
+        return isinstance(content, dict) and "generator_version" in content
+    sample_folders = {*IMAGE_FOLDERS, "meta"}
+    temp_of_record = temp_file_pattern(record)   # killed while writing it
+    return all(temp_of_record.fullmatch(p.name) or
+               (p.name in SPLITS and p.is_dir() and {q.name for q in p.iterdir()} <= sample_folders)
+               for p in out.iterdir())
 
 
 def _run_tasks(tasks: list[tuple[str, int]], out: Path, seed: int, workers: int) -> None:
