@@ -27,7 +27,7 @@ SPECIAL_FILES = ((stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block d
                  (stat.S_ISFIFO, "a FIFO"), (stat.S_ISSOCK, "a socket"))
 
 
-def special_kind(path: str | os.PathLike) -> str | None:
+def _special_kind(path: str | os.PathLike) -> str | None:
     """What ``path`` (or the file a link there points to) is, when it is not a regular file or folder."""
     try:
         mode = os.stat(path).st_mode
@@ -40,7 +40,7 @@ def check_output_path(path: str | os.PathLike) -> Path:
     """Fail early, with one line, when ``path`` cannot be written (missing or read-only folder, special file)."""
     path = Path(path)
     parent = path.parent if str(path.parent) else Path(".")
-    kind = special_kind(path)
+    kind = _special_kind(path)
     if kind:
         raise InputError(f"{path}: is {kind}; outputs are written only to regular files or new paths")
     if not parent.is_dir():
@@ -82,7 +82,7 @@ def check_outputs(files: Iterable[str | os.PathLike] = (), folders: Iterable[str
             check_output_path(path)
     for folder in {p.parent for p in files} | set(folders):
         if folder.is_dir():
-            probe_writable(folder)
+            _probe_writable(folder)
     read = {ident: Path(p) for p in inputs if p is not None and (ident := _identity(p))}
     read_dirs = [(Path(d), os.path.realpath(d)) for d in input_dirs if d is not None]
     for path in [*folders, *files]:
@@ -113,7 +113,7 @@ def _refuse_input_dirs(path: Path, read_dirs: list[tuple[Path, str]], real_paren
                 raise InputError(f"{path}: is inside an input folder ({folder}); refusing to write there")
 
 
-def probe_writable(folder: Path) -> None:
+def _probe_writable(folder: Path) -> None:
     """Create and remove a file in ``folder``: os.access says yes to root on /proc and the like."""
     try:
         fd, probe = tempfile.mkstemp(prefix=f".probe.{os.getpid()}.", suffix=".tmp", dir=folder)
@@ -136,6 +136,15 @@ def temp_file_pattern(path: Path) -> re.Pattern:
     return re.compile(rf"\.{re.escape(path.name)}\.(\d+)\.[a-z0-9_]+\.tmp{re.escape(path.suffix)}")
 
 
+# Any of our temporary files, to list a folder's leftovers once; which target each is for, only
+# temp_file_pattern tells.
+ANY_TEMP_FILE = re.compile(r"\..+\.(\d+)\.[a-z0-9_]+\.tmp(\.[^.]*)?")
+
+# Folder -> names of temporary files there whose process no longer runs, listed at this process's
+# first write into the folder (listing it at every write would cost a dataset build dearly).
+_leftovers: dict[str, list[str]] = {}
+
+
 def _process_running(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -146,19 +155,26 @@ def _process_running(pid: int) -> bool:
     return True
 
 
+def _list_leftovers(folder: str) -> list[str]:
+    try:
+        with os.scandir(folder) as entries:
+            return [entry.name for entry in entries
+                    if (match := ANY_TEMP_FILE.fullmatch(entry.name)) and entry.is_file(follow_symlinks=False)
+                    and not _process_running(int(match.group(1)))]
+    except OSError:
+        return []
+
+
 def remove_stale_temps(path: Path) -> None:
     """Remove temporary files for ``path`` left by a process that no longer runs (killed mid-write)."""
+    folder = os.path.abspath(path.parent)
+    if folder not in _leftovers:
+        _leftovers[folder] = _list_leftovers(folder)
     pattern = temp_file_pattern(path)
-    try:
-        entries = os.scandir(path.parent)
-    except OSError:
-        return
-    with entries:
-        for entry in entries:
-            match = pattern.fullmatch(entry.name)
-            if match and entry.is_file(follow_symlinks=False) and not _process_running(int(match.group(1))):
-                with contextlib.suppress(OSError):
-                    os.unlink(entry.path)
+    for name in [name for name in _leftovers[folder] if pattern.fullmatch(name)]:
+        with contextlib.suppress(OSError):
+            os.unlink(os.path.join(folder, name))
+        _leftovers[folder].remove(name)
 
 
 def _new_temp(path: Path) -> Path:

@@ -198,6 +198,7 @@ def test_make_dataset_continues_its_own_folders(tmp_path):
     assert temp_file_pattern(interrupted / "dataset.json").fullmatch(leftover.name)
     make_dataset(interrupted, {}, workers=1)
     assert "generator_version" in json.loads((interrupted / "dataset.json").read_text())
+    assert not leftover.exists()   # its writer is gone: removed when dataset.json was written
     make_dataset(interrupted, {}, workers=1)   # and again, now that it has a dataset.json
 
 

@@ -63,8 +63,8 @@ def _check(out: Path, counts: dict[str, int], workers: int) -> None:
 
 
 def _is_our_dataset(out: Path) -> bool:
-    """A dataset this command wrote: by its dataset.json, or, interrupted before writing one, by holding
-    nothing but split folders of sample folders."""
+    """A dataset this command wrote: by its dataset.json, or, without one (interrupted), by holding nothing
+    but split folders of sample folders, a preview and our temporary files."""
     record = out / "dataset.json"
     if record.exists():
         # A record of ours is a few kilobytes; a FIFO or a huge file is not one (and is not read).
@@ -76,8 +76,9 @@ def _is_our_dataset(out: Path) -> bool:
             return False
         return isinstance(content, dict) and "generator_version" in content
     sample_folders = {*IMAGE_FOLDERS, "meta"}
-    temp_of_record = temp_file_pattern(record)   # killed while writing it
-    return all(temp_of_record.fullmatch(p.name) or
+    preview = out / "preview.png"
+    temps = (temp_file_pattern(record), temp_file_pattern(preview))   # killed while writing them
+    return all(p == preview or any(t.fullmatch(p.name) for t in temps) or
                (p.name in SPLITS and p.is_dir() and {q.name for q in p.iterdir()} <= sample_folders)
                for p in out.iterdir())
 
