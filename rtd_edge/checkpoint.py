@@ -27,6 +27,7 @@ import torch
 from rtd_edge.config import RTDConfig
 from rtd_edge.errors import InputError
 from rtd_edge.fileio import atomic_path
+from rtd_edge.inputs import regular_file
 from rtd_edge.model import RTDNet
 
 FORMAT = "rtd-edge-checkpoint/1"
@@ -115,9 +116,7 @@ def convert_authors_state_dict(state: dict[str, torch.Tensor], source: str) -> t
 
 def read_checkpoint(path: str | os.PathLike) -> Any:
     """torch.load with weights_only=True, with one-line errors for every way a file can be bad."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: no such checkpoint file")
+    path = regular_file(path, "checkpoint file")
     if path.stat().st_size == 0:
         raise InputError(f"{path}: empty file, not a checkpoint")
     try:

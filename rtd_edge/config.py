@@ -6,6 +6,22 @@ import dataclasses
 import json
 from dataclasses import dataclass
 
+from rtd_edge.contract import MAX_INPUT_SIDE
+
+# Bounds on a config, which a checkpoint file supplies: beyond them the network would take more
+# memory to build or run than any robot has (the paper's model is well inside them).
+MAX_IN_CHANS = 4
+MAX_CLASSES = 256
+MAX_PATCH = 16
+MAX_WIDTH = 1024        # channels of any stage
+MAX_DEPTH = 8           # blocks per encoder stage
+MAX_RATIO = 8           # MLP expansion
+MAX_HEADS = 64
+MAX_KERNEL = 15
+MAX_RADIUS = 32         # correlation displacements each way: (2 * 32 + 1) ** 2 channels
+MAX_NAME_CHARS = 64
+STAGES = 4              # encoder stages and decoder stages; the cross-attentional encoder has one fewer
+
 # Ablations of the paper's Table 2, as config choices.
 VARIANTS = {
     "paper": {},                                  # (iv) serial blocks + cross-attention
@@ -50,6 +66,51 @@ class RTDConfig:
     # Regularisation: dropout after attention projections and in the MLPs (inactive in eval mode)
     drop_rate: float = 0.1
 
+    def __post_init__(self):
+        """Every field's type and range, so that any config builds a network of bounded size.
+
+        Raises ValueError naming the field (a checkpoint reader words it as the file's problem).
+        """
+        _int("in_chans", self.in_chans, 1, MAX_IN_CHANS)
+        _int("num_classes", self.num_classes, 1, MAX_CLASSES)
+        _name("encoder_block", self.encoder_block)
+        _name("fusion", self.fusion)
+        _int("patch_size", self.patch_size, 1, MAX_PATCH)
+        heads = _int("num_heads", self.num_heads, 1, MAX_HEADS)
+        for name, count in (("embed_dims", STAGES), ("fusion_dims", STAGES - 1), ("decoder_dims", STAGES)):
+            dims = _ints(name, getattr(self, name), count, 1, MAX_WIDTH)
+            if name != "fusion_dims" and any(d % heads for d in dims):
+                raise ValueError(f"config {name} {list(dims)}: each must be a multiple of num_heads {heads}")
+        _int("bottleneck_dim", self.bottleneck_dim, 1, MAX_WIDTH)
+        _ints("serial_depths", self.serial_depths, STAGES, 1, MAX_DEPTH)
+        _ints("mlp_ratios", self.mlp_ratios, STAGES, 1, MAX_RATIO)
+        _ints("decoder_mlp_ratios", self.decoder_mlp_ratios, STAGES, 1, MAX_RATIO)
+        self._check_windows(heads)
+        stride = self.patch_size * 2 ** (STAGES - 1)  # the patch embedding, then halving per stage
+        size = _ints("input_size", self.input_size, 2, stride, MAX_INPUT_SIDE)
+        if any(side % stride for side in size):
+            raise ValueError(f"config input_size {list(size)}: each side must be a multiple of {stride} "
+                             f"(patch_size {self.patch_size} times {2 ** (STAGES - 1)})")
+        _number("patch_norm_eps", self.patch_norm_eps, 0, 1, low_open=True)
+        _number("block_norm_eps", self.block_norm_eps, 0, 1, low_open=True)
+        _int("corr_stride", self.corr_stride, 1, MAX_RADIUS)
+        _int("corr_max_displacement", self.corr_max_displacement, 0, MAX_RADIUS * self.corr_stride)
+        _number("corr_negative_slope", self.corr_negative_slope, 0, 1)
+        _number("drop_rate", self.drop_rate, 0, 1, high_open=True)
+
+    def _check_windows(self, heads: int) -> None:
+        """crpe_window: (odd kernel, heads) pairs whose heads add up to num_heads."""
+        windows = self.crpe_window
+        if not (isinstance(windows, tuple) and 1 <= len(windows) <= heads
+                and all(isinstance(w, tuple) and len(w) == 2 for w in windows)):
+            raise ValueError(f"config crpe_window must list 1 to {heads} (kernel, heads) pairs, got {_short(windows)}")
+        for kernel, window_heads in windows:
+            if _int("crpe_window kernel", kernel, 1, MAX_KERNEL) % 2 == 0:
+                raise ValueError(f"config crpe_window kernel {kernel} must be odd")
+            _int("crpe_window heads", window_heads, 1, heads)
+        if sum(w[1] for w in windows) != heads:
+            raise ValueError(f"config crpe_window heads {[w[1] for w in windows]} must add up to num_heads {heads}")
+
     @property
     def corr_channels(self) -> int:
         return (2 * (self.corr_max_displacement // self.corr_stride) + 1) ** 2
@@ -68,11 +129,55 @@ class RTDConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "RTDConfig":
+        """A config from JSON or a checkpoint; ValueError on anything ``__post_init__`` refuses."""
+        if not isinstance(d, dict):
+            raise ValueError(f"config must be a mapping of fields, got {type(d).__name__}")
         names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - names
+        unknown = {str(k)[:MAX_NAME_CHARS] for k in d if k not in names}
         if unknown:
             raise ValueError(f"unknown config fields: {', '.join(sorted(unknown))}")
-        # JSON turns tuples into lists; the dataclass is frozen and hashable with tuples.
-        def tup(v):
-            return tuple(tup(x) for x in v) if isinstance(v, (list, tuple)) else v
-        return cls(**{k: tup(v) for k, v in d.items()})
+        return cls(**{k: _tuples(v) for k, v in d.items()})
+
+
+def _tuples(value):
+    """JSON turns tuples into lists; the dataclass is frozen and hashable with tuples.
+
+    Two levels (crpe_window's pairs) and no more, so a deeply nested value stays a list that
+    validation refuses instead of recursing until Python's stack runs out.
+    """
+    if not isinstance(value, (list, tuple)):
+        return value
+    return tuple(tuple(x) if isinstance(x, (list, tuple)) else x for x in value)
+
+
+def _short(value) -> str:
+    text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def _int(name: str, value, low: int, high: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+        raise ValueError(f"config {name} must be an integer from {low} to {high}, got {_short(value)}")
+    return value
+
+
+def _ints(name: str, value, count: int, low: int, high: int) -> tuple[int, ...]:
+    if not (isinstance(value, tuple) and len(value) == count):
+        raise ValueError(f"config {name} must list {count} integers, got {_short(value)}")
+    for item in value:
+        _int(name, item, low, high)
+    return value
+
+
+def _number(name: str, value, low: float, high: float, low_open: bool = False, high_open: bool = False) -> None:
+    # Comparisons with finite bounds are false for NaN and infinities, and exact for huge integers.
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and (
+        (low < value if low_open else low <= value) and (value < high if high_open else value <= high))
+    if not ok:
+        interval = f"{'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+        raise ValueError(f"config {name} must be a number in {interval}, got {_short(value)}")
+
+
+def _name(name: str, value) -> None:
+    if not (isinstance(value, str) and 0 < len(value) <= MAX_NAME_CHARS):
+        raise ValueError(f"config {name} must be a name of at most {MAX_NAME_CHARS} characters, got {_short(value)}")

@@ -29,6 +29,11 @@ CHANGED_CLASS = 1
 INPUT_NAMES = ("goal", "current")
 OUTPUT_NAME = "logits"
 
+# Bounds on what a model file may declare (its metadata here, a checkpoint's config likewise):
+# a side bounds the memory one pair takes to prepare and run, a length bounds a value read.
+MAX_INPUT_SIDE = 1024
+MAX_VALUE_CHARS = 4096
+
 KEYS = (
     "format", "inputs", "output", "input_size", "color_order",
     "normalization", "changed_class", "config", "source_sha256", "precision",

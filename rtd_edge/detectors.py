@@ -60,6 +60,9 @@ class CheckpointBackend:
     """Logits from a PyTorch checkpoint, for the runtime's shared pipeline (needs the [train] extra)."""
 
     def __init__(self, path: Path, threads: int | None = None):
+        from rtd_edge.runtime.detector import check_threads
+
+        check_threads(threads)
         try:
             import torch
         except ImportError:

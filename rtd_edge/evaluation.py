@@ -27,6 +27,7 @@ import numpy as np
 from rtd_edge.data.layout import load_meta, load_sample, sample_names
 from rtd_edge.fileio import write_text_atomic
 from rtd_edge.metrics import Metrics, sample_iou
+from rtd_edge.runtime.images import read_image
 from rtd_edge.runtime.outputs import save_image
 
 IOU_FAILURE = 10.0                 # percent, as the paper's analysis
@@ -73,7 +74,7 @@ def failure_causes(meta: dict, pred: np.ndarray, split_dir: Path, name: str) -> 
         causes.append("out_of_view")
     distractor_mask = split_dir / "mask_distractor" / f"{name}.png"
     if meta.get("distractors") and distractor_mask.is_file():
-        d = cv2.imread(str(distractor_mask), cv2.IMREAD_GRAYSCALE) > 128
+        d = read_image(distractor_mask, cv2.IMREAD_GRAYSCALE, size=pred.shape) > 128
         if d.any() and (pred & d).sum() >= DISTRACTOR_HIT * d.sum():
             causes.append("below_threshold")
     kinds = {t.get("kind") for t in targets}

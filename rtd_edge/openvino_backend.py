@@ -18,7 +18,7 @@ import numpy as np
 
 from rtd_edge import contract
 from rtd_edge.errors import InputError, RuntimeFailure
-from rtd_edge.runtime.detector import GoalCache, PairDetector, check_model_file, check_same_source
+from rtd_edge.runtime.detector import GoalCache, PairDetector, check_model_file, check_same_source, check_threads
 from rtd_edge.runtime.model_info import read_model_info
 
 PRECISIONS = {"fp32": "f32", "bf16": "bf16"}
@@ -73,6 +73,7 @@ def open_openvino(path: Path, threads: int | None, precision: str = "fp32") -> P
         raise InputError("--backend openvino needs the [openvino] extra (pip install 'rtd-edge[openvino]')") from None
     if precision not in PRECISIONS:
         raise InputError(f"--precision {precision!r}: choose from {', '.join(PRECISIONS)}")
+    check_threads(threads)
     path = check_model_file(path)
     core = ov.Core()
     model, metadata = _read(core, path)

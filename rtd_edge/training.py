@@ -36,6 +36,7 @@ from rtd_edge.config import RTDConfig
 from rtd_edge.data import RTDDataset
 from rtd_edge.errors import InputError
 from rtd_edge.fileio import atomic_path, write_text_atomic
+from rtd_edge.inputs import open_regular_file
 from rtd_edge.losses import rtd_loss
 from rtd_edge.metrics import Metrics
 from rtd_edge.model import RTDNet
@@ -175,8 +176,11 @@ def plot_curves(history: list[dict], path: Path) -> None:
 
 def dataset_provenance(data: Path) -> dict:
     info = {"path": str(data)}
+    if not (data / "dataset.json").exists():
+        return info
     try:
-        stats = json.loads((data / "dataset.json").read_text())
+        with open_regular_file(data / "dataset.json") as f:  # a FIFO here is refused, not waited on
+            stats = json.loads(f.read())
         info.update({k: stats[k] for k in ("generator_version", "seed", "counts") if k in stats})
     except (OSError, ValueError):
         pass

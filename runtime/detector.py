@@ -15,6 +15,7 @@ from onnxruntime.capi.onnxruntime_pybind11_state import InvalidArgument, Invalid
 
 from rtd_edge import contract
 from rtd_edge.errors import InputError, RuntimeFailure
+from rtd_edge.inputs import regular_file
 from rtd_edge.runtime.images import ImageSource, load_image, preprocess, resize_nearest
 from rtd_edge.runtime.model_info import ModelInfo, read_model_info
 from rtd_edge.runtime.regions import Region, find_regions
@@ -203,18 +204,30 @@ def check_threshold(threshold: float | None) -> None:
         raise InputError(f"threshold must be between 0 and 1, got {threshold}")
 
 
+def available_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask, where the system has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # macOS, Windows
+        return os.cpu_count() or 1
+
+
 def check_threads(threads: int | None) -> None:
-    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
-        raise InputError(f"threads must be a positive integer, got {threads!r}")
+    """The one check of a thread count, for every command and backend that takes one.
+
+    None leaves the choice to the backend (onnxruntime: one thread per physical core). More
+    threads than CPUs only contend for them, and a huge count grows memory without end.
+    """
+    if threads is None:
+        return
+    limit = available_cpus()
+    if isinstance(threads, bool) or not isinstance(threads, int) or not 1 <= threads <= limit:
+        raise InputError(f"threads must be a positive integer up to {limit} (the CPUs this process may use), "
+                         f"got {threads!r}")
 
 
 def check_model_file(path: str | os.PathLike) -> Path:
-    path = Path(path)
-    if path.is_dir():
-        raise InputError(f"{path}: is a folder, expected a model file")
-    if not path.exists():
-        raise InputError(f"{path}: no such model file")
-    return path
+    return regular_file(path, "model file")
 
 
 def _open_session(path: Path, threads: int | None) -> ort.InferenceSession:

@@ -16,6 +16,8 @@ from rtd_edge.errors import InputError
 
 REQUIRED_KEYS = ("format", "inputs", "output", "input_size", "color_order", "normalization", "changed_class")
 COLOR_ORDERS = ("BGR", "RGB")
+# Scale and offset beyond this are no normalisation of 8-bit pixels; they would overflow float32.
+MAX_NORMALIZATION = 1e6
 
 
 @dataclass(frozen=True)
@@ -64,13 +66,16 @@ def read_model_info(
         raise fail(f"not an rtd-edge model: metadata lacks {', '.join(missing)} (export it with rtd-edge export)")
 
     def value(key: str) -> str:
-        return metadata[contract.PREFIX + key]
+        text = metadata[contract.PREFIX + key]
+        if len(text) > contract.MAX_VALUE_CHARS:
+            raise fail(f"metadata {contract.PREFIX}{key} is longer than {contract.MAX_VALUE_CHARS} characters")
+        return text
 
     def json_value(key: str):
         try:
             return json.loads(value(key))
-        except json.JSONDecodeError:
-            raise fail(f"metadata {contract.PREFIX}{key} is not JSON: {value(key)!r}") from None
+        except (json.JSONDecodeError, RecursionError):  # RecursionError: nested deeper than Python's stack
+            raise fail(f"metadata {contract.PREFIX}{key} is not JSON: {value(key)[:80]!r}") from None
 
     if value("format") != contract.FORMAT_VERSION:
         raise fail(f"contract format {value('format')!r} is not supported "
@@ -78,14 +83,15 @@ def read_model_info(
 
     inputs = json_value("inputs")
     if not (isinstance(inputs, list) and len(inputs) == 2 and all(isinstance(n, str) for n in inputs)):
-        raise fail(f"metadata {contract.PREFIX}inputs must list two input names, got {value('inputs')!r}")
+        raise fail(f"metadata {contract.PREFIX}inputs must list two input names, got {value('inputs')[:80]!r}")
     size = json_value("input_size")
-    if not (isinstance(size, list) and len(size) == 2 and all(isinstance(n, int) and n > 0 for n in size)):
-        raise fail(f"metadata {contract.PREFIX}input_size must be [height, width], got {value('input_size')!r}")
+    if not (isinstance(size, list) and len(size) == 2 and all(_is_int(n, 1, contract.MAX_INPUT_SIDE) for n in size)):
+        raise fail(f"metadata {contract.PREFIX}input_size must be [height, width] of 1 to {contract.MAX_INPUT_SIDE} "
+                   f"pixels, got {value('input_size')[:80]!r}")
     norm = json_value("normalization")
-    if not (isinstance(norm, dict) and all(isinstance(norm.get(k), (int, float)) for k in ("scale", "offset"))):
-        raise fail(f"metadata {contract.PREFIX}normalization must hold numbers scale and offset, "
-                   f"got {value('normalization')!r}")
+    if not (isinstance(norm, dict) and all(_is_number(norm.get(k)) for k in ("scale", "offset"))):
+        raise fail(f"metadata {contract.PREFIX}normalization must hold numbers scale and offset "
+                   f"(finite, at most {MAX_NORMALIZATION:g} in size), got {value('normalization')[:80]!r}")
     color_order = value("color_order")
     if color_order not in COLOR_ORDERS:
         raise fail(f"colour order {color_order!r} is not supported (expected one of {', '.join(COLOR_ORDERS)})")
@@ -100,10 +106,19 @@ def read_model_info(
         scale=float(norm["scale"]),
         offset=float(norm["offset"]),
         changed_class=int(value("changed_class")),
-        precision=metadata.get(contract.PREFIX + "precision", "float32"),
+        precision=value("precision") if contract.PREFIX + "precision" in metadata else "float32",
     )
     _check_graph(info, graph_inputs, graph_outputs, fail)
     return info
+
+
+def _is_int(n, low: int, high: int) -> bool:
+    return isinstance(n, int) and not isinstance(n, bool) and low <= n <= high
+
+
+def _is_number(x) -> bool:
+    """Not bool; ``abs(x) <= limit`` is false for NaN and infinities, and exact for huge JSON integers."""
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and abs(x) <= MAX_NORMALIZATION
 
 
 def _check_graph(info: ModelInfo, graph_inputs, graph_outputs, fail) -> None:

@@ -402,7 +402,7 @@ def test_a_failed_write_leaves_the_existing_file_untouched(detector, scene, tmp_
 # --- torch-free ----------------------------------------------------------------------------------
 
 ALLOWED_IMPORTS = {"cv2", "numpy", "onnxruntime", "rtd_edge.errors", "rtd_edge.contract", "rtd_edge.fileio",
-                   "rtd_edge.runtime", "__future__"}
+                   "rtd_edge.inputs", "rtd_edge.runtime", "__future__"}
 STDLIB = set(sys.stdlib_module_names)
 
 

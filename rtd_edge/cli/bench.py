@@ -14,7 +14,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoint", type=Path, help="weights for the PyTorch eager row, when --model is .onnx")
     p.add_argument("--pair", nargs=2, type=Path, metavar=("GOAL", "CUR"),
                    help="images to time on (default: the reference fixture pair, 256x256)")
-    p.add_argument("--threads", type=int, default=2, help="threads per inference (default 2)")
+    p.add_argument("--threads", type=int, help="threads per inference (default 2, or the CPUs this process "
+                                               "may use where fewer)")
     p.add_argument("--runs", type=int, default=30, help="timed runs per configuration (default 30)")
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--json", type=Path, help="write the results as JSON")
@@ -31,14 +32,18 @@ def run(args: argparse.Namespace) -> int:
     from rtd_edge.fileio import check_output_path, write_text_atomic
     from rtd_edge.runtime.images import load_image, preprocess
 
-    if args.runs < 1 or args.threads < 1 or args.warmup < 0:
-        raise InputError("--runs and --threads must be at least 1, --warmup at least 0")
+    from rtd_edge.runtime.detector import available_cpus, check_threads
+
+    if args.runs < 1 or args.warmup < 0:
+        raise InputError("--runs must be at least 1, --warmup at least 0")
+    threads = min(2, available_cpus()) if args.threads is None else args.threads
+    check_threads(threads)
     if args.json:
         check_output_path(args.json)
     goal_path, current_path = args.pair or contract.reference_pair()
     goal, current = load_image(goal_path, "goal image"), load_image(current_path, "current image")
 
-    with configurations(args.model, args.checkpoint, args.threads) as configs:
+    with configurations(args.model, args.checkpoint, threads) as configs:
         calls = []
         for config in configs:
             detector = config.detector
@@ -49,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
             calls += [lambda d=detector, g=goal_x, c=current_x: d.logits(g, c),
                       lambda d=detector, g=goal_in: d.detect(g, current)]
         stats = time_interleaved(calls, args.runs, args.warmup)
-        results = [Result(config.name, config.backend, config.precision, args.threads, end_to_end, inference)
+        results = [Result(config.name, config.backend, config.precision, threads, end_to_end, inference)
                    for config, inference, end_to_end in zip(configs, stats[0::2], stats[1::2])]
 
     eager = next((r for r in results if r.backend == "torch"), None)

@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
         from rtd_edge.runtime.detector import Detector
 
         int8_path = output.with_suffix(".int8.onnx")
-        q = quantize_int8(output, int8_path, args.calib, Detector(output, threads=2).info, args.calib_samples)
+        q = quantize_int8(output, int8_path, args.calib, Detector(output).info, args.calib_samples)
         print(f"wrote {int8_path}: {q.quantized} layers int8, {len(q.kept_float)} kept float; mask agreement "
               f"with the float model {100 * q.agreement:.3f} % on held-out pairs (max |dp| {q.max_prob_diff:.3f})")
     return 0

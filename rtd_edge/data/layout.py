@@ -7,6 +7,7 @@ reader does not need. A mask pixel is foreground where its value is above 128.
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import cv2
@@ -14,6 +15,8 @@ import numpy as np
 
 from rtd_edge.contract import INPUT_SIZE
 from rtd_edge.errors import InputError
+from rtd_edge.inputs import open_regular_file, regular_file
+from rtd_edge.runtime.images import read_image
 
 FOLDERS = ("goal", "current", "mask")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
@@ -24,9 +27,12 @@ def _files(folder: Path) -> dict[str, Path]:
     if not folder.is_dir():
         raise InputError(f"{folder}: folder missing (a split needs {'/, '.join(FOLDERS)}/)")
     found: dict[str, Path] = {}
-    for path in sorted(folder.iterdir()):
+    for entry in sorted(os.scandir(folder), key=lambda e: e.name):
+        path = Path(entry.path)
         if path.suffix.lower() not in IMAGE_SUFFIXES or path.name.startswith("."):
             continue  # temporary files of an interrupted write, notes, etc.
+        if not entry.is_file():  # from the directory entry: no stat per file unless it is a link
+            regular_file(path, "image")  # refuses it (a FIFO would block the reader) in one line
         if path.stem in found:
             raise InputError(f"{path}: two images named {path.stem} (also {found[path.stem].name})")
         found[path.stem] = path
@@ -59,12 +65,8 @@ def _find(split_dir: Path, folder: str, name: str) -> Path:
 
 
 def _read(path: Path, flags: int) -> np.ndarray:
-    image = cv2.imread(str(path), flags)
-    if image is None:
-        raise InputError(f"{path}: not a readable image")
-    if image.shape[:2] != INPUT_SIZE:
-        raise InputError(f"{path}: is {image.shape[1]}x{image.shape[0]}, expected {INPUT_SIZE[1]}x{INPUT_SIZE[0]}")
-    return image
+    # The size is checked on the header: a file of another size is refused before it is decoded.
+    return read_image(path, flags, size=INPUT_SIZE)
 
 
 def load_sample(split_dir: str | Path, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -84,6 +86,7 @@ def load_meta(split_dir: str | Path, name: str) -> dict | None:
     if not path.exists():
         return None
     try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError) as err:
+        with open_regular_file(path, "meta file") as f:
+            return json.loads(f.read())
+    except (OSError, ValueError, RecursionError) as err:
         raise InputError(f"{path}: unreadable meta ({err})") from None
