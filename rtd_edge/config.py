@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import reprlib
 from dataclasses import dataclass
 
 from rtd_edge.contract import MAX_INPUT_SIDE
@@ -150,9 +151,16 @@ def _tuples(value):
     return tuple(tuple(x) if isinstance(x, (list, tuple)) else x for x in value)
 
 
+_SHORT = reprlib.Repr()
+_SHORT.maxlevel, _SHORT.maxstring, _SHORT.maxother = 3, 40, 40
+
+
 def _short(value) -> str:
-    text = repr(value)
-    return text if len(text) <= 80 else text[:77] + "..."
+    """A value for an error line: nesting and length cut short, as a hostile file may make them."""
+    try:
+        return _SHORT.repr(value)
+    except ValueError:  # an integer with more digits than Python converts to text
+        return f"a {type(value).__name__} too long to show"
 
 
 def _int(name: str, value, low: int, high: int) -> int:
