@@ -271,7 +271,7 @@ def checkpoint_with(**config) -> dict:
     ("serial_depths", [2, 2, 2, -1], "serial_depths must be an integer"),
     ("crpe_window", [[3, 2], [5, 3], [7, 4]], "must add up to num_heads 8"),
     ("drop_rate", float("nan"), "drop_rate must be a number in [0, 1)"),
-    ("corr_max_displacement", 10 ** 400, "corr_max_displacement must be an integer"),
+    pytest.param("corr_max_displacement", 10 ** 400, "corr_max_displacement must be an integer", id="401 digits"),
     ("fusion", {"a": 1}, "fusion must be a name"),
 ])
 def test_checkpoint_config_values_are_bounded(field, value, problem):
