@@ -63,5 +63,5 @@ def _quantize(float_model: Path, int8_path: Path, args: argparse.Namespace):
     from rtd_edge.export.quantize import quantize_int8
     from rtd_edge.runtime.detector import Detector
 
-    return quantize_int8(float_model, int8_path, args.calib, Detector(float_model, threads=2).info,
+    return quantize_int8(float_model, int8_path, args.calib, Detector(float_model).info,
                          args.calib_samples)
