@@ -11,8 +11,9 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from rtd_edge.detectors import CHECKPOINT_SUFFIXES, CheckpointBackend, default_model_path
+from rtd_edge.detectors import CheckpointBackend, default_model_path
 from rtd_edge.errors import InputError
+from rtd_edge.model_files import CHECKPOINT, require_model
 
 
 @dataclass
@@ -66,7 +67,7 @@ def configurations(model: Path | None, checkpoint: Path | None, threads: int):
             configs += onnx_configurations("bundled default", model, threads)
             if checkpoint is not None and torch_available():   # the float graph of the same weights
                 configs += exported_configurations(checkpoint, Path(scratch), threads)
-        elif model.suffix.lower() in CHECKPOINT_SUFFIXES:
+        elif require_model(model) == CHECKPOINT:
             if not torch_available():
                 raise InputError(f"{model}: benchmarking a checkpoint needs the [export] extra (torch, onnx)")
             checkpoint = model

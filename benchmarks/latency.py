@@ -66,7 +66,7 @@ class Result:
     name: str
     backend: str
     precision: str
-    threads: int
+    threads: int | None         # None: the backend's default, one per physical core
     end_to_end: Stats
     inference: Stats
 
@@ -108,7 +108,7 @@ def table(results: list[Result], eager_p50: float | None) -> str:
     for r in results:
         e = r.end_to_end
         vs_eager = f"{e.p50_ms / eager_p50:6.2f}" if eager_p50 else f"{'-':>6}"
-        lines.append(f"{r.name:<34} {r.backend:<12} {r.precision:<8} {r.threads:>3} {e.p50_ms:8.1f} "
+        lines.append(f"{r.name:<34} {r.backend:<12} {r.precision:<8} {r.threads or 'all':>3} {e.p50_ms:8.1f} "
                      f"{e.p90_ms:7.1f} {e.p99_ms:7.1f} {e.mean_ms:7.1f} {e.pairs_per_s:7.1f} "
                      f"{r.inference.p50_ms:9.1f} {e.p50_ms / PAPER_GPU_MS:6.2f} {vs_eager}")
     lines.append("times in ms; /18ms: end-to-end p50 over the paper's RTX 3090 figure; "

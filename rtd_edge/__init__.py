@@ -4,12 +4,24 @@
 imported on first use so that the torch-free runtime can import this package.
 """
 
-__version__ = "0.1.0"
+from importlib.metadata import PackageNotFoundError, version
+
+try:
+    __version__ = version("rtd-edge")
+except PackageNotFoundError:  # imported from a source tree that was never installed
+    __version__ = "unknown"
 __all__ = ["load_model", "save_checkpoint", "RTDConfig"]
 
 
 def __getattr__(name: str):
     if name in ("load_model", "save_checkpoint"):
+        try:
+            import torch  # noqa: F401
+        except ImportError:
+            from rtd_edge.torch_support import needs_torch
+
+            # Still an ImportError, so that callers who catch one keep working.
+            raise ModuleNotFoundError(needs_torch(f"rtd_edge.{name}"), name="torch") from None
         from rtd_edge import checkpoint
 
         return getattr(checkpoint, name)

@@ -27,6 +27,7 @@ import torch
 from rtd_edge.config import RTDConfig
 from rtd_edge.errors import InputError
 from rtd_edge.fileio import atomic_path
+from rtd_edge.model_files import CHECKPOINT, refuse_other_kind
 from rtd_edge.model import RTDNet
 
 FORMAT = "rtd-edge-checkpoint/1"
@@ -120,6 +121,7 @@ def read_checkpoint(path: str | os.PathLike) -> Any:
         raise InputError(f"{path}: no such checkpoint file")
     if path.stat().st_size == 0:
         raise InputError(f"{path}: empty file, not a checkpoint")
+    refuse_other_kind(path, CHECKPOINT)
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as err:

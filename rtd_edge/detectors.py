@@ -6,21 +6,10 @@ region finding are written once; only the function that turns inputs into logits
 
 from __future__ import annotations
 
-from importlib import resources
 from pathlib import Path
 
 from rtd_edge.errors import InputError, RuntimeFailure
-
-DEFAULT_MODEL = "models/default.onnx"  # inside the rtd_edge package
-CHECKPOINT_SUFFIXES = (".pt", ".pth")
-
-
-def default_model_path() -> Path:
-    resource = resources.files("rtd_edge").joinpath(*DEFAULT_MODEL.split("/"))
-    if not resource.is_file():
-        raise InputError("no default model is bundled yet; pass --model MODEL.onnx")
-    return Path(str(resource))
-
+from rtd_edge.model_files import default_model_path
 
 BACKENDS = ("onnxruntime", "openvino")
 
@@ -33,24 +22,29 @@ def add_backend_arguments(parser) -> None:
                         help="with --backend openvino: bf16 uses the CPU's AMX (not bit-exact)")
 
 
+def add_threads_argument(parser) -> None:
+    """--threads, the same in every command that runs a model."""
+    parser.add_argument("--threads", metavar="N", type=int,
+                        help="CPU threads for one inference (default: onnxruntime's choice, one per physical core)")
+
+
 def open_detector(model: Path | None, threads: int | None, backend: str = "onnxruntime",
                   precision: str = "fp32"):
-    """A detector for ``model``: ONNX via the runtime, .pt/.pth via PyTorch, None: the bundled model."""
-    from rtd_edge.runtime.detector import Detector, PairDetector, check_model_file
+    """A detector for ``model`` (ONNX via the runtime, a checkpoint via PyTorch, told by its bytes); None: the bundled model."""
+    from rtd_edge.model_files import CHECKPOINT, require_model
+    from rtd_edge.runtime.detector import Detector, PairDetector
     from rtd_edge.runtime.model_info import REFERENCE
 
+    kind = require_model(model) if model is not None else None
     if backend == "openvino":
-        if model is not None and model.suffix.lower() in CHECKPOINT_SUFFIXES:
+        if kind == CHECKPOINT:
             raise InputError(f"{model}: --backend openvino runs .onnx models; export the checkpoint first")
         from rtd_edge.openvino_backend import open_openvino
 
         return open_openvino(model or default_model_path(), threads, precision)
     if precision != "fp32":
         raise InputError(f"--precision {precision} needs --backend openvino")
-    if model is None:
-        return Detector(default_model_path(), threads)
-    if model.suffix.lower() in CHECKPOINT_SUFFIXES:
-        check_model_file(model)
+    if kind == CHECKPOINT:
         # A checkpoint carries no metadata: it is the reference network, with the reference's contract.
         return PairDetector(REFERENCE, str(model), CheckpointBackend(model, threads))
     return Detector(model, threads)

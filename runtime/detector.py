@@ -15,9 +15,10 @@ from onnxruntime.capi.onnxruntime_pybind11_state import InvalidArgument, Invalid
 
 from rtd_edge import contract
 from rtd_edge.errors import InputError, RuntimeFailure
+from rtd_edge.model_files import ONNX, check_model_file, default_model_path, refuse_other_kind
 from rtd_edge.runtime.images import ImageSource, load_image, preprocess, resize_nearest
 from rtd_edge.runtime.model_info import ModelInfo, read_model_info
-from rtd_edge.runtime.regions import Region, find_regions
+from rtd_edge.runtime.regions import Region, drop_specks, find_regions
 
 
 @dataclass
@@ -104,14 +105,16 @@ class PairDetector:
         return self._goal_cache.detect_from_goal(feeds)[0]
 
     def detect(self, goal: ImageSource | GoalFeatures, current: ImageSource,
-               threshold: float | None = None) -> DetectionResult:
+               threshold: float | None = None, min_area: int = 0) -> DetectionResult:
         """Mask of what was moved in ``current`` compared with ``goal`` (paths or arrays, any sizes).
 
         Pixels are changed where the changed class wins the argmax of the logits (a tie goes to
         the lower class index, as with ``numpy.argmax``), or, given ``threshold``, where the
-        change probability is above it.
+        change probability is above it. Regions of fewer than ``min_area`` pixels (of the
+        current image) are dropped from the mask and the regions.
         """
         check_threshold(threshold)
+        check_min_area(min_area)
         start = time.perf_counter()
         current_image = load_image(current, "current image")
         goal_x = goal if isinstance(goal, GoalFeatures) else preprocess(load_image(goal, "goal image"), self.info)
@@ -121,6 +124,7 @@ class PairDetector:
         inferred = time.perf_counter()
         probability, model_mask = decide(logits, self.info.changed_class, threshold, self.name)
         mask = resize_nearest(model_mask.view(np.uint8), current_image.shape[:2]).view(bool)
+        mask = drop_specks(mask, min_area)
         regions = find_regions(mask, probability)
         done = time.perf_counter()
         timings = {
@@ -134,16 +138,17 @@ class PairDetector:
 class Detector(PairDetector):
     """An rtd-edge ONNX model in one onnxruntime session on the CPU.
 
-    ``threads`` sets the threads one inference may use (default: onnxruntime's choice, one
-    per physical core); the graph runs its nodes one after another, so it uses no more.
-    With the goal-caching graphs beside the model (``--goal-cache``), ``encode_goal`` works.
+    ``model_path`` defaults to the bundled model. ``threads`` sets the threads one inference
+    may use (default: onnxruntime's choice, one per physical core); the graph runs its nodes
+    one after another, so it uses no more. With the goal-caching graphs beside the model
+    (``--goal-cache``), ``encode_goal`` works.
     """
 
-    def __init__(self, model_path: str | os.PathLike, threads: int | None = None):
+    def __init__(self, model_path: str | os.PathLike | None = None, threads: int | None = None):
         check_threads(threads)
-        self.model_path = Path(model_path)
+        self.model_path = Path(model_path) if model_path is not None else default_model_path()
         self.session = _open_session(self.model_path, threads)
-        name = str(model_path)
+        name = str(self.model_path)
         info = read_model_info(
             name,
             self.session.get_modelmeta().custom_metadata_map,
@@ -203,23 +208,20 @@ def check_threshold(threshold: float | None) -> None:
         raise InputError(f"threshold must be between 0 and 1, got {threshold}")
 
 
+def check_min_area(min_area: int) -> None:
+    if isinstance(min_area, bool) or not isinstance(min_area, int) or min_area < 0:
+        raise InputError(f"min_area must be a whole number of pixels, 0 or more, got {min_area!r}")
+
+
 def check_threads(threads: int | None) -> None:
     if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
         raise InputError(f"threads must be a positive integer, got {threads!r}")
 
 
-def check_model_file(path: str | os.PathLike) -> Path:
-    path = Path(path)
-    if path.is_dir():
-        raise InputError(f"{path}: is a folder, expected a model file")
-    if not path.exists():
-        raise InputError(f"{path}: no such model file")
-    return path
-
-
 def _open_session(path: Path, threads: int | None) -> ort.InferenceSession:
     if check_model_file(path).stat().st_size == 0:
         raise InputError(f"{path}: not an ONNX model (empty file)")
+    refuse_other_kind(path, ONNX, " (export it first: rtd-edge export)")
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads or 0
     options.inter_op_num_threads = 1

@@ -9,6 +9,7 @@ from __future__ import annotations
 import io
 import json
 import os
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -20,6 +21,9 @@ from rtd_edge.runtime.detector import DetectionResult
 TINT_BGR = (0, 0, 255)  # red over what was moved
 BOX_BGR = (0, 255, 0)
 TINT_ALPHA = 0.5
+LABEL_BGR = (0, 0, 0)  # black digits on the box colour
+FONT = cv2.FONT_HERSHEY_SIMPLEX
+MIN_FONT_SCALE = 0.4
 
 
 def save_mask(path: str | os.PathLike, mask: np.ndarray) -> None:
@@ -28,17 +32,48 @@ def save_mask(path: str | os.PathLike, mask: np.ndarray) -> None:
 
 
 def render_overlay(image: np.ndarray, result: DetectionResult) -> np.ndarray:
-    """The current image (BGR uint8) with the mask tinted on it and a box around each region."""
+    """The current image (BGR uint8) with the mask tinted on it, a box around each region and its label."""
     if image.shape[:2] != result.mask.shape:
         raise ValueError(f"image is {image.shape[:2]} but the mask is {result.mask.shape}")
     tinted = cv2.addWeighted(image, 1.0 - TINT_ALPHA, np.full_like(image, TINT_BGR), TINT_ALPHA, 0.0)
     overlay = np.where(result.mask[:, :, None], tinted, image)
-    # Boxes stay visible on large images: about 1 pixel per 256 of the shorter side.
-    thickness = max(1, round(min(image.shape[:2]) / 256))
-    for region in result.regions:
+    style = LabelStyle.for_image(image.shape[:2])
+    for number, region in enumerate(result.regions, start=1):
         x, y, w, h = region.bbox
-        cv2.rectangle(overlay, (x, y), (x + w - 1, y + h - 1), BOX_BGR, thickness)
+        cv2.rectangle(overlay, (x, y), (x + w - 1, y + h - 1), BOX_BGR, style.thickness)
+        _draw_label(overlay, region_label(number, region), (x, y), style)
     return overlay
+
+
+def region_label(number: int, region) -> str:
+    """What the overlay writes at a region's box: its number in the regions list and its mean probability."""
+    return f"{number} {region.mean_probability:.2f}"
+
+
+@dataclass(frozen=True)
+class LabelStyle:
+    """Box line width and label font scale for an image of a given size."""
+
+    thickness: int
+    font_scale: float
+
+    @classmethod
+    def for_image(cls, shape: tuple[int, int]) -> "LabelStyle":
+        # About 1 pixel of line per 256 of the shorter side, so boxes stay visible on large images;
+        # the font grows with it but never below a scale whose digits are still legible (~9 px tall).
+        short_side = min(shape)
+        return cls(thickness=max(1, round(short_side / 256)), font_scale=max(MIN_FONT_SCALE, short_side / 640))
+
+
+def _draw_label(overlay: np.ndarray, text: str, corner: tuple[int, int], style: LabelStyle) -> None:
+    """``text`` on a filled box above ``corner`` (below it where the top edge leaves no room)."""
+    (text_w, text_h), baseline = cv2.getTextSize(text, FONT, style.font_scale, style.thickness)
+    x, y = corner
+    height = text_h + baseline + 2
+    top = y - height if y >= height else y
+    cv2.rectangle(overlay, (x, top), (x + text_w + 2, top + height - 1), BOX_BGR, cv2.FILLED)
+    cv2.putText(overlay, text, (x + 1, top + text_h + 1), FONT, style.font_scale, LABEL_BGR, style.thickness,
+                cv2.LINE_AA)
 
 
 def save_overlay(path: str | os.PathLike, image: np.ndarray, result: DetectionResult) -> None:

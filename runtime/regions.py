@@ -51,3 +51,13 @@ def find_regions(mask: np.ndarray, probability: np.ndarray) -> list[Region]:
         for (x, y, w, h, area), (cx, cy), total in zip(stats[1:], centroids[1:], sums[1:])
     ]
     return sorted(regions, key=lambda region: -region.area)
+
+
+def drop_specks(mask: np.ndarray, min_area: int) -> np.ndarray:
+    """``mask`` without its 8-connected regions of fewer than ``min_area`` pixels."""
+    if min_area <= 1:
+        return mask
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    keep = stats[:, cv2.CC_STAT_AREA] >= min_area
+    keep[0] = False  # the background
+    return keep[labels]

@@ -37,9 +37,9 @@ def files(tmp_path):
 
 
 CASES = [
-    ("info missing", lambda f: ["info", f["missing"]], 2, "no such checkpoint"),
+    ("info missing", lambda f: ["info", f["missing"]], 2, "no such model file"),
     ("info empty", lambda f: ["info", f["empty"]], 2, "empty file"),
-    ("info text", lambda f: ["info", f["text"]], 2, "not a PyTorch checkpoint"),
+    ("info text", lambda f: ["info", f["text"]], 2, "is neither an ONNX model nor a PyTorch checkpoint"),
     ("info hostile", lambda f: ["info", f["hostile"]], 2, "refused"),
     ("info other architecture", lambda f: ["info", f["other"]], 2, "missing key"),
     ("export hostile", lambda f: ["export", f["hostile"], "-o", f["dir"] / "m.onnx"], 2, "refused"),
@@ -47,9 +47,9 @@ CASES = [
     ("export into a missing folder", lambda f: ["export", f["other"], "-o", f["dir"] / "no" / "m.onnx"], 2,
      "does not exist"),
     ("export onto its input", lambda f: ["export", f["other"], "-o", f["other"]], 2, "overwrite"),
-    ("bench not onnx", lambda f: ["bench", "--model", f["not_onnx"], "--runs", "1"], 2, "not an ONNX model"),
+    ("bench not onnx", lambda f: ["bench", "--model", f["not_onnx"], "--runs", "1"], 2, "neither an ONNX model"),
     ("bench hostile", lambda f: ["bench", "--model", f["hostile"], "--runs", "1"], 2, "refused"),
-    ("eval not onnx", lambda f: ["eval", "--model", f["not_onnx"], "--data", f["dir"]], 2, "not an ONNX model"),
+    ("eval not onnx", lambda f: ["eval", "--model", f["not_onnx"], "--data", f["dir"]], 2, "neither an ONNX model"),
     ("eval no split", lambda f: ["eval", "--model", f["not_onnx"], "--data", f["dir"], "--split", "x"], 2, ""),
     ("train missing data", lambda f: ["train", "--data", f["missing"], "--out", f["dir"] / "r"], 2, "no such"),
     ("train bad batch", lambda f: ["train", "--data", f["dir"], "--out", f["dir"] / "r", "--batch-size", "0"], 2,

@@ -13,7 +13,7 @@ import onnxruntime
 import pytest
 
 import rtd_edge.cli
-from rtd_edge import detectors
+from rtd_edge import detectors, model_files
 
 
 @pytest.fixture
@@ -59,7 +59,7 @@ def test_every_output_is_written(cli, pair, tiny_model, tmp_path, scene):
     code, stdout, err = cli(*pair, "--model", tiny_model, "-o", out["mask.png"], "--probs", out["p.npy"],
                             "--overlay", out["overlay.png"], "--json", out["r.json"])
     assert code == 0, err
-    assert stdout == ""
+    assert stdout.endswith(f"; saved to {out['mask.png']}, {out['p.npy']}, {out['overlay.png']}, {out['r.json']}\n")
     mask = cv2.imread(str(out["mask.png"]), cv2.IMREAD_UNCHANGED)
     assert mask.dtype == np.uint8 and mask.shape == (512, 512)
     expected = np.zeros((512, 512), bool)
@@ -127,7 +127,7 @@ def test_a_file_that_is_not_onnx_exits_2(cli, pair, tmp_path):
     model.write_text("not a model")
     code, _, err = cli(*pair, "--model", model)
     assert code == 2
-    assert_one_line_error(err, f"{model}: not an ONNX model")
+    assert_one_line_error(err, f"{model}: is neither an ONNX model nor a PyTorch checkpoint")
 
 
 def test_a_failing_network_exits_1(cli, pair, make_model):
@@ -137,7 +137,7 @@ def test_a_failing_network_exits_1(cli, pair, make_model):
 
 
 def test_without_a_bundled_model_asks_for_one(cli, pair, monkeypatch):
-    monkeypatch.setattr(detectors, "DEFAULT_MODEL", "models/not-shipped.onnx")
+    monkeypatch.setattr(model_files, "DEFAULT_MODEL", "models/not-shipped.onnx")
     code, _, err = cli(*pair)
     assert code == 2
     assert_one_line_error(err, "no default model is bundled yet", "--model")
@@ -147,7 +147,7 @@ def test_the_bundled_model_is_used_without_model(cli, pair, tiny_model, tmp_path
     package = tmp_path / "package"
     (package / "models").mkdir(parents=True)
     (package / "models" / "default.onnx").write_bytes(tiny_model.read_bytes())
-    monkeypatch.setattr(detectors.resources, "files", lambda name: package if name == "rtd_edge" else None)
+    monkeypatch.setattr(model_files.resources, "files", lambda name: package if name == "rtd_edge" else None)
     code, out, err = cli(*pair)
     assert code == 0, err
     assert out.startswith("2 regions")
@@ -252,7 +252,7 @@ def test_checkpoint_runs_through_the_shared_pipeline(cli, tmp_path):
 def test_base_install_runs_onnx_and_explains_checkpoints(tmp_path, pair, tiny_model, torch_blocked_env):
     env = torch_blocked_env
     checkpoint = tmp_path / "model.pth"
-    checkpoint.write_bytes(b"stand-in: never read without torch")
+    checkpoint.write_bytes(b"\x80\x02stand-in pickle: never read without torch")
     onnx_run = subprocess.run([sys.executable, "-m", "rtd_edge", "infer", *map(str, pair), "--model", str(tiny_model),
                                "-o", str(tmp_path / "m.png")], env=env, capture_output=True, text=True, timeout=120)
     assert onnx_run.returncode == 0, onnx_run.stderr

@@ -377,6 +377,7 @@ def test_overlay_tints_the_mask_and_boxes_the_regions(detector, scene):
     untouched = np.ones((256, 256), bool)
     for bx, by, bw, bh in boxes:
         untouched[by:by + bh, bx:bx + bw] = False
+        untouched[max(0, by - 20):by, bx:bx + 60] = False  # the region's label above its box
     assert np.array_equal(overlay[untouched], current[untouched])
 
 
@@ -402,7 +403,7 @@ def test_a_failed_write_leaves_the_existing_file_untouched(detector, scene, tmp_
 # --- torch-free ----------------------------------------------------------------------------------
 
 ALLOWED_IMPORTS = {"cv2", "numpy", "onnxruntime", "rtd_edge.errors", "rtd_edge.contract", "rtd_edge.fileio",
-                   "rtd_edge.runtime", "__future__"}
+                   "rtd_edge.model_files", "rtd_edge.runtime", "__future__"}
 STDLIB = set(sys.stdlib_module_names)
 
 

@@ -13,13 +13,34 @@ import sys
 
 from rtd_edge.errors import RTDError
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Every option's help ends with its default, except where there is none to show.
+
+    No "(default: None)" (the help says what happens instead), no default of a flag, and none
+    where the help already names it.
+    """
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        flag = action.nargs == 0 and not isinstance(action, argparse.BooleanOptionalAction)
+        if action.default is None or flag or "default" in text:
+            return text
+        return super()._get_help_string(action)
+
+
 def build_parser() -> argparse.ArgumentParser:
+    import functools
     import importlib
     import pkgutil
 
-    parser = argparse.ArgumentParser(prog="rtd-edge", description="Rearrangement target detection on a CPU.")
+    from rtd_edge import __version__
+
+    parser = argparse.ArgumentParser(prog="rtd-edge", description="Rearrangement target detection on a CPU.",
+                                     formatter_class=HelpFormatter)
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks instead of one-line errors")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
+                                parser_class=functools.partial(argparse.ArgumentParser, formatter_class=HelpFormatter))
     for command in pkgutil.iter_modules(__path__):
         importlib.import_module(f"{__name__}.{command.name}").register(sub)
     return parser

@@ -8,15 +8,22 @@ from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("bench", help="measure latency against the paper's 18 ms and PyTorch eager")
-    p.add_argument("--model", type=Path, help=".onnx model, or a checkpoint (exported on the fly); "
-                                              "default: the bundled model")
+    from rtd_edge.detectors import add_threads_argument
+
+    p = sub.add_parser("bench", help="measure latency against the paper's 18 ms and PyTorch eager",
+                       description="Time one goal/current pair on every configuration the model allows: "
+                                   "inference alone and end to end (read, preprocess, infer, decide, regions), "
+                                   "interleaved so that a busy machine slows all alike. A checkpoint is exported "
+                                   "to ONNX on the fly and adds the PyTorch eager row; the bundled model adds "
+                                   "the float graph of its shipped weights.")
+    p.add_argument("--model", type=Path, help=".onnx model, or a checkpoint (exported on the fly) "
+                                              "(default: the bundled model)")
     p.add_argument("--checkpoint", type=Path, help="weights for the PyTorch eager row, when --model is .onnx")
     p.add_argument("--pair", nargs=2, type=Path, metavar=("GOAL", "CUR"),
                    help="images to time on (default: the reference fixture pair, 256x256)")
-    p.add_argument("--threads", type=int, default=2, help="threads per inference (default 2)")
-    p.add_argument("--runs", type=int, default=30, help="timed runs per configuration (default 30)")
-    p.add_argument("--warmup", type=int, default=3)
+    add_threads_argument(p)
+    p.add_argument("--runs", type=int, default=30, help="timed runs per configuration")
+    p.add_argument("--warmup", type=int, default=3, help="untimed runs per configuration before the timed ones")
     p.add_argument("--json", type=Path, help="write the results as JSON")
     p.add_argument("--require-faster-than-eager", action="store_true",
                    help="exit 1 unless every ONNX Runtime configuration beats PyTorch eager end to end")
@@ -29,10 +36,12 @@ def run(args: argparse.Namespace) -> int:
     from rtd_edge.benchmarks.latency import PAPER_GPU_MS, Result, machine, table, time_interleaved
     from rtd_edge.errors import InputError, RuntimeFailure
     from rtd_edge.fileio import check_output_path, write_text_atomic
+    from rtd_edge.runtime.detector import check_threads
     from rtd_edge.runtime.images import load_image, preprocess
 
-    if args.runs < 1 or args.threads < 1 or args.warmup < 0:
-        raise InputError("--runs and --threads must be at least 1, --warmup at least 0")
+    check_threads(args.threads)
+    if args.runs < 1 or args.warmup < 0:
+        raise InputError("--runs must be at least 1, --warmup at least 0")
     if args.json:
         check_output_path(args.json)
     goal_path, current_path = args.pair or contract.reference_pair()

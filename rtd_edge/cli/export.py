@@ -7,10 +7,13 @@ from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("export", help="export a checkpoint to a verified ONNX model")
+    p = sub.add_parser("export", help="export a checkpoint to a verified ONNX model",
+                       description="Export a checkpoint (the authors' .pth or an rtd-edge .pt) to ONNX with the "
+                                   "model's input contract in its metadata, and verify the graph against PyTorch "
+                                   "before keeping it. Optionally also the goal-caching graphs and an int8 model.")
     p.add_argument("checkpoint", help="authors' state_dict or rtd-edge checkpoint")
     p.add_argument("-o", "--output", help="ONNX file to write (default: CKPT with .onnx)")
-    p.add_argument("--opset", type=int, default=20, help="ONNX opset, 18 or newer (default 20)")
+    p.add_argument("--opset", type=int, default=20, help="ONNX opset, 18 or newer")
     p.add_argument("--no-fuse", dest="fuse", action="store_false",
                    help="export the network as trained, without the exact inference rewrites")
     p.add_argument("--goal-cache", action="store_true",
@@ -19,7 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--int8", action="store_true",
                    help="also write an int8 model (OUTPUT with .int8.onnx), calibrated on --calib")
     p.add_argument("--calib", type=Path, help="dataset folder whose pairs calibrate the int8 model")
-    p.add_argument("--calib-samples", type=int, default=64, help="calibration pairs (default 64)")
+    p.add_argument("--calib-samples", type=int, default=64, help="calibration pairs")
     p.set_defaults(func=run)
 
 

@@ -1,7 +1,8 @@
 """``rtd-edge infer``: mark what was moved between a goal image and a current image.
 
     rtd-edge infer goal.png now.png                      one line: regions, % changed, time
-    rtd-edge infer goal.png now.png -o moved.png         the mask, 0/255, at now.png's size
+    rtd-edge infer goal.png now.png -o moved.png         the mask, 0/255, at now.png's size; the same line
+                                                         ending "saved to moved.png"
     rtd-edge infer goals/ nows/ -o masks/                every file name found in both folders
 
 In folder mode every output option names a folder: ``-o`` and ``--overlay`` get NAME.png,
@@ -18,7 +19,7 @@ import sys
 from dataclasses import dataclass, fields
 from pathlib import Path
 
-from rtd_edge.detectors import add_backend_arguments, open_detector
+from rtd_edge.detectors import add_backend_arguments, add_threads_argument, open_detector
 from rtd_edge.errors import InputError, RuntimeFailure
 
 
@@ -28,8 +29,9 @@ def register(subparsers) -> None:
         "infer",
         help="mark what was moved between a goal image and a current image",
         description="Mark what was moved between a goal image and a current image (or two folders of them).",
-        epilog="Without an output option, prints a one-line summary. Given two folders, pairs their files by "
-               "name, and each output option names a folder that gets NAME.png (mask, overlay), NAME.npy or NAME.json.",
+        epilog="Prints one line per pair: regions, % changed, time, and where its results were saved (--quiet: "
+               "nothing). Given two folders, pairs their files by name, and each output option names a folder "
+               "that gets NAME.png (mask, overlay), NAME.npy or NAME.json.",
     )
     parser.add_argument("goal", metavar="GOAL", type=Path, help="the room as it should be (image or folder)")
     parser.add_argument("current", metavar="CUR", type=Path, help="the room as it is now (image or folder)")
@@ -45,7 +47,11 @@ def register(subparsers) -> None:
     parser.add_argument("--json", metavar="R.json", type=Path, help="write the regions and timings as JSON")
     parser.add_argument("--threshold", metavar="T", type=float,
                         help="changed where the change probability exceeds T (default: the argmax of the logits)")
-    parser.add_argument("--threads", metavar="N", type=int, help="CPU threads for one inference (default: all cores)")
+    parser.add_argument("--min-area", metavar="N", type=int, default=0,
+                        help="drop regions of fewer than N pixels (of CUR) from the mask and the regions")
+    parser.add_argument("-q", "--quiet", action="store_true",
+                        help="print nothing on success (warnings and errors still go to stderr)")
+    add_threads_argument(parser)
     add_backend_arguments(parser)
     parser.set_defaults(func=run)
 
@@ -69,10 +75,11 @@ class Outputs:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rtd_edge.runtime.detector import check_threads, check_threshold
+    from rtd_edge.runtime.detector import check_min_area, check_threads, check_threshold
 
     check_threshold(args.threshold)
     check_threads(args.threads)
+    check_min_area(args.min_area)
     outputs = Outputs(mask=args.output, probs=args.probs, overlay=args.overlay, json=args.json)
     if args.goal.is_dir() or args.current.is_dir():
         return _run_folders(args, outputs)
@@ -86,12 +93,11 @@ def _run_pair(args: argparse.Namespace, outputs: Outputs) -> int:
     goal = load_image(args.goal)
     current = load_image(args.current)
     detector = open_detector(args.model, args.threads, args.backend, args.precision)
-    result = detector.detect(goal, current, threshold=args.threshold)
-    if outputs.given():
-        _save(outputs, current, result, goal=str(args.goal), current=str(args.current),
-              model=detector.name, threshold=args.threshold)
-    else:
-        print(summary(result))
+    result = detector.detect(goal, current, threshold=args.threshold, min_area=args.min_area)
+    _save(outputs, current, result, goal=str(args.goal), current=str(args.current),
+          model=detector.name, threshold=args.threshold, min_area=args.min_area)
+    if not args.quiet:
+        print(summary(result) + saved_to(outputs))
     return 0
 
 
@@ -119,15 +125,16 @@ def _run_folders(args: argparse.Namespace, outputs: Outputs) -> int:
 
     failures: list[Exception] = []
     # The bar goes to stderr and only on a terminal; warnings are written above it.
-    for name in tqdm(names, desc="pairs", unit="pair", disable=None):
+    for name in tqdm(names, desc="pairs", unit="pair", disable=True if args.quiet else None):
         try:
             current = load_image(current_dir / name)
-            result = detector.detect(load_image(goal_dir / name), current, threshold=args.threshold)
-            if outputs.given():
-                _save(outputs.for_pair(Path(name).stem), current, result, goal=str(goal_dir / name),
-                      current=str(current_dir / name), model=detector.name, threshold=args.threshold)
-            else:
-                tqdm.write(f"{name}: {summary(result)}", file=sys.stdout)
+            result = detector.detect(load_image(goal_dir / name), current, threshold=args.threshold,
+                                     min_area=args.min_area)
+            written = outputs.for_pair(Path(name).stem)
+            _save(written, current, result, goal=str(goal_dir / name), current=str(current_dir / name),
+                  model=detector.name, threshold=args.threshold, min_area=args.min_area)
+            if not args.quiet:
+                tqdm.write(f"{name}: {summary(result)}{saved_to(written)}", file=sys.stdout)
         except (InputError, RuntimeFailure) as err:
             failures.append(err)
             tqdm.write(f"rtd-edge infer: warning: skipped {name}: {err}", file=sys.stderr)
@@ -164,6 +171,12 @@ def summary(result) -> str:
     )
 
 
+def saved_to(outputs: Outputs) -> str:
+    """The end of a pair's line: where its results went (nothing where none was asked for)."""
+    paths = [str(path) for path in outputs.given().values()]
+    return f"; saved to {', '.join(paths)}" if paths else ""
+
+
 def _save(outputs: Outputs, current_image, result, **report_extra) -> None:
     from rtd_edge.runtime import outputs as save
 
@@ -195,9 +208,15 @@ def _check_output_files(outputs: Outputs, inputs: tuple[Path, ...]) -> None:
 
 def _check_output_folders(outputs: Outputs, inputs: tuple[Path, ...], names: list[str]) -> None:
     """Before any work: output folders are folders (or can be made), apart from the inputs, and names do not clash."""
+    from rtd_edge.runtime.images import IMAGE_SUFFIXES
+
     for kind, folder in outputs.given().items():
         if folder.exists() and not folder.is_dir():
             raise InputError(f"{folder}: exists and is not a folder (in folder mode --{kind} names a folder)")
+        # A file name here is a mistake, not a wish for a folder called single.png.
+        if not folder.exists() and folder.suffix.lower() in (*IMAGE_SUFFIXES, ".npy", ".json"):
+            raise InputError(f"{folder}: looks like a file name, but in folder mode --{kind} names a folder "
+                             f"that gets one file per pair")
         _refuse_inputs(folder, inputs)
     if outputs.mask and outputs.overlay and outputs.mask.resolve() == outputs.overlay.resolve():
         raise InputError(f"{outputs.mask}: masks and overlays would overwrite each other; give two folders")

@@ -1,30 +1,46 @@
-"""``rtd-edge info CKPT``: what a checkpoint holds and what its network costs."""
+"""``rtd-edge info MODEL``: what a checkpoint or an ONNX model holds."""
 
 from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("info", help="describe a checkpoint: parameters, multiply-adds, config, unused keys")
-    p.add_argument("checkpoint", help="authors' state_dict (.pth) or rtd-edge checkpoint (.pt)")
+    p = sub.add_parser("info", help="describe a checkpoint or an ONNX model",
+                       description="Describe a model file, told apart by its bytes. A checkpoint: parameters, "
+                                   "multiply-adds (counted on the network), config and the keys its forward pass "
+                                   "does not use (needs torch). An ONNX model: its input contract, precision, "
+                                   "opset, inputs and outputs, the checkpoint it came from and its goal-caching "
+                                   "graphs (torch-free).")
+    p.add_argument("model", metavar="MODEL", type=Path,
+                   help="authors' state_dict (.pth), rtd-edge checkpoint (.pt) or rtd-edge ONNX model (.onnx)")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from rtd_edge.model_files import ONNX, require_model
+
+    describe = describe_onnx if require_model(args.model) == ONNX else describe_checkpoint
+    report, lines = describe(args.model)
+    print(json.dumps(report, indent=2, default=str) if args.json else "\n".join(lines))
+    return 0
+
+
+def describe_checkpoint(path: Path) -> tuple[dict, list[str]]:
     from rtd_edge.torch_support import require_torch
 
     require_torch("info")
     from rtd_edge.checkpoint import build_model, load_checkpoint
     from rtd_edge.complexity import count_macs, count_parameters
 
-    ckpt = load_checkpoint(args.checkpoint)
-    model = build_model(ckpt, args.checkpoint)
+    ckpt = load_checkpoint(path)
+    model = build_model(ckpt, str(path))
     macs = count_macs(model, model.cfg.input_size)
     report = {
-        "checkpoint": str(args.checkpoint),
+        "checkpoint": str(path),
         "format": ckpt.format,
         "parameters": count_parameters(model),
         "input_size": list(model.cfg.input_size),
@@ -33,16 +49,65 @@ def run(args: argparse.Namespace) -> int:
         "unused_keys": ckpt.unused_keys,
         "meta": ckpt.meta,
     }
-    if args.json:
-        print(json.dumps(report, indent=2, default=str))
-        return 0
     h, w = model.cfg.input_size
-    print(f"checkpoint      {args.checkpoint} ({ckpt.format} format)")
-    print(f"parameters      {report['parameters']:,} ({report['parameters'] / 1e6:.2f} M)")
     by_op = ", ".join(f"{op} {n / 1e9:.2f} G" for op, n in macs.items() if op != "total")
-    print(f"multiply-adds   {macs['total'] / 1e9:.2f} G per {h}x{w} pair ({by_op})")
-    print("config          " + json.dumps(model.cfg.to_dict()))
-    print(f"unused keys     {len(ckpt.unused_keys)}" + (": " + ", ".join(ckpt.unused_keys) if ckpt.unused_keys else ""))
+    lines = [
+        f"checkpoint      {path} ({ckpt.format} format)",
+        f"parameters      {report['parameters']:,} ({report['parameters'] / 1e6:.2f} M)",
+        f"multiply-adds   {macs['total'] / 1e9:.2f} G per {h}x{w} pair ({by_op})",
+        "config          " + json.dumps(model.cfg.to_dict()),
+        f"unused keys     {len(ckpt.unused_keys)}" + (": " + ", ".join(ckpt.unused_keys) if ckpt.unused_keys else ""),
+    ]
     if ckpt.meta:
-        print("meta            " + json.dumps(ckpt.meta, default=str))
-    return 0
+        lines.append("meta            " + json.dumps(ckpt.meta, default=str))
+    return report, lines
+
+
+def describe_onnx(path: Path) -> tuple[dict, list[str]]:
+    from rtd_edge import contract
+    from rtd_edge.model_files import onnx_opsets
+    from rtd_edge.runtime.detector import Detector
+
+    # Opening it checks its contract against its graph and its goal-caching graphs' source.
+    detector = Detector(path, threads=1)
+    info = detector.info
+    metadata = detector.session.get_modelmeta().custom_metadata_map
+    siblings = [p for p in contract.goal_cache_paths(path) if p.is_file()]
+    report = {
+        "model": str(path),
+        "size_bytes": path.stat().st_size,
+        "precision": info.precision,
+        "opsets": onnx_opsets(path),
+        "inputs": {arg.name: arg.shape for arg in detector.session.get_inputs()},
+        "outputs": {arg.name: arg.shape for arg in detector.session.get_outputs()},
+        "input_size": list(info.input_size),
+        "color_order": info.color_order,
+        "normalization": {"scale": info.scale, "offset": info.offset},
+        "changed_class": info.changed_class,
+        "source_sha256": metadata.get(contract.PREFIX + "source_sha256"),
+        "config": metadata.get(contract.PREFIX + "config"),
+        "goal_cache": [str(p) for p in siblings] if detector.caches_goals else [],
+    }
+    h, w = info.input_size
+    opsets = ", ".join(f"{domain or 'ai.onnx'} {version}" for domain, version in report["opsets"].items())
+    lines = [
+        f"ONNX model      {path} ({report['size_bytes'] / 1e6:.1f} MB, {info.precision}, opset {opsets})",
+        "inputs          " + ", ".join(f"{name} {shape}" for name, shape in report["inputs"].items()),
+        "outputs         " + ", ".join(f"{name} {shape}" for name, shape in report["outputs"].items()),
+        f"contract        {h}x{w} {info.color_order}, x * {info.scale:g} {'-' if info.offset < 0 else '+'} "
+        f"{abs(info.offset):g}, "
+        f"class {info.changed_class} = changed",
+        f"source          sha256 {report['source_sha256'] or 'not recorded'}",
+        "goal cache      " + _goal_cache_line(report["goal_cache"], siblings),
+    ]
+    if report["config"]:
+        lines.append("config          " + report["config"])
+    return report, lines
+
+
+def _goal_cache_line(used: list[str], present: list[Path]) -> str:
+    if used:
+        return ", ".join(used)
+    if present:
+        return f"incomplete: only {present[0]} (export again with --goal-cache)"
+    return "none (export with --goal-cache to encode a goal once)"

@@ -20,9 +20,9 @@ def register(subparsers) -> None:
     parser.add_argument("out", type=Path, help="output folder")
     for split, n in DEFAULT_COUNTS.items():
         parser.add_argument(f"--{split}", type=int, default=n, metavar="N",
-                            help=f"samples in the {split} split (default {n}; 0 skips it)")
-    parser.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
-    parser.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+                            help=f"samples in the {split} split (0 skips it)")
+    parser.add_argument("--seed", type=int, default=0, help="dataset seed")
+    parser.add_argument("--workers", type=int, default=2, help="worker processes")
     parser.add_argument("--preview", action="store_true", help="also write OUT/preview.png, a contact sheet")
     parser.set_defaults(func=run)
 
@@ -39,4 +39,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"{args.out}: {sum(counts.values())} samples; statistics in {args.out / 'dataset.json'}")
     all_stats = stats["statistics"]["all"]
     print(f"targets per kind: {all_stats['targets_per_kind']}; mean mask cover {all_stats['mask_cover']['mean']:.4f}")
+    preview = args.out / "preview.png"
+    if args.preview and preview.is_file():
+        print(f"preview in {preview}")
     return 0

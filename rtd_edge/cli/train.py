@@ -12,8 +12,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train the network (a recipe; resumable to the step)",
                        description="Train on a dataset folder. --recipe paper is the authors' released code; "
                                    "--recipe cpu the small-budget recipe (rtd_edge/recipes.py). Options left "
-                                   "out take the recipe's value.",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                   "out take the recipe's value.")
     p.add_argument("--data", required=True, help="dataset folder with train/ and valid/ splits")
     p.add_argument("--out", required=True, help="run folder: state.pt, best.pt, log.jsonl, curves.png")
     p.add_argument("--variant", choices=list(VARIANTS), default="paper", help="the paper's Table 2 variants")

@@ -1,0 +1,150 @@
+"""What kind of model file a path holds, told from its bytes rather than its name.
+
+A user may pass an ONNX model where a checkpoint is expected (or the other way round), or a
+file of neither kind under either suffix. Each loader asks ``model_kind`` first, so the one
+line it prints calls the file by what it is instead of by the way its own parser failed.
+Torch-free: reads a few bytes, and for ONNX walks the top level of the protobuf.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import zipfile
+from importlib import resources
+from pathlib import Path
+
+from rtd_edge.errors import InputError
+
+ONNX = "an ONNX model"
+CHECKPOINT = "a PyTorch checkpoint"
+
+# ModelProto's field numbers (onnx.proto): ir_version and graph are in every model; and
+# OperatorSetIdProto's, an opset_import entry's.
+_IR_VERSION, _GRAPH, _OPSET_IMPORT = 1, 7, 8
+_DOMAIN, _VERSION = 1, 2
+_PICKLE_PROTOCOL = b"\x80"          # pickle protocol 2 and up: the legacy torch.save format
+_ZIP = b"PK\x03\x04"                 # torch.save's zip format holds ARCHIVE/data.pkl
+_VARINT, _FIXED64, _LENGTH_DELIMITED, _FIXED32 = 0, 1, 2, 5
+
+DEFAULT_MODEL = "models/default.onnx"  # inside the rtd_edge package
+
+
+def default_model_path() -> Path:
+    """The bundled model, which ``Detector()`` and every command without --model use."""
+    resource = resources.files("rtd_edge").joinpath(*DEFAULT_MODEL.split("/"))
+    if not resource.is_file():
+        raise InputError("no default model is bundled yet; pass --model MODEL.onnx")
+    return Path(str(resource))
+
+
+def model_kind(path: str | os.PathLike) -> str | None:
+    """ONNX, CHECKPOINT or None (neither, or unreadable) for an existing file."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4)
+            if head.startswith(_PICKLE_PROTOCOL):
+                return CHECKPOINT
+            if head == _ZIP:
+                return CHECKPOINT if _is_torch_zip(path) else None
+            f.seek(0)
+            return ONNX if _is_onnx(f, os.fstat(f.fileno()).st_size) else None
+    except OSError:
+        return None
+
+
+def refuse_other_kind(path: str | os.PathLike, wanted: str, hint: str = "") -> None:
+    """InputError when ``path`` is recognisably the other kind of model file than ``wanted``.
+
+    A file of neither kind passes: the loader then says why it cannot read it.
+    """
+    kind = model_kind(path)
+    if kind is not None and kind != wanted:
+        raise InputError(f"{path}: is {kind}, not {wanted}{hint}")
+
+
+def check_model_file(path: str | os.PathLike) -> Path:
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{path}: is a folder, expected a model file")
+    if not path.exists():
+        raise InputError(f"{path}: no such model file")
+    return path
+
+
+def require_model(path: str | os.PathLike) -> str:
+    """The kind of ``path``, where either kind will do; InputError naming the file otherwise."""
+    path = check_model_file(path)
+    kind = model_kind(path)
+    if kind is None:
+        empty = "empty file, " if path.stat().st_size == 0 else "is "
+        raise InputError(f"{path}: {empty}neither {ONNX} nor {CHECKPOINT}")
+    return kind
+
+
+def _is_torch_zip(path: str | os.PathLike) -> bool:
+    try:
+        with zipfile.ZipFile(path) as archive:
+            return any(name.endswith("/data.pkl") or name == "data.pkl" for name in archive.namelist())
+    except (zipfile.BadZipFile, OSError):
+        return False
+
+
+def onnx_opsets(path: str | os.PathLike) -> dict[str, int]:
+    """The operator sets an ONNX model imports, domain ("" for the default one) -> version."""
+    opsets = {}
+    with open(path, "rb") as f:
+        for field, payload in _fields(f, os.fstat(f.fileno()).st_size, read=(_OPSET_IMPORT,)):
+            if field == _OPSET_IMPORT:
+                entry = dict(_fields(io.BytesIO(payload), len(payload), read=(_DOMAIN,)))
+                opsets[entry.get(_DOMAIN, b"").decode("utf-8", "replace")] = entry.get(_VERSION, 0)
+    return opsets
+
+
+def _is_onnx(f, size: int) -> bool:
+    """Whether the file parses, at its top level, as protobuf fields ending exactly at EOF, ir_version and graph among them."""
+    try:
+        seen = {field for field, _ in _fields(f, size)}
+    except ValueError:
+        return False
+    return {_IR_VERSION, _GRAPH} <= seen
+
+
+def _fields(f, size: int, read: tuple[int, ...] = ()):
+    """(field number, value) of each top-level protobuf field: varints as int, the bytes of length-delimited
+    fields listed in ``read``, None for others (skipped unread). ValueError where the bytes are not protobuf."""
+    while f.tell() < size:
+        tag = _read_varint(f)
+        field, wire_type = tag >> 3, tag & 7
+        if field == 0:
+            raise ValueError("field number 0")
+        if wire_type == _VARINT:
+            yield field, _read_varint(f)
+        elif wire_type == _LENGTH_DELIMITED:
+            length = _read_varint(f)
+            if f.tell() + length > size:
+                raise ValueError("field runs past the end")
+            if field in read:
+                yield field, f.read(length)
+            else:
+                f.seek(length, os.SEEK_CUR)
+                yield field, None
+        elif wire_type in (_FIXED64, _FIXED32):
+            f.seek(8 if wire_type == _FIXED64 else 4, os.SEEK_CUR)
+            yield field, None
+        else:
+            raise ValueError(f"wire type {wire_type}")
+    if f.tell() != size:
+        raise ValueError("fields run past the end")
+
+
+def _read_varint(f) -> int:
+    value = 0
+    for shift in range(0, 64, 7):
+        byte = f.read(1)
+        if not byte:
+            raise ValueError("truncated varint")
+        value |= (byte[0] & 0x7F) << shift
+        if byte[0] < 0x80:
+            return value
+    raise ValueError("varint longer than 64 bits")
