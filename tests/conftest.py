@@ -90,6 +90,47 @@ def build_model(
     return path
 
 
+def build_goal_cache(model_path: Path, input_size=(256, 256)) -> tuple[Path, Path]:
+    """Tiny goal-caching graphs beside a "diff" model at ``model_path`` (see contract.goal_cache_paths).
+
+    The goal lane copies the goal into each of the four maps; detect-from-goal averages them back
+    and computes the "diff" graph's logits, so a cached goal detects what the pair model does.
+    """
+    import onnx
+    from onnx import TensorProto, helper
+
+    h, w = input_size
+    image = [1, 3, h, w]
+    features = list(contract.GOAL_FEATURES)
+    goal_name, current_name = contract.INPUT_NAMES
+    goal_lane = helper.make_graph(
+        [helper.make_node("Identity", [goal_name], [name]) for name in features], "tiny_goal_lane",
+        [helper.make_tensor_value_info(goal_name, TensorProto.FLOAT, image)],
+        [helper.make_tensor_value_info(name, TensorProto.FLOAT, image) for name in features])
+    detect = helper.make_graph(
+        [helper.make_node("Sum", features, ["total"]),
+         helper.make_node("Mul", ["total", "quarter"], ["goal"]),
+         helper.make_node("Sub", ["goal", current_name], ["d"]),
+         helper.make_node("Abs", ["d"], ["ad"]),
+         helper.make_node("ReduceMean", ["ad"], ["md"], axes=[1], keepdims=1),
+         helper.make_node("Sub", ["md", "margin"], ["change"]),
+         helper.make_node("Sub", ["change", "change"], ["zero"]),
+         helper.make_node("Concat", ["zero", "change"], [contract.OUTPUT_NAME], axis=1)],
+        "tiny_detect_from_goal",
+        [helper.make_tensor_value_info(n, TensorProto.FLOAT, image) for n in [*features, current_name]],
+        [helper.make_tensor_value_info(contract.OUTPUT_NAME, TensorProto.FLOAT, [1, 2, h, w])],
+        [helper.make_tensor("quarter", TensorProto.FLOAT, [], [0.25]),
+         helper.make_tensor("margin", TensorProto.FLOAT, [], [DIFF_MARGIN])])
+    paths = contract.goal_cache_paths(model_path)
+    for graph, path in zip((goal_lane, detect), paths):
+        model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+        model.ir_version = 8
+        helper.set_model_props(model, contract_metadata(input_size=input_size))
+        onnx.checker.check_model(model)
+        onnx.save(model, str(path))
+    return paths
+
+
 @pytest.fixture(scope="session")
 def tiny_model(tmp_path_factory) -> Path:
     """The contract's default model: 256 x 256, BGR, x / 128 - 1, class 1 = changed."""

@@ -73,5 +73,8 @@ def test_bf16_needs_openvino_and_checkpoints_need_export(tiny_model, tmp_path):
 
     with pytest.raises(InputError, match="needs --backend openvino"):
         open_detector(tiny_model, 1, precision="bf16")
+    import torch
+
+    torch.save({"w": torch.zeros(1)}, tmp_path / "m.pt")
     with pytest.raises(InputError, match="export the checkpoint first"):
         open_detector(tmp_path / "m.pt", 1, backend="openvino")

@@ -43,7 +43,8 @@ def register(subparsers) -> None:
     parser.add_argument("--probs", metavar="P.npy", type=Path,
                         help="write the float32 change probabilities at the model's resolution")
     parser.add_argument("--overlay", metavar="O.png", type=Path,
-                        help="write CUR with the mask and region boxes drawn on it")
+                        help="write CUR with the mask tinted and each region boxed, labelled with its number and "
+                             "mean probability")
     parser.add_argument("--json", metavar="R.json", type=Path, help="write the regions and timings as JSON")
     parser.add_argument("--threshold", metavar="T", type=float,
                         help="changed where the change probability exceeds T (default: the argmax of the logits)")

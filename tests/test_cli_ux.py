@@ -1,0 +1,272 @@
+"""What a new user meets: printed confirmations, help texts, --version, file kinds, specks, labels."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import shutil
+import subprocess
+import sys
+import zipfile
+from importlib.metadata import version
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+import rtd_edge.cli
+from conftest import build_goal_cache
+from rtd_edge import model_files
+from rtd_edge.errors import InputError
+from rtd_edge.model_files import CHECKPOINT, ONNX, default_model_path, model_kind, onnx_opsets
+from rtd_edge.runtime import Detector, render_overlay
+from rtd_edge.runtime.outputs import MIN_FONT_SCALE, LabelStyle, region_label
+from test_infer_cli import cli, folders, pair  # noqa: F401  (fixtures)
+
+SUMMARY = r"\d+ regions?, \d+\.\d% changed, \d+ ms \(preprocess \d+, inference \d+, postprocess \d+\)"
+
+
+def run_cli(capsys, *args):
+    code = rtd_edge.cli.main([str(a) for a in args])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+# --- 1: the Python API ---------------------------------------------------------------------------
+
+def test_detector_without_a_path_opens_the_bundled_model():
+    detector = Detector(threads=1)
+    assert detector.model_path == default_model_path()
+    assert detector.name == str(default_model_path())
+
+
+def test_load_model_without_torch_gives_the_install_hint(torch_blocked_env):
+    run = subprocess.run([sys.executable, "-c", "import rtd_edge; rtd_edge.load_model('ckpt.pth')"],
+                         env=torch_blocked_env, capture_output=True, text=True, timeout=60)
+    assert run.returncode == 1
+    assert run.stderr.strip().splitlines()[-1] == (
+        "ModuleNotFoundError: rtd_edge.load_model needs PyTorch: install the [train] or [export] extra "
+        "(pip install 'rtd-edge[train]')")
+
+
+# --- 2: confirmation of what was written ---------------------------------------------------------
+
+def test_a_pair_with_outputs_prints_its_summary_and_where_it_went(cli, pair, tiny_model, tmp_path):
+    mask, report, overlay = tmp_path / "m.png", tmp_path / "r.json", tmp_path / "o.png"
+    code, out, err = cli(*pair, "--model", tiny_model, "-o", mask, "--json", report, "--overlay", overlay)
+    assert code == 0, err
+    assert re.fullmatch(SUMMARY + re.escape(f"; saved to {mask}, {overlay}, {report}") + "\n", out)
+
+
+def test_quiet_prints_nothing(cli, pair, tiny_model, tmp_path):
+    code, out, err = cli(*pair, "--model", tiny_model, "-o", tmp_path / "m.png", "--quiet")
+    assert code == 0, err
+    assert out == "" and (tmp_path / "m.png").is_file()
+
+
+def test_folder_mode_prints_one_line_per_pair_with_its_files(cli, folders, tiny_model, tmp_path):
+    masks = tmp_path / "masks"
+    code, out, err = cli(*folders, "--model", tiny_model, "-o", masks)
+    assert code == 0, err
+    lines = out.splitlines()
+    assert len(lines) == 2
+    for line, name in zip(lines, ("a", "b")):
+        assert re.fullmatch(f"{name}.png: " + SUMMARY + re.escape(f"; saved to {masks / (name + '.png')}"), line)
+    code, out, _ = cli(*folders, "--model", tiny_model, "-o", masks, "-q")
+    assert code == 0 and out == ""
+
+
+def test_make_dataset_prints_the_preview_path(capsys, tmp_path, monkeypatch):
+    import rtd_edge.sim
+
+    def fake_make_dataset(out, counts, seed, workers, preview):
+        (out / "preview.png").parent.mkdir(parents=True, exist_ok=True)
+        (out / "preview.png").write_bytes(b"png")
+        return {"statistics": {"all": {"targets_per_kind": {}, "mask_cover": {"mean": 0.0}}}}
+
+    monkeypatch.setattr(rtd_edge.sim, "make_dataset", fake_make_dataset)
+    code, out, err = run_cli(capsys, "make-dataset", tmp_path / "d", "--train", 1, "--valid", 0, "--test", 0,
+                             "--preview")
+    assert code == 0, err
+    assert out.splitlines()[-1] == f"preview in {tmp_path / 'd' / 'preview.png'}"
+
+
+# --- 4: file kinds -------------------------------------------------------------------------------
+
+@pytest.fixture
+def checkpoint(tmp_path):
+    path = tmp_path / "weights.pt"
+    torch.save({"w": torch.zeros(2)}, path)
+    return path
+
+
+def test_kinds_are_told_by_bytes_not_names(tmp_path, tiny_model, checkpoint):
+    onnx_named_pt = shutil.copy(tiny_model, tmp_path / "model.pt")
+    checkpoint_named_onnx = shutil.copy(checkpoint, tmp_path / "weights.onnx")
+    legacy = tmp_path / "legacy.pth"
+    torch.save({"w": torch.zeros(2)}, legacy, _use_new_zipfile_serialization=False)
+    other_zip = tmp_path / "other.pt"
+    with zipfile.ZipFile(other_zip, "w") as archive:
+        archive.writestr("readme.txt", "not a checkpoint")
+    text = tmp_path / "notes.onnx"
+    text.write_text("hello\n")
+    assert model_kind(onnx_named_pt) == ONNX
+    assert model_kind(checkpoint_named_onnx) == CHECKPOINT
+    assert model_kind(legacy) == CHECKPOINT
+    assert model_kind(other_zip) is None
+    assert model_kind(text) is None
+
+
+def test_an_onnx_model_given_as_a_checkpoint_is_called_one(capsys, tmp_path, tiny_model):
+    code, _, err = run_cli(capsys, "export", tiny_model, "-o", tmp_path / "out.onnx")
+    assert code == 2
+    assert err.strip() == f"rtd-edge export: error: {tiny_model}: is an ONNX model, not a PyTorch checkpoint"
+
+
+def test_a_checkpoint_given_as_an_onnx_model_is_called_one(checkpoint):
+    with pytest.raises(InputError) as err:
+        Detector(checkpoint)
+    assert str(err.value).startswith(f"{checkpoint}: is a PyTorch checkpoint, not an ONNX model")
+
+
+def test_a_file_of_neither_kind_is_called_neither(capsys, pair, tmp_path):
+    junk = tmp_path / "model.pt"
+    junk.write_bytes(b"\x00\x01 not a model")
+    code, _, err = run_cli(capsys, "infer", *pair, "--model", junk)
+    assert code == 2
+    assert err.strip() == f"rtd-edge infer: error: {junk}: is neither an ONNX model nor a PyTorch checkpoint"
+
+
+def test_info_describes_an_onnx_model(capsys, tmp_path, tiny_model):
+    model = shutil.copy(tiny_model, tmp_path / "model.onnx")
+    code, out, err = run_cli(capsys, "info", model)
+    assert code == 0, err
+    lines = out.splitlines()
+    size_mb = model.stat().st_size / 1e6
+    assert lines[0] == f"ONNX model      {model} ({size_mb:.1f} MB, float32, opset ai.onnx 17)"
+    assert lines[1] == "inputs          goal [1, 3, 256, 256], current [1, 3, 256, 256]"
+    assert lines[2] == "outputs         logits [1, 2, 256, 256]"
+    assert lines[3] == "contract        256x256 BGR, x * 0.0078125 - 1, class 1 = changed"
+    assert lines[4] == "source          sha256 " + "0" * 64
+    assert lines[5].startswith("goal cache      none")
+    assert "pickled" not in out
+
+
+def test_info_lists_the_goal_cache_graphs_as_json(capsys, tmp_path, tiny_model):
+    model = shutil.copy(tiny_model, tmp_path / "model.onnx")
+    goal_lane, detect = build_goal_cache(model)
+    code, out, err = run_cli(capsys, "info", model, "--json")
+    assert code == 0, err
+    report = json.loads(out)
+    assert report["goal_cache"] == [str(goal_lane), str(detect)]
+    assert report["opsets"] == onnx_opsets(model) == {"": 17}
+    assert report["precision"] == "float32" and report["size_bytes"] == model.stat().st_size
+
+
+# --- 5, 6: --version and help texts --------------------------------------------------------------
+
+def test_version_prints_the_package_version(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        rtd_edge.cli.main(["--version"])
+    assert exit_.value.code == 0
+    assert capsys.readouterr().out == f"rtd-edge {version('rtd-edge')}\n"
+
+
+def subcommands() -> dict[str, argparse.ArgumentParser]:
+    parser = rtd_edge.cli.build_parser()
+    action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return dict(action.choices)
+
+
+@pytest.mark.parametrize("name", sorted(subcommands()))
+def test_every_command_and_option_is_described_with_its_default(name):
+    parser = subcommands()[name]
+    assert parser.description, f"{name} has no description"
+    text = parser.format_help()
+    assert "(default: None)" not in text
+    for action in parser._actions:
+        if isinstance(action, argparse._HelpAction):
+            continue
+        assert action.help, f"{name} {action.option_strings or action.dest} has no help"
+        shown = parser._get_formatter()._get_help_string(action) % {"default": action.default}
+        flag = action.nargs == 0 and not isinstance(action, argparse.BooleanOptionalAction)
+        if action.option_strings and action.default is not None and not flag:
+            assert shown.count("default") == 1, f"{name} {action.option_strings}: {shown!r}"
+
+
+def test_train_help_shows_each_default_once(capsys):
+    with pytest.raises(SystemExit):
+        rtd_edge.cli.main(["train", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "--epochs EPOCHS epochs in all (the cosine schedule spans them) (default: 100)" in text
+    assert "--warmup-steps WARMUP_STEPS linear warm-up steps (default: the recipe's) --patience" in text
+
+
+def test_threads_means_the_same_in_every_command():
+    threads = {name: next(a for a in parser._actions if "--threads" in a.option_strings)
+               for name, parser in subcommands().items()
+               if any("--threads" in a.option_strings for a in parser._actions)}
+    assert set(threads) == {"bench", "eval", "infer"}
+    assert len({(a.help, a.default, a.type) for a in threads.values()}) == 1
+
+
+# --- 8: a file name as a folder --------------------------------------------------------------------
+
+def test_folder_mode_refuses_an_output_folder_named_like_a_file(cli, folders, tiny_model, tmp_path):
+    code, _, err = cli(*folders, "--model", tiny_model, "-o", tmp_path / "single.png")
+    assert code == 2
+    assert err.strip().splitlines()[-1] == (
+        f"rtd-edge infer: error: {tmp_path / 'single.png'}: looks like a file name, but in folder mode "
+        "--mask names a folder that gets one file per pair")
+    assert not (tmp_path / "single.png").exists()
+
+
+# --- 9: specks and labels --------------------------------------------------------------------------
+
+def test_min_area_drops_smaller_regions_from_mask_and_regions(tiny_model, scene):
+    goal, current, boxes = scene
+    detector = Detector(tiny_model, threads=1)
+    areas = [w * h for _, _, w, h in boxes]
+    everything = detector.detect(goal, current)
+    assert sorted(r.area for r in everything.regions) == sorted(areas)
+    kept = detector.detect(goal, current, min_area=min(areas) + 1)
+    assert [r.area for r in kept.regions] == [max(areas)]
+    assert kept.mask.sum() == max(areas)
+    at_the_limit = detector.detect(goal, current, min_area=min(areas))
+    assert np.array_equal(at_the_limit.mask, everything.mask)
+
+
+def test_infer_min_area_reaches_the_report(cli, pair, tiny_model, tmp_path, scene):
+    smallest = min(w * h for _, _, w, h in scene[2]) * 4      # the current image is twice the size
+    code, out, err = cli(*pair, "--model", tiny_model, "--json", tmp_path / "r.json", "--min-area", smallest + 1)
+    assert code == 0, err
+    assert out.startswith("1 region, ")
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert report["min_area"] == smallest + 1 and len(report["regions"]) == 1
+    code, _, err = cli(*pair, "--model", tiny_model, "--min-area", -1)
+    assert code == 2 and "min_area" in err
+
+
+def test_the_overlay_labels_each_box_with_its_number_and_probability(tiny_model, scene):
+    goal, current, boxes = scene
+    result = Detector(tiny_model, threads=1).detect(goal, current)
+    assert region_label(1, result.regions[0]) == f"1 {result.regions[0].mean_probability:.2f}"
+    overlay = render_overlay(current, result)
+    x, y, _, _ = result.regions[0].bbox
+    label = overlay[:y, x:x + 40]
+    rows_drawn = np.flatnonzero((label != current[:y, x:x + 40]).any(axis=(1, 2)))
+    assert len(rows_drawn) >= 10      # a legible label above the box, not a stray pixel
+
+
+def test_labels_grow_with_the_image_and_stay_legible_when_small():
+    small, large = LabelStyle.for_image((64, 96)), LabelStyle.for_image((2048, 4096))
+    assert small.font_scale == MIN_FONT_SCALE and small.thickness == 1
+    assert large.font_scale > small.font_scale and large.thickness > small.thickness
+    (_, digit_height), _ = cv2.getTextSize("1 0.99", cv2.FONT_HERSHEY_SIMPLEX, small.font_scale, small.thickness)
+    assert digit_height >= 8
+
+
+def test_model_kind_of_an_unreadable_path_is_none(tmp_path):
+    assert model_files.model_kind(tmp_path / "absent.onnx") is None
