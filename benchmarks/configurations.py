@@ -57,8 +57,11 @@ def torch_available() -> bool:
 
 
 @contextlib.contextmanager
-def configurations(model: Path | None, checkpoint: Path | None, threads: int):
-    """The configurations for ``--model`` / ``--checkpoint`` (temporary exports live as long as the block)."""
+def configurations(model: Path | None, checkpoint: Path | None, threads: int | None, log=print):
+    """The configurations for ``--model`` / ``--checkpoint`` (temporary exports live as long as the block).
+
+    ``log`` gets a line before each long step (an export on the fly takes about a minute).
+    """
     with tempfile.TemporaryDirectory(prefix="rtd-bench-") as scratch:
         configs = []
         if model is None:
@@ -66,12 +69,12 @@ def configurations(model: Path | None, checkpoint: Path | None, threads: int):
             checkpoint = checkpoint or bundled_weights(model)
             configs += onnx_configurations("bundled default", model, threads)
             if checkpoint is not None and torch_available():   # the float graph of the same weights
-                configs += exported_configurations(checkpoint, Path(scratch), threads)
+                configs += exported_configurations(checkpoint, Path(scratch), threads, log)
         elif require_model(model) == CHECKPOINT:
             if not torch_available():
                 raise InputError(f"{model}: benchmarking a checkpoint needs the [export] extra (torch, onnx)")
             checkpoint = model
-            configs += exported_configurations(checkpoint, Path(scratch), threads)
+            configs += exported_configurations(checkpoint, Path(scratch), threads, log)
         else:
             configs += onnx_configurations(model.name, model, threads)
         if checkpoint is not None and torch_available():
@@ -92,11 +95,12 @@ def openvino_configurations(path: Path, threads: int) -> list[Configuration]:
                                            open_openvino(path, threads, p))]
 
 
-def exported_configurations(checkpoint: Path, scratch: Path, threads: int) -> list[Configuration]:
+def exported_configurations(checkpoint: Path, scratch: Path, threads: int | None, log=print) -> list[Configuration]:
     """The float ONNX graph of ``checkpoint``, exported (and verified) into ``scratch``, on each backend."""
     from rtd_edge.export.onnx_export import export_onnx
 
     onnx_path = scratch / "float.onnx"
+    log(f"exporting the float graphs of {checkpoint} (pair and goal-caching, verified against PyTorch)")
     export_onnx(checkpoint, onnx_path, goal_cache=True)
     return onnx_configurations("onnxruntime fp32", onnx_path, threads) + openvino_configurations(onnx_path, threads)
 

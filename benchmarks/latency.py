@@ -36,17 +36,19 @@ def _stats(ms: np.ndarray) -> Stats:
 
 
 def time_interleaved(fns: list[Callable[[], object]], runs: int, warmup: int = 3,
-                     rounds: int = ROUNDS) -> list[Stats]:
+                     rounds: int = ROUNDS, after_call: Callable[[], object] = lambda: None) -> list[Stats]:
     """Time each call ``runs`` times, in ``rounds`` blocks taken in turn (fn 1, fn 2, ..., fn 1, ...).
 
     On a shared machine a burst of load then slows one block of each configuration at most,
     not all of one configuration's runs, so medians measured side by side stay comparable.
     Each block is consecutive calls of one configuration: backends that keep their threads
     spinning after a call (OpenMP, onnxruntime) disturb only the first call of the next block.
+    ``after_call`` runs after each call, outside the timed span (a progress bar's update).
     """
     for fn in fns:
         for _ in range(warmup):
             fn()
+            after_call()
     rounds = max(1, min(rounds, runs))
     blocks = [len(b) for b in np.array_split(np.arange(runs), rounds)]
     times: list[list[float]] = [[] for _ in fns]
@@ -56,6 +58,7 @@ def time_interleaved(fns: list[Callable[[], object]], runs: int, warmup: int = 3
                 start = time.perf_counter()
                 fn()
                 samples.append(time.perf_counter() - start)
+                after_call()
     return [_stats(np.asarray(samples) * 1e3) for samples in times]
 
 

@@ -270,3 +270,21 @@ def test_labels_grow_with_the_image_and_stay_legible_when_small():
 
 def test_model_kind_of_an_unreadable_path_is_none(tmp_path):
     assert model_files.model_kind(tmp_path / "absent.onnx") is None
+
+
+# --- 3: long steps say what they do; bars only on a terminal --------------------------------------
+
+def test_bench_says_what_it_times_on_a_terminal_only(capsys, monkeypatch, tiny_model):
+    code, out, err = run_cli(capsys, "bench", "--model", tiny_model, "--runs", 1, "--warmup", 0)
+    assert code == 0 and err == "" and tiny_model.name in out      # a pipe: the table alone
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
+    code, _, err = run_cli(capsys, "bench", "--model", tiny_model, "--runs", 1, "--warmup", 0)
+    assert code == 0
+    assert err.splitlines()[0] == f"rtd-edge bench: timing 1 configuration, 0 + 1 runs each, in turns: {tiny_model.name}"
+    assert "bench: 100%" in err                                     # the bar, on a terminal
+
+
+def test_eval_draws_no_bar_into_a_pipe(capsys, tiny_model, toy_dataset):
+    code, out, err = run_cli(capsys, "eval", "--model", tiny_model, "--data", toy_dataset)
+    assert code == 0, err
+    assert "evaluating test" not in err and "pixel-difference threshold" not in err

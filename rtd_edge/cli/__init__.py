@@ -13,6 +13,13 @@ import sys
 
 from rtd_edge.errors import RTDError
 
+def progress(command: str, message: str) -> None:
+    """A line saying what a long step is doing, for a person at a terminal (like a progress bar, never
+    into a log or a pipe, where the command's result lines and one-line errors stand alone)."""
+    if sys.stderr.isatty():
+        print(f"rtd-edge {command}: {message}", file=sys.stderr)
+
+
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
     """Every option's help ends with its default, except where there is none to show.
 

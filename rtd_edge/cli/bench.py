@@ -31,9 +31,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
     from rtd_edge import contract
     from rtd_edge.benchmarks.configurations import configurations
     from rtd_edge.benchmarks.latency import PAPER_GPU_MS, Result, machine, table, time_interleaved
+    from rtd_edge.cli import progress
     from rtd_edge.errors import InputError, RuntimeFailure
     from rtd_edge.fileio import check_output_path, write_text_atomic
     from rtd_edge.runtime.detector import check_threads
@@ -47,7 +50,10 @@ def run(args: argparse.Namespace) -> int:
     goal_path, current_path = args.pair or contract.reference_pair()
     goal, current = load_image(goal_path, "goal image"), load_image(current_path, "current image")
 
-    with configurations(args.model, args.checkpoint, args.threads) as configs:
+    def log(message: str) -> None:
+        progress("bench", message)
+
+    with configurations(args.model, args.checkpoint, args.threads, log=log) as configs:
         calls = []
         for config in configs:
             detector = config.detector
@@ -57,7 +63,12 @@ def run(args: argparse.Namespace) -> int:
             current_x = preprocess(current, detector.info)
             calls += [lambda d=detector, g=goal_x, c=current_x: d.logits(g, c),
                       lambda d=detector, g=goal_in: d.detect(g, current)]
-        stats = time_interleaved(calls, args.runs, args.warmup)
+        log(f"timing {len(configs)} configuration{'s' if len(configs) != 1 else ''}, "
+            f"{args.warmup} + {args.runs} runs each, in turns: "
+            + ", ".join(config.name for config in configs))
+        # The bar goes to stderr and only on a terminal, never into a log or a pipe.
+        with tqdm(total=len(calls) * (args.warmup + args.runs), desc="bench", unit="call", disable=None) as bar:
+            stats = time_interleaved(calls, args.runs, args.warmup, after_call=bar.update)
         results = [Result(config.name, config.backend, config.precision, args.threads, end_to_end, inference)
                    for config, inference, end_to_end in zip(configs, stats[0::2], stats[1::2])]
 

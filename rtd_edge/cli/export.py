@@ -30,6 +30,7 @@ def run(args: argparse.Namespace) -> int:
     from rtd_edge.torch_support import require_torch
 
     require_torch("export")
+    from rtd_edge.cli import progress
     from rtd_edge.errors import InputError
     from rtd_edge.export.onnx_export import export_onnx
 
@@ -38,6 +39,9 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--int8 needs --calib DATA_DIR, a dataset folder ({args.calib} is not one)")
     if args.calib_samples < 1:
         raise InputError(f"--calib-samples must be at least 1, got {args.calib_samples}")
+    graphs = f"{output} and its goal-caching graphs" if args.goal_cache else str(output)
+    progress("export", f"exporting {args.checkpoint} to {graphs}, then verifying against PyTorch "
+                       "(a minute or so on a CPU)")
     report = export_onnx(args.checkpoint, output, opset=args.opset, fuse=args.fuse, goal_cache=args.goal_cache)
     print(report.table())
     print(f"wrote {output} (verified against PyTorch on {len(report.checks)} pairs)")
@@ -49,6 +53,7 @@ def run(args: argparse.Namespace) -> int:
         from rtd_edge.runtime.detector import Detector
 
         int8_path = output.with_suffix(".int8.onnx")
+        progress("export", f"calibrating {int8_path} on {args.calib}, then checking it on held-out pairs")
         q = quantize_int8(output, int8_path, args.calib, Detector(output, threads=2).info, args.calib_samples)
         print(f"wrote {int8_path}: {q.quantized} layers int8, {len(q.kept_float)} kept float; mask agreement "
               f"with the float model {100 * q.agreement:.3f} % on held-out pairs (max |dp| {q.max_prob_diff:.3f})")
