@@ -36,17 +36,19 @@ def _stats(ms: np.ndarray) -> Stats:
 
 
 def time_interleaved(fns: list[Callable[[], object]], runs: int, warmup: int = 3,
-                     rounds: int = ROUNDS) -> list[Stats]:
+                     rounds: int = ROUNDS, after_call: Callable[[], object] = lambda: None) -> list[Stats]:
     """Time each call ``runs`` times, in ``rounds`` blocks taken in turn (fn 1, fn 2, ..., fn 1, ...).
 
     On a shared machine a burst of load then slows one block of each configuration at most,
     not all of one configuration's runs, so medians measured side by side stay comparable.
     Each block is consecutive calls of one configuration: backends that keep their threads
     spinning after a call (OpenMP, onnxruntime) disturb only the first call of the next block.
+    ``after_call`` runs after each call, outside the timed span (a progress bar's update).
     """
     for fn in fns:
         for _ in range(warmup):
             fn()
+            after_call()
     rounds = max(1, min(rounds, runs))
     blocks = [len(b) for b in np.array_split(np.arange(runs), rounds)]
     times: list[list[float]] = [[] for _ in fns]
@@ -56,6 +58,7 @@ def time_interleaved(fns: list[Callable[[], object]], runs: int, warmup: int = 3
                 start = time.perf_counter()
                 fn()
                 samples.append(time.perf_counter() - start)
+                after_call()
     return [_stats(np.asarray(samples) * 1e3) for samples in times]
 
 
@@ -66,7 +69,7 @@ class Result:
     name: str
     backend: str
     precision: str
-    threads: int
+    threads: int | None         # None: the backend's default, one per physical core
     end_to_end: Stats
     inference: Stats
 
@@ -108,7 +111,7 @@ def table(results: list[Result], eager_p50: float | None) -> str:
     for r in results:
         e = r.end_to_end
         vs_eager = f"{e.p50_ms / eager_p50:6.2f}" if eager_p50 else f"{'-':>6}"
-        lines.append(f"{r.name:<34} {r.backend:<12} {r.precision:<8} {r.threads:>3} {e.p50_ms:8.1f} "
+        lines.append(f"{r.name:<34} {r.backend:<12} {r.precision:<8} {r.threads or 'all':>3} {e.p50_ms:8.1f} "
                      f"{e.p90_ms:7.1f} {e.p99_ms:7.1f} {e.mean_ms:7.1f} {e.pairs_per_s:7.1f} "
                      f"{r.inference.p50_ms:9.1f} {e.p50_ms / PAPER_GPU_MS:6.2f} {vs_eager}")
     lines.append("times in ms; /18ms: end-to-end p50 over the paper's RTX 3090 figure; "

@@ -18,7 +18,8 @@ import numpy as np
 
 from rtd_edge import contract
 from rtd_edge.errors import InputError, RuntimeFailure
-from rtd_edge.runtime.detector import GoalCache, PairDetector, check_model_file, check_same_source, check_threads
+from rtd_edge.model_files import check_model_file
+from rtd_edge.runtime.detector import GoalCache, PairDetector, check_same_source, check_threads
 from rtd_edge.runtime.model_info import read_model_info
 
 PRECISIONS = {"fp32": "f32", "bf16": "bf16"}

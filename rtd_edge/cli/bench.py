@@ -8,16 +8,22 @@ from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("bench", help="measure latency against the paper's 18 ms and PyTorch eager")
-    p.add_argument("--model", type=Path, help=".onnx model, or a checkpoint (exported on the fly); "
-                                              "default: the bundled model")
+    from rtd_edge.detectors import add_threads_argument
+
+    p = sub.add_parser("bench", help="measure latency against the paper's 18 ms and PyTorch eager",
+                       description="Time one goal/current pair on every configuration the model allows: "
+                                   "inference alone and end to end (read, preprocess, infer, decide, regions), "
+                                   "interleaved so that a busy machine slows all alike. A checkpoint is exported "
+                                   "to ONNX on the fly and adds the PyTorch eager row; the bundled model adds "
+                                   "the float graph of its shipped weights.")
+    p.add_argument("--model", type=Path, help=".onnx model, or a checkpoint (exported on the fly) "
+                                              "(default: the bundled model)")
     p.add_argument("--checkpoint", type=Path, help="weights for the PyTorch eager row, when --model is .onnx")
     p.add_argument("--pair", nargs=2, type=Path, metavar=("GOAL", "CUR"),
                    help="images to time on (default: the reference fixture pair, 256x256)")
-    p.add_argument("--threads", type=int, help="threads per inference (default 2, or the CPUs this process "
-                                               "may use where fewer)")
-    p.add_argument("--runs", type=int, default=30, help="timed runs per configuration (default 30)")
-    p.add_argument("--warmup", type=int, default=3)
+    add_threads_argument(p)
+    p.add_argument("--runs", type=int, default=30, help="timed runs per configuration")
+    p.add_argument("--warmup", type=int, default=3, help="untimed runs per configuration before the timed ones")
     p.add_argument("--json", type=Path, help="write the results as JSON")
     p.add_argument("--require-faster-than-eager", action="store_true",
                    help="exit 1 unless every ONNX Runtime configuration beats PyTorch eager end to end")
@@ -25,25 +31,30 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
     from rtd_edge import contract
     from rtd_edge.benchmarks.configurations import configurations
     from rtd_edge.benchmarks.latency import PAPER_GPU_MS, Result, machine, table, time_interleaved
-    from rtd_edge.errors import InputError, RuntimeFailure
+    from rtd_edge.cli import progress
     from rtd_edge.detectors import model_files
+    from rtd_edge.errors import InputError, RuntimeFailure
     from rtd_edge.fileio import check_outputs, write_text_atomic
-    from rtd_edge.runtime.detector import available_cpus, check_threads
+    from rtd_edge.runtime.detector import check_threads
     from rtd_edge.runtime.images import load_image, preprocess
 
+    check_threads(args.threads)
     if args.runs < 1 or args.warmup < 0:
         raise InputError("--runs must be at least 1, --warmup at least 0")
-    threads = min(2, available_cpus()) if args.threads is None else args.threads
-    check_threads(threads)
     goal_path, current_path = args.pair or contract.reference_pair()
     check_outputs([args.json] if args.json else [],
                   inputs=[*model_files(args.model), args.checkpoint, *(args.pair or ())])
     goal, current = load_image(goal_path, "goal image"), load_image(current_path, "current image")
 
-    with configurations(args.model, args.checkpoint, threads) as configs:
+    def log(message: str) -> None:
+        progress("bench", message)
+
+    with configurations(args.model, args.checkpoint, args.threads, log=log) as configs:
         calls = []
         for config in configs:
             detector = config.detector
@@ -53,8 +64,13 @@ def run(args: argparse.Namespace) -> int:
             current_x = preprocess(current, detector.info)
             calls += [lambda d=detector, g=goal_x, c=current_x: d.logits(g, c),
                       lambda d=detector, g=goal_in: d.detect(g, current)]
-        stats = time_interleaved(calls, args.runs, args.warmup)
-        results = [Result(config.name, config.backend, config.precision, threads, end_to_end, inference)
+        log(f"timing {len(configs)} configuration{'s' if len(configs) != 1 else ''}, "
+            f"{args.warmup} + {args.runs} runs each, in turns: "
+            + ", ".join(config.name for config in configs))
+        # The bar goes to stderr and only on a terminal, never into a log or a pipe.
+        with tqdm(total=len(calls) * (args.warmup + args.runs), desc="bench", unit="call", disable=None) as bar:
+            stats = time_interleaved(calls, args.runs, args.warmup, after_call=bar.update)
+        results = [Result(config.name, config.backend, config.precision, args.threads, end_to_end, inference)
                    for config, inference, end_to_end in zip(configs, stats[0::2], stats[1::2])]
 
     eager = next((r for r in results if r.backend == "torch"), None)

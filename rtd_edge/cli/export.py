@@ -7,10 +7,13 @@ from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("export", help="export a checkpoint to a verified ONNX model")
+    p = sub.add_parser("export", help="export a checkpoint to a verified ONNX model",
+                       description="Export a checkpoint (the authors' .pth or an rtd-edge .pt) to ONNX with the "
+                                   "model's input contract in its metadata, and verify the graph against PyTorch "
+                                   "before keeping it. Optionally also the goal-caching graphs and an int8 model.")
     p.add_argument("checkpoint", help="authors' state_dict or rtd-edge checkpoint")
     p.add_argument("-o", "--output", help="ONNX file to write (default: CKPT with .onnx)")
-    p.add_argument("--opset", type=int, default=20, help="ONNX opset, 18 or newer (default 20)")
+    p.add_argument("--opset", type=int, default=20, help="ONNX opset, 18 or newer")
     p.add_argument("--no-fuse", dest="fuse", action="store_false",
                    help="export the network as trained, without the exact inference rewrites")
     p.add_argument("--goal-cache", action="store_true",
@@ -19,7 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--int8", action="store_true",
                    help="also write an int8 model (OUTPUT with .int8.onnx), calibrated on --calib")
     p.add_argument("--calib", type=Path, help="dataset folder whose pairs calibrate the int8 model")
-    p.add_argument("--calib-samples", type=int, default=64, help="calibration pairs (default 64)")
+    p.add_argument("--calib-samples", type=int, default=64, help="calibration pairs")
     p.set_defaults(func=run)
 
 
@@ -27,6 +30,7 @@ def run(args: argparse.Namespace) -> int:
     from rtd_edge.torch_support import require_torch
 
     require_torch("export")
+    from rtd_edge.cli import progress
     from rtd_edge.contract import goal_cache_paths
     from rtd_edge.errors import InputError
     from rtd_edge.export.onnx_export import export_onnx
@@ -44,6 +48,9 @@ def run(args: argparse.Namespace) -> int:
         check_calibration_data(args.calib)
     written = [output, *(goal_cache_paths(output) if args.goal_cache else ()), *([int8_path] if args.int8 else ())]
     check_outputs(written, inputs=[args.checkpoint], input_dirs=[args.calib] if args.int8 else [])
+    graphs = f"{output} and its goal-caching graphs" if args.goal_cache else str(output)
+    progress("export", f"exporting {args.checkpoint} to {graphs}, then verifying against PyTorch "
+                       "(a minute or so on a CPU)")
     with OutputSet() as staged:   # the float model is written only with its int8 model, when asked for
         report = export_onnx(args.checkpoint, output, opset=args.opset, fuse=args.fuse, goal_cache=args.goal_cache)
         q = _quantize(staged.staged(output), int8_path, args) if args.int8 else None
@@ -60,8 +67,10 @@ def run(args: argparse.Namespace) -> int:
 
 def _quantize(float_model: Path, int8_path: Path, args: argparse.Namespace):
     """The int8 model of ``float_model`` (not yet in its place) into ``int8_path``."""
+    from rtd_edge.cli import progress
     from rtd_edge.export.quantize import quantize_int8
     from rtd_edge.runtime.detector import Detector
 
+    progress("export", f"calibrating {int8_path} on {args.calib}, then checking it on held-out pairs")
     return quantize_int8(float_model, int8_path, args.calib, Detector(float_model).info,
                          args.calib_samples)
