@@ -9,7 +9,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from rtd_edge.errors import InputError, RuntimeFailure
-from rtd_edge.model_files import default_model_path
+from rtd_edge.model_files import CHECKPOINT, default_model_path, model_kind
+
 
 def model_files(model: Path | None) -> list[Path]:
     """The files opening ``model`` reads (None: the bundled one), to keep outputs off them:
@@ -21,7 +22,7 @@ def model_files(model: Path | None) -> list[Path]:
             model = default_model_path()
         except InputError:   # open_detector says so, in its turn
             return []
-    if model.suffix.lower() in CHECKPOINT_SUFFIXES:
+    if not model.is_file() or model_kind(model) == CHECKPOINT:
         return [model]
     return [model, *goal_cache_paths(model)]
 
@@ -46,10 +47,11 @@ def add_threads_argument(parser) -> None:
 def open_detector(model: Path | None, threads: int | None, backend: str = "onnxruntime",
                   precision: str = "fp32"):
     """A detector for ``model`` (ONNX via the runtime, a checkpoint via PyTorch, told by its bytes); None: the bundled model."""
-    from rtd_edge.model_files import CHECKPOINT, require_model
-    from rtd_edge.runtime.detector import Detector, PairDetector
+    from rtd_edge.model_files import require_model
+    from rtd_edge.runtime.detector import Detector, PairDetector, check_threads
     from rtd_edge.runtime.model_info import REFERENCE
 
+    check_threads(threads)
     kind = require_model(model) if model is not None else None
     if backend == "openvino":
         if kind == CHECKPOINT:

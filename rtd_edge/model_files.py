@@ -50,7 +50,7 @@ def model_kind(path: str | os.PathLike) -> str | None:
                 return CHECKPOINT if _is_torch_zip(path) else None
             f.seek(0)
             return ONNX if _is_onnx(f, os.fstat(f.fileno()).st_size) else None
-    except OSError:
+    except (OSError, InputError):   # missing, unreadable or not a regular file: no kind
         return None
 
 
