@@ -9,7 +9,7 @@ from __future__ import annotations
 from importlib import resources
 from pathlib import Path
 
-from rtd_edge.errors import InputError, RuntimeFailure
+from rtd_edge.errors import InputError, RuntimeFailure, first_line
 
 DEFAULT_MODEL = "models/default.onnx"  # inside the rtd_edge package
 CHECKPOINT_SUFFIXES = (".pt", ".pth")
@@ -83,4 +83,4 @@ class CheckpointBackend:
             with torch.inference_mode():
                 return self.model(x).float().numpy()
         except RuntimeError as err:
-            raise RuntimeFailure(f"{self.name}: inference failed ({str(err).splitlines()[0]})") from None
+            raise RuntimeFailure(f"{self.name}: inference failed ({first_line(err)})") from None

@@ -21,3 +21,16 @@ class RuntimeFailure(RTDError):
     """The input was fine but the work failed (verification failed, out of memory): exit 1."""
 
     exit_code = 1
+
+
+def first_line(error: BaseException | str, skip: tuple[str, ...] = ()) -> str:
+    """The first line of an error's message worth showing in a one-line error.
+
+    Blank lines and lines starting with one of ``skip`` (a library's own location prefix, say)
+    are passed over; an exception with nothing left gives its type's name, so this never fails.
+    """
+    lines = [line.strip() for line in str(error).splitlines()]
+    shown = [line for line in lines if line and not line.startswith(skip)]
+    if shown:
+        return shown[0]
+    return type(error).__name__ if isinstance(error, BaseException) else ""

@@ -14,7 +14,7 @@ import onnxruntime as ort
 from onnxruntime.capi.onnxruntime_pybind11_state import InvalidArgument, InvalidProtobuf
 
 from rtd_edge import contract
-from rtd_edge.errors import InputError, RuntimeFailure
+from rtd_edge.errors import InputError, RuntimeFailure, first_line
 from rtd_edge.runtime.images import ImageSource, load_image, preprocess, resize_nearest
 from rtd_edge.runtime.model_info import ModelInfo, read_model_info
 from rtd_edge.runtime.regions import Region, find_regions
@@ -237,5 +237,4 @@ def _open_session(path: Path, threads: int | None) -> ort.InferenceSession:
 
 def _ort_reason(err: Exception) -> str:
     """onnxruntime's first line without its '[ONNXRuntimeError] : 7 : INVALID_PROTOBUF : Load model from X failed:'."""
-    lines = str(err).strip().splitlines() or [type(err).__name__]
-    return re.sub(r"^\[ONNXRuntimeError\] : \d+ : \w+ : (Load model from .* failed:)?", "", lines[0])
+    return re.sub(r"^\[ONNXRuntimeError\] : \d+ : \w+ : (Load model from .* failed:)?", "", first_line(err))

@@ -9,16 +9,23 @@ install without torch.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import traceback
 
-from rtd_edge.errors import RTDError
+from rtd_edge.errors import RTDError, first_line
+
+# 128 + SIGPIPE: what a shell reports for a process that a closed pipe ended.
+EXIT_STDOUT_CLOSED = 141
+
 
 def build_parser() -> argparse.ArgumentParser:
     import importlib
     import pkgutil
 
     parser = argparse.ArgumentParser(prog="rtd-edge", description="Rearrangement target detection on a CPU.")
-    parser.add_argument("--debug", action="store_true", help="show tracebacks instead of one-line errors")
+    parser.add_argument("--debug", action="store_true",
+                        help="also print the traceback of an error (the exit code stays the same)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for command in pkgutil.iter_modules(__path__):
         importlib.import_module(f"{__name__}.{command.name}").register(sub)
@@ -29,26 +36,42 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
+        sys.stdout.flush()   # so that a reader gone away shows here, not at interpreter exit
+        return code
+    except BrokenPipeError:
+        return stdout_closed()
     except RTDError as err:
-        if args.debug:
-            raise
-        print(f"rtd-edge {args.command}: error: {err}", file=sys.stderr)
-        return err.exit_code
+        return fail(args, f"error: {err}", err.exit_code)
     except KeyboardInterrupt:
         print(f"rtd-edge {args.command}: interrupted", file=sys.stderr)
         return 130
     except MemoryError:
-        if args.debug:
-            raise
-        print(f"rtd-edge {args.command}: error: out of memory", file=sys.stderr)
-        return 1
+        return fail(args, "error: out of memory", 1)
     except Exception as err:  # a bug of ours: still one line, with the way to see more
-        if args.debug:
-            raise
-        print(f"rtd-edge {args.command}: internal error: {type(err).__name__}: {err} (rerun with --debug)",
-              file=sys.stderr)
-        return 1
+        more = "" if args.debug else " (rerun with --debug)"
+        return fail(args, f"internal error: {type(err).__name__}: {first_line(err)}{more}", 1)
+
+
+def fail(args: argparse.Namespace, message: str, exit_code: int) -> int:
+    """One line on stderr (after the traceback with --debug); the exit code is the same either way."""
+    if args.debug:
+        traceback.print_exc()
+    print(f"rtd-edge {args.command}: {message}", file=sys.stderr)
+    return exit_code
+
+
+def stdout_closed() -> int:
+    """The reader of our output went away (``rtd-edge info x | head -1``): stop without a word.
+
+    As Python's signal documentation recommends: point stdout at devnull so that the flush at
+    exit cannot fail again, and exit as a process ended by SIGPIPE would (128 + 13).
+    """
+    try:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    except (AttributeError, OSError, ValueError):   # stdout replaced by an object without a file
+        pass
+    return EXIT_STDOUT_CLOSED
 
 
 if __name__ == "__main__":
