@@ -25,11 +25,15 @@ from typing import Any
 import torch
 
 from rtd_edge.config import RTDConfig
-from rtd_edge.errors import InputError
+from rtd_edge.errors import InputError, first_line
 from rtd_edge.fileio import atomic_path
 from rtd_edge.model import RTDNet
 
 FORMAT = "rtd-edge-checkpoint/1"
+
+# The dtypes a weight may be stored in; loading computes in float32. Integer buffers (BatchNorm's
+# num_batches_tracked) must keep their own dtype.
+FLOAT_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
 
 # Modules of the authors' Model that its forward pass never uses.
 AUTHORS_UNUSED = re.compile(
@@ -76,9 +80,32 @@ def map_authors_key(key: str) -> str | None:
 
 
 def is_authors_state_dict(obj: Any) -> bool:
-    return isinstance(obj, dict) and obj.get("format") != FORMAT and all(
-        isinstance(v, torch.Tensor) for v in obj.values()
-    )
+    return isinstance(obj, dict) and obj.get("format") != FORMAT and is_tensor_mapping(obj)
+
+
+def is_tensor_mapping(obj: Any) -> bool:
+    return isinstance(obj, dict) and all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in obj.items())
+
+
+def check_dtype(source: str, key: str, value: torch.Tensor, wanted: torch.dtype, model: str) -> None:
+    """A weight in any floating dtype where ``model`` holds floats; otherwise exactly ``wanted``."""
+    if wanted.is_floating_point:
+        if value.dtype not in FLOAT_DTYPES:
+            raise InputError(f"{source}: key {key!r} holds {value.dtype}, {model} needs floating-point weights")
+    elif value.dtype != wanted:
+        raise InputError(f"{source}: key {key!r} holds {value.dtype}, {model} needs {wanted}")
+
+
+def strip_data_parallel_prefix(state: dict[str, torch.Tensor], source: str) -> dict[str, torch.Tensor]:
+    """Keys without DataParallel's ``module.``; a key present with and without it is refused, since
+    which of the two tensors would be loaded depends only on their order in the file."""
+    stripped: dict[str, torch.Tensor] = {}
+    for key, value in state.items():
+        name = key.removeprefix("module.")
+        if name in stripped:
+            raise InputError(f"{source}: holds both {name!r} and {'module.' + name!r}; cannot tell which to load")
+        stripped[name] = value
+    return stripped
 
 
 def convert_authors_state_dict(state: dict[str, torch.Tensor], source: str) -> tuple[dict, list[str]]:
@@ -86,7 +113,7 @@ def convert_authors_state_dict(state: dict[str, torch.Tensor], source: str) -> t
 
     Returns our state_dict and the authors' keys that the forward pass does not use.
     """
-    state = {k.removeprefix("module."): v for k, v in state.items()}
+    state = strip_data_parallel_prefix(state, source)
     schema = {e["key"]: e for e in authors_schema()}
     for key in schema:
         if key not in state:
@@ -98,6 +125,7 @@ def convert_authors_state_dict(state: dict[str, torch.Tensor], source: str) -> t
             raise InputError(
                 f"{source}: key {key!r} has shape {list(value.shape)}, the authors' model needs {schema[key]['shape']}"
             )
+        check_dtype(source, key, value, getattr(torch, schema[key]["dtype"]), "the authors' model")
         # An alias must hold the tensor it names; otherwise which one we read would matter.
         alias_of = schema[key].get("alias_of")
         if alias_of is not None and not torch.equal(value, state[alias_of]):
@@ -127,10 +155,9 @@ def read_checkpoint(path: str | os.PathLike) -> Any:
             raise InputError(
                 f"{path}: refused: the file holds pickled objects beyond tensors (it could run code when loaded)"
             ) from None
-        raise InputError(f"{path}: not a PyTorch checkpoint ({str(err).splitlines()[0]})") from None
+        raise InputError(f"{path}: not a PyTorch checkpoint ({first_line(err)})") from None
     except Exception as err:  # torch.load fails on junk bytes in many ways (IndexError, EOFError, ...)
-        first = str(err).splitlines()[0] if str(err) else type(err).__name__
-        raise InputError(f"{path}: not a PyTorch checkpoint ({first})") from None
+        raise InputError(f"{path}: not a PyTorch checkpoint ({first_line(err)})") from None
 
 
 def sha256_of(path: str | os.PathLike) -> str:
@@ -152,14 +179,28 @@ class LoadedCheckpoint:
         self.format = fmt
 
 
+def check_our_container(obj: dict, source: str) -> None:
+    """Our format's entries have the types the rest of the code relies on."""
+    for name in ("config", "state_dict"):
+        if name not in obj:
+            raise InputError(f"{source}: malformed rtd-edge checkpoint (no {name!r})")
+    for name in ("config", "meta"):
+        if not isinstance(obj.get(name, {}), dict):
+            raise InputError(f"{source}: malformed rtd-edge checkpoint ({name!r} is a "
+                             f"{type(obj[name]).__name__}, expected a mapping)")
+    if not is_tensor_mapping(obj["state_dict"]):
+        raise InputError(f"{source}: malformed rtd-edge checkpoint ('state_dict' is not a mapping of names "
+                         f"to tensors)")
+
+
 def parse_checkpoint(obj: Any, source: str) -> LoadedCheckpoint:
     if isinstance(obj, dict) and obj.get("format") == FORMAT:
+        check_our_container(obj, source)
         try:
             config = RTDConfig.from_dict(obj["config"])
-            state = obj["state_dict"]
-        except (KeyError, TypeError, ValueError) as err:
-            raise InputError(f"{source}: malformed rtd-edge checkpoint ({err})") from None
-        return LoadedCheckpoint(config, dict(state), dict(obj.get("meta", {})), [], "rtd-edge")
+        except (TypeError, ValueError) as err:
+            raise InputError(f"{source}: malformed rtd-edge checkpoint ({first_line(err)})") from None
+        return LoadedCheckpoint(config, dict(obj["state_dict"]), dict(obj.get("meta", {})), [], "rtd-edge")
     if is_authors_state_dict(obj) and obj:
         state, unused = convert_authors_state_dict(obj, source)
         return LoadedCheckpoint(RTDConfig(), state, {}, unused, "authors")
@@ -169,8 +210,8 @@ def parse_checkpoint(obj: Any, source: str) -> LoadedCheckpoint:
 def build_model(ckpt: LoadedCheckpoint, source: str) -> RTDNet:
     try:
         model = RTDNet(ckpt.config)
-    except ValueError as err:
-        raise InputError(f"{source}: bad network config ({err})") from None
+    except (ArithmeticError, TypeError, ValueError) as err:   # the config came from the file
+        raise InputError(f"{source}: bad network config ({first_line(err)})") from None
     expected = model.state_dict()
     for key, value in ckpt.state_dict.items():
         if key not in expected:
@@ -179,6 +220,7 @@ def build_model(ckpt: LoadedCheckpoint, source: str) -> RTDNet:
             raise InputError(
                 f"{source}: key {key!r} has shape {list(value.shape)}, the network needs {list(expected[key].shape)}"
             )
+        check_dtype(source, key, value, expected[key].dtype, "the network")
     for key in expected:
         if key not in ckpt.state_dict:
             raise InputError(f"{source}: missing key {key!r}")
