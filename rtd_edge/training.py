@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import time
 from dataclasses import asdict, dataclass, replace
@@ -34,7 +35,7 @@ from tqdm import tqdm
 from rtd_edge.checkpoint import load_model, read_checkpoint, save_checkpoint
 from rtd_edge.config import RTDConfig
 from rtd_edge.data import RTDDataset
-from rtd_edge.errors import InputError
+from rtd_edge.errors import InputError, RuntimeFailure, first_line
 from rtd_edge.fileio import atomic_path, write_text_atomic
 from rtd_edge.losses import rtd_loss
 from rtd_edge.metrics import Metrics
@@ -42,6 +43,9 @@ from rtd_edge.model import RTDNet
 from rtd_edge.recipes import RECIPES, lr_factor
 
 STATE_FORMAT = "rtd-edge-train-state/1"
+# What save_state writes, and the types --resume relies on.
+STATE_ENTRIES = {"settings": dict, "config": dict, "model": dict, "optimizer": dict, "scheduler": dict,
+                 "epoch": int, "torch_rng": torch.Tensor, "progress": dict}
 
 
 # Settings a resumed run keeps from its state (the rest, such as --epochs, may change).
@@ -109,9 +113,20 @@ class Distributed:
     def broadcast_flag(self, flag: bool) -> bool:
         if self.world == 1:
             return flag
-        t = torch.tensor([int(flag)])
+        t = self._flag_tensor(flag)
         dist.broadcast(t, 0)
         return bool(t.item())
+
+    def any_flag(self, flag: bool) -> bool:
+        """True on every process when ``flag`` is true on any, so that all of them stop together."""
+        if self.world == 1:
+            return flag
+        t = self._flag_tensor(flag)
+        dist.all_reduce(t, dist.ReduceOp.MAX)
+        return bool(t.item())
+
+    def _flag_tensor(self, flag: bool) -> torch.Tensor:
+        return torch.tensor([int(flag)], device=device_for(self))   # nccl takes GPU tensors only
 
     def close(self) -> None:
         if self.world > 1 and dist.is_initialized():
@@ -262,6 +277,46 @@ def train(settings: TrainSettings, resume: bool = False, new_lr: float | None = 
         d.close()
 
 
+def _check_state(state, state_path: Path) -> None:
+    """A training state as save_state writes it, before anything is read from it."""
+    if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
+        raise InputError(f"{state_path}: not an rtd-edge training state")
+    for name, kind in STATE_ENTRIES.items():
+        if name not in state:
+            raise InputError(f"{state_path}: damaged training state (no {name!r})")
+        if not isinstance(state[name], kind):
+            raise InputError(f"{state_path}: damaged training state ({name!r} is a {type(state[name]).__name__})")
+    missing = sorted(set(_fresh_progress()) - set(state["progress"]))
+    if missing:
+        raise InputError(f"{state_path}: damaged training state (no {', '.join(missing)} in its progress)")
+
+
+def _restore(state: dict, state_path: Path, model, optimizer, scheduler) -> None:
+    """Weights, optimizer, schedule and RNG from a checked state; one line if they do not fit."""
+    try:
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        torch.set_rng_state(state["torch_rng"])
+    except (KeyError, RuntimeError, TypeError, ValueError) as err:
+        raise InputError(f"{state_path}: damaged training state ({first_line(err)})") from None
+
+
+def _make_run_folder(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: exists and is not a folder (--out names the run folder)")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise InputError(f"{out}: cannot create the run folder ({err.strerror})") from None
+
+
+def _non_finite_loss(state_path: Path, step: int, epoch: int) -> RuntimeFailure:
+    kept = "state.pt from before is kept" if state_path.exists() else "no state.pt was written"
+    return RuntimeFailure(f"{state_path.parent}: the training loss is not finite at step {step} (epoch {epoch}); "
+                          f"stopped without saving (is the learning rate too high?); {kept}")
+
+
 def _resumed_settings(s: TrainSettings, state: dict, state_path: Path) -> TrainSettings:
     """The stored run's identity with this call's epochs, workers and stopping options."""
     stored = state["settings"]
@@ -288,17 +343,14 @@ def _train(s: TrainSettings, resume: bool, d: Distributed, new_lr: float | None 
         raise InputError(f"{data}: no such dataset folder")
     if s.batch_size % d.world:
         raise InputError(f"--batch-size {s.batch_size} does not split over {d.world} processes")
-    if d.main:
-        out.mkdir(parents=True, exist_ok=True)
-    d.barrier()
+    _make_run_folder(out)   # on every process, so that all of them fail alike where it cannot be made
     state_path = out / "state.pt"
     if not resume and state_path.exists():
         raise InputError(f"{state_path}: a run is already there; pass --resume to continue it or choose another --out")
     state = None
     if resume:
         state = read_checkpoint(state_path)
-        if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
-            raise InputError(f"{state_path}: not an rtd-edge training state")
+        _check_state(state, state_path)
         s = _resumed_settings(s, state, state_path)
 
     device = device_for(d)
@@ -327,10 +379,7 @@ def _train(s: TrainSettings, resume: bool, d: Distributed, new_lr: float | None 
     if state is not None:
         if state["config"] != model.cfg.to_dict():
             raise InputError(f"{state_path}: was trained with another variant or config")
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        torch.set_rng_state(state["torch_rng"])
+        _restore(state, state_path, model, optimizer, scheduler)
         start_epoch, progress = state["epoch"], state["progress"]
         if new_lr is not None:
             scheduler.base_lrs = [new_lr for _ in scheduler.base_lrs]
@@ -366,11 +415,14 @@ def _train(s: TrainSettings, resume: bool, d: Distributed, new_lr: float | None 
             if s.stop_after_steps is not None and steps_this_call >= s.stop_after_steps:
                 summary["stopped"] = "step limit"
                 break
-            loss = training_step(net, optimizer, x.to(device), y.to(device), device, bf16)
+            loss = float(training_step(net, optimizer, x.to(device), y.to(device), device, bf16))
+            # The weights are already updated from it: nothing is saved, so state.pt stays as it was.
+            if d.any_flag(not math.isfinite(loss)):
+                raise _non_finite_loss(state_path, scheduler.last_epoch + 1, epoch + 1)
             scheduler.step()
             steps_this_call += 1
             progress["step_in_epoch"] += 1
-            progress["epoch_loss_sum"] += float(loss)
+            progress["epoch_loss_sum"] += loss
             progress["samples_seen"] += s.batch_size
             now, now_cpu = time.time(), time.process_time()
             progress["wall_s"] += now - wall

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -60,13 +61,15 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(f"--{name.replace('_', '-')} must be at least 1, got {value}")
     if args.size is not None and args.size % 32:
         raise InputError(f"--size must be a multiple of 32 (the encoder's stride), got {args.size}")
-    if args.lr is not None and args.lr <= 0:
-        raise InputError(f"--lr must be positive, got {args.lr}")
+    if args.lr is not None and not (math.isfinite(args.lr) and args.lr > 0):
+        raise InputError(f"--lr must be a positive finite number, got {args.lr}")
+    if args.workers < 0:
+        raise InputError(f"--workers must be at least 0 (0 loads data in the training process), got {args.workers}")
     if args.drop_rate is not None and not 0 <= args.drop_rate < 1:
         raise InputError(f"--dropout must be in [0, 1), got {args.drop_rate}")
     if args.warmup_steps is not None and args.warmup_steps < 0:
         raise InputError(f"--warmup-steps must be at least 0, got {args.warmup_steps}")
-    if args.checkpoint_minutes <= 0:
+    if not args.checkpoint_minutes > 0:   # refuses NaN too
         raise InputError(f"--checkpoint-minutes must be positive, got {args.checkpoint_minutes}")
     settings = TrainSettings(
         data=args.data, out=args.out, variant=args.variant, recipe=args.recipe, epochs=args.epochs,
