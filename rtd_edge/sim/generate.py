@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 
 from rtd_edge.contract import INPUT_SIZE
-from rtd_edge.errors import InputError
+from rtd_edge.errors import InputError, first_line
 from rtd_edge.fileio import write_text_atomic
 from rtd_edge.runtime.outputs import save_image
 from rtd_edge.sim import GENERATOR_VERSION
@@ -47,7 +47,7 @@ def _make_one(task: tuple[str, int]) -> str:
     return split
 
 
-def _check(out: Path, counts: dict[str, int], workers: int) -> None:
+def _check(out: Path, counts: dict[str, int], workers: int, seed: int) -> None:
     unknown = set(counts) - set(SPLITS)
     if unknown:
         raise InputError(f"{out}: unknown split(s) {sorted(unknown)}; expected {list(SPLITS)}")
@@ -56,8 +56,52 @@ def _check(out: Path, counts: dict[str, int], workers: int) -> None:
             raise InputError(f"{out}: --{split} must be a count >= 0, got {n!r}")
     if workers < 1:
         raise InputError(f"{out}: --workers must be >= 1, got {workers}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:   # numpy's SeedSequence takes no other
+        raise InputError(f"{out}: --seed must be an integer >= 0, got {seed!r}")
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: exists and is not a folder")
+
+
+def _identity(seed: int) -> dict:
+    """What makes a sample's bytes besides its split and index: a resumed run must share it."""
+    return {"generator_version": GENERATOR_VERSION, "seed": seed, "image_size": list(INPUT_SIZE)}
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, ValueError, RecursionError) as err:
+        raise InputError(f"{path}: unreadable ({first_line(err)}); remove the folder or choose another") from None
+    if not isinstance(record, dict):
+        raise InputError(f"{path}: not a JSON object; remove the folder or choose another")
+    return record
+
+
+def _differences(record: dict, wanted: dict) -> list[str]:
+    return [f"{key} {record[key]!r} there, {value!r} now" for key, value in wanted.items()
+            if key in record and record[key] != value]
+
+
+def _check_resume(out: Path, counts: dict[str, int], seed: int) -> None:
+    """Refuse to complete a folder made with another seed, generator version or image size, or
+    holding samples beyond the counts asked for: the result would mix two datasets."""
+    from rtd_edge.sim.sample import sample_name
+
+    wanted = _identity(seed)
+    records = [out / "dataset.json"] if (out / "dataset.json").is_file() else []
+    for split, n in counts.items():
+        metas = sorted((out / split / "meta").glob("*.json"))
+        asked = {sample_name(i) for i in range(n)}
+        beyond = [p for p in metas if p.stem not in asked]
+        if beyond:
+            raise InputError(f"{out / split}: {len(beyond)} sample(s) beyond the {n} asked for (from "
+                             f"{beyond[0].stem}): another --{split} made this folder; choose another folder or that count")
+        records += metas
+    for path in records:
+        differ = _differences(_read_json(path), wanted)
+        if differ:
+            raise InputError(f"{path}: made by another run ({'; '.join(differ)}); choose another folder "
+                             f"or resume with what made it")
 
 
 def _run_tasks(tasks: list[tuple[str, int]], out: Path, seed: int, workers: int) -> None:
@@ -115,7 +159,8 @@ def _preview(out: Path, counts: dict[str, int]) -> Path:
 def make_dataset(out: Path, counts: dict[str, int], seed: int = 0, workers: int = 2,
                  preview: bool = False) -> dict:
     counts = {split: counts.get(split, 0) for split in SPLITS}
-    _check(out, counts, workers)
+    _check(out, counts, workers, seed)
+    _check_resume(out, counts, seed)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -132,10 +177,8 @@ def make_dataset(out: Path, counts: dict[str, int], seed: int = 0, workers: int 
     elapsed = time.perf_counter() - start
     metas = {split: _metas(out, split, n) for split, n in counts.items()}
     dataset = {
-        "generator_version": GENERATOR_VERSION,
-        "seed": seed,
+        **_identity(seed),
         "counts": counts,
-        "image_size": list(INPUT_SIZE),
         "layout": "SPLIT/{goal,current,mask,mask_goal,mask_current}/NAME.png, SPLIT/meta/NAME.json",
         "statistics": {**{s: split_statistics(m) for s, m in metas.items() if m},
                        "all": split_statistics([x for m in metas.values() for x in m])},
