@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from rtd_edge.data.layout import load_meta, load_sample, sample_names
+from rtd_edge.errors import InputError
 from rtd_edge.fileio import write_text_atomic
 from rtd_edge.metrics import Metrics, sample_iou
 from rtd_edge.runtime.outputs import save_image
@@ -60,6 +61,42 @@ class SampleRecord:
     name: str
     iou: float
     errors: list[str] = field(default_factory=list)
+
+
+def meta_problem(meta) -> str | None:
+    """What in a meta record failure_causes cannot read, or None."""
+    if not isinstance(meta, dict):
+        return f"a JSON {type(meta).__name__}, expected an object"
+    for role in ("targets", "distractors"):
+        records = meta.get(role, [])
+        if not isinstance(records, list) or not all(isinstance(r, dict) for r in records):
+            return f"{role!r} is not a list of objects"
+    for target in meta.get("targets", []):
+        for key in ("area_goal_px", "area_current_px"):
+            area = target.get(key, 0)
+            if isinstance(area, bool) or not isinstance(area, (int, float)):
+                return f"a target's {key!r} is {area!r}, expected a number"
+        if not isinstance(target.get("kind", ""), str):
+            return f"a target's 'kind' is {target['kind']!r}, expected a string"
+    return None
+
+
+def checked_meta(split_dir: Path, name: str) -> dict:
+    """The sample's meta record ({} where the layout has none), refused in one line if malformed."""
+    meta = load_meta(split_dir, name)
+    if meta is None:
+        return {}
+    problem = meta_problem(meta)
+    if problem:
+        raise InputError(f"{split_dir / 'meta' / f'{name}.json'}: malformed meta ({problem})")
+    return meta
+
+
+def check_report_folder(out: Path) -> Path:
+    """Fail before the work when the --report folder cannot be one."""
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: exists and is not a folder (--report names a folder for report.md and more)")
+    return out
 
 
 def failure_causes(meta: dict, pred: np.ndarray, split_dir: Path, name: str) -> list[str]:
@@ -128,7 +165,7 @@ def evaluate(detector, data: Path, split: str = "test", threshold: float | None 
         model_metrics.update(pred[None], mask[None])
         diff_metrics.update((pixel_difference(goal, current) > pixel_threshold)[None], mask[None])
         iou = 100.0 * float(sample_iou(pred[None], mask[None])[0])
-        meta = load_meta(split_dir, name) or {}
+        meta = checked_meta(split_dir, name)
         causes = failure_causes(meta, pred, split_dir, name) if iou < IOU_FAILURE else []
         records.append(SampleRecord(name, iou, causes))
     diff = {**summarise(diff_metrics), "threshold": pixel_threshold, "threshold_from": source}
@@ -168,7 +205,10 @@ def sample_grid(detector, split_dir: Path, records: list[SampleRecord], threshol
 def write_report(ev: Evaluation, detector, data: Path, out: Path, model_name: str,
                  threshold: float | None, per_end: int = 4) -> None:
     """OUT/report.md (tables), OUT/samples.png (best and worst samples), OUT/per_sample.csv."""
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        check_report_folder(out).mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise InputError(f"{out}: cannot create the report folder ({err.strerror})") from None
     write_text_atomic(out / "report.md", markdown(ev, model_name))
     write_text_atomic(out / "per_sample.csv", "name,iou,errors\n" + "".join(
         f"{r.name},{r.iou:.3f},{' '.join(r.errors)}\n" for r in ev.records))

@@ -25,13 +25,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from rtd_edge.detectors import open_detector
     from rtd_edge.errors import InputError
-    from rtd_edge.evaluation import evaluate, markdown, write_report
+    from rtd_edge.evaluation import check_report_folder, evaluate, markdown, write_report
     from rtd_edge.fileio import check_output_path, write_text_atomic
 
     if not args.data.is_dir():
         raise InputError(f"{args.data}: no such dataset folder")
     if args.json:
         check_output_path(args.json)
+    if args.report:
+        check_report_folder(args.report)
     detector = open_detector(args.model, args.threads, args.backend, args.precision)
     model_name = str(args.model) if args.model else "bundled default"
     ev = evaluate(detector, args.data, args.split, args.threshold)

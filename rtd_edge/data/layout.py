@@ -85,5 +85,5 @@ def load_meta(split_dir: str | Path, name: str) -> dict | None:
         return None
     try:
         return json.loads(path.read_text())
-    except (OSError, ValueError) as err:
+    except (OSError, ValueError, RecursionError) as err:   # RecursionError: JSON nested too deep
         raise InputError(f"{path}: unreadable meta ({err})") from None
