@@ -24,7 +24,7 @@ from rtd_edge.fileio import atomic_path, check_output_path
 from rtd_edge.model.inference import for_inference
 from rtd_edge.export.graph import DetectFromGoalGraph, GoalLaneGraph, PairGraph
 from rtd_edge.export.verify import (
-    MAX_LOGIT_DIFF, PairCheck, check_onnx_file, compare, run_onnxruntime, verification_pairs,
+    MAX_LOGIT_DIFF, PairCheck, check_finite_weights, check_onnx_file, compare, run_onnxruntime, verification_pairs,
 )
 
 # torch's ONNX exporter implements opset 18 and newer; an older request would silently come out as 18.
@@ -135,6 +135,7 @@ def export_onnx(checkpoint: str | Path, output: str | Path, opset: int = DEFAULT
     if output.resolve() == checkpoint.resolve():
         raise InputError(f"{output}: the output would overwrite the checkpoint")
     model = build_model(load_checkpoint(checkpoint), str(checkpoint))
+    check_finite_weights(model.state_dict(), str(checkpoint))
     pairs = verification_pairs(model.cfg.input_size, random_pairs)
     with torch.no_grad():   # the reference outputs, before tracing touches the model
         expected = {name: model(torch.from_numpy(np.concatenate([g, c], 1))).numpy()

@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 
 from rtd_edge import contract
+from rtd_edge.errors import InputError
 
 MAX_LOGIT_DIFF = 1e-4
 MIN_MASK_AGREEMENT = 0.9999
@@ -45,6 +46,15 @@ def verification_pairs(size: tuple[int, int], random_pairs: int = 3, seed: int =
         g, c = (rng.integers(0, 256, (*size, 3), dtype=np.uint8) for _ in range(2))
         pairs[f"random{i}"] = (normalise(g), normalise(c))
     return pairs
+
+
+def check_finite_weights(state_dict: dict, source: str) -> None:
+    """Refuse weights holding NaN or infinity: the comparison with PyTorch would fail on NaN
+    outputs and blame the export, not the checkpoint."""
+    bad = [key for key, value in state_dict.items() if value.is_floating_point() and not value.isfinite().all()]
+    if bad:
+        raise InputError(f"{source}: the weights are not finite (NaN or infinity in {len(bad)} tensor(s), "
+                         f"first {bad[0]!r}); nothing to export")
 
 
 def compare(name: str, reference: np.ndarray, candidate: np.ndarray) -> PairCheck:

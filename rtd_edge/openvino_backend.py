@@ -17,11 +17,17 @@ from pathlib import Path
 import numpy as np
 
 from rtd_edge import contract
-from rtd_edge.errors import InputError, RuntimeFailure
+from rtd_edge.errors import InputError, RuntimeFailure, first_line
 from rtd_edge.runtime.detector import GoalCache, PairDetector, check_model_file, check_same_source
 from rtd_edge.runtime.model_info import read_model_info
 
 PRECISIONS = {"fp32": "f32", "bf16": "bf16"}
+
+
+def reason(err: Exception) -> str:
+    """The line of an OpenVINO error that says what went wrong: its messages open with one
+    "Exception from src/...cpp:N:" line per layer it passed through."""
+    return first_line(err, skip=("Exception from ",))
 
 
 @dataclass
@@ -52,7 +58,7 @@ class _CompiledGraph:
                 result = self._request.infer(feeds)
                 return [np.array(result[name]) for name in self._outputs]
         except RuntimeError as err:
-            raise RuntimeFailure(f"{self.name}: OpenVINO inference failed ({str(err).splitlines()[0]})") from None
+            raise RuntimeFailure(f"{self.name}: OpenVINO inference failed ({reason(err)})") from None
 
 
 def _read(core, path: Path):
@@ -60,7 +66,7 @@ def _read(core, path: Path):
     try:
         model = core.read_model(str(path))
     except RuntimeError as err:
-        raise InputError(f"{path}: not an ONNX model OpenVINO can read ({str(err).splitlines()[0]})") from None
+        raise InputError(f"{path}: not an ONNX model OpenVINO can read ({reason(err)})") from None
     framework = model.get_rt_info()["framework"] if "framework" in model.get_rt_info() else {}
     return model, {key: str(value.astype(str)) for key, value in framework.items()}
 
@@ -83,7 +89,11 @@ def open_openvino(path: Path, threads: int | None, precision: str = "fp32") -> P
     goal_name, current_name = info.inputs
 
     def compile_graph(model, outputs: list[str], graph_path: Path) -> _CompiledGraph:
-        return _CompiledGraph(core.compile_model(model, "CPU", config), outputs, str(graph_path))
+        try:
+            compiled = core.compile_model(model, "CPU", config)
+        except RuntimeError as err:
+            raise RuntimeFailure(f"{graph_path}: OpenVINO could not compile the model ({reason(err)})") from None
+        return _CompiledGraph(compiled, outputs, str(graph_path))
 
     pair = compile_graph(model, [info.output], path)
     goal_cache = None
