@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from rtd_edge.errors import InputError, RuntimeFailure
+from rtd_edge.errors import InputError, RuntimeFailure, first_line
 from rtd_edge.model_files import CHECKPOINT, default_model_path, model_kind
 
 
@@ -97,4 +97,4 @@ class CheckpointBackend:
             with torch.inference_mode():
                 return self.model(x).float().numpy()
         except RuntimeError as err:
-            raise RuntimeFailure(f"{self.name}: inference failed ({str(err).splitlines()[0]})") from None
+            raise RuntimeFailure(f"{self.name}: inference failed ({first_line(err)})") from None

@@ -88,5 +88,5 @@ def load_meta(split_dir: str | Path, name: str) -> dict | None:
     try:
         with open_regular_file(path, "meta file") as f:
             return json.loads(f.read())
-    except (OSError, ValueError, RecursionError) as err:
+    except (OSError, ValueError, RecursionError) as err:   # RecursionError: JSON nested too deep
         raise InputError(f"{path}: unreadable meta ({err})") from None
