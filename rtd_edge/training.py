@@ -311,9 +311,13 @@ def _make_run_folder(out: Path) -> None:
         raise InputError(f"{out}: cannot create the run folder ({err.strerror})") from None
 
 
-def _non_finite_loss(state_path: Path, step: int, epoch: int) -> RuntimeFailure:
+def _finite_weights(model: torch.nn.Module) -> bool:
+    return all(bool(v.isfinite().all()) for v in model.state_dict().values() if v.is_floating_point())
+
+
+def _not_finite(what: str, state_path: Path, step: int, epoch: int) -> RuntimeFailure:
     kept = "state.pt from before is kept" if state_path.exists() else "no state.pt was written"
-    return RuntimeFailure(f"{state_path.parent}: the training loss is not finite at step {step} (epoch {epoch}); "
+    return RuntimeFailure(f"{state_path.parent}: {what} not finite at step {step} (epoch {epoch}); "
                           f"stopped without saving (is the learning rate too high?); {kept}")
 
 
@@ -390,6 +394,11 @@ def _train(s: TrainSettings, resume: bool, d: Distributed, new_lr: float | None 
     net = DistributedDataParallel(model) if d.world > 1 else model
     bf16 = use_bf16(s, device)
 
+    def refuse_non_finite_weights(epoch: int) -> None:
+        # Before anything is saved: a step can blow the weights up while its own loss was finite.
+        if d.any_flag(not _finite_weights(model)):
+            raise _not_finite("the weights are", state_path, scheduler.last_epoch, epoch + 1)
+
     def checkpoint(epoch_done: int) -> None:
         if d.main:
             save_state(state_path, model, optimizer, scheduler, epoch_done, progress, s)
@@ -418,7 +427,7 @@ def _train(s: TrainSettings, resume: bool, d: Distributed, new_lr: float | None 
             loss = float(training_step(net, optimizer, x.to(device), y.to(device), device, bf16))
             # The weights are already updated from it: nothing is saved, so state.pt stays as it was.
             if d.any_flag(not math.isfinite(loss)):
-                raise _non_finite_loss(state_path, scheduler.last_epoch + 1, epoch + 1)
+                raise _not_finite("the training loss is", state_path, scheduler.last_epoch + 1, epoch + 1)
             scheduler.step()
             steps_this_call += 1
             progress["step_in_epoch"] += 1
@@ -430,8 +439,10 @@ def _train(s: TrainSettings, resume: bool, d: Distributed, new_lr: float | None 
             wall, cpu = now, now_cpu
             bar.set_postfix(loss=f"{progress['epoch_loss_sum'] / progress['step_in_epoch']:.4f}")
             if now - last_saved >= s.checkpoint_every_s and progress["step_in_epoch"] < steps_per_epoch:
+                refuse_non_finite_weights(epoch)
                 checkpoint(epoch)
                 last_saved = now
+        refuse_non_finite_weights(epoch)
         if summary["stopped"] == "step limit":
             checkpoint(epoch)
             break
