@@ -75,9 +75,9 @@ def meta_problem(meta) -> str | None:
         for key in ("area_goal_px", "area_current_px"):
             area = target.get(key, 0)
             if isinstance(area, bool) or not isinstance(area, (int, float)):
-                return f"a target's {key!r} is {area!r}, expected a number"
+                return f"a target's {key!r} is a {type(area).__name__}, expected a number"
         if not isinstance(target.get("kind", ""), str):
-            return f"a target's 'kind' is {target['kind']!r}, expected a string"
+            return f"a target's 'kind' is a {type(target['kind']).__name__}, expected a string"
     return None
 
 

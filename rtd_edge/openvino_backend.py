@@ -24,7 +24,7 @@ from rtd_edge.runtime.model_info import read_model_info
 PRECISIONS = {"fp32": "f32", "bf16": "bf16"}
 
 
-def reason(err: Exception) -> str:
+def _openvino_reason(err: Exception) -> str:
     """The line of an OpenVINO error that says what went wrong: its messages open with one
     "Exception from src/...cpp:N:" line per layer it passed through."""
     return first_line(err, skip=("Exception from ",))
@@ -58,7 +58,7 @@ class _CompiledGraph:
                 result = self._request.infer(feeds)
                 return [np.array(result[name]) for name in self._outputs]
         except RuntimeError as err:
-            raise RuntimeFailure(f"{self.name}: OpenVINO inference failed ({reason(err)})") from None
+            raise RuntimeFailure(f"{self.name}: OpenVINO inference failed ({_openvino_reason(err)})") from None
 
 
 def _read(core, path: Path):
@@ -66,7 +66,7 @@ def _read(core, path: Path):
     try:
         model = core.read_model(str(path))
     except RuntimeError as err:
-        raise InputError(f"{path}: not an ONNX model OpenVINO can read ({reason(err)})") from None
+        raise InputError(f"{path}: not an ONNX model OpenVINO can read ({_openvino_reason(err)})") from None
     framework = model.get_rt_info()["framework"] if "framework" in model.get_rt_info() else {}
     return model, {key: str(value.astype(str)) for key, value in framework.items()}
 
@@ -92,7 +92,8 @@ def open_openvino(path: Path, threads: int | None, precision: str = "fp32") -> P
         try:
             compiled = core.compile_model(model, "CPU", config)
         except RuntimeError as err:
-            raise RuntimeFailure(f"{graph_path}: OpenVINO could not compile the model ({reason(err)})") from None
+            reason = _openvino_reason(err)
+            raise RuntimeFailure(f"{graph_path}: OpenVINO could not compile the model ({reason})") from None
         return _CompiledGraph(compiled, outputs, str(graph_path))
 
     pair = compile_graph(model, [info.output], path)

@@ -95,7 +95,8 @@ def _check_resume(out: Path, counts: dict[str, int], seed: int) -> None:
         beyond = [p for p in metas if p.stem not in asked]
         if beyond:
             raise InputError(f"{out / split}: {len(beyond)} sample(s) beyond the {n} asked for (from "
-                             f"{beyond[0].stem}): another --{split} made this folder; choose another folder or that count")
+                             f"{beyond[0].stem}): another --{split} made this folder; choose another folder "
+                             f"or that count")
         records += metas
     for path in records:
         differ = _differences(_read_json(path), wanted)
