@@ -164,7 +164,7 @@ def test_export_of_non_finite_weights_says_so(ours, tmp_path, capsys):
 
 @pytest.fixture(scope="module", autouse=True)
 def tiny_network():
-    """Train test_model's tiny network instead of the paper's: the same code, in a fraction of the time."""
+    """Every run here trains test_model's tiny network, not the paper's: the same code, a fraction of the time."""
     import rtd_edge.training
 
     class TinyConfigs:
@@ -263,6 +263,16 @@ def test_a_non_finite_loss_stops_a_new_run(toy_dataset, tmp_path, capsys, nan_lo
     code, err = train(capsys, toy_dataset, out)
     assert code == RuntimeFailure.exit_code == 1
     one_line(err, "not finite at step 1 (epoch 1)", "no state.pt was written")
+    assert not (out / "state.pt").exists() and not (out / "best.pt").exists()
+
+
+def test_weights_blown_up_by_a_step_are_never_saved(toy_dataset, tmp_path, capsys):
+    # A rate beyond float32 turns the weights infinite in the step whose loss was still finite;
+    # one step an epoch, so best.pt and state.pt would be written right after it.
+    out = tmp_path / "run"
+    code, err = train(capsys, toy_dataset, out, "--lr", "1e300")
+    assert code == 1
+    one_line(err, "the weights are not finite at step 1 (epoch 1)", "no state.pt was written")
     assert not (out / "state.pt").exists() and not (out / "best.pt").exists()
 
 
