@@ -285,7 +285,7 @@ def test_deeply_nested_config_is_refused_in_one_line():
     for _ in range(5000):
         nested = [nested]
     for config in (checkpoint_with(embed_dims=nested), {"format": FORMAT, "config": [1, 2], "state_dict": {}}):
-        with pytest.raises(InputError, match=r"^c\.pt: malformed rtd-edge checkpoint \(config "):
+        with pytest.raises(InputError, match=r"^c\.pt: malformed rtd-edge checkpoint \('?config'? "):
             parse_checkpoint(config, "c.pt")
 
 
