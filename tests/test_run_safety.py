@@ -48,7 +48,7 @@ def test_debug_shows_the_traceback_and_keeps_the_exit_code(tmp_path, capsys):
     code = rtd_edge.cli.main(["--debug", "info", str(tmp_path / "missing.pt")])
     err = capsys.readouterr().err
     assert code == 2
-    assert "Traceback" in err and err.strip().splitlines()[-1].endswith("no such checkpoint file")
+    assert "Traceback" in err and err.strip().splitlines()[-1].endswith("no such model file")
 
 
 PRINTS_THEN_EXITS = """
