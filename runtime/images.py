@@ -18,7 +18,7 @@ import contextlib
 import os
 import struct
 from pathlib import Path
-from typing import Iterator, Union
+from typing import BinaryIO, Iterator, Union
 
 import cv2
 import numpy as np
@@ -81,14 +81,32 @@ def read_image(path: str | os.PathLike, flags: int = cv2.IMREAD_UNCHANGED,
     def fail(reason: str) -> InputError:
         return InputError(f"{path}: cannot read image ({reason})")
 
-    data = _read_file(path, fail)
+    return _decode(_read_file(path, fail), str(path), flags, size, fail)
+
+
+def read_image_stream(stream: BinaryIO, name: str, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
+    """Decode the image a binary stream holds (``rtd-edge infer goal.png -`` reads stdin), with a file's limits."""
+
+    def fail(reason: str) -> InputError:
+        return InputError(f"{name}: cannot read image ({reason})")
+
+    data = stream.read(MAX_FILE_BYTES + 1)
+    if not data:
+        raise fail("empty input")
+    if len(data) > MAX_FILE_BYTES:
+        raise fail(f"more than the limit of {MAX_FILE_BYTES} bytes")
+    return _decode(data, name, flags, None, fail)
+
+
+def _decode(data: bytes, name: str, flags: int, size: tuple[int, int] | None, fail) -> np.ndarray:
+    """The header is checked (pixel limit, ``size``) before the decoder sees a byte."""
     try:
         width, height = _header_size(data)
     except _Unreadable:
         raise fail("not an image, or corrupt") from None
-    check_pixels(width, height, str(path))
+    check_pixels(width, height, name)
     if size is not None and (height, width) != tuple(size):
-        raise InputError(f"{path}: is {width}x{height}, expected {size[1]}x{size[0]}")
+        raise InputError(f"{name}: is {width}x{height}, expected {size[1]}x{size[0]}")
     with _quiet_opencv():
         try:
             image = cv2.imdecode(np.frombuffer(data, np.uint8), flags)

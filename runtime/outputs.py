@@ -28,7 +28,12 @@ MIN_FONT_SCALE = 0.4
 
 def save_mask(path: str | os.PathLike, mask: np.ndarray) -> None:
     """One-channel 8-bit PNG: 255 where something was moved, 0 elsewhere."""
-    _write(path, _png(mask.astype(bool).astype(np.uint8) * 255, path))
+    _write(path, mask_png(mask, path))
+
+
+def mask_png(mask: np.ndarray, name: str | os.PathLike = "mask") -> bytes:
+    """The mask's PNG bytes (what ``save_mask`` writes; ``rtd-edge infer ... -o -`` sends them to stdout)."""
+    return _png(mask.astype(bool).astype(np.uint8) * 255, name)
 
 
 def render_overlay(image: np.ndarray, result: DetectionResult) -> np.ndarray:

@@ -6,4 +6,3 @@ bash scripts/setup.sh
 mkdir -p out
 .venv/bin/rtd-edge infer examples/room_goal.png examples/room_cur.png \
     -o out/mask.png --overlay out/overlay.png --json out/regions.json
-echo "wrote out/mask.png, out/overlay.png, out/regions.json"

@@ -10,6 +10,7 @@ import subprocess
 import sys
 import zipfile
 from importlib.metadata import version
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -288,3 +289,53 @@ def test_eval_draws_no_bar_into_a_pipe(capsys, tiny_model, toy_dataset):
     code, out, err = run_cli(capsys, "eval", "--model", tiny_model, "--data", toy_dataset)
     assert code == 0, err
     assert "evaluating test" not in err and "pixel-difference threshold" not in err
+
+
+# --- stdin and stdout ----------------------------------------------------------------------------
+
+def _run_cli(*args, stdin: bytes = b""):
+    """rtd-edge in a subprocess, for real stdin/stdout pipes."""
+    done = subprocess.run([sys.executable, "-m", "rtd_edge", *map(str, args)], input=stdin,
+                          capture_output=True, timeout=120)
+    return done.returncode, done.stdout, done.stderr.decode()
+
+
+def test_current_from_stdin_and_mask_to_stdout_match_the_file_paths(pair, tiny_model, tmp_path):
+    goal, current = pair
+    mask = tmp_path / "m.png"
+    code, out, err = _run_cli("infer", goal, current, "--model", tiny_model, "-o", mask)
+    assert code == 0, err
+    code, out, err = _run_cli("infer", goal, "-", "--model", tiny_model, "-o", "-",
+                              stdin=Path(current).read_bytes())
+    assert code == 0, err
+    assert out == mask.read_bytes()                       # the PNG, and nothing else, on stdout
+    assert "saved to stdout" in err and len(err.splitlines()) == 1
+
+
+def test_goal_from_stdin(pair, tiny_model):
+    goal, current = pair
+    code, out, err = _run_cli("infer", "-", current, "--model", tiny_model, stdin=Path(goal).read_bytes())
+    assert code == 0, err
+    assert out.decode().startswith(tuple(f"{n} region" for n in range(100)))
+
+
+@pytest.mark.parametrize("args, stdin, problem", [
+    (("-", "-"), b"", "cannot both be -"),
+    (("GOAL", "-"), b"", "empty input"),
+    (("GOAL", "-"), b"not an image at all", "not an image, or corrupt"),
+    (("GOAL", "CUR", "--json", "-"), b"", "only the mask (-o -) can go to stdout"),
+])
+def test_stdin_and_stdout_misuse_is_one_line(pair, tiny_model, args, stdin, problem):
+    goal, current = pair
+    args = [{"GOAL": goal, "CUR": current}.get(a, a) for a in args]
+    code, out, err = _run_cli("infer", *args, "--model", tiny_model, stdin=stdin)
+    assert code == 2 and out == b""
+    assert len(err.splitlines()) == 1 and problem in err, err
+
+
+def test_folder_mode_refuses_stdout(tmp_path, tiny_model):
+    for side in ("g", "c"):
+        (tmp_path / side).mkdir()
+    code, out, err = _run_cli("infer", tmp_path / "g", tmp_path / "c", "--model", tiny_model, "-o", "-")
+    assert code == 2 and "in folder mode" in err
+    assert not (Path.cwd() / "-").exists()

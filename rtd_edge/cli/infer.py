@@ -4,6 +4,8 @@
     rtd-edge infer goal.png now.png -o moved.png         the mask, 0/255, at now.png's size; the same line
                                                          ending "saved to moved.png"
     rtd-edge infer goals/ nows/ -o masks/                every file name found in both folders
+    cat now.png | rtd-edge infer goal.png - -o - > m.png  ``-``: CUR (or GOAL) from stdin, the mask PNG
+                                                         to stdout (the line then goes to stderr)
 
 In folder mode every output option names a folder: ``-o`` and ``--overlay`` get NAME.png,
 ``--probs`` NAME.npy and ``--json`` NAME.json, NAME being the image's name without its suffix.
@@ -21,6 +23,7 @@ from pathlib import Path
 from rtd_edge.detectors import add_backend_arguments, add_threads_argument, model_files, open_detector
 from rtd_edge.errors import InputError, RuntimeFailure
 
+STDIO = Path("-")   # GOAL or CUR from stdin, the mask (-o) to stdout
 
 
 def register(subparsers) -> None:
@@ -32,13 +35,16 @@ def register(subparsers) -> None:
                "nothing). Given two folders, pairs their files by name, and each output option names a folder "
                "that gets NAME.png (mask, overlay), NAME.npy or NAME.json.",
     )
-    parser.add_argument("goal", metavar="GOAL", type=Path, help="the room as it should be (image or folder)")
-    parser.add_argument("current", metavar="CUR", type=Path, help="the room as it is now (image or folder)")
+    parser.add_argument("goal", metavar="GOAL", type=Path,
+                        help="the room as it should be (image or folder; - reads the image from stdin)")
+    parser.add_argument("current", metavar="CUR", type=Path,
+                        help="the room as it is now (image or folder; - reads the image from stdin)")
     parser.add_argument("--model", "-m", metavar="M", type=Path,
                         help="an .onnx model (default: the bundled one) or a .pt/.pth checkpoint "
                              "(needs the [train] extra)")
     parser.add_argument("-o", "--output", metavar="MASK.png", type=Path,
-                        help="write the mask: one-channel PNG, 255 where something was moved, at CUR's size")
+                        help="write the mask: one-channel PNG, 255 where something was moved, at CUR's size "
+                             "(- writes it to stdout)")
     parser.add_argument("--probs", metavar="P.npy", type=Path,
                         help="write the float32 change probabilities at the model's resolution")
     parser.add_argument("--overlay", metavar="O.png", type=Path,
@@ -81,24 +87,49 @@ def run(args: argparse.Namespace) -> int:
     check_threads(args.threads)
     check_min_area(args.min_area)
     outputs = Outputs(mask=args.output, probs=args.probs, overlay=args.overlay, json=args.json)
+    _check_stdio(args, outputs)
     if args.goal.is_dir() or args.current.is_dir():
         return _run_folders(args, outputs)
     return _run_pair(args, outputs)
 
 
-def _run_pair(args: argparse.Namespace, outputs: Outputs) -> int:
-    from rtd_edge.runtime.images import load_image
+def _check_stdio(args: argparse.Namespace, outputs: Outputs) -> None:
+    """``-`` is stdin for one image of a pair, stdout for the mask alone, and never a folder."""
+    if args.goal == STDIO and args.current == STDIO:
+        raise InputError("GOAL and CUR cannot both be - (stdin holds one image)")
+    folder_mode = args.goal.is_dir() or args.current.is_dir()
+    if STDIO in (args.goal, args.current) and folder_mode:
+        raise InputError("- (stdin) is one image; in folder mode GOAL and CUR are both folders")
+    for kind, path in outputs.given().items():
+        if path == STDIO and folder_mode:
+            raise InputError(f"--{kind} -: in folder mode each output names a folder, not stdout")
+        if path == STDIO and kind != "mask":
+            raise InputError(f"--{kind} -: only the mask (-o -) can go to stdout")
+    if outputs.mask == STDIO and sys.stdout.isatty():
+        raise InputError("-o -: stdout is a terminal; redirect it to a file or a pipe, or give -o MASK.png")
 
-    _check_output_files(outputs, [args.goal, args.current, *model_files(args.model)])
-    goal = load_image(args.goal)
-    current = load_image(args.current)
+
+def _run_pair(args: argparse.Namespace, outputs: Outputs) -> int:
+    inputs = [path for path in (args.goal, args.current) if path != STDIO]
+    _check_output_files(outputs, [*inputs, *model_files(args.model)])
+    goal = _load_image(args.goal, "goal image")
+    current = _load_image(args.current, "current image")
     detector = open_detector(args.model, args.threads, args.backend, args.precision)
     result = detector.detect(goal, current, threshold=args.threshold, min_area=args.min_area)
     _save(outputs, current, result, goal=str(args.goal), current=str(args.current),
           model=detector.name, threshold=args.threshold, min_area=args.min_area)
     if not args.quiet:
-        print(summary(result) + saved_to(outputs))
+        # With the mask on stdout, the line goes where a person still sees it.
+        print(summary(result) + saved_to(outputs), file=sys.stderr if outputs.mask == STDIO else sys.stdout)
     return 0
+
+
+def _load_image(path: Path, name: str):
+    from rtd_edge.runtime.images import load_image, read_image_stream, to_bgr8
+
+    if path == STDIO:
+        return to_bgr8(read_image_stream(sys.stdin.buffer, f"{name} from stdin"), f"{name} from stdin")
+    return load_image(path)
 
 
 def _run_folders(args: argparse.Namespace, outputs: Outputs) -> int:
@@ -173,7 +204,7 @@ def summary(result) -> str:
 
 def saved_to(outputs: Outputs) -> str:
     """The end of a pair's line: where its results went (nothing where none was asked for)."""
-    paths = [str(path) for path in outputs.given().values()]
+    paths = ["stdout" if path == STDIO else str(path) for path in outputs.given().values()]
     return f"; saved to {', '.join(paths)}" if paths else ""
 
 
@@ -183,7 +214,7 @@ def _save(outputs: Outputs, current_image, result, **report_extra) -> None:
     from rtd_edge.runtime import outputs as save
 
     with OutputSet():
-        if outputs.mask:
+        if outputs.mask and outputs.mask != STDIO:
             save.save_mask(outputs.mask, result.mask)
         if outputs.probs:
             save.save_probability(outputs.probs, result.probability)
@@ -191,6 +222,9 @@ def _save(outputs: Outputs, current_image, result, **report_extra) -> None:
             save.save_overlay(outputs.overlay, current_image, result)
         if outputs.json:
             save.save_report(outputs.json, result, **report_extra)
+    if outputs.mask == STDIO:   # after the files, which a failure would have stopped
+        sys.stdout.buffer.write(save.mask_png(result.mask, "stdout"))
+        sys.stdout.buffer.flush()
 
 
 def _check_output_files(outputs: Outputs, inputs: list[Path]) -> None:
@@ -198,14 +232,15 @@ def _check_output_files(outputs: Outputs, inputs: list[Path]) -> None:
     from rtd_edge.fileio import check_outputs
 
     seen: dict[Path, str] = {}
-    for kind, path in outputs.given().items():
+    files = {kind: path for kind, path in outputs.given().items() if path != STDIO}
+    for kind, path in files.items():
         if kind in ("mask", "overlay") and path.suffix.lower() != ".png":
             raise InputError(f"{path}: the {kind} is written as PNG; give it a .png name")
         key = path.resolve()
         if key in seen:
             raise InputError(f"{path}: given for both the {seen[key]} and the {kind}")
         seen[key] = kind
-    check_outputs(outputs.given().values(), inputs=inputs)
+    check_outputs(files.values(), inputs=inputs)
 
 
 def _check_output_folders(outputs: Outputs, input_dirs: tuple[Path, ...], names: list[str],
