@@ -339,3 +339,47 @@ def test_folder_mode_refuses_stdout(tmp_path, tiny_model):
     code, out, err = _run_cli("infer", tmp_path / "g", tmp_path / "c", "--model", tiny_model, "-o", "-")
     assert code == 2 and "in folder mode" in err
     assert not (Path.cwd() / "-").exists()
+
+
+# --- one convention for outputs: -o names where results go; --json FILE writes JSON ---------------
+
+@pytest.mark.parametrize("argv, dest, value", [
+    (["train", "--data", "d", "-o", "r"], "out", "r"),
+    (["train", "--data", "d", "--out", "r"], "out", "r"),
+    (["eval", "--data", "d", "-o", "rep"], "report", Path("rep")),
+    (["eval", "--data", "d", "--report", "rep"], "report", Path("rep")),
+    (["make-dataset", "-o", "ds"], "out_option", Path("ds")),
+    (["make-dataset", "ds"], "out", Path("ds")),
+    (["bench", "g.png", "c.png"], "images", [Path("g.png"), Path("c.png")]),
+    (["info", "m.onnx", "--json"], "json", "-"),
+    (["info", "m.onnx", "--json", "r.json"], "json", "r.json"),
+])
+def test_old_and_new_spellings_parse_alike(argv, dest, value):
+    assert getattr(rtd_edge.cli.build_parser().parse_args(argv), dest) == value
+
+
+@pytest.mark.parametrize("argv, problem", [
+    (["make-dataset", "a", "-o", "b"], "give the output folder once"),
+    (["make-dataset"], "give the output folder once"),
+    (["bench", "g.png"], "give the pair once"),
+    (["bench", "g.png", "c.png", "--pair", "g.png", "c.png"], "give the pair once"),
+])
+def test_an_output_or_pair_given_twice_or_half_is_one_line(argv, problem, capsys):
+    if argv[0] == "make-dataset":
+        pytest.importorskip("pybullet")
+    assert rtd_edge.cli.main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and problem in err[0]
+
+
+def test_info_json_prints_or_writes_a_file(tiny_model, tmp_path, capsys):
+    assert rtd_edge.cli.main(["info", str(tiny_model), "--json"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    report = tmp_path / "info.json"
+    assert rtd_edge.cli.main(["info", str(tiny_model), "--json", str(report)]) == 0
+    assert f"described in {report}" in capsys.readouterr().out
+    assert json.loads(report.read_text()) == printed
+    assert rtd_edge.cli.main(["info", "--json", str(tiny_model)]) == 0           # the older spelling still prints
+    assert json.loads(capsys.readouterr().out) == printed
+    assert rtd_edge.cli.main(["info", str(tiny_model), "--json", str(tiny_model)]) == 2   # never over its input
+    assert "is an input" in capsys.readouterr().err

@@ -19,7 +19,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", type=Path, required=True, help="dataset folder (SPLIT/{goal,current,mask}/)")
     p.add_argument("--split", default="test", help="split to evaluate")
     p.add_argument("--json", type=Path, help="write the figures as JSON")
-    p.add_argument("--report", type=Path, help="folder for report.md, samples.png and per_sample.csv")
+    p.add_argument("-o", "--report", type=Path, help="folder for report.md, samples.png and per_sample.csv")
     p.add_argument("--threshold", type=float, help="changed where the probability exceeds T (default: argmax)")
     add_threads_argument(p)
     add_backend_arguments(p)

@@ -14,18 +14,36 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "does not use (needs torch). An ONNX model: its input contract, precision, "
                                    "opset, inputs and outputs, the checkpoint it came from and its goal-caching "
                                    "graphs (torch-free).")
-    p.add_argument("model", metavar="MODEL", type=Path,
+    p.add_argument("model", metavar="MODEL", type=Path, nargs="?",
                    help="authors' state_dict (.pth), rtd-edge checkpoint (.pt) or rtd-edge ONNX model (.onnx)")
-    p.add_argument("--json", action="store_true", help="print JSON instead of text")
+    p.add_argument("--json", nargs="?", const="-", metavar="FILE",
+                   help="JSON instead of text: printed, or written to FILE as --json FILE does in other commands")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from rtd_edge.model_files import ONNX, require_model
 
+    from rtd_edge.detectors import model_files
+    from rtd_edge.errors import InputError
+    from rtd_edge.fileio import check_outputs, write_text_atomic
+
+    if args.model is None:   # the older spelling, info --json MODEL: the flag printed, and took no file
+        if args.json in (None, "-"):
+            raise InputError("give the MODEL to describe")
+        args.model, args.json = Path(args.json), "-"
+    to_file = args.json not in (None, "-")
+    if to_file:
+        check_outputs([args.json], inputs=model_files(args.model))
     describe = describe_onnx if require_model(args.model) == ONNX else describe_checkpoint
     report, lines = describe(args.model)
-    print(json.dumps(report, indent=2, default=str) if args.json else "\n".join(lines))
+    if args.json is None:
+        print("\n".join(lines))
+    elif to_file:
+        write_text_atomic(args.json, json.dumps(report, indent=2, default=str) + "\n")
+        print(f"{args.model}: described in {args.json}")
+    else:
+        print(json.dumps(report, indent=2, default=str))
     return 0
 
 

@@ -15,7 +15,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "--recipe cpu the small-budget recipe (rtd_edge/recipes.py). Options left "
                                    "out take the recipe's value.")
     p.add_argument("--data", required=True, help="dataset folder with train/ and valid/ splits")
-    p.add_argument("--out", required=True, help="run folder: state.pt, best.pt, log.jsonl, curves.png")
+    p.add_argument("-o", "--out", required=True, help="run folder: state.pt, best.pt, log.jsonl, curves.png")
     p.add_argument("--variant", choices=list(VARIANTS), default="paper", help="the paper's Table 2 variants")
     p.add_argument("--recipe", choices=list(RECIPES), default="paper",
                    help="learning rate, schedule, dropout, size and selection (rtd_edge/recipes.py)")
