@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from rtd_edge import contract
+from rtd_edge.contract import DEFAULT_OPSET, MIN_OPSET
 from rtd_edge.checkpoint import build_model, load_checkpoint, sha256_of
 from rtd_edge.errors import InputError, RuntimeFailure
 from rtd_edge.fileio import OutputSet, atomic_path, check_outputs
@@ -27,10 +28,6 @@ from rtd_edge.export.verify import (
     MAX_LOGIT_DIFF, PairCheck, check_finite_weights, check_onnx_file, compare, run_onnxruntime, verification_pairs,
 )
 
-# torch's ONNX exporter implements opset 18 and newer; an older request would silently come out as 18.
-MIN_OPSET = 18
-# Opset 20 has a Gelu operator: one node where 18 needs Div, Erf, Add and two Muls.
-DEFAULT_OPSET = 20
 
 
 @dataclass

@@ -32,6 +32,11 @@ OUTPUT_NAME = "logits"
 # Bounds on what a model file may declare (its metadata here, a checkpoint's config likewise):
 # a side bounds the memory one pair takes to prepare and run, a length bounds a value read.
 MAX_INPUT_SIDE = 1024
+
+# torch's ONNX exporter implements opset 18 and newer; an older request would silently come out as 18.
+MIN_OPSET = 18
+# Opset 20 has a Gelu operator: one node where 18 needs Div, Erf, Add and two Muls.
+DEFAULT_OPSET = 20
 MAX_VALUE_CHARS = 4096
 
 KEYS = (

@@ -1,8 +1,7 @@
 """A second backend, OpenVINO (extra ``[openvino]``): the same ONNX file on OpenVINO's CPU plugin.
 
-On this machine's CPU (AMX, 2 threads, bundled weights) bfloat16 is the fastest path: 44 ms a
-pair, 30 ms with the goal encoded once (benchmarks/results.md). ONNX Runtime stays the
-default; ``--backend openvino`` picks this one and ``--precision bf16`` its AMX path. Goal
+On CPUs with AMX, bfloat16 here is the fastest path measured (figures in benchmarks/results.md).
+ONNX Runtime stays the default; ``--backend openvino`` picks this one and ``--precision bf16`` its AMX path. Goal
 caching works as with ONNX Runtime, from the graphs ``--goal-cache`` writes beside the model.
 The pipeline (reading, preprocessing, decision, regions) is the runtime's own.
 """

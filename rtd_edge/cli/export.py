@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from rtd_edge.contract import DEFAULT_OPSET, MIN_OPSET
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("export", help="export a checkpoint to a verified ONNX model",
@@ -13,7 +15,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "before keeping it. Optionally also the goal-caching graphs and an int8 model.")
     p.add_argument("checkpoint", help="authors' state_dict or rtd-edge checkpoint")
     p.add_argument("-o", "--output", help="ONNX file to write (default: CKPT with .onnx)")
-    p.add_argument("--opset", type=int, default=20, help="ONNX opset, 18 or newer")
+    p.add_argument("--opset", type=int, default=DEFAULT_OPSET, help=f"ONNX opset, {MIN_OPSET} or newer")
     p.add_argument("--no-fuse", dest="fuse", action="store_false",
                    help="export the network as trained, without the exact inference rewrites")
     p.add_argument("--goal-cache", action="store_true",

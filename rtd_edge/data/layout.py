@@ -19,7 +19,7 @@ from rtd_edge.inputs import open_regular_file, regular_file
 from rtd_edge.runtime.images import read_image
 
 FOLDERS = ("goal", "current", "mask")
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
+DATASET_IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
 MASK_THRESHOLD = 128
 
 
@@ -29,7 +29,7 @@ def _files(folder: Path) -> dict[str, Path]:
     found: dict[str, Path] = {}
     for entry in sorted(os.scandir(folder), key=lambda e: e.name):
         path = Path(entry.path)
-        if path.suffix.lower() not in IMAGE_SUFFIXES or path.name.startswith("."):
+        if path.suffix.lower() not in DATASET_IMAGE_SUFFIXES or path.name.startswith("."):
             continue  # temporary files of an interrupted write, notes, etc.
         if not entry.is_file():  # from the directory entry: no stat per file unless it is a link
             regular_file(path, "image")  # refuses it (a FIFO would block the reader) in one line
@@ -57,7 +57,7 @@ def sample_names(split_dir: str | Path) -> list[str]:
 
 
 def _find(split_dir: Path, folder: str, name: str) -> Path:
-    for suffix in IMAGE_SUFFIXES:
+    for suffix in DATASET_IMAGE_SUFFIXES:
         path = split_dir / folder / f"{name}{suffix}"
         if path.exists():
             return path
