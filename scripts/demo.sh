@@ -4,5 +4,6 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 mkdir -p out
-.venv/bin/rtd-edge infer examples/room_goal.png examples/room_cur.png \
+# --min-area 100: regions under 100 pixels (0.15 % of the image) are specks at edges, not moved objects.
+.venv/bin/rtd-edge infer examples/room_goal.png examples/room_cur.png --min-area 100 \
     -o out/mask.png --overlay out/overlay.png --json out/regions.json
