@@ -333,6 +333,21 @@ def test_stdin_and_stdout_misuse_is_one_line(pair, tiny_model, args, stdin, prob
     assert len(err.splitlines()) == 1 and problem in err, err
 
 
+def test_stdin_from_a_terminal_is_refused_not_waited_on(pair, tiny_model):
+    import os
+    import pty
+
+    goal, _ = pair
+    controller, terminal = pty.openpty()
+    try:
+        done = subprocess.run([sys.executable, "-m", "rtd_edge", "infer", str(goal), "-", "--model", str(tiny_model)],
+                              stdin=terminal, capture_output=True, timeout=60)
+    finally:
+        os.close(controller)
+        os.close(terminal)
+    assert done.returncode == 2 and b"stdin is a terminal" in done.stderr
+
+
 def test_folder_mode_refuses_stdout(tmp_path, tiny_model):
     for side in ("g", "c"):
         (tmp_path / side).mkdir()

@@ -128,6 +128,8 @@ def _load_image(path: Path, name: str):
     from rtd_edge.runtime.images import load_image, read_image_stream, to_bgr8
 
     if path == STDIO:
+        if sys.stdin.isatty():   # nothing was piped in: waiting for a person to type a PNG would hang
+            raise InputError(f"- ({name}): stdin is a terminal; pipe an image in (cat now.png | rtd-edge infer ...)")
         return to_bgr8(read_image_stream(sys.stdin.buffer, f"{name} from stdin"), f"{name} from stdin")
     return load_image(path)
 
