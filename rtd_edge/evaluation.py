@@ -26,7 +26,7 @@ import numpy as np
 
 from rtd_edge.data.layout import load_meta, load_sample, sample_names
 from rtd_edge.errors import InputError
-from rtd_edge.fileio import write_text_atomic
+from rtd_edge.fileio import make_output_folder, write_text_atomic
 from rtd_edge.metrics import Metrics, sample_iou
 from rtd_edge.runtime.images import read_image
 from rtd_edge.runtime.outputs import save_image
@@ -97,13 +97,6 @@ def checked_meta(split_dir: Path, name: str) -> dict:
     if problem:
         raise InputError(f"{split_dir / 'meta' / f'{name}.json'}: malformed meta ({problem})")
     return meta
-
-
-def check_report_folder(out: Path) -> Path:
-    """Fail before the work when the --report folder cannot be one."""
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{out}: exists and is not a folder (--report names a folder for report.md and more)")
-    return out
 
 
 def failure_causes(meta: dict, pred: np.ndarray, split_dir: Path, name: str) -> list[str]:
@@ -212,10 +205,7 @@ def sample_grid(detector, split_dir: Path, records: list[SampleRecord], threshol
 def write_report(ev: Evaluation, detector, data: Path, out: Path, model_name: str,
                  threshold: float | None, per_end: int = 4) -> None:
     """OUT/report.md (tables), OUT/samples.png (best and worst samples), OUT/per_sample.csv."""
-    try:
-        check_report_folder(out).mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise InputError(f"{out}: cannot create the report folder ({err.strerror})") from None
+    make_output_folder(out)
     write_text_atomic(out / "report.md", markdown(ev, model_name))
     write_text_atomic(out / "per_sample.csv", "name,iou,errors\n" + "".join(
         f"{r.name},{r.iou:.3f},{' '.join(r.errors)}\n" for r in ev.records))

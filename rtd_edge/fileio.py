@@ -63,6 +63,18 @@ def check_output_folder(folder: str | os.PathLike) -> Path:
     return folder
 
 
+def make_output_folder(folder: str | os.PathLike) -> Path:
+    """``folder``, made with its parents where missing; one line where it cannot be."""
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise InputError(f"{folder}: exists and is not a folder")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise InputError(f"{folder}: cannot create the output folder ({err.strerror or err})") from None
+    return folder
+
+
 def check_outputs(files: Iterable[str | os.PathLike] = (), folders: Iterable[str | os.PathLike] = (),
                   inputs: Iterable[str | os.PathLike | None] = (),
                   input_dirs: Iterable[str | os.PathLike | None] = ()) -> None:

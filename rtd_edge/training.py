@@ -36,7 +36,7 @@ from rtd_edge.checkpoint import load_model, read_checkpoint, save_checkpoint
 from rtd_edge.config import RTDConfig
 from rtd_edge.data import RTDDataset
 from rtd_edge.errors import InputError, RuntimeFailure, first_line
-from rtd_edge.fileio import atomic_path, write_text_atomic
+from rtd_edge.fileio import atomic_path, make_output_folder, write_text_atomic
 from rtd_edge.inputs import open_regular_file
 from rtd_edge.losses import rtd_loss
 from rtd_edge.metrics import Metrics
@@ -306,15 +306,6 @@ def _restore(state: dict, state_path: Path, model, optimizer, scheduler) -> None
         raise InputError(f"{state_path}: damaged training state ({first_line(err)})") from None
 
 
-def _make_run_folder(out: Path) -> None:
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{out}: exists and is not a folder (--out names the run folder)")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise InputError(f"{out}: cannot create the run folder ({err.strerror})") from None
-
-
 def _finite_weights(model: torch.nn.Module) -> bool:
     return all(bool(v.isfinite().all()) for v in model.state_dict().values() if v.is_floating_point())
 
@@ -351,7 +342,7 @@ def _train(s: TrainSettings, resume: bool, d: Distributed, new_lr: float | None 
         raise InputError(f"{data}: no such dataset folder")
     if s.batch_size % d.world:
         raise InputError(f"--batch-size {s.batch_size} does not split over {d.world} processes")
-    _make_run_folder(out)   # on every process, so that all of them fail alike where it cannot be made
+    make_output_folder(out)   # on every process, so that all of them fail alike where it cannot be made
     state_path = out / "state.pt"
     if not resume and state_path.exists():
         raise InputError(f"{state_path}: a run is already there; pass --resume to continue it or choose another --out")

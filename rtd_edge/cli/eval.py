@@ -29,13 +29,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from rtd_edge.detectors import model_files, open_detector
     from rtd_edge.errors import InputError
-    from rtd_edge.evaluation import check_report_folder, evaluate, markdown, write_report
+    from rtd_edge.evaluation import evaluate, markdown, write_report
     from rtd_edge.fileio import OutputSet, check_outputs, write_text_atomic
 
     if not args.data.is_dir():
         raise InputError(f"{args.data}: no such dataset folder")
-    if args.report:
-        check_report_folder(args.report)
     check_outputs([args.json] if args.json else [], folders=[args.report] if args.report else [],
                   inputs=model_files(args.model), input_dirs=[args.data])
     detector = open_detector(args.model, args.threads, args.backend, args.precision)

@@ -137,6 +137,7 @@ def _load_image(path: Path, name: str):
 def _run_folders(args: argparse.Namespace, outputs: Outputs) -> int:
     from tqdm import tqdm
 
+    from rtd_edge.fileio import make_output_folder
     from rtd_edge.runtime.images import load_image
 
     goal_dir, current_dir = args.goal, args.current
@@ -151,10 +152,7 @@ def _run_folders(args: argparse.Namespace, outputs: Outputs) -> int:
     _check_output_folders(outputs, (goal_dir, current_dir), names, model_files(args.model))
     detector = open_detector(args.model, args.threads, args.backend, args.precision)
     for folder in outputs.given().values():
-        try:
-            folder.mkdir(parents=True, exist_ok=True)
-        except OSError as err:
-            raise InputError(f"{folder}: cannot create the output folder ({err.strerror or err})") from None
+        make_output_folder(folder)
 
     failures: list[Exception] = []
     # The bar goes to stderr and only on a terminal; warnings are written above it.

@@ -14,7 +14,7 @@ import numpy as np
 
 from rtd_edge.contract import INPUT_SIZE
 from rtd_edge.errors import InputError, first_line
-from rtd_edge.fileio import check_output_folder, temp_file_pattern, write_text_atomic
+from rtd_edge.fileio import check_output_folder, make_output_folder, temp_file_pattern, write_text_atomic
 from rtd_edge.runtime.outputs import save_image
 from rtd_edge.sim import GENERATOR_VERSION
 from rtd_edge.sim.seeding import SPLITS
@@ -185,10 +185,7 @@ def make_dataset(out: Path, counts: dict[str, int], seed: int = 0, workers: int 
     counts = {split: counts.get(split, 0) for split in SPLITS}
     _check(out, counts, workers, seed)
     _check_resume(out, counts, seed)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise InputError(f"{out}: cannot create the output folder ({err.strerror})") from None
+    make_output_folder(out)
     from rtd_edge.sim.sample import sample_name
 
     tasks = []
