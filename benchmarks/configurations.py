@@ -23,13 +23,22 @@ class Configuration:
     precision: str
     detector: object            # a runtime PairDetector
     goal_cached: bool = False   # time detect(goal features, current): the goal encoded beforehand
+    default: bool = False       # what --backend auto runs (its pair row and its goal-cached twin)
+    requested: str | None = None   # the --precision it was opened with, where the backend takes one
+
+    @property
+    def input_size(self) -> tuple[int, int]:
+        return tuple(self.detector.info.input_size)
 
 
-def with_goal_cached(name: str, backend: str, precision: str, detector) -> list[Configuration]:
-    """The detector, and the detector with its goal encoded once where it has the goal-caching graphs."""
-    configs = [Configuration(name, backend, precision, detector)]
+def with_goal_cached(name: str, backend: str, precision: str, detector,
+                     requested: str | None = None) -> list[Configuration]:
+    """The detector, and the detector with its goal encoded once where it has the goal-caching graphs
+    (which may compute in another precision than the pair graph: the bundle's are float)."""
+    configs = [Configuration(name, backend, precision, detector, requested=requested)]
     if detector.caches_goals:
-        configs.append(Configuration(f"{name}, goal cached", backend, precision, detector, goal_cached=True))
+        configs.append(Configuration(f"{name}, goal cached", backend, detector.goal_cached_precision, detector,
+                                     goal_cached=True, requested=requested))
     return configs
 
 
@@ -38,6 +47,15 @@ def onnx_configurations(name: str, path: Path, threads: int) -> list[Configurati
 
     detector = Detector(path, threads)
     return with_goal_cached(name, "onnxruntime", detector.info.precision, detector)
+
+
+def mark_auto(configs: list[Configuration]) -> None:
+    """Mark the configurations ``--backend auto --precision auto`` runs on this machine."""
+    from rtd_edge.detectors import choose_backend
+
+    backend, precision = choose_backend("auto", "auto")
+    for config in configs:
+        config.default = config.backend == backend and config.requested in (None, precision)
 
 
 def torch_configuration(checkpoint: Path, threads: int) -> Configuration:
@@ -64,12 +82,11 @@ def configurations(model: Path | None, checkpoint: Path | None, threads: int | N
     """
     with tempfile.TemporaryDirectory(prefix="rtd-bench-") as scratch:
         configs = []
-        if model is None:
+        if model is None:   # the bundle holds each backend's graphs: time them as shipped
             model = default_model_path()
             checkpoint = checkpoint or bundled_weights(model)
-            configs += onnx_configurations("bundled default", model, threads)
-            if checkpoint is not None and torch_available():   # the float graph of the same weights
-                configs += exported_configurations(checkpoint, Path(scratch), threads, log)
+            configs += onnx_configurations("bundled onnxruntime", model, threads)
+            configs += openvino_configurations(model, threads, "bundled ", log)
         elif require_model(model) == CHECKPOINT:
             if not torch_available():
                 raise InputError(f"{model}: benchmarking a checkpoint needs the [export] extra (torch, onnx)")
@@ -77,22 +94,32 @@ def configurations(model: Path | None, checkpoint: Path | None, threads: int | N
             configs += exported_configurations(checkpoint, Path(scratch), threads, log)
         else:
             configs += onnx_configurations(model.name, model, threads)
+            configs += openvino_configurations(model, threads, f"{model.name} ", log)
+        mark_auto(configs)
         if checkpoint is not None and torch_available():
             configs.append(torch_configuration(checkpoint, threads))
         yield configs
 
 
-def openvino_configurations(path: Path, threads: int) -> list[Configuration]:
-    """The float ONNX graph on OpenVINO in float32 and bfloat16, where the [openvino] extra is installed."""
-    try:
-        import openvino  # noqa: F401
-    except ImportError:
-        return []
-    from rtd_edge.openvino_backend import open_openvino
+def openvino_configurations(path: Path, threads: int, prefix: str = "", log=print) -> list[Configuration]:
+    """The model on OpenVINO in float32 and bfloat16, where the [openvino] extra is installed."""
+    from rtd_edge.openvino_backend import auto_precision, installed, open_openvino
 
-    return [config for p in ("fp32", "bf16")
-            for config in with_goal_cached(f"openvino {p}", "openvino", "float32" if p == "fp32" else "bfloat16",
-                                           open_openvino(path, threads, p))]
+    if not installed():
+        return []
+    precisions = ("fp32", "bf16")
+    if auto_precision() != "bf16":   # emulated bfloat16 is no configuration to run: many times slower
+        log("no openvino bf16 rows: this CPU has no native bfloat16 (AMX or AVX512-BF16)")
+        precisions = ("fp32",)
+    configs = []
+    for p in precisions:
+        try:
+            detector = open_openvino(path, threads, p)
+        except InputError as err:   # an int8 graph alone has no bfloat16 path
+            log(f"no openvino {p} row: {err}")
+            continue
+        configs += with_goal_cached(f"{prefix}openvino {p}", "openvino", detector.info.precision, detector, p)
+    return configs
 
 
 def exported_configurations(checkpoint: Path, scratch: Path, threads: int | None, log=print) -> list[Configuration]:
@@ -102,7 +129,8 @@ def exported_configurations(checkpoint: Path, scratch: Path, threads: int | None
     onnx_path = scratch / "float.onnx"
     log(f"exporting the float graphs of {checkpoint} (pair and goal-caching, verified against PyTorch)")
     export_onnx(checkpoint, onnx_path, goal_cache=True)
-    return onnx_configurations("onnxruntime fp32", onnx_path, threads) + openvino_configurations(onnx_path, threads)
+    return onnx_configurations("onnxruntime fp32", onnx_path, threads) + openvino_configurations(onnx_path, threads,
+                                                                                                 log=log)
 
 
 def bundled_weights(onnx_model: Path) -> Path | None:

@@ -72,11 +72,14 @@ class Result:
     threads: int | None         # None: the backend's default, one per physical core
     end_to_end: Stats
     inference: Stats
+    input_size: tuple[int, int] = (256, 256)   # [height, width] the graph runs at
+    goal_cached: bool = False   # the goal encoded once beforehand: only the current lane and fusion timed
+    default: bool = False       # what --backend auto runs on this machine
 
     def to_dict(self) -> dict:
         return {"name": self.name, "backend": self.backend, "precision": self.precision,
-                "threads": self.threads, **asdict(self.end_to_end),
-                "inference": asdict(self.inference)}
+                "threads": self.threads, "input_size": list(self.input_size), "goal_cached": self.goal_cached,
+                "default": self.default, **asdict(self.end_to_end), "inference": asdict(self.inference)}
 
 
 def cpu_model() -> str:
@@ -105,15 +108,17 @@ def machine() -> dict:
 
 
 def table(results: list[Result], eager_p50: float | None) -> str:
-    head = (f"{'configuration':<34} {'backend':<12} {'prec':<8} {'thr':>3} {'e2e p50':>8} {'p90':>7} "
+    head = (f"{'configuration':<36} {'backend':<12} {'prec':<8} {'thr':>3} {'e2e p50':>8} {'p90':>7} "
             f"{'p99':>7} {'mean':>7} {'pairs/s':>7} {'infer p50':>9} {'/18ms':>6} {'/eager':>6}")
     lines = [head, "-" * len(head)]
     for r in results:
         e = r.end_to_end
         vs_eager = f"{e.p50_ms / eager_p50:6.2f}" if eager_p50 else f"{'-':>6}"
-        lines.append(f"{r.name:<34} {r.backend:<12} {r.precision:<8} {r.threads or 'all':>3} {e.p50_ms:8.1f} "
+        name = f"{r.name} *" if r.default else r.name
+        lines.append(f"{name:<36} {r.backend:<12} {r.precision:<8} {r.threads or 'all':>3} {e.p50_ms:8.1f} "
                      f"{e.p90_ms:7.1f} {e.p99_ms:7.1f} {e.mean_ms:7.1f} {e.pairs_per_s:7.1f} "
                      f"{r.inference.p50_ms:9.1f} {e.p50_ms / PAPER_GPU_MS:6.2f} {vs_eager}")
     lines.append("times in ms; /18ms: end-to-end p50 over the paper's RTX 3090 figure; "
-                 "/eager: over PyTorch eager's end-to-end p50 in this run")
+                 "/eager: over PyTorch eager's end-to-end p50 in this run" +
+                 ("; *: what --backend auto runs on this machine" if any(r.default for r in results) else ""))
     return "\n".join(lines)

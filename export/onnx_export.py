@@ -8,6 +8,7 @@ ONNX Runtime against PyTorch) before it is renamed into place. A failed check le
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import logging
 import warnings
@@ -20,7 +21,8 @@ import torch
 from rtd_edge import contract
 from rtd_edge.contract import DEFAULT_OPSET, MIN_OPSET
 from rtd_edge.checkpoint import build_model, load_checkpoint, sha256_of
-from rtd_edge.errors import InputError, RuntimeFailure
+from rtd_edge.config import RTDConfig
+from rtd_edge.errors import InputError, RuntimeFailure, first_line
 from rtd_edge.fileio import OutputSet, atomic_path, check_outputs
 from rtd_edge.model.inference import for_inference
 from rtd_edge.export.graph import DetectFromGoalGraph, GoalLaneGraph, PairGraph
@@ -33,6 +35,7 @@ from rtd_edge.export.verify import (
 @dataclass
 class ExportReport:
     output: Path
+    input_size: tuple[int, int]               # (height, width) of the graph's inputs
     checks: list[PairCheck] = field(default_factory=list)
     goal_cache_diff: float | None = None      # goal lane + detect graph vs PyTorch, when written
 
@@ -122,23 +125,41 @@ def write_metadata(path: Path, props: dict[str, str]) -> None:
     onnx.save(model, str(path))
 
 
+def at_size(config: RTDConfig, size: int | None) -> RTDConfig:
+    """``config`` with a ``size`` x ``size`` input (None: as it is), within the config's own bounds.
+
+    Only the recorded size changes: no parameter's shape depends on it (the position encodings are
+    convolutions, the correlation runs over whatever maps it gets), so the weights load unchanged.
+    """
+    if size is None:
+        return config
+    try:
+        return dataclasses.replace(config, input_size=(size, size))
+    except ValueError as err:   # a multiple of the encoder's stride, at most MAX_INPUT_SIDE
+        raise InputError(f"--size {size}: {first_line(err)}") from None
+
+
 def export_onnx(checkpoint: str | Path, output: str | Path, opset: int = DEFAULT_OPSET,
-                random_pairs: int = 3, fuse: bool = True, goal_cache: bool = False) -> ExportReport:
+                random_pairs: int = 3, fuse: bool = True, goal_cache: bool = False,
+                size: int | None = None) -> ExportReport:
     """Export, verify, then rename into place. ``fuse`` applies the exact inference rewrites first;
-    ``goal_cache`` also writes the goal-lane and detect-from-goal graphs beside the output.
+    ``goal_cache`` also writes the goal-lane and detect-from-goal graphs beside the output; ``size``
+    exports at ``size`` x ``size`` instead of the checkpoint's input size (None).
     Inside an open ``OutputSet`` the files wait for that set's commit."""
     if opset < MIN_OPSET:
         raise InputError(f"--opset {opset}: rtd-edge exports opset {MIN_OPSET} or newer")
     checkpoint, output = Path(checkpoint), Path(output)
     written = [output, *contract.goal_cache_paths(output)] if goal_cache else [output]
     check_outputs(written, inputs=[checkpoint])   # fail before the slow part
-    model = build_model(load_checkpoint(checkpoint), str(checkpoint))
+    ckpt = load_checkpoint(checkpoint)
+    ckpt.config = at_size(ckpt.config, size)   # before building: a bad size fails before the slow part
+    model = build_model(ckpt, str(checkpoint))
     check_finite_weights(model.state_dict(), str(checkpoint))
     pairs = verification_pairs(model.cfg.input_size, random_pairs)
     with torch.no_grad():   # the reference outputs, before tracing touches the model
         expected = {name: model(torch.from_numpy(np.concatenate([g, c], 1))).numpy()
                     for name, (g, c) in pairs.items()}
-    report = ExportReport(output)
+    report = ExportReport(output, model.cfg.input_size)
     graph_model = for_inference(model) if fuse else model
     props = contract.metadata_props(model.cfg.input_size, model.cfg.to_json(), sha256_of(checkpoint))
     with OutputSet(), atomic_path(output) as tmp:   # the model and its goal-caching graphs together

@@ -1,8 +1,12 @@
-"""A second backend, OpenVINO (extra ``[openvino]``): the same ONNX file on OpenVINO's CPU plugin.
+"""A second backend, OpenVINO (extra ``[openvino]``): the same ONNX files on OpenVINO's CPU plugin.
 
-On CPUs with AMX, bfloat16 here is the fastest path measured (figures in benchmarks/results.md).
-ONNX Runtime stays the default; ``--backend openvino`` picks this one and ``--precision bf16`` its AMX path. Goal
-caching works as with ONNX Runtime, from the graphs ``--goal-cache`` writes beside the model.
+``--backend auto`` (the default) picks it wherever it is installed, in bfloat16 where the CPU
+computes bfloat16 natively (AMX or AVX512-BF16; see ``auto_precision``). Figures are in
+benchmarks/results.md.
+
+An int8 pair graph beside float goal-caching graphs (the bundled model) answers pairs through
+those two float graphs, chained: OpenVINO's bfloat16 mode cannot compile an int8 graph, and
+the float graphs are faster here in float32 too. Goal caching works as with ONNX Runtime.
 The pipeline (reading, preprocessing, decision, regions) is the runtime's own.
 """
 
@@ -22,6 +26,24 @@ from rtd_edge.runtime.detector import GoalCache, PairDetector, check_same_source
 from rtd_edge.runtime.model_info import read_model_info
 
 PRECISIONS = {"fp32": "f32", "bf16": "bf16"}
+LABELS = {"fp32": "float32", "bf16": "bfloat16"}   # the precision's name in ModelInfo, bench and info
+
+
+def installed() -> bool:
+    try:
+        import openvino  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def auto_precision() -> str:
+    """bf16 where OpenVINO's CPU plugin reports native bfloat16 (AMX, AVX512-BF16), else fp32:
+    without them bfloat16 is emulated, and slower than float32."""
+    import openvino as ov
+
+    capabilities = ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+    return "bf16" if "BF16" in capabilities else "fp32"
 
 
 def _openvino_reason(err: Exception) -> str:
@@ -97,16 +119,34 @@ def open_openvino(path: Path, threads: int | None, precision: str = "fp32") -> P
             raise RuntimeFailure(f"{graph_path}: OpenVINO could not compile the model ({reason})") from None
         return _CompiledGraph(compiled, outputs, str(graph_path))
 
-    pair = compile_graph(model, [info.output], path)
-    goal_cache = None
+    goal_cache = _goal_cache(core, path, metadata, info, compile_graph, LABELS[precision])
+    label = LABELS[precision]
+    if info.precision == "int8" and goal_cache is not None:   # the bundle: the float graphs, chained
+        def pair_logits(goal, current):
+            maps = goal_cache.goal_lane({goal_name: goal})
+            return goal_cache.detect_from_goal({**dict(zip(contract.GOAL_FEATURES, maps)), current_name: current})[0]
+    elif info.precision == "int8" and precision == "bf16":
+        raise InputError(f"{path}: OpenVINO's bfloat16 mode cannot run an int8 graph; use --precision fp32, or "
+                         "export the float goal-caching graphs beside it (rtd-edge export --goal-cache)")
+    else:
+        pair = compile_graph(model, [info.output], path)
+        if info.precision == "int8":   # a lone int8 graph: OpenVINO runs its quantized layers in int8
+            label = info.precision
+
+        def pair_logits(goal, current):
+            return pair({goal_name: goal, current_name: current})[0]
+    return PairDetector(dataclasses.replace(info, precision=label), str(path), pair_logits, goal_cache,
+                        backend="openvino")
+
+
+def _goal_cache(core, path: Path, metadata: dict, info, compile_graph, precision: str) -> GoalCache | None:
+    """The goal-lane and detect-from-goal graphs beside ``path``, compiled, where both are there."""
     goal_path, detect_path = contract.goal_cache_paths(path)
-    if goal_path.is_file() and detect_path.is_file():
-        graphs = []
-        for sibling, outputs in ((goal_path, list(contract.GOAL_FEATURES)), (detect_path, [info.output])):
-            sibling_model, sibling_metadata = _read(core, sibling)
-            check_same_source(sibling, sibling_metadata, metadata, str(path))
-            graphs.append(compile_graph(sibling_model, outputs, sibling))
-        goal_cache = GoalCache(*graphs)
-    label = "bfloat16" if precision == "bf16" else info.precision
-    return PairDetector(dataclasses.replace(info, precision=label), str(path),
-                        lambda goal, current: pair({goal_name: goal, current_name: current})[0], goal_cache)
+    if not (goal_path.is_file() and detect_path.is_file()):
+        return None
+    graphs = []
+    for sibling, outputs in ((goal_path, list(contract.GOAL_FEATURES)), (detect_path, [info.output])):
+        sibling_model, sibling_metadata = _read(core, sibling)
+        check_same_source(sibling, sibling_metadata, metadata, str(path))
+        graphs.append(compile_graph(sibling_model, outputs, sibling))
+    return GoalCache(*graphs, precision=precision)

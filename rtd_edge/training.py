@@ -251,7 +251,17 @@ def training_step(net, optimizer, x: torch.Tensor, y: torch.Tensor, device: torc
 
 
 def use_bf16(s: TrainSettings, device: torch.device) -> bool:
-    return s.bf16 and (device.type == "cuda" or torch.backends.mkldnn.is_available())
+    """bfloat16 autocast where the hardware computes it: a GPU, or a CPU with AMX or AVX512-BF16.
+    Elsewhere oneDNN emulates it, which measured 1.5x slower than float32 (benchmarks/train_speed.md)."""
+    if not s.bf16:
+        return False
+    return device.type == "cuda" or (torch.backends.mkldnn.is_available() and cpu_has_bf16())
+
+
+def cpu_has_bf16() -> bool:
+    cpu = torch.cpu
+    checks = [getattr(cpu, name, None) for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")]
+    return any(check() for check in checks if check is not None)
 
 
 def save_state(path: Path, model, optimizer, scheduler, epoch: int, progress: dict, settings: TrainSettings):

@@ -27,6 +27,7 @@ class DetectionResult:
     probability: np.ndarray  # float32 change probability at the model's resolution (e.g. 256 x 256)
     regions: list[Region]  # connected regions of the mask, largest first
     timings: dict[str, float] = field(default_factory=dict)  # milliseconds: preprocess, inference, postprocess
+    ran_on: str = ""  # the backend and the precision that computed it, e.g. "openvino bfloat16"
 
     @property
     def changed_fraction(self) -> float:
@@ -38,6 +39,7 @@ class DetectionResult:
             "changed_fraction": self.changed_fraction,
             "regions": [region.to_dict() for region in self.regions],
             "timings_ms": dict(self.timings),
+            "ran_on": self.ran_on,
         }
 
 
@@ -61,6 +63,7 @@ class GoalCache:
 
     goal_lane: Run          # {goal input: x} -> the maps contract.GOAL_FEATURES
     detect_from_goal: Run   # {GOAL_FEATURES..., current input: x} -> [logits]
+    precision: str = "float32"   # what the two compute in (the bundle's are float beside an int8 pair graph)
 
 
 def check_same_source(sibling: Path, sibling_metadata: dict, metadata: dict, model: str) -> None:
@@ -75,18 +78,30 @@ class PairDetector:
 
     ``pair_logits`` is the backend: float32 [1, 3, h, w] goal and current tensors -> [1, 2, h', w']
     logits; ``goal_cache`` its goal-caching graphs, if it has them. ``name`` is what error
-    messages call the model (its path).
+    messages call the model (its path); ``backend`` what runs it (onnxruntime, openvino, torch).
     """
 
-    def __init__(self, info: ModelInfo, name: str, pair_logits: Logits, goal_cache: GoalCache | None = None):
+    def __init__(self, info: ModelInfo, name: str, pair_logits: Logits, goal_cache: GoalCache | None = None,
+                 backend: str = "onnxruntime"):
         self.info = info
         self.name = name
+        self.backend = backend
         self._pair_logits = pair_logits
         self._goal_cache = goal_cache
 
     @property
+    def runs_on(self) -> str:
+        """What answers a pair, in words: the backend and the precision it computes in."""
+        return f"{self.backend} {self.info.precision}"
+
+    @property
     def caches_goals(self) -> bool:
         return self._goal_cache is not None
+
+    @property
+    def goal_cached_precision(self) -> str | None:
+        """What detecting from encoded goal features computes in (None: no goal cache)."""
+        return self._goal_cache.precision if self._goal_cache is not None else None
 
     def encode_goal(self, goal: ImageSource) -> GoalFeatures:
         """The goal lane's maps, to pass to ``detect`` in place of the goal image."""
@@ -132,7 +147,9 @@ class PairDetector:
             "inference": (inferred - preprocessed) * 1e3,
             "postprocess": (done - inferred) * 1e3,
         }
-        return DetectionResult(mask=mask, probability=probability, regions=regions, timings=timings)
+        cached = isinstance(goal_x, GoalFeatures)
+        ran_on = f"{self.backend} {self.goal_cached_precision}" if cached else self.runs_on
+        return DetectionResult(mask=mask, probability=probability, regions=regions, timings=timings, ran_on=ran_on)
 
 
 class Detector(PairDetector):
@@ -165,12 +182,14 @@ class Detector(PairDetector):
         goal_path, detect_path = contract.goal_cache_paths(self.model_path)
         if goal_path.is_file() and detect_path.is_file():
             metadata = self.session.get_modelmeta().custom_metadata_map
-            runs = []
+            runs, precision = [], "float32"
             for sibling, outputs in ((goal_path, list(contract.GOAL_FEATURES)), (detect_path, [info.output])):
                 session = _open_session(sibling, threads)
-                check_same_source(sibling, session.get_modelmeta().custom_metadata_map, metadata, name)
+                sibling_metadata = session.get_modelmeta().custom_metadata_map
+                check_same_source(sibling, sibling_metadata, metadata, name)
+                precision = sibling_metadata.get(contract.PREFIX + "precision", precision)
                 runs.append(lambda feeds, session=session, outputs=outputs: self._run(session, outputs, feeds))
-            goal_cache = GoalCache(*runs)
+            goal_cache = GoalCache(*runs, precision=precision)
         super().__init__(info, name, pair_logits, goal_cache)
 
     def _run(self, session: ort.InferenceSession, outputs: list[str], feeds: dict) -> list[np.ndarray]:

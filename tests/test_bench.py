@@ -3,6 +3,7 @@
 import json
 
 import rtd_edge.cli
+from rtd_edge.openvino_backend import auto_precision
 from reference_fixture import authors_checkpoint  # noqa: F401
 
 FIELDS = {"name", "backend", "precision", "threads", "p50_ms", "p90_ms", "p99_ms", "mean_ms", "pairs_per_s"}
@@ -16,13 +17,19 @@ def test_bench_of_a_checkpoint_runs_onnxruntime_and_eager(authors_checkpoint, tm
     report = json.loads(out.read_text())
     assert {"cpu", "logical_cpus", "onnxruntime"} <= set(report["machine"])
     backends = [r["backend"] for r in report["results"]]
-    # each backend and precision: the pair, then goal cached; eager last
-    assert backends == ["onnxruntime"] * 2 + ["openvino"] * 4 + ["torch"]
+    # each backend and precision: the pair, then goal cached; eager last; bfloat16 only where the CPU has it
+    precisions = ["float32", "bfloat16"] if auto_precision() == "bf16" else ["float32"]
+    rows = 2 + 2 * len(precisions)
+    assert backends == ["onnxruntime"] * 2 + ["openvino"] * (rows - 2) + ["torch"]
     names = [r["name"] for r in report["results"]]
-    assert all("goal cached" in n for n in names[1:6:2]) and not any("goal cached" in n for n in names[0:6:2])
-    assert [r["precision"] for r in report["results"][2:6]] == ["float32", "float32", "bfloat16", "bfloat16"]
+    assert all("goal cached" in n for n in names[1:rows:2]) and not any("goal cached" in n for n in names[0:rows:2])
+    assert [r["precision"] for r in report["results"][2:rows]] == [p for p in precisions for _ in "pc"]
+    assert [r["goal_cached"] for r in report["results"]] == [False, True] * (rows // 2) + [False]
+    # auto's pair row and its goal-cached twin: OpenVINO in the CPU's best precision
+    assert [r["name"] for r in report["results"] if r["default"]] == [
+        r["name"] for r in report["results"] if r["backend"] == "openvino" and r["precision"] == precisions[-1]]
     for r in report["results"]:
-        assert FIELDS <= set(r) and r["threads"] == 2
+        assert FIELDS <= set(r) and r["threads"] == 2 and r["input_size"] == [256, 256]
         assert 0 < r["inference"]["p50_ms"] and r["p50_ms"] <= r["p99_ms"]
     table = capsys.readouterr().out
     assert "/18ms" in table and "pytorch eager" in table

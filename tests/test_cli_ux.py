@@ -19,14 +19,15 @@ import torch
 
 import rtd_edge.cli
 from conftest import build_goal_cache
-from rtd_edge import model_files
+from rtd_edge import model_files, openvino_backend
 from rtd_edge.errors import InputError
 from rtd_edge.model_files import CHECKPOINT, ONNX, default_model_path, model_kind, onnx_opsets
 from rtd_edge.runtime import Detector, render_overlay
 from rtd_edge.runtime.outputs import MIN_FONT_SCALE, LabelStyle, region_label
 from test_infer_cli import cli, folders, pair  # noqa: F401  (fixtures)
 
-SUMMARY = r"\d+ regions?, \d+\.\d% changed, \d+ ms \(preprocess \d+, inference \d+, postprocess \d+\)"
+SUMMARY = (r"\d+ regions?, \d+\.\d% changed, \d+ ms \(preprocess \d+, inference \d+, postprocess \d+\) "
+           r"on (onnxruntime|openvino|torch) (int8|float32|bfloat16)")
 
 
 def run_cli(capsys, *args):
@@ -281,7 +282,15 @@ def test_bench_says_what_it_times_on_a_terminal_only(capsys, monkeypatch, tiny_m
     monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
     code, _, err = run_cli(capsys, "bench", "--model", tiny_model, "--runs", 1, "--warmup", 0)
     assert code == 0
-    assert err.splitlines()[0] == f"rtd-edge bench: timing 1 configuration, 0 + 1 runs each, in turns: {tiny_model.name}"
+    timing = [line for line in err.splitlines() if line.startswith("rtd-edge bench: timing ")]
+    # the model on ONNX Runtime, then on each OpenVINO precision this CPU runs natively
+    names = [tiny_model.name]
+    if openvino_backend.installed():
+        precisions = ("fp32", "bf16") if openvino_backend.auto_precision() == "bf16" else ("fp32",)
+        names += [f"{tiny_model.name} openvino {p}" for p in precisions]
+    plural = "s" if len(names) > 1 else ""
+    assert timing == [f"rtd-edge bench: timing {len(names)} configuration{plural}, 0 + 1 runs each, in turns: "
+                      + ", ".join(names)]
     assert "bench: 100%" in err                                     # the bar, on a terminal
 
 

@@ -1,18 +1,27 @@
 """ONNX export of the reference network: operators, contract metadata, verification, and parity in the runtime."""
 
+import contextlib
+import io
 import json
 import subprocess
 import sys
 from collections import Counter
 
+import cv2
 import numpy as np
 import onnx
 import pytest
+import torch
 
+import rtd_edge.cli
 from reference_fixture import CURRENT, EXPECTED_LOGITS, GOAL, authors_checkpoint  # noqa: F401
-from rtd_edge.checkpoint import sha256_of
+from rtd_edge import contract
+from rtd_edge.checkpoint import load_model, save_checkpoint, sha256_of
 from rtd_edge.errors import InputError, RuntimeFailure
 from rtd_edge.export import onnx_export
+from rtd_edge.export.verify import MAX_LOGIT_DIFF
+from rtd_edge.model import RTDNet
+from test_model import tiny
 
 # What a portable runtime (onnxruntime, OpenVINO, TensorRT) runs natively; nothing custom or contrib.
 PORTABLE_OPS = {
@@ -98,3 +107,65 @@ def test_runtime_without_torch_reproduces_the_reference(exported, tmp_path, torc
     import cv2
 
     assert np.array_equal(cv2.imread(str(mask), cv2.IMREAD_UNCHANGED) == 255, logits[1] > logits[0])
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    """A small network configured at 64 x 64: quick to export at another size."""
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("sized") / "tiny.pt"
+    save_checkpoint(path, RTDNet(tiny("paper")))
+    return path
+
+
+@pytest.fixture(scope="module")
+def exported_160(tiny_checkpoint):
+    """`rtd-edge export tiny.pt --size 160 --goal-cache`: (model path, what it printed)."""
+    out = tiny_checkpoint.with_name("tiny160.onnx")
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        code = rtd_edge.cli.main(["export", str(tiny_checkpoint), "-o", str(out), "--size", "160", "--goal-cache"])
+    assert code == 0
+    return out, printed.getvalue()
+
+
+def test_export_at_another_size_says_it_everywhere(exported_160):
+    path, printed = exported_160
+    assert f"wrote {path} (160x160, verified against PyTorch on 4 pairs)" in printed.splitlines()
+    for graph in (path, *contract.goal_cache_paths(path)):   # the goal-caching graphs too
+        model = onnx.load(str(graph))
+        images = {i.name: [d.dim_value for d in i.type.tensor_type.shape.dim] for i in model.graph.input
+                  if i.name in contract.INPUT_NAMES}
+        assert images and all(shape == [1, 3, 160, 160] for shape in images.values()), graph
+        meta = {p.key: p.value for p in model.metadata_props}
+        assert json.loads(meta["rtd_edge.input_size"]) == [160, 160]
+        assert json.loads(meta["rtd_edge.config"])["input_size"] == [160, 160]
+
+
+def test_runtime_runs_the_sized_export_as_pytorch_does(exported_160, tiny_checkpoint):
+    """The torch-free runtime resizes any image to 160 x 160; its logits are PyTorch's on the same input."""
+    from rtd_edge.runtime import Detector
+    from rtd_edge.runtime.images import preprocess
+
+    path, _ = exported_160
+    detector = Detector(path)
+    model = load_model(tiny_checkpoint)   # the checkpoint's own weights, run at 160
+    goal, current = (cv2.imread(str(p), cv2.IMREAD_COLOR) for p in (GOAL, CURRENT))
+    wide = tuple(cv2.resize(image, (300, 180), interpolation=cv2.INTER_AREA) for image in (goal, current))
+    for g, c in ((goal, current), wide):
+        g_x, c_x = preprocess(g, detector.info), preprocess(c, detector.info)
+        assert g_x.shape == c_x.shape == (1, 3, 160, 160)
+        with torch.no_grad():
+            expected = model(torch.from_numpy(np.concatenate([g_x, c_x], 1))).numpy()
+        assert np.abs(detector.logits(g_x, c_x) - expected).max() <= MAX_LOGIT_DIFF
+        assert np.abs(detector.logits(detector.encode_goal(g), c_x) - expected).max() <= MAX_LOGIT_DIFF
+        assert detector.detect(g, c).mask.shape == c.shape[:2]
+
+
+@pytest.mark.parametrize("size", ["100", "0"])
+def test_a_size_the_network_cannot_take_is_a_usage_error(size, tiny_checkpoint, tmp_path, capsys):
+    out = tmp_path / "m.onnx"
+    assert rtd_edge.cli.main(["export", str(tiny_checkpoint), "-o", str(out), "--size", size]) == 2
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1 and f"--size {size}:" in err
+    assert not out.exists()

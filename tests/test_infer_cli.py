@@ -1,9 +1,11 @@
-"""``rtd-edge infer``: outputs, messages and exit codes, folder mode, the checkpoint backend."""
+"""``rtd-edge infer``: outputs, messages and exit codes, folder mode, one goal against a folder, the checkpoint
+backend."""
 
 from __future__ import annotations
 
 import json
 import re
+import shutil
 import subprocess
 import sys
 
@@ -14,6 +16,9 @@ import pytest
 
 import rtd_edge.cli
 from rtd_edge import detectors, model_files
+from rtd_edge.runtime.detector import GoalFeatures, PairDetector
+
+from conftest import build_goal_cache
 
 
 @pytest.fixture
@@ -51,7 +56,8 @@ def assert_one_line_error(err: str, *fragments: str) -> None:
 def test_without_outputs_prints_a_summary(cli, pair, tiny_model):
     code, out, err = cli(*pair, "--model", tiny_model, "--threads", 1)
     assert code == 0, err
-    assert re.fullmatch(r"2 regions, \d+\.\d% changed, \d+ ms \(preprocess \d+, inference \d+, postprocess \d+\)\n", out)
+    assert re.fullmatch(r"2 regions, \d+\.\d% changed, \d+ ms \(preprocess \d+, inference \d+, postprocess \d+\) "
+                        r"on (onnxruntime|openvino) float32\n", out)
 
 
 def test_every_output_is_written(cli, pair, tiny_model, tmp_path, scene):
@@ -180,7 +186,7 @@ def test_folders_pair_files_by_name_with_one_session(cli, folders, tiny_model, t
 
     monkeypatch.setattr(onnxruntime, "InferenceSession", counting_session)
     out, reports = tmp_path / "masks", tmp_path / "reports"
-    code, _, err = cli(*folders, "--model", tiny_model, "-o", out, "--json", reports)
+    code, _, err = cli(*folders, "--model", tiny_model, "-o", out, "--json", reports, "--backend", "onnxruntime")
     assert code == 0, err
     assert len(sessions) == 1
     assert sorted(p.name for p in out.iterdir()) == ["a.png", "b.png"]
@@ -223,10 +229,144 @@ def test_folder_outputs_must_not_be_an_input_folder(cli, folders, tiny_model):
     assert sorted(p.name for p in folders[1].iterdir()) == ["a.png", "b.png", "only_current.png"]
 
 
-def test_a_folder_and_a_file_do_not_mix(cli, folders, tiny_model):
-    code, _, err = cli(folders[0], folders[1] / "a.png", "--model", tiny_model)
+def test_a_goal_folder_and_a_current_file_do_not_mix(cli, folders, tiny_model, tmp_path):
+    code, out, err = cli(folders[0], folders[1] / "a.png", "--model", tiny_model, "-o", tmp_path / "out")
+    assert code == 2 and out == ""
+    assert_one_line_error(err, f"{folders[1] / 'a.png'}: is not a folder, but GOAL {folders[0]} is")
+    assert not (tmp_path / "out").exists()
+
+
+# --- one goal against a folder (the patrol) --------------------------------------------------------
+
+PATROL_SUMMARY = r"3 pairs, \d+ ms per pair \(median\), the goal "
+
+
+@pytest.fixture
+def patrol(tmp_path, scene):
+    """goal.png and nows/ with a.png (two boxes moved), b.png (the same at 512 x 512), c.png (nothing moved)."""
+    goal, current, _ = scene
+    nows = tmp_path / "nows"
+    nows.mkdir()
+    cv2.imwrite(str(tmp_path / "goal.png"), goal)
+    cv2.imwrite(str(nows / "a.png"), current)
+    cv2.imwrite(str(nows / "b.png"), cv2.resize(current, (512, 512), interpolation=cv2.INTER_NEAREST))
+    cv2.imwrite(str(nows / "c.png"), goal)
+    (nows / "notes.txt").write_text("not an image")
+    return tmp_path / "goal.png", nows
+
+
+@pytest.fixture
+def cached_tiny_model(tmp_path, tiny_model):
+    """The tiny "diff" model with its goal-caching graphs beside it."""
+    model = tmp_path / "cached" / "tiny.onnx"
+    model.parent.mkdir()
+    shutil.copy(tiny_model, model)
+    build_goal_cache(model)
+    return model
+
+
+def count_calls(monkeypatch, owner, name):
+    """Wrap ``owner.name`` so that each call's arguments are recorded; returns the list of them."""
+    calls, real = [], getattr(owner, name)
+
+    def recording(*args, **kwargs):
+        calls.append(args)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(owner, name, recording)
+    return calls
+
+
+def test_one_goal_is_encoded_once_for_a_folder(cli, patrol, cached_tiny_model, tmp_path, monkeypatch):
+    goal, nows = patrol
+    encodes = count_calls(monkeypatch, PairDetector, "encode_goal")
+    detects = count_calls(monkeypatch, PairDetector, "detect")
+    masks, reports = tmp_path / "masks", tmp_path / "reports"
+    code, out, err = cli(goal, nows, "--model", cached_tiny_model, "-o", masks, "--json", reports)
+    assert code == 0, err
+    assert len(encodes) == 1
+    assert len(detects) == 3 and all(isinstance(args[1], GoalFeatures) for args in detects)
+    assert sorted(p.name for p in masks.iterdir()) == ["a.png", "b.png", "c.png"]
+    assert json.loads((reports / "b.json").read_text())["goal"] == str(goal)
+    for name in ("a.png", "b.png", "c.png"):   # the same masks as each pair run on its own
+        single = tmp_path / f"single_{name}"
+        assert cli(goal, nows / name, "--model", cached_tiny_model, "-o", single)[0] == 0
+        assert np.array_equal(cv2.imread(str(masks / name), cv2.IMREAD_UNCHANGED),
+                              cv2.imread(str(single), cv2.IMREAD_UNCHANGED)), name
+    assert cv2.imread(str(masks / "a.png"), cv2.IMREAD_UNCHANGED).max() == 255
+    assert cv2.imread(str(masks / "c.png"), cv2.IMREAD_UNCHANGED).max() == 0
+
+
+def test_one_goal_prints_a_line_per_image_then_the_totals(cli, patrol, cached_tiny_model, tmp_path):
+    code, out, err = cli(*patrol, "--model", cached_tiny_model, "-o", tmp_path / "masks")
+    assert code == 0, err
+    lines = out.splitlines()
+    assert [line.split(":")[0] for line in lines[:3]] == ["a.png", "b.png", "c.png"]
+    assert lines[0].endswith(f"; saved to {tmp_path / 'masks' / 'a.png'}")
+    assert re.fullmatch(PATROL_SUMMARY + r"encoded once in \d+ ms", lines[3]), out
+    assert len(lines) == 4
+    code, out, _ = cli(*patrol, "--model", cached_tiny_model, "-o", tmp_path / "masks", "--quiet")
+    assert code == 0 and out == ""
+
+
+def test_one_goal_without_a_goal_cache_is_read_once(cli, patrol, tiny_model, monkeypatch):
+    from rtd_edge.runtime import images
+
+    goal, nows = patrol
+    encodes = count_calls(monkeypatch, PairDetector, "encode_goal")
+    reads = count_calls(monkeypatch, images, "read_image")
+    code, out, err = cli(goal, nows, "--model", tiny_model)
+    assert code == 0, err
+    assert encodes == []
+    assert [args[0] for args in reads].count(goal) == 1
+    assert re.fullmatch(PATROL_SUMMARY + r"read once in \d+ ms \(this model does not cache goals\)",
+                        out.splitlines()[-1]), out
+
+
+def test_one_goal_skips_a_broken_image_and_fails_at_the_end(cli, patrol, tiny_model, tmp_path):
+    goal, nows = patrol
+    (nows / "b.png").write_bytes(b"corrupt")
+    code, out, err = cli(goal, nows, "--model", tiny_model, "-o", tmp_path / "masks")
     assert code == 2
-    assert_one_line_error(err, "must both be images or both be folders")
+    assert "skipped b.png" in err
+    assert_one_line_error(err, "1 of 3 pairs failed")
+    assert re.fullmatch(r"2 pairs, \d+ ms per pair \(median\), the goal read once .*", out.splitlines()[-1])
+    assert sorted(p.name for p in (tmp_path / "masks").iterdir()) == ["a.png", "c.png"]
+
+
+@pytest.mark.parametrize("target, fragment", [("nows", "is an input"), ("goal", "exists and is not a folder")])
+def test_one_goal_outputs_must_not_be_the_inputs(cli, patrol, tiny_model, target, fragment):
+    goal, nows = patrol
+    before = {p: p.read_bytes() for p in [goal, *nows.iterdir()]}
+    code, out, err = cli(goal, nows, "--model", tiny_model, "--overlay", {"nows": nows, "goal": goal}[target])
+    assert code == 2 and out == ""
+    assert_one_line_error(err, fragment)
+    assert {p: p.read_bytes() for p in [goal, *nows.iterdir()]} == before
+
+
+def test_one_goal_output_file_may_not_overwrite_the_goal(cli, patrol, tiny_model, tmp_path):
+    goal, nows = patrol
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    inside = masks / "a.png"    # the goal where the mask of nows/a.png would go
+    inside.write_bytes(goal.read_bytes())
+    code, _, err = cli(inside, nows, "--model", tiny_model, "-o", masks)
+    assert code == 2
+    assert_one_line_error(err, f"{inside}: is an input")
+    assert inside.read_bytes() == goal.read_bytes()
+
+
+def test_one_goal_refuses_stdin_and_an_empty_folder(cli, patrol, tiny_model, tmp_path):
+    goal, nows = patrol
+    code, _, err = cli("-", nows, "--model", tiny_model)
+    assert code == 2
+    assert_one_line_error(err, "- (stdin) is one image")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    code, _, err = cli(goal, empty, "--model", tiny_model, "-o", tmp_path / "out")
+    assert code == 2
+    assert_one_line_error(err, f"{empty}: holds no image")
+    assert not (tmp_path / "out").exists()
 
 
 # --- checkpoints and the base install ------------------------------------------------------------

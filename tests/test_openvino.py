@@ -72,7 +72,7 @@ def test_bf16_needs_openvino_and_checkpoints_need_export(tiny_model, tmp_path):
     from rtd_edge.detectors import open_detector
 
     with pytest.raises(InputError, match="needs --backend openvino"):
-        open_detector(tiny_model, 1, precision="bf16")
+        open_detector(tiny_model, 1, backend="onnxruntime", precision="bf16")
     import torch
 
     torch.save({"w": torch.zeros(1)}, tmp_path / "m.pt")

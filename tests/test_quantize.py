@@ -1,5 +1,6 @@
 """Int8 export: calibrated on dataset pairs, checked on another split, refused under the agreement floor."""
 
+import dataclasses
 import json
 
 import onnx
@@ -11,6 +12,7 @@ from rtd_edge.checkpoint import save_checkpoint
 from rtd_edge.errors import RuntimeFailure
 from rtd_edge.export import quantize
 from rtd_edge.model import RTDNet
+from rtd_edge.runtime.model_info import REFERENCE
 from test_model import tiny
 
 
@@ -55,3 +57,10 @@ def test_int8_without_calibration_data_is_a_usage_error(tiny_float_model, tmp_pa
     checkpoint = tiny_float_model.with_suffix(".pt")
     assert rtd_edge.cli.main(["export", str(checkpoint), "-o", str(tmp_path / "m.onnx"), "--int8"]) == 2
     assert "--int8 needs --calib" in capsys.readouterr().err
+
+
+def test_calibration_pairs_come_at_the_models_input_size(toy_dataset):
+    """The dataset's 256 x 256 pairs are resized to what the graph takes (an `export --size 160`)."""
+    info = dataclasses.replace(REFERENCE, input_size=(160, 160))
+    _, feeds = quantize.split_pairs(toy_dataset, quantize.CALIBRATION_SPLITS, 2, info)
+    assert [x.shape for feed in feeds for x in feed.values()] == [(1, 3, 160, 160)] * 4

@@ -402,8 +402,9 @@ def test_a_failed_write_leaves_the_existing_file_untouched(detector, scene, tmp_
 
 # --- torch-free ----------------------------------------------------------------------------------
 
+# rtd_edge.detectors: open_detector, torch-free at import (a checkpoint's torch and OpenVINO load on use).
 ALLOWED_IMPORTS = {"cv2", "numpy", "onnxruntime", "rtd_edge.errors", "rtd_edge.contract", "rtd_edge.fileio",
-                   "rtd_edge.inputs", "rtd_edge.model_files", "rtd_edge.runtime", "__future__"}
+                   "rtd_edge.inputs", "rtd_edge.model_files", "rtd_edge.runtime", "rtd_edge.detectors", "__future__"}
 STDLIB = set(sys.stdlib_module_names)
 
 

@@ -3,6 +3,7 @@
 import subprocess
 import sys
 import venv
+import zipfile
 from pathlib import Path
 
 import cv2
@@ -15,6 +16,11 @@ def test_base_install_from_the_wheel_runs_the_bundled_model(tmp_path):
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w",
                     str(wheels), str(ROOT)], check=True, timeout=600)
     wheel = next(wheels.glob("rtd_edge-*.whl"))
+    with zipfile.ZipFile(wheel) as archive:
+        models = {Path(i.filename).name: i.file_size for i in archive.infolist() if "/models/" in i.filename}
+    # the bundle: int8 pair graph and the float goal-caching graphs; no torch weights, within 80 MB
+    assert sorted(models) == ["default.detect.onnx", "default.goal.onnx", "default.onnx"]
+    assert sum(models.values()) <= 80_000_000
     env_dir = tmp_path / "robot"
     venv.create(env_dir, with_pip=True)
     python = env_dir / "bin" / "python"
@@ -29,3 +35,11 @@ def test_base_install_from_the_wheel_runs_the_bundled_model(tmp_path):
     assert done.returncode == 0, done.stderr
     written = cv2.imread(str(mask), cv2.IMREAD_UNCHANGED)
     assert written.ndim == 2 and set(written.ravel().tolist()) <= {0, 255}
+    assert "on onnxruntime int8; saved to" in done.stdout   # no OpenVINO in the base install
+    # goal caching on the bundled model, torch-free: the goal encoded once, then the current lane alone
+    script = ("from rtd_edge.runtime import Detector; import sys; d = Detector(); "
+              "f = d.encode_goal(sys.argv[1]); r = d.detect(f, sys.argv[2]); print(r.ran_on, r.mask.shape)")
+    cached = subprocess.run([str(python), "-c", script, str(examples[0][0]), str(examples[1][0])],
+                            capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert cached.returncode == 0, cached.stderr
+    assert cached.stdout.split()[:2] == ["onnxruntime", "float32"]

@@ -14,8 +14,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Time one goal/current pair on every configuration the model allows: "
                                    "inference alone and end to end (read, preprocess, infer, decide, regions), "
                                    "interleaved so that a busy machine slows all alike. A checkpoint is exported "
-                                   "to ONNX on the fly and adds the PyTorch eager row; the bundled model adds "
-                                   "the float graph of its shipped weights.")
+                                   "to ONNX on the fly and adds the PyTorch eager row; without --model, every "
+                                   "configuration of the bundled model, * marking what --backend auto runs.")
     p.add_argument("--model", type=Path, help=".onnx model, or a checkpoint (exported on the fly) "
                                               "(default: the bundled model)")
     p.add_argument("--checkpoint", type=Path, help="weights for the PyTorch eager row, when --model is .onnx")
@@ -75,7 +75,8 @@ def run(args: argparse.Namespace) -> int:
         # The bar goes to stderr and only on a terminal, never into a log or a pipe.
         with tqdm(total=len(calls) * (args.warmup + args.runs), desc="bench", unit="call", disable=None) as bar:
             stats = time_interleaved(calls, args.runs, args.warmup, after_call=bar.update)
-        results = [Result(config.name, config.backend, config.precision, args.threads, end_to_end, inference)
+        results = [Result(config.name, config.backend, config.precision, args.threads, end_to_end, inference,
+                          config.input_size, config.goal_cached, config.default)
                    for config, inference, end_to_end in zip(configs, stats[0::2], stats[1::2])]
 
     eager = next((r for r in results if r.backend == "torch"), None)

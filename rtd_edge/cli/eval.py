@@ -40,9 +40,11 @@ def run(args: argparse.Namespace) -> int:
     model_name = str(args.model) if args.model else "bundled default"
     ev = evaluate(detector, args.data, args.split, args.threshold)
     print(markdown(ev, model_name))
+    print(f"ran on {detector.runs_on}")
     with OutputSet():   # the JSON and the report, both or neither
         if args.json:
-            payload = {**ev.to_dict(), "model_path": model_name, "data": str(args.data), "threshold": args.threshold}
+            payload = {**ev.to_dict(), "model_path": model_name, "data": str(args.data), "threshold": args.threshold,
+                       "ran_on": detector.runs_on}
             write_text_atomic(args.json, json.dumps(payload, indent=2) + "\n")
         if args.report:
             write_report(ev, detector, args.data, args.report, model_name, args.threshold)

@@ -16,6 +16,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("checkpoint", help="authors' state_dict or rtd-edge checkpoint")
     p.add_argument("-o", "--output", help="ONNX file to write (default: CKPT with .onnx)")
     p.add_argument("--opset", type=int, default=DEFAULT_OPSET, help=f"ONNX opset, {MIN_OPSET} or newer")
+    p.add_argument("--size", type=int, metavar="N",
+                   help="export at N x N pixels instead of the checkpoint's input size (a multiple of the "
+                        "encoder's stride, 32 for the paper's model): smaller is faster, less accurate")
     p.add_argument("--no-fuse", dest="fuse", action="store_false",
                    help="export the network as trained, without the exact inference rewrites")
     p.add_argument("--goal-cache", action="store_true",
@@ -23,6 +26,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "fusion), so a known goal view is encoded once")
     p.add_argument("--int8", action="store_true",
                    help="also write an int8 model (OUTPUT with .int8.onnx), calibrated on --calib")
+    p.add_argument("--bundle", action="store_true",
+                   help="write the bundled model's layout instead: OUTPUT the int8 pair graph (for ONNX Runtime), "
+                        "OUTPUT.goal.onnx and OUTPUT.detect.onnx the float goal-caching graphs stored as float16 "
+                        "(goal caching on both backends, OpenVINO's pair path); needs --calib")
     p.add_argument("--calib", type=Path, help="dataset folder whose pairs calibrate the int8 model")
     p.add_argument("--calib-samples", type=int, default=64, help="calibration pairs")
     p.set_defaults(func=run)
@@ -40,30 +47,64 @@ def run(args: argparse.Namespace) -> int:
 
     output = Path(args.output) if args.output else Path(args.checkpoint).with_suffix(".onnx")
     int8_path = output.with_suffix(".int8.onnx")
-    if args.int8 and (args.calib is None or not args.calib.is_dir()):
-        raise InputError(f"--int8 needs --calib DATA_DIR, a dataset folder ({args.calib} is not one)")
+    quantizing = args.int8 or args.bundle
+    if args.bundle and (args.int8 or args.goal_cache):
+        raise InputError("--bundle writes the int8 graph and the goal-caching graphs itself; "
+                         "leave out --int8 and --goal-cache")
+    if quantizing and (args.calib is None or not args.calib.is_dir()):
+        flag = "--bundle" if args.bundle else "--int8"
+        raise InputError(f"{flag} needs --calib DATA_DIR, a dataset folder ({args.calib} is not one)")
     if args.calib_samples < 1:
         raise InputError(f"--calib-samples must be at least 1, got {args.calib_samples}")
-    if args.int8:
+    if quantizing:
         from rtd_edge.export.quantize import check_calibration_data
 
         check_calibration_data(args.calib)
+    if args.bundle:
+        return _run_bundle(args, output)
     written = [output, *(goal_cache_paths(output) if args.goal_cache else ()), *([int8_path] if args.int8 else ())]
     check_outputs(written, inputs=[args.checkpoint], input_dirs=[args.calib] if args.int8 else [])
     graphs = f"{output} and its goal-caching graphs" if args.goal_cache else str(output)
     progress("export", f"exporting {args.checkpoint} to {graphs}, then verifying against PyTorch "
                        "(a minute or so on a CPU)")
     with OutputSet() as staged:   # the float model is written only with its int8 model, when asked for
-        report = export_onnx(args.checkpoint, output, opset=args.opset, fuse=args.fuse, goal_cache=args.goal_cache)
+        report = export_onnx(args.checkpoint, output, opset=args.opset, fuse=args.fuse, goal_cache=args.goal_cache,
+                             size=args.size)
         q = _quantize(staged.staged(output), int8_path, args) if args.int8 else None
     print(report.table())
-    print(f"wrote {output} (verified against PyTorch on {len(report.checks)} pairs)")
+    height, width = report.input_size
+    print(f"wrote {output} ({height}x{width}, verified against PyTorch on {len(report.checks)} pairs)")
     if report.goal_cache_diff is not None:
         print(f"wrote {output.with_suffix('.goal.onnx')} and {output.with_suffix('.detect.onnx')} "
               f"(goal-cached logits within {report.goal_cache_diff:.2e} of PyTorch on the fixture pair)")
     if q is not None:
         print(f"wrote {int8_path}: {q.quantized} layers int8, {len(q.kept_float)} kept float; mask agreement "
               f"with the float model {100 * q.agreement:.3f} % on held-out pairs (max |dp| {q.max_prob_diff:.3f})")
+    return 0
+
+
+def _run_bundle(args: argparse.Namespace, output: Path) -> int:
+    from rtd_edge.cli import progress
+    from rtd_edge.contract import goal_cache_paths
+    from rtd_edge.export.bundle import export_bundle
+    from rtd_edge.fileio import check_outputs
+    from rtd_edge.runtime.detector import Detector
+
+    goal_path, detect_path = goal_cache_paths(output)
+    check_outputs([output, goal_path, detect_path], inputs=[args.checkpoint], input_dirs=[args.calib])
+    progress("export", f"exporting {args.checkpoint} as a bundle at {output}: float graphs verified against "
+                       f"PyTorch, the pair graph calibrated to int8 on {args.calib}, the goal-caching graphs "
+                       "stored as float16 (a few minutes on a CPU)")
+    report, q, diff = export_bundle(Path(args.checkpoint), output, args.calib, args.calib_samples,
+                                    lambda path: Detector(path).info, opset=args.opset, size=args.size,
+                                    fuse=args.fuse, log=lambda message: progress("export", message))
+    print(report.table())
+    height, width = report.input_size
+    print(f"wrote {output}: int8 pair graph ({height}x{width}), {q.quantized} layers int8, {len(q.kept_float)} kept "
+          f"float; mask agreement with the float model {100 * q.agreement:.3f} % on held-out pairs "
+          f"(max |dp| {q.max_prob_diff:.3f})")
+    print(f"wrote {goal_path} and {detect_path}: float graphs in float16 storage, logits within {diff:.2e} of "
+          "the float32 export (itself verified against PyTorch)")
     return 0
 
 

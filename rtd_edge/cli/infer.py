@@ -4,21 +4,29 @@
     rtd-edge infer goal.png now.png -o moved.png         the mask, 0/255, at now.png's size; the same line
                                                          ending "saved to moved.png"
     rtd-edge infer goals/ nows/ -o masks/                every file name found in both folders
+    rtd-edge infer goal.png nows/ -o masks/              every image in nows/ against the one goal, the goal
+                                                         encoded once (read once where the model caches no goals)
     cat now.png | rtd-edge infer goal.png - -o - > m.png  ``-``: CUR (or GOAL) from stdin, the mask PNG
                                                          to stdout (the line then goes to stderr)
 
-In folder mode every output option names a folder: ``-o`` and ``--overlay`` get NAME.png,
-``--probs`` NAME.npy and ``--json`` NAME.json, NAME being the image's name without its suffix.
-One model session serves all pairs. A pair that fails is reported and skipped; the command then
-exits non-zero after the others are done.
+In folder mode (CUR a folder; GOAL a folder too, or one image) every output option names a folder:
+``-o`` and ``--overlay`` get NAME.png, ``--probs`` NAME.npy and ``--json`` NAME.json, NAME being
+the current image's name without its suffix. One model session serves all pairs. A pair that fails
+is reported and skipped; the command then exits non-zero after the others are done. One goal
+against a folder (a robot's patrol) ends with a line of the median time per pair and what the goal
+cost once: its encoding, or where the model caches no goals its reading (its lane then runs in
+every pair).
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
+import time
 from dataclasses import dataclass, fields
 from pathlib import Path
+from typing import Callable
 
 from rtd_edge.detectors import add_backend_arguments, add_threads_argument, model_files, open_detector
 from rtd_edge.errors import InputError, RuntimeFailure
@@ -30,13 +38,17 @@ def register(subparsers) -> None:
     parser = subparsers.add_parser(
         "infer",
         help="mark what was moved between a goal image and a current image",
-        description="Mark what was moved between a goal image and a current image (or two folders of them).",
+        description="Mark what was moved between a goal image and a current image (or two folders of them, "
+                    "or one goal image and a folder of current images).",
         epilog="Prints one line per pair: regions, % changed, time, and where its results were saved (--quiet: "
-               "nothing). Given two folders, pairs their files by name, and each output option names a folder "
-               "that gets NAME.png (mask, overlay), NAME.npy or NAME.json.",
+               "nothing). Given two folders, pairs their files by name; given one goal image and a folder, runs "
+               "every image of the folder against that goal, encoding it once (with a goal-cache model; else "
+               "reading it once), and ends with the median time per pair and the goal's. In both folder modes "
+               "each output option names a folder that gets NAME.png (mask, overlay), NAME.npy or NAME.json.",
     )
     parser.add_argument("goal", metavar="GOAL", type=Path,
-                        help="the room as it should be (image or folder; - reads the image from stdin)")
+                        help="the room as it should be (image, or a folder when CUR is one; - reads the image "
+                             "from stdin)")
     parser.add_argument("current", metavar="CUR", type=Path,
                         help="the room as it is now (image or folder; - reads the image from stdin)")
     parser.add_argument("--model", "-m", metavar="M", type=Path,
@@ -88,8 +100,10 @@ def run(args: argparse.Namespace) -> int:
     check_min_area(args.min_area)
     outputs = Outputs(mask=args.output, probs=args.probs, overlay=args.overlay, json=args.json)
     _check_stdio(args, outputs)
-    if args.goal.is_dir() or args.current.is_dir():
+    if args.goal.is_dir():
         return _run_folders(args, outputs)
+    if args.current.is_dir():
+        return _run_one_goal(args, outputs)
     return _run_pair(args, outputs)
 
 
@@ -99,7 +113,7 @@ def _check_stdio(args: argparse.Namespace, outputs: Outputs) -> None:
         raise InputError("GOAL and CUR cannot both be - (stdin holds one image)")
     folder_mode = args.goal.is_dir() or args.current.is_dir()
     if STDIO in (args.goal, args.current) and folder_mode:
-        raise InputError("- (stdin) is one image; in folder mode GOAL and CUR are both folders")
+        raise InputError("- (stdin) is one image; in folder mode GOAL and CUR are read from files")
     for kind, path in outputs.given().items():
         if path == STDIO and folder_mode:
             raise InputError(f"--{kind} -: in folder mode each output names a folder, not stdout")
@@ -135,15 +149,11 @@ def _load_image(path: Path, name: str):
 
 
 def _run_folders(args: argparse.Namespace, outputs: Outputs) -> int:
-    from tqdm import tqdm
-
-    from rtd_edge.fileio import make_output_folder
-    from rtd_edge.runtime.images import load_image
-
+    """GOAL and CUR both folders: each file name in both is a pair."""
     goal_dir, current_dir = args.goal, args.current
-    for folder in (goal_dir, current_dir):
-        if not folder.is_dir():
-            raise InputError(f"{folder}: is not a folder (GOAL and CUR must both be images or both be folders)")
+    if not current_dir.is_dir():
+        raise InputError(f"{current_dir}: is not a folder, but GOAL {goal_dir} is (give two folders to pair files "
+                         f"by name, or one goal image and a folder)")
     names, unpaired = pair_names(goal_dir, current_dir)
     for path, other in unpaired:
         print(f"rtd-edge infer: warning: {path} has no file of the same name in {other}", file=sys.stderr)
@@ -151,28 +161,82 @@ def _run_folders(args: argparse.Namespace, outputs: Outputs) -> int:
         raise InputError(f"no file name is in both {goal_dir} and {current_dir}")
     _check_output_folders(outputs, (goal_dir, current_dir), names, model_files(args.model))
     detector = open_detector(args.model, args.threads, args.backend, args.precision)
+    # Each goal a path: detect reads it, inside the loop, where a broken one is skipped like a current.
+    _, failures = _detect_each(args, detector, outputs, current_dir, names,
+                               lambda name: (goal_dir / name, goal_dir / name))
+    _raise_failures(failures, len(names))
+    return 0
+
+
+def _run_one_goal(args: argparse.Namespace, outputs: Outputs) -> int:
+    """GOAL one image, CUR a folder (a patrol): every image against that goal, which is prepared once."""
+    from rtd_edge.runtime.images import load_image
+
+    goal_path, current_dir = args.goal, args.current
+    names = sorted(_image_names(current_dir))
+    if not names:
+        raise InputError(f"{current_dir}: holds no image to compare with {goal_path}")
+    _check_output_folders(outputs, (current_dir,), names, [goal_path, *model_files(args.model)])
+    start = time.perf_counter()
+    goal = load_image(goal_path)   # before the model loads, as in pair mode: a broken goal fails at once
+    once = f"the goal read once in {_ms_since(start):.0f} ms (this model does not cache goals)"
+    detector = open_detector(args.model, args.threads, args.backend, args.precision)
+    if detector.caches_goals:   # then the goal lane runs here alone, not again for every pair
+        start = time.perf_counter()
+        goal = detector.encode_goal(goal)
+        once = f"the goal encoded once in {_ms_since(start):.0f} ms"
+    times, failures = _detect_each(args, detector, outputs, current_dir, names, lambda name: (goal_path, goal))
+    if times and not args.quiet:
+        pairs = f"{len(times)} pair{'s' if len(times) != 1 else ''}"
+        print(f"{pairs}, {statistics.median(times):.0f} ms per pair (median), {once}")
+    _raise_failures(failures, len(names))
+    return 0
+
+
+def _ms_since(start: float) -> float:
+    return (time.perf_counter() - start) * 1e3
+
+
+def _detect_each(args: argparse.Namespace, detector, outputs: Outputs, current_dir: Path, names: list[str],
+                 goal_of: Callable[[str], tuple[Path, object]]) -> tuple[list[float], list[Exception]]:
+    """Make the output folders, then detect, save and report each of ``names`` in ``current_dir``.
+
+    ``goal_of(name)`` gives the goal's path (for the report) and what ``detect`` takes as the goal:
+    a path it reads, or the goal read or encoded once. Returns each done pair's time (ms) and
+    the failures, each already reported and skipped.
+    """
+    from tqdm import tqdm
+
+    from rtd_edge.fileio import make_output_folder
+    from rtd_edge.runtime.images import load_image
+
     for folder in outputs.given().values():
         make_output_folder(folder)
-
+    times: list[float] = []
     failures: list[Exception] = []
     # The bar goes to stderr and only on a terminal; warnings are written above it.
     for name in tqdm(names, desc="pairs", unit="pair", disable=True if args.quiet else None):
         try:
+            goal_path, goal = goal_of(name)
             current = load_image(current_dir / name)
-            result = detector.detect(load_image(goal_dir / name), current, threshold=args.threshold,
-                                     min_area=args.min_area)
+            result = detector.detect(goal, current, threshold=args.threshold, min_area=args.min_area)
             written = outputs.for_pair(Path(name).stem)
-            _save(written, current, result, goal=str(goal_dir / name), current=str(current_dir / name),
+            _save(written, current, result, goal=str(goal_path), current=str(current_dir / name),
                   model=detector.name, threshold=args.threshold, min_area=args.min_area)
+            times.append(sum(result.timings.values()))
             if not args.quiet:
                 tqdm.write(f"{name}: {summary(result)}{saved_to(written)}", file=sys.stdout)
         except (InputError, RuntimeFailure) as err:
             failures.append(err)
             tqdm.write(f"rtd-edge infer: warning: skipped {name}: {err}", file=sys.stderr)
+    return times, failures
+
+
+def _raise_failures(failures: list[Exception], total: int) -> None:
+    """After the other pairs are done: one line for the skipped ones, exit 1 if any was the network's fault."""
     if failures:
         kind = RuntimeFailure if any(isinstance(err, RuntimeFailure) for err in failures) else InputError
-        raise kind(f"{len(failures)} of {len(names)} pairs failed (see the warnings above)")
-    return 0
+        raise kind(f"{len(failures)} of {total} pairs failed (see the warnings above)")
 
 
 def pair_names(goal_dir: Path, current_dir: Path) -> tuple[list[str], list[tuple[Path, Path]]]:
@@ -198,7 +262,7 @@ def summary(result) -> str:
     return (
         f"{count} region{'s' if count != 1 else ''}, {100 * result.changed_fraction:.1f}% changed, "
         f"{sum(t.values()):.0f} ms (preprocess {t['preprocess']:.0f}, inference {t['inference']:.0f}, "
-        f"postprocess {t['postprocess']:.0f})"
+        f"postprocess {t['postprocess']:.0f}) on {result.ran_on}"
     )
 
 

@@ -105,6 +105,7 @@ def describe_onnx(path: Path) -> tuple[dict, list[str]]:
         "source_sha256": metadata.get(contract.PREFIX + "source_sha256"),
         "config": metadata.get(contract.PREFIX + "config"),
         "goal_cache": [str(p) for p in siblings] if detector.caches_goals else [],
+        "auto_backend": _auto_runs_on(path),
     }
     h, w = info.input_size
     opsets = ", ".join(f"{domain or 'ai.onnx'} {version}" for domain, version in report["opsets"].items())
@@ -117,10 +118,18 @@ def describe_onnx(path: Path) -> tuple[dict, list[str]]:
         f"class {info.changed_class} = changed",
         f"source          sha256 {report['source_sha256'] or 'not recorded'}",
         "goal cache      " + _goal_cache_line(report["goal_cache"], siblings),
+        f"runs on         {report['auto_backend']} (--backend auto on this machine)",
     ]
     if report["config"]:
         lines.append("config          " + report["config"])
     return report, lines
+
+
+def _auto_runs_on(path: Path) -> str:
+    """What ``--backend auto`` runs this model on here, in the words infer's summary uses."""
+    from rtd_edge.detectors import open_detector
+
+    return open_detector(path, threads=1).runs_on
 
 
 def _goal_cache_line(used: list[str], present: list[Path]) -> str:

@@ -1,0 +1,120 @@
+"""The bundled model's layout: what each backend needs from one checkpoint, within the wheel's budget.
+
+    NAME.onnx         int8 pair graph: ONNX Runtime's fastest exact-enough path
+    NAME.goal.onnx    float goal lane          } float graphs with float16 storage: goal caching on both
+    NAME.detect.onnx  float detect-from-goal   } backends, and OpenVINO's pair path (the two chained)
+
+A float pair graph would not fit the budget beside them; chaining the two goal-caching graphs
+computes the same network. Float16 storage halves the float graphs' bytes; both backends cast
+the weights back to float32 once, when they load the graph, so inference runs in float32 as
+before. The weights the bundle is made from are float16 already (``save_checkpoint(half=True)``),
+so the storage loses only what the exact inference rewrites computed beyond float16. The
+exporter's per-node debug records (source stack traces, about 6 % of each file) are dropped.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import onnx
+from onnx import TensorProto, helper, numpy_helper
+
+from rtd_edge import contract
+from rtd_edge.errors import RuntimeFailure
+from rtd_edge.export.verify import MAX_LOGIT_DIFF
+
+# Initializers smaller than this stay float32: scalars and shape-like constants are not worth a Cast node.
+MIN_FLOAT16_ELEMENTS = 16
+
+
+def drop_debug_records(model: onnx.ModelProto) -> None:
+    """Remove what torch's exporter records on each node for debugging (stack traces, module paths):
+    nothing a runtime reads, and it changes no computation."""
+    for node in model.graph.node:
+        del node.metadata_props[:]
+        node.doc_string = ""
+
+
+def compact(path: Path) -> None:
+    """``path`` rewritten in place without its debug records."""
+    model = onnx.load(str(path))
+    drop_debug_records(model)
+    onnx.save(model, str(path))
+
+
+def float16_storage(source: Path, target: Path) -> int:
+    """Write ``source`` to ``target`` with its float32 weights stored as float16, each behind a Cast
+    back to float32, so that the graph computes in float32 as before. Returns the weights converted."""
+    model = onnx.load(str(source))
+    graph = model.graph
+    casts, kept = [], []
+    for init in graph.initializer:
+        if init.data_type != TensorProto.FLOAT or int(np.prod(init.dims)) < MIN_FLOAT16_ELEMENTS:
+            kept.append(init)
+            continue
+        stored = numpy_helper.from_array(numpy_helper.to_array(init).astype(np.float16), init.name + "_float16")
+        kept.append(stored)
+        casts.append(helper.make_node("Cast", [stored.name], [init.name], to=TensorProto.FLOAT,
+                                      name=init.name + "_to_float32"))
+    del graph.initializer[:]
+    graph.initializer.extend(kept)
+    nodes = [*casts, *graph.node]   # the casts first: the graph stays topologically sorted
+    del graph.node[:]
+    graph.node.extend(nodes)
+    drop_debug_records(model)
+    onnx.checker.check_model(model)
+    onnx.save(model, str(target))
+    return len(casts)
+
+
+def check_goal_cache_pair(reference: tuple[Path, Path], candidate: tuple[Path, Path],
+                          pairs: dict[str, tuple[np.ndarray, np.ndarray]], name: str) -> float:
+    """Max |logit difference| of the candidate goal-caching graphs against the reference ones, over
+    ``pairs``; RuntimeFailure above the export's tolerance."""
+    import onnxruntime as ort
+
+    def logits(graphs: tuple[Path, Path], goal: np.ndarray, current: np.ndarray) -> np.ndarray:
+        goal_lane, detect = (ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]) for p in graphs)
+        maps = goal_lane.run(list(contract.GOAL_FEATURES), {contract.INPUT_NAMES[0]: goal})
+        feeds = {**dict(zip(contract.GOAL_FEATURES, maps)), contract.INPUT_NAMES[1]: current}
+        return detect.run([contract.OUTPUT_NAME], feeds)[0]
+
+    diff = max(float(np.abs(logits(reference, g, c) - logits(candidate, g, c)).max()) for g, c in pairs.values())
+    if diff > MAX_LOGIT_DIFF:
+        raise RuntimeFailure(f"{name}: float16 storage changes the logits by {diff:.2e} "
+                             f"(more than {MAX_LOGIT_DIFF:g}); nothing written")
+    return diff
+
+
+def export_bundle(checkpoint: Path, output: Path, calib: Path, calib_samples: int, info_of, *,
+                  opset: int, size: int | None = None, fuse: bool = True, log=print):
+    """Write the bundle layout at ``output``: verified float export, int8 calibration of the pair graph,
+    float16 storage of the goal-caching graphs, all three files committed together or none.
+
+    ``info_of(path)`` reads a graph's contract (the runtime's, so calibration preprocesses as it runs).
+    Returns (export report, int8 report, float16 storage's max logit difference).
+    """
+    import tempfile
+
+    from rtd_edge.export.onnx_export import export_onnx
+    from rtd_edge.export.quantize import quantize_int8
+    from rtd_edge.export.verify import verification_pairs
+    from rtd_edge.fileio import OutputSet, atomic_path
+
+    # One set for all: the scratch float graphs too, so that a caller's open set cannot hold them back.
+    with tempfile.TemporaryDirectory(prefix="rtd-bundle-") as scratch, OutputSet() as staged:
+        float_path = Path(scratch) / "float.onnx"
+        report = export_onnx(checkpoint, float_path, opset=opset, fuse=fuse, goal_cache=True, size=size)
+        float_graph = staged.staged(float_path)
+        float_cache = tuple(staged.staged(p) for p in contract.goal_cache_paths(float_path))
+        info = info_of(float_graph)
+        quant = quantize_int8(float_graph, output, calib, info, calib_samples, log=log)
+        compact(staged.staged(output))
+        cache = contract.goal_cache_paths(output)
+        for source, target in zip(float_cache, cache):
+            with atomic_path(target) as tmp:
+                float16_storage(source, tmp)
+        diff = check_goal_cache_pair(float_cache, tuple(staged.staged(p) for p in cache),
+                                     verification_pairs(info.input_size), str(output))
+    return report, quant, diff

@@ -1,0 +1,148 @@
+"""The bundle layout (``rtd-edge export --bundle``) and ``--backend auto``: each backend runs its graphs."""
+
+import json
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+import rtd_edge.cli
+from rtd_edge import contract, detectors, openvino_backend
+from rtd_edge.checkpoint import save_checkpoint
+from rtd_edge.errors import InputError
+from rtd_edge.model import RTDNet
+from rtd_edge.runtime import Detector
+from test_model import tiny
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory, toy_dataset):
+    """`rtd-edge export tiny.pt --bundle --calib DATA`: (int8 pair graph, the float pair export of the same weights)."""
+    torch.manual_seed(2)
+    folder = tmp_path_factory.mktemp("bundle")
+    checkpoint = folder / "tiny.pt"
+    save_checkpoint(checkpoint, RTDNet(tiny("paper")), half=True)
+    out = folder / "b" / "tiny.onnx"
+    out.parent.mkdir()
+    assert rtd_edge.cli.main(["export", str(checkpoint), "-o", str(out), "--bundle", "--calib", str(toy_dataset),
+                              "--calib-samples", "4"]) == 0
+    reference = folder / "float.onnx"
+    assert rtd_edge.cli.main(["export", str(checkpoint), "-o", str(reference), "--goal-cache"]) == 0
+    return out, reference
+
+
+def _bgr(scene):
+    goal, current, _ = scene
+    return goal, current
+
+
+def test_bundle_writes_int8_pair_and_float16_goal_cache_graphs(bundle):
+    out, _ = bundle
+    assert sorted(p.name for p in out.parent.iterdir()) == ["tiny.detect.onnx", "tiny.goal.onnx", "tiny.onnx"]
+    assert Detector(out).info.precision == "int8"
+    for sibling in contract.goal_cache_paths(out):
+        model = onnx.load(str(sibling))
+        floats = [init.data_type for init in model.graph.initializer
+                  if init.data_type in (onnx.TensorProto.FLOAT, onnx.TensorProto.FLOAT16) and np.prod(init.dims) >= 16]
+        assert floats and set(floats) == {onnx.TensorProto.FLOAT16}, sibling
+        meta = {p.key: p.value for p in model.metadata_props}
+        assert meta["rtd_edge.precision"] == "float32"     # stored as float16, computed in float32
+
+
+def test_bundle_goal_cache_matches_the_float_export(bundle, scene):
+    out, reference = bundle
+    goal, current = _bgr(scene)
+    bundled, exported = Detector(out), Detector(reference)
+    a = bundled.detect(bundled.encode_goal(goal), current)
+    b = exported.detect(exported.encode_goal(goal), current)
+    assert np.abs(a.probability - b.probability).max() < 1e-4
+    assert a.ran_on == "onnxruntime float32" and bundled.detect(goal, current).ran_on == "onnxruntime int8"
+
+
+@pytest.mark.skipif(not openvino_backend.installed(), reason="needs the [openvino] extra")
+def test_openvino_answers_pairs_through_the_float_graphs(bundle, scene):
+    out, reference = bundle
+    goal, current = _bgr(scene)
+    chained = openvino_backend.open_openvino(out, 1, "fp32")
+    assert chained.runs_on == "openvino float32" and chained.caches_goals
+    expected = Detector(reference).detect(goal, current).probability
+    assert np.abs(chained.detect(goal, current).probability - expected).max() < 1e-3
+    cached = chained.detect(chained.encode_goal(goal), current).probability
+    assert np.abs(cached - expected).max() < 1e-3
+
+
+@pytest.mark.skipif(not openvino_backend.installed(), reason="needs the [openvino] extra")
+def test_openvino_bf16_refuses_a_lone_int8_graph(bundle, tmp_path):
+    out, _ = bundle
+    alone = tmp_path / "alone.onnx"
+    alone.write_bytes(out.read_bytes())
+    with pytest.raises(InputError, match="cannot run an int8 graph"):
+        openvino_backend.open_openvino(alone, 1, "bf16")
+    assert openvino_backend.open_openvino(alone, 1, "fp32").runs_on == "openvino int8"
+
+
+def test_bundle_refuses_int8_and_goal_cache_flags_and_needs_calibration(bundle, capsys):
+    out, _ = bundle
+    checkpoint = out.parent.parent / "tiny.pt"
+    assert rtd_edge.cli.main(["export", str(checkpoint), "-o", str(out.parent / "x.onnx"), "--bundle"]) == 2
+    assert "--bundle needs --calib" in capsys.readouterr().err
+    assert rtd_edge.cli.main(["export", str(checkpoint), "-o", str(out.parent / "x.onnx"), "--bundle", "--int8",
+                              "--calib", str(out.parent)]) == 2
+    assert "leave out --int8" in capsys.readouterr().err
+    assert not (out.parent / "x.onnx").exists()
+
+
+@pytest.mark.parametrize("installed, native_bf16, expected", [
+    (True, True, ("openvino", "bf16")),
+    (True, False, ("openvino", "fp32")),
+    (False, True, ("onnxruntime", "fp32")),
+])
+def test_auto_decides_by_what_is_installed_and_the_cpu(monkeypatch, installed, native_bf16, expected):
+    monkeypatch.setattr(openvino_backend, "installed", lambda: installed)
+    monkeypatch.setattr(openvino_backend, "auto_precision", lambda: "bf16" if native_bf16 else "fp32")
+    assert detectors.choose_backend("auto", "auto") == expected
+    assert detectors.choose_backend("onnxruntime", "auto") == ("onnxruntime", "fp32")
+
+
+def test_auto_without_openvino_runs_onnxruntime_and_bf16_needs_it(monkeypatch, tiny_model):
+    monkeypatch.setattr(openvino_backend, "installed", lambda: False)
+    assert detectors.open_detector(tiny_model, 1).runs_on == "onnxruntime float32"
+    with pytest.raises(InputError, match="needs --backend openvino"):
+        detectors.open_detector(tiny_model, 1, precision="bf16")
+
+
+def test_infer_and_info_say_what_ran(bundle, scene, tmp_path, capsys):
+    import cv2
+
+    out, _ = bundle
+    goal, current = _bgr(scene)
+    cv2.imwrite(str(tmp_path / "g.png"), goal)
+    cv2.imwrite(str(tmp_path / "c.png"), current)
+    backend, precision = detectors.choose_backend("auto", "auto")
+    runs_on = detectors.open_detector(out, 1).runs_on
+    assert runs_on.startswith(backend)
+    assert rtd_edge.cli.main(["infer", str(tmp_path / "g.png"), str(tmp_path / "c.png"), "--model", str(out)]) == 0
+    assert capsys.readouterr().out.rstrip().endswith(f"on {runs_on}")
+    assert rtd_edge.cli.main(["info", str(out), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["auto_backend"] == runs_on
+
+
+def test_size_table_exports_each_size_once_and_measures_both(bundle, toy_dataset, tmp_path, capsys):
+    from rtd_edge.benchmarks import sizes
+
+    checkpoint = bundle[0].parent.parent / "tiny.pt"
+    args = [str(checkpoint), str(toy_dataset), "--work", str(tmp_path), "--sizes", "64", "96", "--runs", "2",
+            "--json", str(tmp_path / "sizes.json")]
+    assert sizes.main(args) == 0
+    printed = capsys.readouterr().out
+    assert "| 64x64 |" in printed and "| 96x96 |" in printed
+    report = json.loads((tmp_path / "sizes.json").read_text())
+    assert set(report["accuracy"]) == {"64", "96"}
+    assert {tuple(r["input_size"]) for r in report["latency"]} == {(64, 64), (96, 96)}
+    assert any(r["goal_cached"] for r in report["latency"])
+    exported = tmp_path / "bundle" / "96" / "model.onnx"
+    assert Detector(exported).info.input_size == (96, 96) and Detector(exported).info.precision == "int8"
+    stamp = exported.stat().st_mtime_ns
+    assert sizes.main([*args[:7], "--measure", "accuracy"]) == 0        # the exports are reused
+    assert exported.stat().st_mtime_ns == stamp
