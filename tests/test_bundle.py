@@ -146,3 +146,18 @@ def test_size_table_exports_each_size_once_and_measures_both(bundle, toy_dataset
     stamp = exported.stat().st_mtime_ns
     assert sizes.main([*args[:7], "--measure", "accuracy"]) == 0        # the exports are reused
     assert exported.stat().st_mtime_ns == stamp
+
+
+def test_the_192_weights_export_at_their_own_size():
+    """models/fast192.pt (the 192x192 fine-tune): its config carries the size it was trained for."""
+    from pathlib import Path
+
+    from rtd_edge.checkpoint import build_model, load_checkpoint
+
+    path = Path(__file__).resolve().parents[1] / "models" / "fast192.pt"
+    ckpt = load_checkpoint(path)
+    assert ckpt.config.input_size == (192, 192)
+    assert all(t.dtype == torch.float16 for t in ckpt.state_dict.values() if t.is_floating_point())
+    goal, current = (torch.zeros(1, 3, 192, 192) for _ in range(2))
+    with torch.no_grad():
+        assert build_model(ckpt, str(path))(torch.cat([goal, current], 1)).shape == (1, 2, 192, 192)
