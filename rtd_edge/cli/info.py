@@ -105,7 +105,7 @@ def describe_onnx(path: Path) -> tuple[dict, list[str]]:
         "source_sha256": metadata.get(contract.PREFIX + "source_sha256"),
         "config": metadata.get(contract.PREFIX + "config"),
         "goal_cache": [str(p) for p in siblings] if detector.caches_goals else [],
-        "auto_backend": _auto_runs_on(path),
+        "auto_backend": _auto_runs_on(path, detector),
     }
     h, w = info.input_size
     opsets = ", ".join(f"{domain or 'ai.onnx'} {version}" for domain, version in report["opsets"].items())
@@ -125,10 +125,13 @@ def describe_onnx(path: Path) -> tuple[dict, list[str]]:
     return report, lines
 
 
-def _auto_runs_on(path: Path) -> str:
-    """What ``--backend auto`` runs this model on here, in the words infer's summary uses."""
-    from rtd_edge.detectors import open_detector
+def _auto_runs_on(path: Path, onnxruntime_detector) -> str:
+    """What ``--backend auto`` runs this model on here, in the words infer's summary uses (the model is
+    opened a second time only where auto picks another backend than the ONNX Runtime one at hand)."""
+    from rtd_edge.detectors import choose_backend, open_detector
 
+    if choose_backend("auto", "auto")[0] == "onnxruntime":
+        return onnxruntime_detector.runs_on
     return open_detector(path, threads=1).runs_on
 
 
