@@ -47,8 +47,7 @@ def export_at(checkpoint: Path, data: Path, work: Path, size: int, layout: str, 
     path.parent.mkdir(parents=True, exist_ok=True)
     log(f"exporting {checkpoint} at {size}x{size} into {path.parent} ({layout})")
     if layout == "bundle":
-        export_bundle(checkpoint, path, data, 64, lambda p: Detector(p).info, opset=contract.DEFAULT_OPSET,
-                      size=size, log=lambda message: None)
+        export_bundle(checkpoint, path, data, 64, opset=contract.DEFAULT_OPSET, size=size, log=lambda message: None)
     else:
         export_onnx(checkpoint, path, goal_cache=True, size=size)
     return path

@@ -74,12 +74,16 @@ def check_goal_cache_pair(reference: tuple[Path, Path], candidate: tuple[Path, P
     ``pairs``; RuntimeFailure above the export's tolerance."""
     import onnxruntime as ort
 
-    def logits(graphs: tuple[Path, Path], goal: np.ndarray, current: np.ndarray) -> np.ndarray:
-        goal_lane, detect = (ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]) for p in graphs)
+    def sessions(graphs: tuple[Path, Path]) -> tuple:
+        return tuple(ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]) for p in graphs)
+
+    def logits(graphs: tuple, goal: np.ndarray, current: np.ndarray) -> np.ndarray:
+        goal_lane, detect = graphs
         maps = goal_lane.run(list(contract.GOAL_FEATURES), {contract.INPUT_NAMES[0]: goal})
         feeds = {**dict(zip(contract.GOAL_FEATURES, maps)), contract.INPUT_NAMES[1]: current}
         return detect.run([contract.OUTPUT_NAME], feeds)[0]
 
+    reference, candidate = sessions(reference), sessions(candidate)   # opened once, for every pair
     diff = max(float(np.abs(logits(reference, g, c) - logits(candidate, g, c)).max()) for g, c in pairs.values())
     if diff > MAX_LOGIT_DIFF:
         raise RuntimeFailure(f"{name}: float16 storage changes the logits by {diff:.2e} "
@@ -87,12 +91,12 @@ def check_goal_cache_pair(reference: tuple[Path, Path], candidate: tuple[Path, P
     return diff
 
 
-def export_bundle(checkpoint: Path, output: Path, calib: Path, calib_samples: int, info_of, *,
+def export_bundle(checkpoint: Path, output: Path, calib: Path, calib_samples: int, *,
                   opset: int, size: int | None = None, fuse: bool = True, log=print):
     """Write the bundle layout at ``output``: verified float export, int8 calibration of the pair graph,
     float16 storage of the goal-caching graphs, all three files committed together or none.
 
-    ``info_of(path)`` reads a graph's contract (the runtime's, so calibration preprocesses as it runs).
+    Calibration reads the float graph's contract through the runtime, so it preprocesses as the robot does.
     Returns (export report, int8 report, float16 storage's max logit difference).
     """
     import tempfile
@@ -101,6 +105,7 @@ def export_bundle(checkpoint: Path, output: Path, calib: Path, calib_samples: in
     from rtd_edge.export.quantize import quantize_int8
     from rtd_edge.export.verify import verification_pairs
     from rtd_edge.fileio import OutputSet, atomic_path
+    from rtd_edge.runtime.detector import Detector
 
     # One set for all: the scratch float graphs too, so that a caller's open set cannot hold them back.
     with tempfile.TemporaryDirectory(prefix="rtd-bundle-") as scratch, OutputSet() as staged:
@@ -108,7 +113,7 @@ def export_bundle(checkpoint: Path, output: Path, calib: Path, calib_samples: in
         report = export_onnx(checkpoint, float_path, opset=opset, fuse=fuse, goal_cache=True, size=size)
         float_graph = staged.staged(float_path)
         float_cache = tuple(staged.staged(p) for p in contract.goal_cache_paths(float_path))
-        info = info_of(float_graph)
+        info = Detector(float_graph).info
         quant = quantize_int8(float_graph, output, calib, info, calib_samples, log=log)
         compact(staged.staged(output))
         cache = contract.goal_cache_paths(output)

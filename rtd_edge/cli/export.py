@@ -88,7 +88,6 @@ def _run_bundle(args: argparse.Namespace, output: Path) -> int:
     from rtd_edge.contract import goal_cache_paths
     from rtd_edge.export.bundle import export_bundle
     from rtd_edge.fileio import check_outputs
-    from rtd_edge.runtime.detector import Detector
 
     goal_path, detect_path = goal_cache_paths(output)
     check_outputs([output, goal_path, detect_path], inputs=[args.checkpoint], input_dirs=[args.calib])
@@ -96,8 +95,8 @@ def _run_bundle(args: argparse.Namespace, output: Path) -> int:
                        f"PyTorch, the pair graph calibrated to int8 on {args.calib}, the goal-caching graphs "
                        "stored as float16 (a few minutes on a CPU)")
     report, q, diff = export_bundle(Path(args.checkpoint), output, args.calib, args.calib_samples,
-                                    lambda path: Detector(path).info, opset=args.opset, size=args.size,
-                                    fuse=args.fuse, log=lambda message: progress("export", message))
+                                    opset=args.opset, size=args.size, fuse=args.fuse,
+                                    log=lambda message: progress("export", message))
     print(report.table())
     height, width = report.input_size
     print(f"wrote {output}: int8 pair graph ({height}x{width}), {q.quantized} layers int8, {len(q.kept_float)} kept "
