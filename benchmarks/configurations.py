@@ -11,67 +11,69 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from rtd_edge.detectors import CheckpointBackend, default_model_path
 from rtd_edge.errors import InputError
-from rtd_edge.model_files import CHECKPOINT, require_model
+from rtd_edge.model_files import CHECKPOINT, ONNX, default_model_path, require_model
+from rtd_edge.runtime import backends
 
 
 @dataclass
 class Configuration:
     name: str
     backend: str
-    precision: str
+    precision: str              # what it computes in (contract words: float32, bfloat16, int8)
     detector: object            # a runtime PairDetector
     goal_cached: bool = False   # time detect(goal features, current): the goal encoded beforehand
     default: bool = False       # what --backend auto runs (its pair row and its goal-cached twin)
-    requested: str | None = None   # the --precision it was opened with, where the backend takes one
+    requested: str = "float32"  # the --precision it was opened with
 
     @property
     def input_size(self) -> tuple[int, int]:
         return tuple(self.detector.info.input_size)
 
 
-def with_goal_cached(name: str, backend: str, precision: str, detector,
-                     requested: str | None = None) -> list[Configuration]:
+def with_goal_cached(prefix: str, detector, requested: str) -> list[Configuration]:
     """The detector, and the detector with its goal encoded once where it has the goal-caching graphs
     (which may compute in another precision than the pair graph: the bundle's are float)."""
-    configs = [Configuration(name, backend, precision, detector, requested=requested)]
+    configs = [Configuration(f"{prefix}{detector.runs_on}", detector.backend, detector.info.precision, detector,
+                             requested=requested)]
     if detector.caches_goals:
-        configs.append(Configuration(f"{name}, goal cached", backend, detector.goal_cached_precision, detector,
-                                     goal_cached=True, requested=requested))
+        precision = detector.goal_cached_precision
+        configs.append(Configuration(f"{prefix}{detector.backend} {precision}, goal cached", detector.backend,
+                                     precision, detector, goal_cached=True, requested=requested))
     return configs
 
 
-def onnx_configurations(name: str, path: Path, threads: int) -> list[Configuration]:
-    from rtd_edge.runtime.detector import Detector
-
-    detector = Detector(path, threads)
-    return with_goal_cached(name, "onnxruntime", detector.info.precision, detector)
+def model_configurations(path: Path, threads: int | None, prefix: str = "", log=print) -> list[Configuration]:
+    """The ONNX model on every installed backend, in each precision that backend computes natively here
+    (emulated bfloat16 is no configuration to run: many times slower than float32)."""
+    configs = []
+    for backend in backends.BACKENDS.values():
+        if backend.reads != ONNX or not backends.installed(backend.name):
+            continue
+        native = backend.native_precisions()
+        for precision in backend.precisions:
+            if precision not in native:
+                log(f"no {backend.name} {precision} rows: this CPU does not compute {precision} natively")
+                continue
+            try:
+                detector = backends.open_detector(path, threads, backend.name, precision)
+            except InputError as err:   # an int8 graph alone has no bfloat16 path
+                log(f"no {backend.name} {precision} row: {err}")
+                continue
+            configs += with_goal_cached(prefix, detector, precision)
+    return configs
 
 
 def mark_auto(configs: list[Configuration]) -> None:
     """Mark the configurations ``--backend auto --precision auto`` runs on this machine."""
-    from rtd_edge.detectors import choose_backend
-
-    backend, precision = choose_backend("auto", "auto")
+    backend, precision = backends.choose()
     for config in configs:
-        config.default = config.backend == backend and config.requested in (None, precision)
+        config.default = config.backend == backend.name and config.requested == precision
 
 
-def torch_configuration(checkpoint: Path, threads: int) -> Configuration:
-    from rtd_edge.runtime.detector import PairDetector
-    from rtd_edge.runtime.model_info import REFERENCE
-
-    backend = CheckpointBackend(checkpoint, threads)
-    return Configuration("pytorch eager", "torch", "float32", PairDetector(REFERENCE, str(checkpoint), backend))
-
-
-def torch_available() -> bool:
-    try:
-        import torch  # noqa: F401
-    except ImportError:
-        return False
-    return True
+def torch_configuration(checkpoint: Path, threads: int | None) -> Configuration:
+    detector = backends.open_detector(checkpoint, threads, "torch")
+    return Configuration("pytorch eager", "torch", "float32", detector)
 
 
 @contextlib.contextmanager
@@ -85,41 +87,18 @@ def configurations(model: Path | None, checkpoint: Path | None, threads: int | N
         if model is None:   # the bundle holds each backend's graphs: time them as shipped
             model = default_model_path()
             checkpoint = checkpoint or bundled_weights(model)
-            configs += onnx_configurations("bundled onnxruntime", model, threads)
-            configs += openvino_configurations(model, threads, "bundled ", log)
+            configs += model_configurations(model, threads, "bundled ", log)
         elif require_model(model) == CHECKPOINT:
-            if not torch_available():
+            if not backends.installed("torch"):
                 raise InputError(f"{model}: benchmarking a checkpoint needs the [export] extra (torch, onnx)")
             checkpoint = model
             configs += exported_configurations(checkpoint, Path(scratch), threads, log)
         else:
-            configs += onnx_configurations(model.name, model, threads)
-            configs += openvino_configurations(model, threads, f"{model.name} ", log)
+            configs += model_configurations(model, threads, f"{model.name} ", log)
         mark_auto(configs)
-        if checkpoint is not None and torch_available():
+        if checkpoint is not None and backends.installed("torch"):
             configs.append(torch_configuration(checkpoint, threads))
         yield configs
-
-
-def openvino_configurations(path: Path, threads: int, prefix: str = "", log=print) -> list[Configuration]:
-    """The model on OpenVINO in float32 and bfloat16, where the [openvino] extra is installed."""
-    from rtd_edge.openvino_backend import auto_precision, installed, open_openvino
-
-    if not installed():
-        return []
-    precisions = ("fp32", "bf16")
-    if auto_precision() != "bf16":   # emulated bfloat16 is no configuration to run: many times slower
-        log("no openvino bf16 rows: this CPU has no native bfloat16 (AMX or AVX512-BF16)")
-        precisions = ("fp32",)
-    configs = []
-    for p in precisions:
-        try:
-            detector = open_openvino(path, threads, p)
-        except InputError as err:   # an int8 graph alone has no bfloat16 path
-            log(f"no openvino {p} row: {err}")
-            continue
-        configs += with_goal_cached(f"{prefix}openvino {p}", "openvino", detector.info.precision, detector, p)
-    return configs
 
 
 def exported_configurations(checkpoint: Path, scratch: Path, threads: int | None, log=print) -> list[Configuration]:
@@ -129,8 +108,7 @@ def exported_configurations(checkpoint: Path, scratch: Path, threads: int | None
     onnx_path = scratch / "float.onnx"
     log(f"exporting the float graphs of {checkpoint} (pair and goal-caching, verified against PyTorch)")
     export_onnx(checkpoint, onnx_path, goal_cache=True)
-    return onnx_configurations("onnxruntime fp32", onnx_path, threads) + openvino_configurations(onnx_path, threads,
-                                                                                                 log=log)
+    return model_configurations(onnx_path, threads, log=log)
 
 
 def bundled_weights(onnx_model: Path) -> Path | None:

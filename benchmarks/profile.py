@@ -13,18 +13,17 @@ import json
 import os
 import tempfile
 
+from pathlib import Path
+
 import numpy as np
-import onnxruntime as ort
+
+from rtd_edge.runtime.backends.onnxruntime import open_session
 
 
 def profile(model: str, threads: int = 2, runs: int = 10) -> dict[str, float]:
-    """Milliseconds per run by operator type (kernel time only)."""
-    options = ort.SessionOptions()
-    options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
+    """Milliseconds per run by operator type (kernel time only), in the session the runtime opens."""
     with tempfile.TemporaryDirectory() as scratch:
-        options.enable_profiling = True
-        options.profile_file_prefix = os.path.join(scratch, "ort")
-        session = ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])
+        session = open_session(Path(model), threads, profile_prefix=os.path.join(scratch, "ort"))
         feeds = {i.name: np.random.default_rng(0).random(i.shape).astype(np.float32) for i in session.get_inputs()}
         for _ in range(runs):
             session.run(None, feeds)

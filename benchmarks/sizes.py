@@ -37,7 +37,7 @@ def export_at(checkpoint: Path, data: Path, work: Path, size: int, layout: str, 
     from rtd_edge.checkpoint import sha256_of
     from rtd_edge.export.bundle import export_bundle
     from rtd_edge.export.onnx_export import export_onnx
-    from rtd_edge.runtime.detector import Detector
+    from rtd_edge.runtime import Detector
 
     path = work / layout / str(size) / "model.onnx"
     if all(p.is_file() for p in (path, *contract.goal_cache_paths(path))):
@@ -54,7 +54,7 @@ def export_at(checkpoint: Path, data: Path, work: Path, size: int, layout: str, 
 
 
 def measure_accuracy(models: dict[int, Path], data: Path, threads: int | None, log) -> dict[int, dict]:
-    from rtd_edge.detectors import open_detector
+    from rtd_edge.runtime import open_detector
     from rtd_edge.evaluation import evaluate
 
     rows = {}
@@ -69,7 +69,7 @@ def measure_accuracy(models: dict[int, Path], data: Path, threads: int | None, l
 def measure_latency(models: dict[int, Path], threads: int | None, runs: int, log) -> list:
     """Every size's configurations, timed in turns on the fixture pair (see rtd_edge.benchmarks.latency)."""
     from rtd_edge import contract
-    from rtd_edge.benchmarks.configurations import onnx_configurations, openvino_configurations
+    from rtd_edge.benchmarks.configurations import model_configurations
     from rtd_edge.benchmarks.latency import Result, time_interleaved
     from rtd_edge.runtime.images import load_image
 
@@ -77,8 +77,7 @@ def measure_latency(models: dict[int, Path], threads: int | None, runs: int, log
     goal, current = load_image(goal_path, "goal image"), load_image(current_path, "current image")
     configs = []
     for size, path in models.items():
-        configs += onnx_configurations(f"{size} onnxruntime", path, threads)
-        configs += openvino_configurations(path, threads, f"{size} ", log)
+        configs += model_configurations(path, threads, f"{size} ", log)
     calls = []
     for config in configs:
         goal_in = config.detector.encode_goal(goal) if config.goal_cached else goal

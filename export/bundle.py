@@ -72,10 +72,10 @@ def check_goal_cache_pair(reference: tuple[Path, Path], candidate: tuple[Path, P
                           pairs: dict[str, tuple[np.ndarray, np.ndarray]], name: str) -> float:
     """Max |logit difference| of the candidate goal-caching graphs against the reference ones, over
     ``pairs``; RuntimeFailure above the export's tolerance."""
-    import onnxruntime as ort
+    from rtd_edge.runtime.backends.onnxruntime import open_session
 
     def sessions(graphs: tuple[Path, Path]) -> tuple:
-        return tuple(ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]) for p in graphs)
+        return tuple(open_session(p) for p in graphs)
 
     def logits(graphs: tuple, goal: np.ndarray, current: np.ndarray) -> np.ndarray:
         goal_lane, detect = graphs
@@ -105,7 +105,7 @@ def export_bundle(checkpoint: Path, output: Path, calib: Path, calib_samples: in
     from rtd_edge.export.quantize import quantize_int8
     from rtd_edge.export.verify import verification_pairs
     from rtd_edge.fileio import OutputSet, atomic_path
-    from rtd_edge.runtime.detector import Detector
+    from rtd_edge.runtime import Detector
 
     # One set for all: the scratch float graphs too, so that a caller's open set cannot hold them back.
     with tempfile.TemporaryDirectory(prefix="rtd-bundle-") as scratch, OutputSet() as staged:

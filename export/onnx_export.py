@@ -24,7 +24,7 @@ from rtd_edge.checkpoint import build_model, load_checkpoint, sha256_of
 from rtd_edge.config import RTDConfig
 from rtd_edge.errors import InputError, RuntimeFailure, first_line
 from rtd_edge.fileio import OutputSet, atomic_path, check_outputs
-from rtd_edge.model.inference import for_inference
+from rtd_edge.model import inference
 from rtd_edge.export.graph import DetectFromGoalGraph, GoalLaneGraph, PairGraph
 from rtd_edge.export.verify import (
     MAX_LOGIT_DIFF, PairCheck, check_finite_weights, check_onnx_file, compare, run_onnxruntime, verification_pairs,
@@ -92,7 +92,7 @@ def export_goal_cache(model, output: Path, opset: int, props: dict[str, str],
 
     Returns the max |logit difference| of goal lane + detect graph against PyTorch.
     """
-    import onnxruntime as ort
+    from rtd_edge.runtime.backends.onnxruntime import open_session
 
     goal_path, detect_path = contract.goal_cache_paths(output)
     with torch.no_grad():
@@ -105,8 +105,7 @@ def export_goal_cache(model, output: Path, opset: int, props: dict[str, str],
                     str(detect_path))
         write_metadata(goal_tmp, {**props, contract.PREFIX + "role": "goal_lane"})
         write_metadata(detect_tmp, {**props, contract.PREFIX + "role": "detect_from_goal"})
-        goal_session = ort.InferenceSession(str(goal_tmp), providers=["CPUExecutionProvider"])
-        detect_session = ort.InferenceSession(str(detect_tmp), providers=["CPUExecutionProvider"])
+        goal_session, detect_session = open_session(goal_tmp), open_session(detect_tmp)
         features = goal_session.run(list(contract.GOAL_FEATURES), {contract.INPUT_NAMES[0]: fixture[0]})
         feeds = {**dict(zip(contract.GOAL_FEATURES, features)), contract.INPUT_NAMES[1]: fixture[1]}
         diff = float(np.abs(detect_session.run([contract.OUTPUT_NAME], feeds)[0] - expected).max())
@@ -119,9 +118,7 @@ def write_metadata(path: Path, props: dict[str, str]) -> None:
     import onnx
 
     model = onnx.load(str(path))
-    del model.metadata_props[:]
-    for key, value in props.items():
-        model.metadata_props.add(key=key, value=value)
+    contract.set_metadata_props(model, props)
     onnx.save(model, str(path))
 
 
@@ -160,7 +157,7 @@ def export_onnx(checkpoint: str | Path, output: str | Path, opset: int = DEFAULT
         expected = {name: model(torch.from_numpy(np.concatenate([g, c], 1))).numpy()
                     for name, (g, c) in pairs.items()}
     report = ExportReport(output, model.cfg.input_size)
-    graph_model = for_inference(model) if fuse else model
+    graph_model = inference.fuse(model) if fuse else model   # qualified: the argument fuse is the flag
     props = contract.metadata_props(model.cfg.input_size, model.cfg.to_json(), sha256_of(checkpoint))
     with OutputSet(), atomic_path(output) as tmp:   # the model and its goal-caching graphs together
         trace_to_onnx(graph_model, tmp, opset, str(output))

@@ -104,10 +104,9 @@ def change_probability(session, feed: dict, info: ModelInfo) -> np.ndarray:
 
 def compare_models(float_path: Path, int8_path: Path, feeds: list[dict], info: ModelInfo) -> tuple[float, float]:
     """(mask agreement, max |probability difference|) of the int8 model against the float one."""
-    import onnxruntime as ort
+    from rtd_edge.runtime.backends.onnxruntime import open_session
 
-    f = ort.InferenceSession(str(float_path), providers=["CPUExecutionProvider"])
-    q = ort.InferenceSession(str(int8_path), providers=["CPUExecutionProvider"])
+    f, q = open_session(float_path), open_session(int8_path)
     agree, total, worst = 0, 0, 0.0
     for feed in feeds:
         pf, pq = change_probability(f, feed, info), change_probability(q, feed, info)
@@ -168,9 +167,7 @@ def quantize_int8(float_path: Path, output: Path, data: Path, info: ModelInfo, c
         props[contract.PREFIX + "precision"] = "int8"
         props[contract.PREFIX + "int8"] = json.dumps({"calibration": f"{calib_split}/ x{len(calib)}",
                                                       "agreement": agreement, "kept_float": kept})
-        del model.metadata_props[:]
-        for k, v in props.items():
-            model.metadata_props.add(key=k, value=v)
+        contract.set_metadata_props(model, props)
         with atomic_path(output) as tmp:
             onnx.save(model, str(tmp))
     return report

@@ -28,7 +28,7 @@ class PairCheck:
 
 def normalise(bgr: np.ndarray) -> np.ndarray:
     """uint8 HxWx3 BGR -> float32 [1, 3, H, W] by the reference's contract."""
-    return (bgr.astype(np.float32) * contract.SCALE + contract.OFFSET).transpose(2, 0, 1)[None]
+    return contract.normalize_pixels(bgr, contract.SCALE, contract.OFFSET).transpose(2, 0, 1)[None]
 
 
 def verification_pairs(size: tuple[int, int], random_pairs: int = 3, seed: int = 0) -> dict[str, tuple]:
@@ -70,9 +70,9 @@ def check_onnx_file(path: Path) -> None:
 
 
 def run_onnxruntime(path: Path, pairs: dict[str, tuple]) -> dict[str, np.ndarray]:
-    import onnxruntime as ort
+    from rtd_edge.runtime.backends.onnxruntime import open_session
 
-    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    session = open_session(path)
     goal_name, current_name = contract.INPUT_NAMES
     return {name: session.run([contract.OUTPUT_NAME], {goal_name: g, current_name: c})[0]
             for name, (g, c) in pairs.items()}

@@ -20,7 +20,7 @@ strings (ONNX metadata is string-to-string); structured values are JSON.
 PREFIX = "rtd_edge."
 FORMAT_VERSION = "1"
 
-# The reference's contract (shared/reference/README.md): cv2.imread BGR uint8, x / 128 - 1.
+# The reference's contract (docs/parity-fixture.md): cv2.imread BGR uint8, x / 128 - 1.
 INPUT_SIZE = (256, 256)
 COLOR_ORDER = "BGR"
 SCALE = 1.0 / 128.0
@@ -43,6 +43,18 @@ KEYS = (
     "format", "inputs", "output", "input_size", "color_order",
     "normalization", "changed_class", "config", "source_sha256", "precision",
 )
+
+
+def normalize_pixels(pixels, scale: float, offset: float):
+    """uint8 pixels (any shape) -> float32 ``pixels * scale + offset``: the model's input values.
+
+    The runtime, the exporter's verification and the training data all normalise through this one
+    function, so the graph sees in use the values it was trained and verified on.
+    """
+    import numpy as np  # here, not above: the CLI's parser imports this module and stays numpy-free
+
+    # float32 arithmetic throughout, so scale 1/128 and offset -1 equal the reference's x / 128 - 1 bit for bit.
+    return pixels.astype(np.float32) * np.float32(scale) + np.float32(offset)
 
 
 def reference_pair():
@@ -84,3 +96,10 @@ def metadata_props(input_size, config_json: str, source_sha256: str, precision: 
         "precision": precision,
     }
     return {PREFIX + k: v for k, v in values.items()}
+
+
+def set_metadata_props(model, props: dict[str, str]) -> None:
+    """Make ``props`` the metadata_props of the ONNX ModelProto ``model`` (the one writer of them)."""
+    del model.metadata_props[:]
+    for key, value in props.items():
+        model.metadata_props.add(key=key, value=value)

@@ -26,10 +26,9 @@ import numpy as np
 
 from rtd_edge.data.layout import load_meta, load_sample, sample_names
 from rtd_edge.errors import InputError
-from rtd_edge.fileio import make_output_folder, write_text_atomic
+from rtd_edge.fileio import make_output_folder, save_image, write_text_atomic
 from rtd_edge.metrics import Metrics, sample_iou
 from rtd_edge.runtime.images import read_image
-from rtd_edge.runtime.outputs import save_image
 
 IOU_FAILURE = 10.0                 # percent, as the paper's analysis
 SMALL_TARGET = 0.01                # fraction of the image

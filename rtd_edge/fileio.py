@@ -5,7 +5,8 @@ renamed onto the target only when its writer succeeded. Inside an ``OutputSet`` 
 for the end of the block, so a command that fails leaves all of its outputs as they were. Only
 regular files and new paths are written: a device, FIFO or socket at an output path is refused,
 never replaced. ``check_outputs`` refuses, before any work, an output that is or lies in
-something the command reads.
+something the command reads. ``save_image`` writes a PNG this way: the runtime's outputs, the
+simulator's dataset and eval's samples share it without importing the runtime.
 """
 
 from __future__ import annotations
@@ -20,6 +21,9 @@ import tempfile
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Iterator
+
+import cv2
+import numpy as np
 
 from rtd_edge.errors import InputError, RuntimeFailure
 
@@ -282,3 +286,24 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     write_bytes_atomic(path, text.encode("utf-8"))
+
+
+def save_image(path: str | os.PathLike, image: np.ndarray) -> None:
+    """Any BGR or grey uint8 image as PNG, written atomically."""
+    write_output(path, encode_png(image, path))
+
+
+def encode_png(image: np.ndarray, path: str | os.PathLike) -> bytes:
+    """``image``'s PNG bytes; ``path`` only names the output in the error."""
+    ok, encoded = cv2.imencode(".png", image)
+    if not ok:
+        raise RuntimeFailure(f"{path}: could not encode PNG")
+    return encoded.tobytes()
+
+
+def write_output(path: str | os.PathLike, data: bytes) -> None:
+    """``write_bytes_atomic``, with a write that fails said in one line (a RuntimeFailure)."""
+    try:
+        write_bytes_atomic(path, data)
+    except OSError as err:  # disk full, folder removed meanwhile: the old file, if any, is intact
+        raise RuntimeFailure(f"{path}: cannot write ({err.strerror or err})") from None

@@ -39,6 +39,21 @@ def default_model_path() -> Path:
     return Path(str(resource))
 
 
+def files_read_by(model: Path | None) -> list[Path]:
+    """The files opening ``model`` reads (None: the bundled one), to keep outputs off them: the
+    model, and beside an ONNX model its goal-caching graphs."""
+    from rtd_edge.contract import goal_cache_paths
+
+    if model is None:
+        try:
+            model = default_model_path()
+        except InputError:   # opening it says so, in its turn
+            return []
+    if not model.is_file() or model_kind(model) == CHECKPOINT:
+        return [model]
+    return [model, *goal_cache_paths(model)]
+
+
 def model_kind(path: str | os.PathLike) -> str | None:
     """ONNX, CHECKPOINT or None (neither, or unreadable) for an existing file."""
     try:

@@ -1,7 +1,8 @@
 """Training recipes: every choice of ``rtd-edge train`` that is not the network, named once.
 
-``paper`` is the authors' released code (ARCHITECTURE.md): Adam 1e-4 with betas (0.5, 0.999),
-the linear decay lr * (101 - epoch) / 100, dropout 0.1, 256x256, the best validation loss kept.
+``paper`` is the authors' released code (docs/reference-architecture.md): Adam 1e-4 with betas
+(0.5, 0.999), the linear decay lr * (101 - epoch) / 100, dropout 0.1, 256x256, the best
+validation loss kept.
 
 ``cpu`` is for a small compute budget (two CPU cores, hours rather than the paper's GPU day),
 chosen by measurement (models/README.md, "How it was trained"): a ten times higher learning

@@ -9,22 +9,34 @@
     goal = detector.encode_goal("goal.png")     # the bundled model, or one exported --goal-cache
     result = detector.detect(goal, "current.png")   # the current lane and the fusion only
 
-Imports onnxruntime, numpy, opencv and the torch-free parts of rtd_edge only.
+Imports onnxruntime, numpy, opencv and the torch-free parts of rtd_edge only, each name on first
+use: ``rtd_edge.runtime.backends`` (the CLI's --backend choices) or ``rtd_edge.runtime.images`` (the
+dataset reader) load without onnxruntime.
 """
 
-from rtd_edge.detectors import open_detector
-from rtd_edge.runtime.detector import DetectionResult, Detector, GoalFeatures, PairDetector, decide
-from rtd_edge.runtime.images import IMAGE_SUFFIXES, MAX_PIXELS, load_image, preprocess, read_image
-from rtd_edge.runtime.model_info import REFERENCE, ModelInfo, read_model_info
-from rtd_edge.runtime.outputs import (
-    render_overlay, save_image, save_mask, save_overlay, save_probability, save_report,
-)
-from rtd_edge.runtime.regions import Region, find_regions
+import importlib
 
-__all__ = [
-    "open_detector", "DetectionResult", "Detector", "GoalFeatures", "PairDetector", "decide",
-    "IMAGE_SUFFIXES", "MAX_PIXELS", "load_image", "preprocess", "read_image",
-    "REFERENCE", "ModelInfo", "read_model_info",
-    "render_overlay", "save_image", "save_mask", "save_overlay", "save_probability", "save_report",
-    "Region", "find_regions",
-]
+_HOMES = {
+    "rtd_edge.runtime.backends": ("BACKENDS", "open_detector"),
+    "rtd_edge.runtime.backends.onnxruntime": ("Detector",),
+    "rtd_edge.runtime.detector": ("DetectionResult", "GoalFeatures", "PairDetector", "decide"),
+    "rtd_edge.runtime.images": ("IMAGE_SUFFIXES", "MAX_PIXELS", "load_image", "preprocess", "read_image"),
+    "rtd_edge.runtime.model_info": ("REFERENCE", "ModelInfo", "read_model_info"),
+    "rtd_edge.runtime.outputs": ("render_overlay", "save_image", "save_mask", "save_overlay", "save_probability",
+                                 "save_report"),
+    "rtd_edge.runtime.regions": ("Region", "find_regions"),
+}
+_HOME_OF = {name: module for module, names in _HOMES.items() for name in names}
+__all__ = list(_HOME_OF)
+
+
+def __getattr__(name: str):
+    if name not in _HOME_OF:
+        raise AttributeError(f"module 'rtd_edge.runtime' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_HOME_OF[name]), name)
+    globals()[name] = value   # once: later lookups find it without this function
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *__all__])

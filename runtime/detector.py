@@ -1,23 +1,20 @@
-"""Detecting what was moved between a goal image and a current image of a room."""
+"""Detecting what was moved between a goal image and a current image of a room: the pipeline every
+backend shares (runtime/backends/ holds the backends)."""
 
 from __future__ import annotations
 
 import os
-import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
-import onnxruntime as ort
-from onnxruntime.capi.onnxruntime_pybind11_state import InvalidArgument, InvalidProtobuf
 
 from rtd_edge import contract
-from rtd_edge.errors import InputError, RuntimeFailure, first_line
-from rtd_edge.model_files import ONNX, check_model_file, default_model_path, refuse_other_kind
+from rtd_edge.errors import InputError, RuntimeFailure
 from rtd_edge.runtime.images import ImageSource, load_image, preprocess, resize_nearest
-from rtd_edge.runtime.model_info import ModelInfo, read_model_info
+from rtd_edge.runtime.model_info import ModelInfo
 from rtd_edge.runtime.regions import Region, drop_specks, find_regions
 
 
@@ -66,11 +63,25 @@ class GoalCache:
     precision: str = "float32"   # what the two compute in (the bundle's are float beside an int8 pair graph)
 
 
-def check_same_source(sibling: Path, sibling_metadata: dict, metadata: dict, model: str) -> None:
-    """A goal-caching graph must come from the same checkpoint as its pair model."""
+def open_goal_cache(path: Path, metadata: dict, output: str, read: Callable, compile_graph: Callable,
+                    precision: str | None = None) -> GoalCache | None:
+    """A backend's goal-caching graphs beside the pair model ``path``, where both are there.
+
+    ``read(file) -> (graph, its metadata)`` opens one; ``compile_graph(graph, outputs, file) -> Run``
+    makes it runnable, after the check that it comes from the same checkpoint as the pair model
+    (``metadata``). ``precision``: what the two compute in (None: what their metadata says).
+    """
+    goal_path, detect_path = contract.goal_cache_paths(path)
+    if not (goal_path.is_file() and detect_path.is_file()):
+        return None
+    runs = []
     key = contract.PREFIX + "source_sha256"
-    if sibling_metadata.get(key) != metadata.get(key):
-        raise InputError(f"{sibling}: comes from another checkpoint than {model}; re-export both")
+    for sibling, outputs in ((goal_path, list(contract.GOAL_FEATURES)), (detect_path, [output])):
+        graph, sibling_metadata = read(sibling)
+        if sibling_metadata.get(key) != metadata.get(key):
+            raise InputError(f"{sibling}: comes from another checkpoint than {path}; re-export both")
+        runs.append(compile_graph(graph, outputs, sibling))
+    return GoalCache(*runs, precision=precision or sibling_metadata.get(contract.PREFIX + "precision", "float32"))
 
 
 class PairDetector:
@@ -152,55 +163,6 @@ class PairDetector:
         return DetectionResult(mask=mask, probability=probability, regions=regions, timings=timings, ran_on=ran_on)
 
 
-class Detector(PairDetector):
-    """An rtd-edge ONNX model in one onnxruntime session on the CPU.
-
-    ``model_path`` defaults to the bundled model. ``threads`` sets the threads one inference
-    may use (default: onnxruntime's choice, one per physical core); the graph runs its nodes
-    one after another, so it uses no more. With the goal-caching graphs beside the model
-    (``--goal-cache``), ``encode_goal`` works.
-    """
-
-    def __init__(self, model_path: str | os.PathLike | None = None, threads: int | None = None):
-        check_threads(threads)
-        self.model_path = Path(model_path) if model_path is not None else default_model_path()
-        self.session = _open_session(self.model_path, threads)
-        name = str(self.model_path)
-        info = read_model_info(
-            name,
-            self.session.get_modelmeta().custom_metadata_map,
-            self.session.get_inputs(),
-            self.session.get_outputs(),
-        )
-        goal_name, current_name = info.inputs
-        self.name = name  # before super().__init__: _run's errors name the model
-
-        def pair_logits(goal: np.ndarray, current: np.ndarray) -> np.ndarray:
-            return self._run(self.session, [info.output], {goal_name: goal, current_name: current})[0]
-
-        goal_cache = None
-        goal_path, detect_path = contract.goal_cache_paths(self.model_path)
-        if goal_path.is_file() and detect_path.is_file():
-            metadata = self.session.get_modelmeta().custom_metadata_map
-            runs, precision = [], "float32"
-            for sibling, outputs in ((goal_path, list(contract.GOAL_FEATURES)), (detect_path, [info.output])):
-                session = _open_session(sibling, threads)
-                sibling_metadata = session.get_modelmeta().custom_metadata_map
-                check_same_source(sibling, sibling_metadata, metadata, name)
-                precision = sibling_metadata.get(contract.PREFIX + "precision", precision)
-                runs.append(lambda feeds, session=session, outputs=outputs: self._run(session, outputs, feeds))
-            goal_cache = GoalCache(*runs, precision=precision)
-        super().__init__(info, name, pair_logits, goal_cache)
-
-    def _run(self, session: ort.InferenceSession, outputs: list[str], feeds: dict) -> list[np.ndarray]:
-        try:
-            return session.run(outputs, feeds)
-        except MemoryError:
-            raise
-        except Exception as err:  # onnxruntime's own error types carry no common base
-            raise RuntimeFailure(f"{self.name}: inference failed ({_ort_reason(err)})") from None
-
-
 def decide(
     logits: np.ndarray, changed_class: int, threshold: float | None = None, name: str = "model"
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -252,27 +214,3 @@ def check_threads(threads: int | None) -> None:
     if isinstance(threads, bool) or not isinstance(threads, int) or not 1 <= threads <= limit:
         raise InputError(f"threads must be a positive integer up to {limit} (the CPUs this process may use), "
                          f"got {threads!r}")
-
-
-def _open_session(path: Path, threads: int | None) -> ort.InferenceSession:
-    if check_model_file(path).stat().st_size == 0:
-        raise InputError(f"{path}: not an ONNX model (empty file)")
-    refuse_other_kind(path, ONNX, " (export it first: rtd-edge export)")
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = threads or 0
-    options.inter_op_num_threads = 1
-    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    options.log_severity_level = 3  # errors only: the caller reports failures in one line
-    try:
-        return ort.InferenceSession(str(path), sess_options=options, providers=["CPUExecutionProvider"])
-    except (InvalidProtobuf, InvalidArgument) as err:
-        raise InputError(f"{path}: not an ONNX model ({_ort_reason(err)})") from None
-    except MemoryError:
-        raise
-    except Exception as err:  # a valid protobuf that onnxruntime cannot run (bad graph, unknown op)
-        raise InputError(f"{path}: cannot load ONNX model ({_ort_reason(err)})") from None
-
-
-def _ort_reason(err: Exception) -> str:
-    """onnxruntime's first line without its '[ONNXRuntimeError] : 7 : INVALID_PROTOBUF : Load model from X failed:'."""
-    return re.sub(r"^\[ONNXRuntimeError\] : \d+ : \w+ : (Load model from .* failed:)?", "", first_line(err))

@@ -23,7 +23,8 @@ from typing import BinaryIO, Iterator, Union
 import cv2
 import numpy as np
 
-from rtd_edge.errors import InputError
+from rtd_edge.contract import normalize_pixels
+from rtd_edge.errors import InputError, first_line
 from rtd_edge.inputs import NotARegularFile, open_regular_file
 from rtd_edge.runtime.model_info import ModelInfo
 
@@ -171,8 +172,7 @@ def preprocess(bgr: np.ndarray, info: ModelInfo) -> np.ndarray:
         bgr = cv2.resize(bgr, (width, height), interpolation=cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR)
     if info.color_order == "RGB":
         bgr = bgr[:, :, ::-1]
-    # float32 arithmetic throughout, so scale 1/128 and offset -1 equal the reference's x / 128 - 1 bit for bit.
-    x = bgr.astype(np.float32) * np.float32(info.scale) + np.float32(info.offset)
+    x = normalize_pixels(bgr, info.scale, info.offset)
     return np.ascontiguousarray(x.transpose(2, 0, 1)[None])
 
 
@@ -328,9 +328,11 @@ def _pnm_size(data: bytes) -> tuple[int, int]:
 
 
 def _opencv_reason(err: cv2.error) -> str:
-    """OpenCV's message without its file, line and function ('... error: (-215:Assertion failed) X in function Y')."""
-    text = getattr(err, "err", None) or str(err).strip().splitlines()[-1]
-    return text.splitlines()[0].strip() if text.strip() else type(err).__name__
+    """OpenCV's message without its file, line and function ('... error: (-215:Assertion failed) X in function Y').
+
+    That is the error's ``err`` attribute; an error without one (or with a blank one) gives its own first line.
+    """
+    return first_line(getattr(err, "err", None) or "") or first_line(err)
 
 
 @contextlib.contextmanager

@@ -14,8 +14,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from rtd_edge.errors import RuntimeFailure
-from rtd_edge.fileio import write_bytes_atomic
+from rtd_edge.fileio import encode_png, save_image, write_output
 from rtd_edge.runtime.detector import DetectionResult
 
 TINT_BGR = (0, 0, 255)  # red over what was moved
@@ -28,12 +27,12 @@ MIN_FONT_SCALE = 0.4
 
 def save_mask(path: str | os.PathLike, mask: np.ndarray) -> None:
     """One-channel 8-bit PNG: 255 where something was moved, 0 elsewhere."""
-    _write(path, mask_png(mask, path))
+    write_output(path, mask_png(mask, path))
 
 
 def mask_png(mask: np.ndarray, name: str | os.PathLike = "mask") -> bytes:
     """The mask's PNG bytes (what ``save_mask`` writes; ``rtd-edge infer ... -o -`` sends them to stdout)."""
-    return _png(mask.astype(bool).astype(np.uint8) * 255, name)
+    return encode_png(mask.astype(bool).astype(np.uint8) * 255, name)
 
 
 def render_overlay(image: np.ndarray, result: DetectionResult) -> np.ndarray:
@@ -85,32 +84,13 @@ def save_overlay(path: str | os.PathLike, image: np.ndarray, result: DetectionRe
     save_image(path, render_overlay(image, result))
 
 
-def save_image(path: str | os.PathLike, image: np.ndarray) -> None:
-    """Any BGR or grey uint8 image as PNG, written atomically."""
-    _write(path, _png(image, path))
-
-
 def save_probability(path: str | os.PathLike, probability: np.ndarray) -> None:
     """float32 change probabilities at the model's resolution, as a .npy file."""
     buffer = io.BytesIO()
     np.save(buffer, probability.astype(np.float32, copy=False), allow_pickle=False)
-    _write(path, buffer.getvalue())
+    write_output(path, buffer.getvalue())
 
 
 def save_report(path: str | os.PathLike, result: DetectionResult, **extra) -> None:
     """JSON of the regions and timings; ``extra`` items (e.g. the input paths) are added on top."""
-    _write(path, (json.dumps({**extra, **result.to_dict()}, indent=2) + "\n").encode("utf-8"))
-
-
-def _png(image: np.ndarray, path: str | os.PathLike) -> bytes:
-    ok, encoded = cv2.imencode(".png", image)
-    if not ok:
-        raise RuntimeFailure(f"{path}: could not encode PNG")
-    return encoded.tobytes()
-
-
-def _write(path: str | os.PathLike, data: bytes) -> None:
-    try:
-        write_bytes_atomic(path, data)
-    except OSError as err:  # disk full, folder removed meanwhile: the old file, if any, is intact
-        raise RuntimeFailure(f"{path}: cannot write ({err.strerror or err})") from None
+    write_output(path, (json.dumps({**extra, **result.to_dict()}, indent=2) + "\n").encode("utf-8"))

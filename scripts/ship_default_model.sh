@@ -23,5 +23,5 @@ cp "$out"/bundle/default.onnx "$out"/bundle/default.goal.onnx "$out"/bundle/defa
 du -b rtd_edge/models/default.*
 .venv/bin/rtd-edge eval --model rtd_edge/models/default.onnx --backend onnxruntime --data "$data" --split test \
     --json "$out/eval_int8.json" --report "$out/report_int8"
-.venv/bin/rtd-edge eval --model rtd_edge/models/default.onnx --backend openvino --precision fp32 --data "$data" \
+.venv/bin/rtd-edge eval --model rtd_edge/models/default.onnx --backend openvino --precision float32 --data "$data" \
     --split test --json "$out/eval_float.json" --report "$out/report_float"

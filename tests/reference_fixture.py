@@ -1,4 +1,4 @@
-"""The parity fixture of shared/reference/README.md, rebuilt inside the repository.
+"""The parity fixture of docs/parity-fixture.md, rebuilt inside the repository.
 
 ``build_authors_state_dict`` draws every tensor of the authors' checkpoint from the seeded
 rule, so a test holds exactly the checkpoint ``expected_logits.npy`` belongs to.

@@ -3,7 +3,7 @@
 import json
 
 import rtd_edge.cli
-from rtd_edge.openvino_backend import auto_precision
+from rtd_edge.runtime import BACKENDS
 from reference_fixture import authors_checkpoint  # noqa: F401
 
 FIELDS = {"name", "backend", "precision", "threads", "p50_ms", "p90_ms", "p99_ms", "mean_ms", "pairs_per_s"}
@@ -18,7 +18,7 @@ def test_bench_of_a_checkpoint_runs_onnxruntime_and_eager(authors_checkpoint, tm
     assert {"cpu", "logical_cpus", "onnxruntime"} <= set(report["machine"])
     backends = [r["backend"] for r in report["results"]]
     # each backend and precision: the pair, then goal cached; eager last; bfloat16 only where the CPU has it
-    precisions = ["float32", "bfloat16"] if auto_precision() == "bf16" else ["float32"]
+    precisions = [p for p in ("float32", "bfloat16") if p in BACKENDS["openvino"].native_precisions()]
     rows = 2 + 2 * len(precisions)
     assert backends == ["onnxruntime"] * 2 + ["openvino"] * (rows - 2) + ["torch"]
     names = [r["name"] for r in report["results"]]

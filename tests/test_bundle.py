@@ -8,7 +8,8 @@ import pytest
 import torch
 
 import rtd_edge.cli
-from rtd_edge import contract, detectors, openvino_backend
+from rtd_edge import contract, model_files
+from rtd_edge.runtime import backends, open_detector
 from rtd_edge.checkpoint import save_checkpoint
 from rtd_edge.errors import InputError
 from rtd_edge.model import RTDNet
@@ -60,11 +61,11 @@ def test_bundle_goal_cache_matches_the_float_export(bundle, scene):
     assert a.ran_on == "onnxruntime float32" and bundled.detect(goal, current).ran_on == "onnxruntime int8"
 
 
-@pytest.mark.skipif(not openvino_backend.installed(), reason="needs the [openvino] extra")
+@pytest.mark.skipif(not backends.installed("openvino"), reason="needs the [openvino] extra")
 def test_openvino_answers_pairs_through_the_float_graphs(bundle, scene):
     out, reference = bundle
     goal, current = _bgr(scene)
-    chained = openvino_backend.open_openvino(out, 1, "fp32")
+    chained = open_detector(out, 1, "openvino", "float32")
     assert chained.runs_on == "openvino float32" and chained.caches_goals
     expected = Detector(reference).detect(goal, current).probability
     assert np.abs(chained.detect(goal, current).probability - expected).max() < 1e-3
@@ -72,14 +73,14 @@ def test_openvino_answers_pairs_through_the_float_graphs(bundle, scene):
     assert np.abs(cached - expected).max() < 1e-3
 
 
-@pytest.mark.skipif(not openvino_backend.installed(), reason="needs the [openvino] extra")
-def test_openvino_bf16_refuses_a_lone_int8_graph(bundle, tmp_path):
+@pytest.mark.skipif(not backends.installed("openvino"), reason="needs the [openvino] extra")
+def test_openvino_bfloat16_refuses_a_lone_int8_graph(bundle, tmp_path):
     out, _ = bundle
     alone = tmp_path / "alone.onnx"
     alone.write_bytes(out.read_bytes())
     with pytest.raises(InputError, match="cannot run an int8 graph"):
-        openvino_backend.open_openvino(alone, 1, "bf16")
-    assert openvino_backend.open_openvino(alone, 1, "fp32").runs_on == "openvino int8"
+        open_detector(alone, 1, "openvino", "bfloat16")
+    assert open_detector(alone, 1, "openvino", "float32").runs_on == "openvino int8"
 
 
 def test_bundle_refuses_int8_and_goal_cache_flags_and_needs_calibration(bundle, capsys):
@@ -93,23 +94,37 @@ def test_bundle_refuses_int8_and_goal_cache_flags_and_needs_calibration(bundle, 
     assert not (out.parent / "x.onnx").exists()
 
 
-@pytest.mark.parametrize("installed, native_bf16, expected", [
-    (True, True, ("openvino", "bf16")),
-    (True, False, ("openvino", "fp32")),
-    (False, True, ("onnxruntime", "fp32")),
+def pretend(monkeypatch, openvino_installed: bool, native_bfloat16: bool = False) -> None:
+    """This machine as one with or without OpenVINO, with or without native bfloat16."""
+    real = backends.installed
+    monkeypatch.setattr(backends, "installed", lambda name: openvino_installed if name == "openvino" else real(name))
+    native = ("bfloat16", "float32") if native_bfloat16 else ("float32",)
+    monkeypatch.setattr(backends.BACKENDS["openvino"].__class__, "native_precisions",
+                        lambda self: native if self.name == "openvino" else ("float32",))
+
+
+@pytest.mark.parametrize("installed, native_bfloat16, expected", [
+    (True, True, ("openvino", "bfloat16")),
+    (True, False, ("openvino", "float32")),
+    (False, True, ("onnxruntime", "float32")),
 ])
-def test_auto_decides_by_what_is_installed_and_the_cpu(monkeypatch, installed, native_bf16, expected):
-    monkeypatch.setattr(openvino_backend, "installed", lambda: installed)
-    monkeypatch.setattr(openvino_backend, "auto_precision", lambda: "bf16" if native_bf16 else "fp32")
-    assert detectors.choose_backend("auto", "auto") == expected
-    assert detectors.choose_backend("onnxruntime", "auto") == ("onnxruntime", "fp32")
+def test_auto_decides_by_what_is_installed_and_the_cpu(monkeypatch, installed, native_bfloat16, expected):
+    pretend(monkeypatch, installed, native_bfloat16)
+    backend, precision = backends.choose("auto", "auto")
+    assert (backend.name, precision) == expected
+    backend, precision = backends.choose("onnxruntime", "auto")
+    assert (backend.name, precision) == ("onnxruntime", "float32")
+    backend, precision = backends.choose("auto", "auto", kind=model_files.CHECKPOINT)
+    assert (backend.name, precision) == ("torch", "float32")
 
 
-def test_auto_without_openvino_runs_onnxruntime_and_bf16_needs_it(monkeypatch, tiny_model):
-    monkeypatch.setattr(openvino_backend, "installed", lambda: False)
-    assert detectors.open_detector(tiny_model, 1).runs_on == "onnxruntime float32"
+def test_auto_without_openvino_runs_onnxruntime_and_bfloat16_needs_it(monkeypatch, tiny_model):
+    pretend(monkeypatch, openvino_installed=False)
+    assert open_detector(tiny_model, 1).runs_on == "onnxruntime float32"
     with pytest.raises(InputError, match="needs --backend openvino"):
-        detectors.open_detector(tiny_model, 1, precision="bf16")
+        open_detector(tiny_model, 1, precision="bfloat16")
+    with pytest.raises(InputError, match=r"needs the \[openvino\] extra"):
+        open_detector(tiny_model, 1, backend="openvino")
 
 
 def test_infer_and_info_say_what_ran(bundle, scene, tmp_path, capsys):
@@ -119,9 +134,9 @@ def test_infer_and_info_say_what_ran(bundle, scene, tmp_path, capsys):
     goal, current = _bgr(scene)
     cv2.imwrite(str(tmp_path / "g.png"), goal)
     cv2.imwrite(str(tmp_path / "c.png"), current)
-    backend, precision = detectors.choose_backend("auto", "auto")
-    runs_on = detectors.open_detector(out, 1).runs_on
-    assert runs_on.startswith(backend)
+    backend, precision = backends.choose("auto", "auto")
+    runs_on = open_detector(out, 1).runs_on
+    assert runs_on.startswith(backend.name)
     assert rtd_edge.cli.main(["infer", str(tmp_path / "g.png"), str(tmp_path / "c.png"), "--model", str(out)]) == 0
     assert capsys.readouterr().out.rstrip().endswith(f"on {runs_on}")
     assert rtd_edge.cli.main(["info", str(out), "--json"]) == 0

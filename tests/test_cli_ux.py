@@ -19,7 +19,8 @@ import torch
 
 import rtd_edge.cli
 from conftest import build_goal_cache
-from rtd_edge import model_files, openvino_backend
+from rtd_edge import model_files
+from rtd_edge.runtime import backends
 from rtd_edge.errors import InputError
 from rtd_edge.model_files import CHECKPOINT, ONNX, default_model_path, model_kind, onnx_opsets
 from rtd_edge.runtime import Detector, render_overlay
@@ -284,10 +285,10 @@ def test_bench_says_what_it_times_on_a_terminal_only(capsys, monkeypatch, tiny_m
     assert code == 0
     timing = [line for line in err.splitlines() if line.startswith("rtd-edge bench: timing ")]
     # the model on ONNX Runtime, then on each OpenVINO precision this CPU runs natively
-    names = [tiny_model.name]
-    if openvino_backend.installed():
-        precisions = ("fp32", "bf16") if openvino_backend.auto_precision() == "bf16" else ("fp32",)
-        names += [f"{tiny_model.name} openvino {p}" for p in precisions]
+    names = [f"{tiny_model.name} onnxruntime float32"]
+    if backends.installed("openvino"):
+        native = backends.BACKENDS["openvino"].native_precisions()
+        names += [f"{tiny_model.name} openvino {p}" for p in ("float32", "bfloat16") if p in native]
     plural = "s" if len(names) > 1 else ""
     assert timing == [f"rtd-edge bench: timing {len(names)} configuration{plural}, 0 + 1 runs each, in turns: "
                       + ", ".join(names)]

@@ -15,7 +15,7 @@ import onnxruntime
 import pytest
 
 import rtd_edge.cli
-from rtd_edge import detectors, model_files
+from rtd_edge import model_files
 from rtd_edge.runtime.detector import GoalFeatures, PairDetector
 
 from conftest import build_goal_cache

@@ -201,7 +201,7 @@ def test_more_threads_than_cpus_is_refused_by_every_command(capsys, tmp_path, to
 
 
 def test_every_backend_checks_its_thread_count(tiny_model, tmp_path):
-    from rtd_edge.detectors import open_detector
+    from rtd_edge.runtime import open_detector
 
     checkpoint = tmp_path / "junk.pt"
     checkpoint.write_bytes(b"not a checkpoint")
@@ -363,7 +363,7 @@ def refused_without_blocking(fifo: Path, call, match: str) -> None:
 
 
 def test_a_fifo_as_an_image_model_or_checkpoint_is_refused(tmp_path):
-    from rtd_edge.detectors import open_detector
+    from rtd_edge.runtime import open_detector
 
     for name, call in (("image.png", load_image), ("model.onnx", Detector),
                        ("weights.pt", read_checkpoint), ("weights.pth", lambda p: open_detector(p, None))):

@@ -105,7 +105,7 @@ def test_inference_rewrites_are_exact(monkeypatch):
     monkeypatch.setattr(inference, "MERGE_HEADS_MAX_DIM", 32)
     torch.manual_seed(0)
     model = RTDNet(tiny("paper")).eval()
-    fused = inference.for_inference(model)
+    fused = inference.fuse(model)
     crpe = fused.encoder_goal.stages[0].blocks[0].attn.crpe
     assert len(crpe.conv_list) == 1 and crpe.conv_list[0].kernel_size == (7, 7)
     stages = fused.encoder_goal.stages

@@ -5,14 +5,13 @@ import pytest
 
 import rtd_edge.cli
 from rtd_edge.errors import InputError
-from rtd_edge.openvino_backend import open_openvino
-from rtd_edge.runtime import Detector
+from rtd_edge.runtime import Detector, open_detector
 from test_goal_cache import cached_model  # noqa: F401
 
 
 def test_float32_matches_onnxruntime(tiny_model, scene):
     goal, current, boxes = scene
-    ours, reference = open_openvino(tiny_model, 1, "fp32"), Detector(tiny_model, threads=1)
+    ours, reference = open_detector(tiny_model, 1, "openvino", "float32"), Detector(tiny_model, threads=1)
     a, b = ours.detect(goal, current), reference.detect(goal, current)
     assert np.abs(a.probability - b.probability).max() < 1e-5
     assert np.array_equal(a.mask, b.mask)
@@ -22,7 +21,7 @@ def test_float32_matches_onnxruntime(tiny_model, scene):
 
 def test_goal_caching_matches_the_pair_graph_and_onnxruntime(cached_model, scene):  # noqa: F811
     goal, current, _ = scene
-    ours, reference = open_openvino(cached_model, 1, "fp32"), Detector(cached_model, threads=1)
+    ours, reference = open_detector(cached_model, 1, "openvino", "float32"), Detector(cached_model, threads=1)
     assert ours.caches_goals
     direct, cached = ours.detect(goal, current), ours.detect(ours.encode_goal(goal), current)
     onnxruntime_cached = reference.detect(reference.encode_goal(goal), current)
@@ -47,12 +46,12 @@ def test_goal_graphs_of_another_checkpoint_are_refused(cached_model, tmp_path): 
                               "--goal-cache"]) == 0
     shutil.copy(tmp_path / "o.goal.onnx", tmp_path / "m.goal.onnx")
     with pytest.raises(InputError, match="another checkpoint"):
-        open_openvino(tmp_path / "m.onnx", 1, "fp32")
+        open_detector(tmp_path / "m.onnx", 1, "openvino", "float32")
 
 
 def test_bfloat16_runs_and_keeps_the_regions(tiny_model, scene):
     goal, current, boxes = scene
-    detector = open_openvino(tiny_model, 1, "bf16")
+    detector = open_detector(tiny_model, 1, "openvino", "bfloat16")
     assert detector.info.precision == "bfloat16"
     assert [r.bbox for r in detector.detect(goal, current).regions] == [tuple(b) for b in boxes]
 
@@ -68,11 +67,9 @@ def test_cli_runs_on_openvino(tiny_model, scene, tmp_path):
     assert (tmp_path / "m.png").is_file()
 
 
-def test_bf16_needs_openvino_and_checkpoints_need_export(tiny_model, tmp_path):
-    from rtd_edge.detectors import open_detector
-
+def test_bfloat16_needs_openvino_and_checkpoints_need_export(tiny_model, tmp_path):
     with pytest.raises(InputError, match="needs --backend openvino"):
-        open_detector(tiny_model, 1, backend="onnxruntime", precision="bf16")
+        open_detector(tiny_model, 1, backend="onnxruntime", precision="bfloat16")
     import torch
 
     torch.save({"w": torch.zeros(1)}, tmp_path / "m.pt")

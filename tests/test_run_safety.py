@@ -389,17 +389,17 @@ def openvino():
 
 
 def test_openvino_read_failure_gives_its_reason(openvino, tmp_path):
-    from rtd_edge.openvino_backend import open_openvino
+    from rtd_edge.runtime.backends.openvino import open_model
 
     path = tmp_path / "junk.onnx"
     path.write_bytes(b"junk" * 10)
     with pytest.raises(InputError, match="Unable to read the model") as caught:
-        open_openvino(path, 1)
+        open_model(path, 1)
     assert "Exception from" not in str(caught.value)
 
 
 def test_openvino_compile_failure_gives_its_reason(openvino, tiny_model, monkeypatch):
-    from rtd_edge.openvino_backend import open_openvino
+    from rtd_edge.runtime.backends.openvino import open_model
 
     class FailingCore(openvino.Core):
         def compile_model(self, *args, **kwargs):
@@ -407,11 +407,11 @@ def test_openvino_compile_failure_gives_its_reason(openvino, tiny_model, monkeyp
 
     monkeypatch.setattr(openvino, "Core", FailingCore)
     with pytest.raises(RuntimeFailure, match=r"could not compile the model \(out of plugin memory\)"):
-        open_openvino(tiny_model, 1)
+        open_model(tiny_model, 1)
 
 
 def test_openvino_inference_failure_gives_its_reason(openvino):
-    from rtd_edge.openvino_backend import _CompiledGraph
+    from rtd_edge.runtime.backends.openvino import _CompiledGraph
 
     class Request:
         def infer(self, feeds):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import importlib
 import json
 import struct
 import subprocess
@@ -22,9 +23,9 @@ from rtd_edge.runtime import (
     REFERENCE, Detector, decide, find_regions, load_image, preprocess, render_overlay,
     save_mask, save_overlay, save_probability, save_report,
 )
-from rtd_edge.runtime import images
+from rtd_edge.runtime import backends, images
 
-RUNTIME_DIR = Path(__file__).resolve().parents[1] / "runtime"
+RUNTIME_DIR = Path(importlib.import_module("rtd_edge.runtime").__file__).parent
 
 
 def reference_input(bgr: np.ndarray) -> np.ndarray:
@@ -402,14 +403,18 @@ def test_a_failed_write_leaves_the_existing_file_untouched(detector, scene, tmp_
 
 # --- torch-free ----------------------------------------------------------------------------------
 
-# rtd_edge.detectors: open_detector, torch-free at import (a checkpoint's torch and OpenVINO load on use).
+# The torch backend is a module name in the registry, imported on use; OpenVINO is its backend's alone.
 ALLOWED_IMPORTS = {"cv2", "numpy", "onnxruntime", "rtd_edge.errors", "rtd_edge.contract", "rtd_edge.fileio",
-                   "rtd_edge.inputs", "rtd_edge.model_files", "rtd_edge.runtime", "rtd_edge.detectors", "__future__"}
+                   "rtd_edge.inputs", "rtd_edge.model_files", "rtd_edge.runtime", "__future__"}
+EXTRA_IMPORTS = {"backends/openvino.py": {"openvino"}}
 STDLIB = set(sys.stdlib_module_names)
 
 
 def test_runtime_imports_only_what_the_base_install_has():
-    for source in sorted(RUNTIME_DIR.glob("*.py")):
+    sources = sorted(RUNTIME_DIR.rglob("*.py"))
+    assert RUNTIME_DIR / "backends" / "openvino.py" in sources
+    for source in sources:
+        allowed_here = ALLOWED_IMPORTS | EXTRA_IMPORTS.get(source.relative_to(RUNTIME_DIR).as_posix(), set())
         for node in ast.walk(ast.parse(source.read_text())):
             if isinstance(node, ast.Import):
                 names = [alias.name for alias in node.names]
@@ -419,7 +424,7 @@ def test_runtime_imports_only_what_the_base_install_has():
                 continue
             for name in names:
                 allowed = name.split(".")[0] in STDLIB or any(
-                    name == ok or name.startswith(ok + ".") for ok in ALLOWED_IMPORTS)
+                    name == ok or name.startswith(ok + ".") for ok in allowed_here)
                 assert allowed, f"{source.name} imports {name}"
 
 
@@ -435,14 +440,38 @@ def test_runtime_detects_where_torch_cannot_be_imported(tmp_path, tiny_model, sc
             pass
         else:
             sys.exit("torch is importable: the test proves nothing")
-        from rtd_edge.runtime import Detector, save_mask
-        result = Detector({str(tiny_model)!r}, threads=1).detect({str(tmp_path / 'goal.png')!r},
-                                                                  {str(tmp_path / 'current.png')!r})
+        from rtd_edge.runtime import BACKENDS, Detector, backends, open_detector, save_mask
+        goal, current = {str(tmp_path / 'goal.png')!r}, {str(tmp_path / 'current.png')!r}
+        result = Detector({str(tiny_model)!r}, threads=1).detect(goal, current)
         save_mask({str(tmp_path / 'mask.png')!r}, result.mask)
+        # every torch-free backend installed here answers the same
+        others = [name for name in BACKENDS if name != "torch" and backends.installed(name)]
+        assert not backends.installed("torch")
+        for name in others:
+            assert open_detector({str(tiny_model)!r}, 1, name).detect(goal, current).regions == result.regions, name
         assert "torch" not in sys.modules
-        print([r.bbox for r in result.regions])
+        print([r.bbox for r in result.regions], others)
     """)
     done = subprocess.run([sys.executable, "-c", script], env=torch_blocked_env, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
-    assert done.stdout.strip() == str([tuple(b) for b in boxes])
+    expected = ["onnxruntime", "openvino"] if backends.installed("openvino") else ["onnxruntime"]
+    assert done.stdout.strip() == f"{[tuple(b) for b in boxes]} {expected}"
     assert (tmp_path / "mask.png").is_file()
+
+
+def test_the_runtime_loads_each_piece_on_first_use():
+    """The CLI's parser (--backend choices from the registry) loads no numpy, OpenCV or onnxruntime, and
+    the dataset engine writes its PNGs without onnxruntime (rtd_edge.runtime imports its names lazily)."""
+    script = textwrap.dedent("""
+        import sys
+        import rtd_edge.cli
+        rtd_edge.cli.build_parser()
+        print(sorted(m for m in ("numpy", "cv2", "onnxruntime") if m in sys.modules))
+        import rtd_edge.sim.writer, rtd_edge.evaluation
+        print("onnxruntime" in sys.modules)
+        from rtd_edge.runtime import Detector, open_detector
+        print("onnxruntime" in sys.modules, Detector.__module__)
+    """)
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.splitlines() == ["[]", "False", "True rtd_edge.runtime.backends.onnxruntime"]

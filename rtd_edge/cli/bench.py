@@ -8,7 +8,7 @@ from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from rtd_edge.detectors import add_threads_argument
+    from rtd_edge.runtime.backends import add_threads_argument
 
     p = sub.add_parser("bench", help="measure latency against the paper's 18 ms and PyTorch eager",
                        description="Time one goal/current pair on every configuration the model allows: "
@@ -39,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     from rtd_edge.benchmarks.configurations import configurations
     from rtd_edge.benchmarks.latency import PAPER_GPU_MS, Result, machine, table, time_interleaved
     from rtd_edge.cli import progress
-    from rtd_edge.detectors import model_files
+    from rtd_edge.model_files import files_read_by
     from rtd_edge.errors import InputError, RuntimeFailure
     from rtd_edge.fileio import check_outputs, write_text_atomic
     from rtd_edge.runtime.detector import check_threads
@@ -53,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--runs must be at least 1, --warmup at least 0")
     goal_path, current_path = args.pair or contract.reference_pair()
     check_outputs([args.json] if args.json else [],
-                  inputs=[*model_files(args.model), args.checkpoint, *(args.pair or ())])
+                  inputs=[*files_read_by(args.model), args.checkpoint, *(args.pair or ())])
     goal, current = load_image(goal_path, "goal image"), load_image(current_path, "current image")
 
     def log(message: str) -> None:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from rtd_edge.detectors import add_backend_arguments, add_threads_argument
+    from rtd_edge.runtime.backends import add_arguments
 
     p = sub.add_parser("eval", help="mIoU and F1 on a dataset split, beside the pixel-difference baseline",
                        description="Run a model over a dataset split and print the paper's metrics (mIoU, "
@@ -21,13 +21,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", type=Path, help="write the figures as JSON")
     p.add_argument("-o", "--report", type=Path, help="folder for report.md, samples.png and per_sample.csv")
     p.add_argument("--threshold", type=float, help="changed where the probability exceeds T (default: argmax)")
-    add_threads_argument(p)
-    add_backend_arguments(p)
+    add_arguments(p)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from rtd_edge.detectors import model_files, open_detector
+    from rtd_edge.model_files import files_read_by
+    from rtd_edge.runtime.backends import open_detector
     from rtd_edge.errors import InputError
     from rtd_edge.evaluation import evaluate, markdown, write_report
     from rtd_edge.fileio import OutputSet, check_outputs, write_text_atomic
@@ -35,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.data.is_dir():
         raise InputError(f"{args.data}: no such dataset folder")
     check_outputs([args.json] if args.json else [], folders=[args.report] if args.report else [],
-                  inputs=model_files(args.model), input_dirs=[args.data])
+                  inputs=files_read_by(args.model), input_dirs=[args.data])
     detector = open_detector(args.model, args.threads, args.backend, args.precision)
     model_name = str(args.model) if args.model else "bundled default"
     ev = evaluate(detector, args.data, args.split, args.threshold)

@@ -28,7 +28,8 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Callable
 
-from rtd_edge.detectors import add_backend_arguments, add_threads_argument, model_files, open_detector
+from rtd_edge.model_files import files_read_by
+from rtd_edge.runtime.backends import add_arguments, open_detector
 from rtd_edge.errors import InputError, RuntimeFailure
 
 STDIO = Path("-")   # GOAL or CUR from stdin, the mask (-o) to stdout
@@ -69,8 +70,7 @@ def register(subparsers) -> None:
                         help="drop regions of fewer than N pixels (of CUR) from the mask and the regions")
     parser.add_argument("-q", "--quiet", action="store_true",
                         help="print nothing on success (warnings and errors still go to stderr)")
-    add_threads_argument(parser)
-    add_backend_arguments(parser)
+    add_arguments(parser)
     parser.set_defaults(func=run)
 
 
@@ -125,7 +125,7 @@ def _check_stdio(args: argparse.Namespace, outputs: Outputs) -> None:
 
 def _run_pair(args: argparse.Namespace, outputs: Outputs) -> int:
     inputs = [path for path in (args.goal, args.current) if path != STDIO]
-    _check_output_files(outputs, [*inputs, *model_files(args.model)])
+    _check_output_files(outputs, [*inputs, *files_read_by(args.model)])
     goal = _load_image(args.goal, "goal image")
     current = _load_image(args.current, "current image")
     detector = open_detector(args.model, args.threads, args.backend, args.precision)
@@ -159,7 +159,7 @@ def _run_folders(args: argparse.Namespace, outputs: Outputs) -> int:
         print(f"rtd-edge infer: warning: {path} has no file of the same name in {other}", file=sys.stderr)
     if not names:
         raise InputError(f"no file name is in both {goal_dir} and {current_dir}")
-    _check_output_folders(outputs, (goal_dir, current_dir), names, model_files(args.model))
+    _check_output_folders(outputs, (goal_dir, current_dir), names, files_read_by(args.model))
     detector = open_detector(args.model, args.threads, args.backend, args.precision)
     # Each goal a path: detect reads it, inside the loop, where a broken one is skipped like a current.
     _, failures = _detect_each(args, detector, outputs, current_dir, names,
@@ -176,7 +176,7 @@ def _run_one_goal(args: argparse.Namespace, outputs: Outputs) -> int:
     names = sorted(_image_names(current_dir))
     if not names:
         raise InputError(f"{current_dir}: holds no image to compare with {goal_path}")
-    _check_output_folders(outputs, (current_dir,), names, [goal_path, *model_files(args.model)])
+    _check_output_folders(outputs, (current_dir,), names, [goal_path, *files_read_by(args.model)])
     start = time.perf_counter()
     goal = load_image(goal_path)   # before the model loads, as in pair mode: a broken goal fails at once
     once = f"the goal read once in {_ms_since(start):.0f} ms (this model does not cache goals)"

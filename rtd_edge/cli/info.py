@@ -24,7 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from rtd_edge.model_files import ONNX, require_model
 
-    from rtd_edge.detectors import model_files
+    from rtd_edge.model_files import files_read_by
     from rtd_edge.errors import InputError
     from rtd_edge.fileio import check_outputs, write_text_atomic
 
@@ -34,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
         args.model, args.json = Path(args.json), "-"
     to_file = args.json not in (None, "-")
     if to_file:
-        check_outputs([args.json], inputs=model_files(args.model))
+        check_outputs([args.json], inputs=files_read_by(args.model))
     describe = describe_onnx if require_model(args.model) == ONNX else describe_checkpoint
     report, lines = describe(args.model)
     if args.json is None:
@@ -84,7 +84,7 @@ def describe_checkpoint(path: Path) -> tuple[dict, list[str]]:
 def describe_onnx(path: Path) -> tuple[dict, list[str]]:
     from rtd_edge import contract
     from rtd_edge.model_files import onnx_opsets
-    from rtd_edge.runtime.detector import Detector
+    from rtd_edge.runtime import Detector
 
     # Opening it checks its contract against its graph and its goal-caching graphs' source.
     detector = Detector(path, threads=1)
@@ -128,9 +128,9 @@ def describe_onnx(path: Path) -> tuple[dict, list[str]]:
 def _auto_runs_on(path: Path, onnxruntime_detector) -> str:
     """What ``--backend auto`` runs this model on here, in the words infer's summary uses (the model is
     opened a second time only where auto picks another backend than the ONNX Runtime one at hand)."""
-    from rtd_edge.detectors import choose_backend, open_detector
+    from rtd_edge.runtime.backends import choose, open_detector
 
-    if choose_backend("auto", "auto")[0] == "onnxruntime":
+    if choose()[0].name == "onnxruntime":
         return onnxruntime_detector.runs_on
     return open_detector(path, threads=1).runs_on
 

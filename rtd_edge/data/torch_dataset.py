@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from rtd_edge.contract import OFFSET, SCALE
+from rtd_edge.contract import OFFSET, SCALE, normalize_pixels
 from rtd_edge.data.layout import load_sample, sample_names
 
 MAX_SHIFT_PX = 8
@@ -19,7 +19,7 @@ CONTRAST = (0.8, 1.2)
 
 def to_input(goal: np.ndarray, current: np.ndarray) -> np.ndarray:
     """The model-input contract: BGR uint8 * SCALE + OFFSET, goal channels then current, CHW."""
-    pair = np.concatenate([goal, current], axis=2).astype(np.float32) * SCALE + OFFSET
+    pair = normalize_pixels(np.concatenate([goal, current], axis=2), SCALE, OFFSET)
     return np.ascontiguousarray(pair.transpose(2, 0, 1))
 
 

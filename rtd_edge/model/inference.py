@@ -1,4 +1,4 @@
-"""Exact rewrites of a trained network for inference: the same outputs from a cheaper graph.
+"""``fuse``: exact rewrites of a trained network for inference, the same outputs from a cheaper graph.
 
 Each pass is checked end to end by the export's verification against the untouched network.
 """
@@ -18,9 +18,9 @@ from rtd_edge.model.rtd import RTDNet
 MERGE_HEADS_MAX_DIM = 128
 
 
-def for_inference(model: RTDNet) -> RTDNet:
-    """A copy of ``model`` in eval mode: every crpe's windows merged into one conv, q, k and v
-    as three Linear layers, and the attention heads of the narrow stages in one product."""
+def fuse(model: RTDNet) -> RTDNet:
+    """The fused copy of ``model``, in eval mode: every crpe's windows merged into one conv, q, k
+    and v as three Linear layers, and the attention heads of the narrow stages in one product."""
     fused = copy.deepcopy(model).eval()
     for module in list(fused.modules()):   # a list: split_qkv replaces submodules as we go
         # A stage's blocks share one crpe: merge each instance once.

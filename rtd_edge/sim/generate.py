@@ -14,8 +14,9 @@ import numpy as np
 
 from rtd_edge.contract import INPUT_SIZE
 from rtd_edge.errors import InputError, first_line
-from rtd_edge.fileio import check_output_folder, make_output_folder, temp_file_pattern, write_text_atomic
-from rtd_edge.runtime.outputs import save_image
+from rtd_edge.fileio import (
+    check_output_folder, make_output_folder, save_image, temp_file_pattern, write_text_atomic,
+)
 from rtd_edge.sim import GENERATOR_VERSION
 from rtd_edge.sim.seeding import SPLITS
 from rtd_edge.sim.stats import split_statistics

@@ -1,7 +1,7 @@
-"""A second backend, OpenVINO (extra ``[openvino]``): the same ONNX files on OpenVINO's CPU plugin.
+"""The OpenVINO backend (extra ``[openvino]``): the same ONNX files on OpenVINO's CPU plugin.
 
 ``--backend auto`` (the default) picks it wherever it is installed, in bfloat16 where the CPU
-computes bfloat16 natively (AMX or AVX512-BF16; see ``auto_precision``). Figures are in
+computes bfloat16 natively (AMX or AVX512-BF16; see ``native_precisions``). Figures are in
 benchmarks/results.md.
 
 An int8 pair graph beside float goal-caching graphs (the bundled model) answers pairs through
@@ -22,28 +22,19 @@ import numpy as np
 from rtd_edge import contract
 from rtd_edge.errors import InputError, RuntimeFailure, first_line
 from rtd_edge.model_files import check_model_file
-from rtd_edge.runtime.detector import GoalCache, PairDetector, check_same_source, check_threads
+from rtd_edge.runtime.detector import PairDetector, open_goal_cache
 from rtd_edge.runtime.model_info import read_model_info
 
-PRECISIONS = {"fp32": "f32", "bf16": "bf16"}
-LABELS = {"fp32": "float32", "bf16": "bfloat16"}   # the precision's name in ModelInfo, bench and info
+HINTS = {"float32": "f32", "bfloat16": "bf16"}   # OpenVINO's own words for INFERENCE_PRECISION_HINT
 
 
-def installed() -> bool:
-    try:
-        import openvino  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-def auto_precision() -> str:
-    """bf16 where OpenVINO's CPU plugin reports native bfloat16 (AMX, AVX512-BF16), else fp32:
-    without them bfloat16 is emulated, and slower than float32."""
+def native_precisions() -> tuple[str, ...]:
+    """bfloat16 first where OpenVINO's CPU plugin reports native bfloat16 (AMX, AVX512-BF16); float32
+    alone elsewhere: emulated bfloat16 is many times slower than float32."""
     import openvino as ov
 
     capabilities = ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
-    return "bf16" if "BF16" in capabilities else "fp32"
+    return ("bfloat16", "float32") if "BF16" in capabilities else ("float32",)
 
 
 def _openvino_reason(err: Exception) -> str:
@@ -93,20 +84,16 @@ def _read(core, path: Path):
     return model, {key: str(value.astype(str)) for key, value in framework.items()}
 
 
-def open_openvino(path: Path, threads: int | None, precision: str = "fp32") -> PairDetector:
-    """The pair model on OpenVINO's CPU plugin, and its goal-caching graphs where they lie beside it."""
-    try:
-        import openvino as ov
-    except ImportError:
-        raise InputError("--backend openvino needs the [openvino] extra (pip install 'rtd-edge[openvino]')") from None
-    if precision not in PRECISIONS:
-        raise InputError(f"--precision {precision!r}: choose from {', '.join(PRECISIONS)}")
-    check_threads(threads)
+def open_model(path: Path, threads: int | None, precision: str = "float32") -> PairDetector:
+    """The pair model on OpenVINO's CPU plugin, and its goal-caching graphs where they lie beside it
+    (options as ``runtime.backends.choose`` checked them)."""
+    import openvino as ov
+
     path = check_model_file(path)
     core = ov.Core()
     model, metadata = _read(core, path)
     info = read_model_info(str(path), metadata, _ports(model.inputs), _ports(model.outputs))
-    config = {"INFERENCE_PRECISION_HINT": PRECISIONS[precision], "PERFORMANCE_HINT": "LATENCY"}
+    config = {"INFERENCE_PRECISION_HINT": HINTS[precision], "PERFORMANCE_HINT": "LATENCY"}
     if threads:
         config["INFERENCE_NUM_THREADS"] = threads
     goal_name, current_name = info.inputs
@@ -119,14 +106,15 @@ def open_openvino(path: Path, threads: int | None, precision: str = "fp32") -> P
             raise RuntimeFailure(f"{graph_path}: OpenVINO could not compile the model ({reason})") from None
         return _CompiledGraph(compiled, outputs, str(graph_path))
 
-    goal_cache = _goal_cache(core, path, metadata, info, compile_graph, LABELS[precision])
-    label = LABELS[precision]
+    goal_cache = open_goal_cache(path, metadata, info.output, lambda sibling: _read(core, sibling), compile_graph,
+                                 precision)
+    label = precision
     if info.precision == "int8" and goal_cache is not None:   # the bundle: the float graphs, chained
         def pair_logits(goal, current):
             maps = goal_cache.goal_lane({goal_name: goal})
             return goal_cache.detect_from_goal({**dict(zip(contract.GOAL_FEATURES, maps)), current_name: current})[0]
-    elif info.precision == "int8" and precision == "bf16":
-        raise InputError(f"{path}: OpenVINO's bfloat16 mode cannot run an int8 graph; use --precision fp32, or "
+    elif info.precision == "int8" and precision == "bfloat16":
+        raise InputError(f"{path}: OpenVINO's bfloat16 mode cannot run an int8 graph; use --precision float32, or "
                          "export the float goal-caching graphs beside it (rtd-edge export --goal-cache)")
     else:
         pair = compile_graph(model, [info.output], path)
@@ -138,15 +126,3 @@ def open_openvino(path: Path, threads: int | None, precision: str = "fp32") -> P
     return PairDetector(dataclasses.replace(info, precision=label), str(path), pair_logits, goal_cache,
                         backend="openvino")
 
-
-def _goal_cache(core, path: Path, metadata: dict, info, compile_graph, precision: str) -> GoalCache | None:
-    """The goal-lane and detect-from-goal graphs beside ``path``, compiled, where both are there."""
-    goal_path, detect_path = contract.goal_cache_paths(path)
-    if not (goal_path.is_file() and detect_path.is_file()):
-        return None
-    graphs = []
-    for sibling, outputs in ((goal_path, list(contract.GOAL_FEATURES)), (detect_path, [info.output])):
-        sibling_model, sibling_metadata = _read(core, sibling)
-        check_same_source(sibling, sibling_metadata, metadata, str(path))
-        graphs.append(compile_graph(sibling_model, outputs, sibling))
-    return GoalCache(*graphs, precision=precision)

@@ -1,0 +1,45 @@
+"""The torch backend: a PyTorch checkpoint in the runtime's pipeline (needs the [train] extra).
+
+A checkpoint carries no metadata: it is the reference network, with the reference's contract.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from rtd_edge.errors import RuntimeFailure, first_line
+from rtd_edge.runtime.detector import PairDetector
+from rtd_edge.runtime.model_info import REFERENCE
+
+
+def native_precisions() -> tuple[str, ...]:
+    return ("float32",)
+
+
+def open_model(path: Path, threads: int | None, precision: str = "float32") -> PairDetector:
+    return PairDetector(REFERENCE, str(path), CheckpointLogits(path, threads), backend="torch")
+
+
+class CheckpointLogits:
+    """Logits from a PyTorch checkpoint: float32 [1, 3, h, w] goal and current -> [1, 2, h, w]."""
+
+    def __init__(self, path: Path, threads: int | None = None):
+        import torch   # runtime.backends.choose said so in one line where it is not installed
+
+        from rtd_edge.checkpoint import load_model
+
+        if threads:
+            torch.set_num_threads(threads)
+        self.name = str(path)
+        self._torch = torch
+        self.model = load_model(path)
+
+    def __call__(self, goal, current):
+        torch = self._torch
+        # The checkpoint's forward takes goal then current stacked as 6 channels.
+        x = torch.cat([torch.from_numpy(goal), torch.from_numpy(current)], dim=1)
+        try:
+            with torch.inference_mode():
+                return self.model(x).float().numpy()
+        except RuntimeError as err:
+            raise RuntimeFailure(f"{self.name}: inference failed ({first_line(err)})") from None

@@ -1,0 +1,124 @@
+"""The backends, by name: what runs a model, each opened the same way into the runtime's pipeline.
+
+Each backend is one module with two functions:
+
+    open_model(path, threads, precision) -> PairDetector   # the pipeline of runtime/detector.py
+    native_precisions() -> tuple[str, ...]                  # what this CPU computes natively, fastest first
+
+``open_detector`` (the Python API), the CLI's ``--backend``/``--precision`` and ``rtd-edge bench``
+all read ``BACKENDS``; options are checked here, once, before a backend opens anything. Adding a
+backend is one module and one line below.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+from pathlib import Path
+
+from rtd_edge.errors import InputError
+from rtd_edge.model_files import CHECKPOINT, ONNX, default_model_path, require_model
+
+
+@dataclass(frozen=True)
+class Backend:
+    name: str                     # what --backend calls it
+    module: str                   # the module with open_model and native_precisions, imported on first use
+    library: str                  # the package it needs
+    missing: str                  # the line to say where that package is not installed ({model}: the model)
+    reads: str                    # the kind of model file it opens (model_files.ONNX or CHECKPOINT)
+    precisions: tuple[str, ...]   # what --precision may ask of it, in the contract's words (float32, bfloat16)
+
+    def native_precisions(self) -> tuple[str, ...]:
+        return importlib.import_module(self.module).native_precisions()
+
+    def open(self, path: Path, threads: int | None, precision: str):
+        return importlib.import_module(self.module).open_model(path, threads, precision)
+
+
+BACKENDS = {backend.name: backend for backend in (
+    # ONNX Runtime runs a graph in the precision it was exported in (float32, or int8 after quantization).
+    Backend("onnxruntime", "rtd_edge.runtime.backends.onnxruntime", "onnxruntime",
+            "--backend onnxruntime needs onnxruntime (pip install rtd-edge)", ONNX, ("float32",)),
+    Backend("openvino", "rtd_edge.runtime.backends.openvino", "openvino",
+            "--backend openvino needs the [openvino] extra (pip install 'rtd-edge[openvino]')", ONNX,
+            ("float32", "bfloat16")),
+    # Torch code lives in rtd_edge/, outside the torch-free runtime.
+    Backend("torch", "rtd_edge.torch_backend", "torch",
+            "{model}: a PyTorch checkpoint needs the [train] extra (pip install 'rtd-edge[train]'); or export it "
+            "to ONNX first (rtd-edge export) and pass the .onnx file", CHECKPOINT, ("float32",)),
+)}
+CHOICES = ("auto", *BACKENDS)                      # --backend
+PRECISION_CHOICES = ("auto", "float32", "bfloat16")   # --precision
+
+
+def installed(name: str) -> bool:
+    """Whether the backend's package imports (imported, not looked up: a broken install is not one)."""
+    try:
+        importlib.import_module(BACKENDS[name].library)
+    except ImportError:
+        return False
+    return True
+
+
+def choose(backend: str = "auto", precision: str = "auto", kind: str = ONNX,
+           model: str = "the model") -> tuple[Backend, str]:
+    """The backend and the precision that ``backend`` and ``precision`` (possibly ``auto``) mean for a
+    model of ``kind`` on this machine, checked.
+
+    ``auto``: a checkpoint runs on torch; an ONNX model on OpenVINO where it is installed (it measured
+    faster than ONNX Runtime on both the float and the int8 graph), else on ONNX Runtime; in the
+    precision the backend computes fastest on this CPU (bfloat16 only where it is native: emulated,
+    it is slower than float32). Decided by what is installed and by CPU features, never by timing.
+    """
+    if backend not in CHOICES:
+        raise InputError(f"--backend {backend!r}: choose from {', '.join(CHOICES)}")
+    if precision not in PRECISION_CHOICES:
+        raise InputError(f"--precision {precision!r}: choose from {', '.join(PRECISION_CHOICES)}")
+    if backend == "auto":
+        backend = "torch" if kind == CHECKPOINT else "openvino" if installed("openvino") else "onnxruntime"
+    chosen = BACKENDS[backend]
+    if chosen.reads != kind:
+        hint = "; export the checkpoint first (rtd-edge export)" if kind == CHECKPOINT else ""
+        raise InputError(f"{model}: --backend {backend} cannot run {kind} ({chosen.reads} only){hint}")
+    if not installed(backend):
+        raise InputError(chosen.missing.format(model=model))
+    if precision == "auto":
+        precision = chosen.native_precisions()[0]
+    if precision not in chosen.precisions:
+        can = [name for name, b in BACKENDS.items() if precision in b.precisions and b.reads == kind]
+        raise InputError(f"--precision {precision} needs --backend {' or '.join(can) or 'another'}; "
+                         f"{backend} computes in {', '.join(chosen.precisions)}")
+    return chosen, precision
+
+
+def open_detector(model: str | Path | None = None, threads: int | None = None, backend: str = "auto",
+                  precision: str = "auto"):
+    """A detector for ``model`` (None: the bundled one; an ONNX model or a checkpoint, told by its
+    bytes), on ``backend`` in ``precision``, as the CLI's --backend and --precision."""
+    from rtd_edge.runtime.detector import check_threads
+
+    check_threads(threads)
+    path = Path(model) if model is not None else default_model_path()
+    kind = require_model(path) if model is not None else ONNX
+    chosen, precision = choose(backend, precision, kind, str(path))
+    return chosen.open(path, threads, precision)
+
+
+def add_arguments(parser) -> None:
+    """--threads, --backend and --precision, the same in every command that runs a model."""
+    add_threads_argument(parser)
+    parser.add_argument("--backend", choices=CHOICES, default="auto",
+                        help="what runs the model; auto (the default): a checkpoint on torch, an .onnx model on "
+                             "openvino where the [openvino] extra is installed, else on onnxruntime (decided by "
+                             "what is installed and the CPU, not by timing)")
+    parser.add_argument("--precision", choices=PRECISION_CHOICES, default="auto",
+                        help="what a float graph computes in: bfloat16 (openvino only) uses the CPU's AMX or "
+                             "AVX512-BF16 and is not bit-exact; auto (the default): bfloat16 where the CPU has "
+                             "them natively, else float32. An int8 graph computes in int8")
+
+
+def add_threads_argument(parser) -> None:
+    parser.add_argument("--threads", metavar="N", type=int,
+                        help="CPU threads for one inference (default: the backend's choice, one per physical core)")
+
