@@ -3,30 +3,12 @@
 from __future__ import annotations
 
 import json
-import signal
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from rtd_edge import contract
-
-@pytest.fixture(autouse=True)
-def sigchld_as_it_was():
-    """Each test leaves SIGCHLD's handler as it found it.
-
-    A DataLoader with workers (``rtd-edge train --workers 1``, run in this process) installs torch's
-    SIGCHLD handler for the rest of the process. Left there, the suite's process died of SIGSEGV
-    when the next child process exited (the distributed-training test's launcher): in the core, the
-    main thread at a plain bytecode, si_code SI_KERNEL at address 0, no faulthandler output, which is
-    the kernel failing to push the signal frame on the main thread's alternate stack. The same tests
-    alone pass; the whole suite in one process did not, twice.
-    """
-    before = signal.getsignal(signal.SIGCHLD)
-    yield
-    if signal.getsignal(signal.SIGCHLD) is not before:
-        signal.signal(signal.SIGCHLD, before)
-
 
 # A pixel is "changed" when goal and current differ by more than this (normalised units, mean over
 # channels): 0.1 * 128 = 12.8 grey levels.

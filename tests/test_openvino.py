@@ -75,3 +75,26 @@ def test_bfloat16_needs_openvino_and_checkpoints_need_export(tiny_model, tmp_pat
     torch.save({"w": torch.zeros(1)}, tmp_path / "m.pt")
     with pytest.raises(InputError, match="export the checkpoint first"):
         open_detector(tmp_path / "m.pt", 1, backend="openvino")
+
+
+def test_detectors_closed_in_any_order_leave_the_signal_stack_usable(tiny_model):
+    """Each OpenVINO Core's CPU plugin swaps the thread's signal stack and puts back the one it found:
+    two Cores closed first-in first-out left the main thread on a freed one, and the next signal
+    handled there was a SIGSEGV (the suite died of it). The backend keeps one Core for the process."""
+    import subprocess
+    import sys
+    import textwrap
+
+    script = textwrap.dedent(f"""
+        import faulthandler, signal
+        faulthandler.enable()          # gives the main thread a signal stack, as pytest does
+        from rtd_edge.runtime import open_detector
+        first = open_detector({str(tiny_model)!r}, 1, "openvino")
+        second = open_detector({str(tiny_model)!r}, 1, "openvino")
+        del first
+        del second
+        signal.signal(signal.SIGUSR1, lambda *args: print("handled", flush=True))
+        signal.raise_signal(signal.SIGUSR1)
+    """)
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and done.stdout == "handled\n", (done.returncode, done.stderr[-500:])

@@ -399,15 +399,20 @@ def test_openvino_read_failure_gives_its_reason(openvino, tmp_path):
 
 
 def test_openvino_compile_failure_gives_its_reason(openvino, tiny_model, monkeypatch):
-    from rtd_edge.runtime.backends.openvino import open_model
+    from rtd_edge.runtime.backends import openvino as backend
 
-    class FailingCore(openvino.Core):
+    real = backend.shared_core()
+
+    class FailingCore:   # the shared Core, but compiling fails (no second Core: see shared_core)
+        def read_model(self, *args):
+            return real.read_model(*args)
+
         def compile_model(self, *args, **kwargs):
             raise RuntimeError("Exception from src/inference/src/cpp/core.cpp:1:\nout of plugin memory\n")
 
-    monkeypatch.setattr(openvino, "Core", FailingCore)
+    monkeypatch.setattr(backend, "shared_core", FailingCore)
     with pytest.raises(RuntimeFailure, match=r"could not compile the model \(out of plugin memory\)"):
-        open_model(tiny_model, 1)
+        backend.open_model(tiny_model, 1)
 
 
 def test_openvino_inference_failure_gives_its_reason(openvino):

@@ -86,9 +86,9 @@ def choose(backend: str = "auto", precision: str = "auto", kind: str = ONNX,
     if precision == "auto":
         precision = chosen.native_precisions()[0]
     if precision not in chosen.precisions:
-        can = [name for name, b in BACKENDS.items() if precision in b.precisions and b.reads == kind]
-        raise InputError(f"--precision {precision} needs --backend {' or '.join(can) or 'another'}; "
-                         f"{backend} computes in {', '.join(chosen.precisions)}")
+        others = [name for name, b in BACKENDS.items() if precision in b.precisions and b.reads == kind]
+        need = f"--backend {' or '.join(others)}" if others else "an exported .onnx model (rtd-edge export)"
+        raise InputError(f"--precision {precision} needs {need}; {backend} computes in {', '.join(chosen.precisions)}")
     return chosen, precision
 
 

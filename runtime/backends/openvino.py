@@ -13,6 +13,7 @@ The pipeline (reading, preprocessing, decision, regions) is the runtime's own.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,12 +29,25 @@ from rtd_edge.runtime.model_info import read_model_info
 HINTS = {"float32": "f32", "bfloat16": "bf16"}   # OpenVINO's own words for INFERENCE_PRECISION_HINT
 
 
+@functools.cache
+def shared_core():
+    """The process's one OpenVINO Core.
+
+    Each Core loads a CPU plugin of its own, and each plugin swaps the calling thread's signal stack
+    (sigaltstack) for one it allocates, putting back the one it found when it is unloaded. Cores
+    unloaded in another order than they were made therefore leave the thread on a freed signal
+    stack, and the next signal handled there (Ctrl-C, a child's exit) kills the process with
+    SIGSEGV. One Core for the process's lifetime swaps once.
+    """
+    import openvino as ov
+
+    return ov.Core()
+
+
 def native_precisions() -> tuple[str, ...]:
     """bfloat16 first where OpenVINO's CPU plugin reports native bfloat16 (AMX, AVX512-BF16); float32
     alone elsewhere: emulated bfloat16 is many times slower than float32."""
-    import openvino as ov
-
-    capabilities = ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+    capabilities = shared_core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
     return ("bfloat16", "float32") if "BF16" in capabilities else ("float32",)
 
 
@@ -87,10 +101,8 @@ def _read(core, path: Path):
 def open_model(path: Path, threads: int | None, precision: str = "float32") -> PairDetector:
     """The pair model on OpenVINO's CPU plugin, and its goal-caching graphs where they lie beside it
     (options as ``runtime.backends.choose`` checked them)."""
-    import openvino as ov
-
     path = check_model_file(path)
-    core = ov.Core()
+    core = shared_core()
     model, metadata = _read(core, path)
     info = read_model_info(str(path), metadata, _ports(model.inputs), _ports(model.outputs))
     config = {"INFERENCE_PRECISION_HINT": HINTS[precision], "PERFORMANCE_HINT": "LATENCY"}
