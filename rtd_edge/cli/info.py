@@ -22,10 +22,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rtd_edge.model_files import ONNX, require_model
-
-    from rtd_edge.model_files import files_read_by
     from rtd_edge.errors import InputError
+    from rtd_edge.model_files import ONNX, files_read_by, require_model
     from rtd_edge.fileio import check_outputs, write_text_atomic
 
     if args.model is None:   # the older spelling, info --json MODEL: the flag printed, and took no file
