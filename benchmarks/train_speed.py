@@ -13,6 +13,11 @@ slows all of them alike; the figure is the median block. Rows:
 * ``paper``: the paper recipe as trained now (depthwise convolutions in float32);
 * ``cpu``: the small-budget recipe (no dropout), as trained now.
 
+Beside them it prints each size's floor: the step's matrix-product and convolution FLOPs
+(three times the forward's, from PyTorch's FLOP counter) at this machine's dense matrix-product rate in
+the step's precision, measured in the same run. No step of this network trains faster than its
+floor on the machine that printed it.
+
 Figures and their history: benchmarks/train_speed.md.
 """
 
@@ -24,6 +29,7 @@ import statistics
 import time
 
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 from tqdm import tqdm
 
 from rtd_edge.model.attention import DepthwiseConv2d
@@ -63,11 +69,45 @@ class Configuration:
             self.step()
         self.blocks_ms.append((time.perf_counter() - started) * 1000 / (steps * self.batch))
 
-    def row(self, threads: int) -> dict:
+    def row(self, threads: int, floor: dict) -> dict:
         return {"size": self.size, "batch": self.batch, "threads": threads, "configuration": self.name,
                 "recipe": CONFIGURATIONS[self.name][0], "bf16": self.bf16,
                 "ms_per_sample": round(statistics.median(self.blocks_ms), 1),
-                "blocks_ms_per_sample": [round(b, 1) for b in self.blocks_ms]}
+                "blocks_ms_per_sample": [round(b, 1) for b in self.blocks_ms], **floor}
+
+
+def training_gflop_per_sample(size: int) -> float:
+    """Matrix-product and convolution GFLOP of one sample's training step, forward and backward.
+
+    Three times the forward's: the backward computes each product twice more, for the input's
+    and the weight's gradient. The backward is not counted by PyTorch's FLOP counter because its
+    convolution_backward formula ignores groups (it counts a depthwise conv as a dense one).
+    """
+    c = Configuration("cpu", size, batch=1)
+    counter = FlopCounterMode(display=False)
+    with counter, torch.no_grad():
+        c.model(c.x)
+    return 3 * counter.get_total_flops() / 1e9
+
+
+def matmul_gflops(dtype: torch.dtype, n: int = 2048, repeats: int = 5) -> float:
+    """This machine's dense matrix-product rate (n x n by n x n, median of ``repeats``)."""
+    a, b = torch.randn(n, n).to(dtype), torch.randn(n, n).to(dtype)
+    a @ b                                                             # warm-up
+    times = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        a @ b
+        times.append(time.perf_counter() - started)
+    return 2 * n ** 3 / statistics.median(times) / 1e9
+
+
+def floor_of(size: int, bf16: bool) -> dict:
+    """The size's floor: its training FLOPs at the matrix-product rate of the step's precision."""
+    gflop = training_gflop_per_sample(size)
+    rate = matmul_gflops(torch.bfloat16 if bf16 else torch.float32)
+    return {"gflop_per_sample": round(gflop, 2), "matmul_gflops": round(rate, 1),
+            "floor_ms_per_sample": round(gflop / rate * 1000, 1)}
 
 
 def measure(sizes, names, batch: int, threads: int, blocks: int, steps: int) -> list[dict]:
@@ -83,17 +123,25 @@ def measure(sizes, names, batch: int, threads: int, blocks: int, steps: int) -> 
                 c.time_block(steps)
                 bar.update()
         bar.close()
-        rows += [c.row(threads) for c in configs]
+        floor = floor_of(size, configs[0].bf16)
+        rows += [c.row(threads, floor) for c in configs]
         del configs
     return rows
 
 
 def table(rows: list[dict]) -> str:
-    lines = ["| size | configuration | ms per sample (median) | vs baseline |", "|---:|---|---:|---:|"]
+    lines = ["| size | configuration | ms per sample (median) | vs baseline | floor (ms) | vs floor |",
+             "|---:|---|---:|---:|---:|---:|"]
     for r in rows:
         base = next((b for b in rows if b["size"] == r["size"] and b["configuration"] == "baseline"), None)
         ratio = f"{base['ms_per_sample'] / r['ms_per_sample']:.2f}x faster" if base else ""
-        lines.append(f"| {r['size']} | {r['configuration']} | {r['ms_per_sample']:.1f} | {ratio} |")
+        lines.append(f"| {r['size']} | {r['configuration']} | {r['ms_per_sample']:.1f} | {ratio} "
+                     f"| {r['floor_ms_per_sample']:.1f} | {r['ms_per_sample'] / r['floor_ms_per_sample']:.2f}x |")
+    for r in {r["size"]: r for r in rows}.values():
+        precision = "bfloat16" if r["bf16"] else "float32"
+        lines.append(f"floor at {r['size']}: {r['gflop_per_sample']:.2f} GFLOP per sample (matrix products and "
+                     f"convolutions, forward and backward) at {r['matmul_gflops']:.1f} GFLOPS "
+                     f"({precision} matrix products on {r['threads']} threads, this run)")
     return "\n".join(lines)
 
 

@@ -2,7 +2,10 @@
 
 import json
 
+import pytest
+
 from rtd_edge.benchmarks import train_speed
+from rtd_edge.complexity import count_macs
 
 
 def test_the_benchmark_writes_one_row_per_size_and_configuration(tmp_path):
@@ -14,6 +17,14 @@ def test_the_benchmark_writes_one_row_per_size_and_configuration(tmp_path):
     for r in rows:
         assert r["batch"] == 2 and r["threads"] == 2 and r["ms_per_sample"] > 0
         assert len(r["blocks_ms_per_sample"]) == 2
+        assert r["gflop_per_sample"] > 0 and r["matmul_gflops"] > 0
+        assert abs(r["floor_ms_per_sample"] - r["gflop_per_sample"] / r["matmul_gflops"] * 1000) < 0.1
+
+
+def test_the_floor_counts_three_times_the_multiply_adds_that_info_reports():
+    model = train_speed.Configuration("cpu", 64, 1).model.eval()
+    forward_flops = 2 * count_macs(model, (64, 64))["total"]
+    assert train_speed.training_gflop_per_sample(64) == pytest.approx(3 * forward_flops / 1e9)
 
 
 def test_the_baseline_differs_from_the_current_code_only_in_its_depthwise_precision():
