@@ -11,7 +11,7 @@ cd "$(dirname "$0")/.."
 best=${1:?training checkpoint (best.pt)}
 data=${2:?dataset folder}
 out=runs/ship
-mkdir -p "$out" rtd_edge/models
+mkdir -p "$out/bundle" rtd_edge/models
 .venv/bin/python - "$best" rtd_edge/models/default.pt <<'PY'
 import sys
 from rtd_edge.checkpoint import build_model, load_checkpoint, save_checkpoint
