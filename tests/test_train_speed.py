@@ -18,7 +18,8 @@ def test_the_benchmark_writes_one_row_per_size_and_configuration(tmp_path):
         assert r["batch"] == 2 and r["threads"] == 2 and r["ms_per_sample"] > 0
         assert len(r["blocks_ms_per_sample"]) == 2
         assert r["gflop_per_sample"] > 0 and r["matmul_gflops"] > 0
-        assert abs(r["floor_ms_per_sample"] - r["gflop_per_sample"] / r["matmul_gflops"] * 1000) < 0.1
+        # each of the three figures is rounded (to 0.01 GFLOP, 0.1 GFLOPS and 0.1 ms)
+        assert r["floor_ms_per_sample"] == pytest.approx(r["gflop_per_sample"] / r["matmul_gflops"] * 1000, abs=0.15)
 
 
 def test_the_floor_counts_three_times_the_multiply_adds_that_info_reports():
