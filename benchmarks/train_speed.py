@@ -29,9 +29,9 @@ import statistics
 import time
 
 import torch
-from torch.utils.flop_counter import FlopCounterMode
 from tqdm import tqdm
 
+from rtd_edge.complexity import count_macs
 from rtd_edge.model.attention import DepthwiseConv2d
 from rtd_edge.training import TrainSettings, build_model, build_optimizer, training_step, use_bf16
 
@@ -83,11 +83,8 @@ def training_gflop_per_sample(size: int) -> float:
     and the weight's gradient. The backward is not counted by PyTorch's FLOP counter because its
     convolution_backward formula ignores groups (it counts a depthwise conv as a dense one).
     """
-    c = Configuration("cpu", size, batch=1)
-    counter = FlopCounterMode(display=False)
-    with counter, torch.no_grad():
-        c.model(c.x)
-    return 3 * counter.get_total_flops() / 1e9
+    model = build_model(TrainSettings(data="", out="", recipe="cpu", size=size, batch_size=1))
+    return 3 * 2 * count_macs(model, (size, size))["total"] / 1e9
 
 
 def matmul_gflops(dtype: torch.dtype, n: int = 2048, repeats: int = 5) -> float:
