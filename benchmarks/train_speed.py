@@ -8,10 +8,15 @@ bfloat16 autocast, CE + Dice loss, backward, Adam step) on a synthetic batch. Th
 configurations are timed in turns, a block of steps each, so that a machine whose speed drifts
 slows all of them alike; the figure is the median block. Rows:
 
-* ``baseline``: the paper recipe with the depthwise convolutions in bfloat16 under autocast,
-  which is what the code did before ``DepthwiseConv2d`` (the reference point for ratios);
-* ``paper``: the paper recipe as trained now (depthwise convolutions in float32);
+* ``baseline``: the paper recipe with the depthwise convolutions in bfloat16 under autocast and
+  glibc's heap returning freed memory, which is what the code did before ``DepthwiseConv2d``
+  and ``keep_freed_memory`` (the reference point for ratios);
+* ``cpu-returned``: the small-budget recipe with freed memory returned, as before ``keep_freed_memory``;
+* ``paper``: the paper recipe as trained now (depthwise convolutions in float32, freed memory kept);
 * ``cpu``: the small-budget recipe (no dropout), as trained now.
+
+The heap's behaviour is the process's, so it is set before each block, and a block that follows
+one of the other behaviour starts with an untimed step (its first step re-grows or trims the heap).
 
 Beside them it prints each size's floor: the step's matrix-product and convolution FLOPs
 (three times the forward's, from PyTorch's FLOP counter) at this machine's dense matrix-product rate in
@@ -32,19 +37,22 @@ import torch
 from tqdm import tqdm
 
 from rtd_edge.complexity import count_macs
+from rtd_edge.heap import keep_freed_memory, return_freed_memory
 from rtd_edge.model.attention import DepthwiseConv2d
 from rtd_edge.training import TrainSettings, build_model, build_optimizer, training_step, use_bf16
 
+# name: (recipe, depthwise convs in float32 under autocast, freed memory kept in the heap)
 CONFIGURATIONS = {
-    "baseline": ("paper", False),     # name: (recipe, depthwise convs in float32 under autocast)
-    "paper": ("paper", True),
-    "cpu": ("cpu", True),
+    "baseline": ("paper", False, False),
+    "cpu-returned": ("cpu", True, False),     # in this order, the heap changes twice a round
+    "paper": ("paper", True, True),
+    "cpu": ("cpu", True, True),
 }
 
 
 class Configuration:
     def __init__(self, name: str, size: int, batch: int, seed: int = 0):
-        recipe, depthwise_float32 = CONFIGURATIONS[name]
+        recipe, depthwise_float32, self.keep_heap = CONFIGURATIONS[name]
         self.name, self.size, self.batch = name, size, batch
         settings = TrainSettings(data="", out="", recipe=recipe, size=size, batch_size=batch, seed=seed)
         torch.manual_seed(seed)
@@ -64,6 +72,8 @@ class Configuration:
         training_step(self.model, self.optimizer, self.x, self.y, self.device, self.bf16)
 
     def time_block(self, steps: int) -> None:
+        if set_heap(self.keep_heap):
+            self.step()                                               # the heap's first step after a change
         started = time.perf_counter()
         for _ in range(steps):
             self.step()
@@ -71,9 +81,22 @@ class Configuration:
 
     def row(self, threads: int, floor: dict) -> dict:
         return {"size": self.size, "batch": self.batch, "threads": threads, "configuration": self.name,
-                "recipe": CONFIGURATIONS[self.name][0], "bf16": self.bf16,
+                "recipe": CONFIGURATIONS[self.name][0], "bf16": self.bf16, "heap_kept": self.keep_heap,
                 "ms_per_sample": round(statistics.median(self.blocks_ms), 1),
                 "blocks_ms_per_sample": [round(b, 1) for b in self.blocks_ms], **floor}
+
+
+_heap_kept: bool | None = None
+
+
+def set_heap(keep: bool) -> bool:
+    """The process's heap behaviour for the next block; True if that changed it."""
+    global _heap_kept
+    if keep == _heap_kept:
+        return False
+    keep_freed_memory() if keep else return_freed_memory()
+    _heap_kept = keep
+    return True
 
 
 def training_gflop_per_sample(size: int) -> float:
@@ -110,19 +133,22 @@ def floor_of(size: int, bf16: bool) -> dict:
 def measure(sizes, names, batch: int, threads: int, blocks: int, steps: int) -> list[dict]:
     torch.set_num_threads(threads)
     rows = []
-    for size in sizes:
-        configs = [Configuration(name, size, batch) for name in names]
-        for c in configs:
-            c.step()                                                  # warm-up: allocations, kernels
-        bar = tqdm(total=blocks * len(configs), desc=f"train step {size}x{size}", disable=None, leave=False)
-        for _ in range(blocks):
+    try:
+        for size in sizes:
+            configs = [Configuration(name, size, batch) for name in names]
             for c in configs:
-                c.time_block(steps)
-                bar.update()
-        bar.close()
-        floor = floor_of(size, configs[0].bf16)
-        rows += [c.row(threads, floor) for c in configs]
-        del configs
+                c.step()                                              # warm-up: allocations, kernels
+            bar = tqdm(total=blocks * len(configs), desc=f"train step {size}x{size}", disable=None, leave=False)
+            for _ in range(blocks):
+                for c in configs:
+                    c.time_block(steps)
+                    bar.update()
+            bar.close()
+            floor = floor_of(size, configs[0].bf16)
+            rows += [c.row(threads, floor) for c in configs]
+            del configs
+    finally:
+        set_heap(False)                                               # the process's heap as glibc runs it
     return rows
 
 

@@ -17,6 +17,7 @@ def test_the_benchmark_writes_one_row_per_size_and_configuration(tmp_path):
     for r in rows:
         assert r["batch"] == 2 and r["threads"] == 2 and r["ms_per_sample"] > 0
         assert len(r["blocks_ms_per_sample"]) == 2
+        assert r["heap_kept"] == train_speed.CONFIGURATIONS[r["configuration"]][2]
         assert r["gflop_per_sample"] > 0 and r["matmul_gflops"] > 0
         # each of the three figures is rounded (to 0.01 GFLOP, 0.1 GFLOPS and 0.1 ms)
         assert r["floor_ms_per_sample"] == pytest.approx(r["gflop_per_sample"] / r["matmul_gflops"] * 1000, abs=0.15)
@@ -28,8 +29,16 @@ def test_the_floor_counts_three_times_the_multiply_adds_that_info_reports():
     assert train_speed.training_gflop_per_sample(64) == pytest.approx(3 * forward_flops / 1e9)
 
 
-def test_the_baseline_differs_from_the_current_code_only_in_its_depthwise_precision():
+def test_the_baseline_differs_from_the_current_code_in_its_depthwise_precision_and_heap():
     baseline, current = (train_speed.Configuration(name, 32, 2) for name in ("baseline", "paper"))
     flags = lambda c: {m.autocast_float32 for m in c.model.modules() if hasattr(m, "autocast_float32")}  # noqa: E731
     assert flags(baseline) == {False} and flags(current) == {True}
+    assert (baseline.keep_heap, current.keep_heap) == (False, True)
     assert baseline.model.cfg == current.model.cfg
+
+
+def test_cpu_returned_differs_from_cpu_only_in_its_heap():
+    returned, current = (train_speed.Configuration(name, 32, 2) for name in ("cpu-returned", "cpu"))
+    assert (returned.keep_heap, current.keep_heap) == (False, True)
+    assert returned.model.cfg == current.model.cfg
+    assert [type(m) for m in returned.model.modules()] == [type(m) for m in current.model.modules()]

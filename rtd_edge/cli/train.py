@@ -56,6 +56,7 @@ def run(args: argparse.Namespace) -> int:
 
     require_torch("train")
     from rtd_edge.errors import InputError
+    from rtd_edge.heap import keep_freed_memory
     from rtd_edge.training import TrainSettings, train
 
     for name in POSITIVE:
@@ -83,6 +84,7 @@ def run(args: argparse.Namespace) -> int:
         bf16=args.bf16, workers=args.workers, checkpoint_every_s=60 * args.checkpoint_minutes,
         stop_after_steps=args.stop_after_steps,
     )
+    keep_freed_memory()                  # each step reuses the pages the last one freed
     summary = train(settings, resume=args.resume, new_lr=args.lr if args.resume else None)
     if summary["main"]:
         best = "none yet" if summary["best_epoch"] is None else (
