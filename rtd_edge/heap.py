@@ -3,9 +3,9 @@
 A training step allocates and frees hundreds of megabytes of activations. glibc's malloc serves
 every allocation above its mmap threshold (which grows with use, but not past 32 MiB) with a
 fresh ``mmap`` and gives it back with ``munmap`` when freed, so the next step's tensors land on
-new pages, each faulted in and zeroed by the kernel: 200,000 to 300,000 page faults a step at
-192x192 (batch 16), a few microseconds each. With mmap off and the heap never trimmed, the steps
-after the first reuse the heap it grew. What it buys: benchmarks/train_speed.md.
+new pages, each faulted in and zeroed by the kernel. With mmap off and the heap never trimmed,
+the steps after the first reuse the heap it grew. The faults counted, and what it buys:
+benchmarks/train_speed.md.
 
 Only glibc is tuned (``mallopt``); elsewhere the functions do nothing and say so.
 """
