@@ -72,8 +72,6 @@ class Configuration:
         training_step(self.model, self.optimizer, self.x, self.y, self.device, self.bf16)
 
     def time_block(self, steps: int) -> None:
-        if set_heap(self.keep_heap):
-            self.step()                                               # the heap's first step after a change
         started = time.perf_counter()
         for _ in range(steps):
             self.step()
@@ -84,19 +82,6 @@ class Configuration:
                 "recipe": CONFIGURATIONS[self.name][0], "bf16": self.bf16, "heap_kept": self.keep_heap,
                 "ms_per_sample": round(statistics.median(self.blocks_ms), 1),
                 "blocks_ms_per_sample": [round(b, 1) for b in self.blocks_ms], **floor}
-
-
-_heap_kept: bool | None = None
-
-
-def set_heap(keep: bool) -> bool:
-    """The process's heap behaviour for the next block; True if that changed it."""
-    global _heap_kept
-    if keep == _heap_kept:
-        return False
-    keep_freed_memory() if keep else return_freed_memory()
-    _heap_kept = keep
-    return True
 
 
 def training_gflop_per_sample(size: int) -> float:
@@ -133,6 +118,7 @@ def floor_of(size: int, bf16: bool) -> dict:
 def measure(sizes, names, batch: int, threads: int, blocks: int, steps: int) -> list[dict]:
     torch.set_num_threads(threads)
     rows = []
+    heap_kept = None
     try:
         for size in sizes:
             configs = [Configuration(name, size, batch) for name in names]
@@ -141,6 +127,10 @@ def measure(sizes, names, batch: int, threads: int, blocks: int, steps: int) -> 
             bar = tqdm(total=blocks * len(configs), desc=f"train step {size}x{size}", disable=None, leave=False)
             for _ in range(blocks):
                 for c in configs:
+                    if c.keep_heap != heap_kept:
+                        keep_freed_memory() if c.keep_heap else return_freed_memory()
+                        heap_kept = c.keep_heap
+                        c.step()                                      # the heap's first step after a change
                     c.time_block(steps)
                     bar.update()
             bar.close()
@@ -148,7 +138,7 @@ def measure(sizes, names, batch: int, threads: int, blocks: int, steps: int) -> 
             rows += [c.row(threads, floor) for c in configs]
             del configs
     finally:
-        set_heap(False)                                               # the process's heap as glibc runs it
+        return_freed_memory()                                         # the process's heap as glibc runs it
     return rows
 
 
