@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from rtd_edge.errors import InputError
-from rtd_edge.model_files import CHECKPOINT, ONNX, default_model_path, require_model
+from rtd_edge.model_files import CHECKPOINT, ONNX, bundled_models, require_model
 from rtd_edge.runtime import backends
 
 
@@ -25,6 +25,8 @@ class Configuration:
     goal_cached: bool = False   # time detect(goal features, current): the goal encoded beforehand
     default: bool = False       # what --backend auto runs (its pair row and its goal-cached twin)
     requested: str = "float32"  # the --precision it was opened with
+    model: str = ""             # the bundled model's name (small, paper), or the model file's name
+    auto_reason: str = ""       # on the auto rows: what auto chose and why
 
     @property
     def input_size(self) -> tuple[int, int]:
@@ -64,16 +66,23 @@ def model_configurations(path: Path, threads: int | None, prefix: str = "", log=
     return configs
 
 
-def mark_auto(configs: list[Configuration]) -> None:
-    """Mark the configurations ``--backend auto --precision auto`` runs on this machine."""
-    backend, precision = backends.choose()
+def mark_auto(configs: list[Configuration], path: Path, threads: int | None) -> None:
+    """Mark the configurations ``--backend auto --precision auto`` runs ``path`` on here, saying why."""
+    choice = backends.auto_choice(path, threads)
     for config in configs:
-        config.default = config.backend == backend.name and config.requested == precision
+        config.default = config.backend == choice.backend and config.requested == choice.precision
+        config.auto_reason = choice.reason() if config.default else ""
 
 
-def torch_configuration(checkpoint: Path, threads: int | None) -> Configuration:
+def named(model: str, configs: list[Configuration]) -> list[Configuration]:
+    for config in configs:
+        config.model = model
+    return configs
+
+
+def torch_configuration(checkpoint: Path, threads: int | None, prefix: str = "") -> Configuration:
     detector = backends.open_detector(checkpoint, threads, "torch")
-    return Configuration("pytorch eager", "torch", "float32", detector)
+    return Configuration(f"{prefix}pytorch eager", "torch", "float32", detector)
 
 
 @contextlib.contextmanager
@@ -83,32 +92,40 @@ def configurations(model: Path | None, checkpoint: Path | None, threads: int | N
     ``log`` gets a line before each long step (an export on the fly takes about a minute).
     """
     with tempfile.TemporaryDirectory(prefix="rtd-bench-") as scratch:
-        configs = []
-        if model is None:   # the bundle holds each backend's graphs: time them as shipped
-            model = default_model_path()
-            checkpoint = checkpoint or bundled_weights(model)
-            configs += model_configurations(model, threads, "bundled ", log)
-        elif require_model(model) == CHECKPOINT:
+        if model is None:   # every bundled model, each backend's graphs timed as shipped
+            configs = []
+            for name, path in bundled_models().items():
+                found = model_configurations(path, threads, f"{name} ", log)
+                mark_auto(found, path, threads)
+                weights = checkpoint or bundled_weights(path)
+                if weights is not None and backends.installed("torch"):
+                    found.append(torch_configuration(weights, threads, f"{name} "))
+                configs += named(name, found)
+            yield configs
+            return
+        if require_model(model) == CHECKPOINT:
             if not backends.installed("torch"):
                 raise InputError(f"{model}: benchmarking a checkpoint needs the [export] extra (torch, onnx)")
             checkpoint = model
-            configs += exported_configurations(checkpoint, Path(scratch), threads, log)
+            onnx_path = export_float(checkpoint, Path(scratch), log)
+            configs = model_configurations(onnx_path, threads, log=log)
         else:
-            configs += model_configurations(model, threads, f"{model.name} ", log)
-        mark_auto(configs)
+            onnx_path = model
+            configs = model_configurations(model, threads, f"{model.name} ", log)
+        mark_auto(configs, onnx_path, threads)
         if checkpoint is not None and backends.installed("torch"):
             configs.append(torch_configuration(checkpoint, threads))
-        yield configs
+        yield named(model.name, configs)
 
 
-def exported_configurations(checkpoint: Path, scratch: Path, threads: int | None, log=print) -> list[Configuration]:
-    """The float ONNX graph of ``checkpoint``, exported (and verified) into ``scratch``, on each backend."""
+def export_float(checkpoint: Path, scratch: Path, log=print) -> Path:
+    """The float ONNX graphs of ``checkpoint`` (pair and goal-caching), exported and verified into ``scratch``."""
     from rtd_edge.export.onnx_export import export_onnx
 
     onnx_path = scratch / "float.onnx"
     log(f"exporting the float graphs of {checkpoint} (pair and goal-caching, verified against PyTorch)")
     export_onnx(checkpoint, onnx_path, goal_cache=True)
-    return model_configurations(onnx_path, threads, log=log)
+    return onnx_path
 
 
 def bundled_weights(onnx_model: Path) -> Path | None:

@@ -1,6 +1,8 @@
 """The bundled model's layout: what each backend needs from one checkpoint, within the wheel's budget.
 
-    NAME.onnx         int8 pair graph: ONNX Runtime's fastest exact-enough path
+    NAME.onnx         int8 pair graph: ONNX Runtime's fastest exact-enough path (or, with
+                      ``pair="float"``, the float pair graph in float16 storage: the small model,
+                      whose int8 graph is no faster on CPUs without VNNI)
     NAME.goal.onnx    float goal lane          } float graphs with float16 storage: goal caching on both
     NAME.detect.onnx  float detect-from-goal   } backends, and OpenVINO's pair path (the two chained)
 
@@ -91,13 +93,27 @@ def check_goal_cache_pair(reference: tuple[Path, Path], candidate: tuple[Path, P
     return diff
 
 
-def export_bundle(checkpoint: Path, output: Path, calib: Path, calib_samples: int, *,
-                  opset: int, size: int | None = None, fuse: bool = True, log=print):
-    """Write the bundle layout at ``output``: verified float export, int8 calibration of the pair graph,
-    float16 storage of the goal-caching graphs, all three files committed together or none.
+def check_pair(reference: Path, candidate: Path, pairs: dict[str, tuple[np.ndarray, np.ndarray]], name: str) -> float:
+    """Max |logit difference| of the candidate pair graph against the reference over ``pairs``, as above."""
+    from rtd_edge.runtime.backends.onnxruntime import open_session
+
+    graphs = open_session(reference), open_session(candidate)
+    diff = max(float(np.abs(a - b).max()) for g, c in pairs.values()
+               for a, b in [[s.run([contract.OUTPUT_NAME], dict(zip(contract.INPUT_NAMES, (g, c))))[0] for s in graphs]])
+    if diff > MAX_LOGIT_DIFF:
+        raise RuntimeFailure(f"{name}: float16 storage changes the logits by {diff:.2e} "
+                             f"(more than {MAX_LOGIT_DIFF:g}); nothing written")
+    return diff
+
+
+def export_bundle(checkpoint: Path, output: Path, calib: Path | None, calib_samples: int, *,
+                  opset: int, size: int | None = None, fuse: bool = True, pair: str = "int8", log=print):
+    """Write the bundle layout at ``output``: verified float export, int8 calibration of the pair graph
+    (``pair="float"``: float16 storage of it instead), float16 storage of the goal-caching graphs, all
+    three files committed together or none.
 
     Calibration reads the float graph's contract through the runtime, so it preprocesses as the robot does.
-    Returns (export report, int8 report, float16 storage's max logit difference).
+    Returns (export report, int8 report or None, float16 storage's max logit difference).
     """
     import tempfile
 
@@ -114,12 +130,19 @@ def export_bundle(checkpoint: Path, output: Path, calib: Path, calib_samples: in
         float_graph = staged.staged(float_path)
         float_cache = tuple(staged.staged(p) for p in contract.goal_cache_paths(float_path))
         info = Detector(float_graph).info
-        quant = quantize_int8(float_graph, output, calib, info, calib_samples, log=log)
-        compact(staged.staged(output))
+        pairs = verification_pairs(info.input_size)
+        if pair == "int8":
+            quant = quantize_int8(float_graph, output, calib, info, calib_samples, log=log)
+            compact(staged.staged(output))
+            pair_diff = 0.0
+        else:
+            quant = None
+            with atomic_path(output) as tmp:
+                float16_storage(float_graph, tmp)
+            pair_diff = check_pair(float_graph, staged.staged(output), pairs, str(output))
         cache = contract.goal_cache_paths(output)
         for source, target in zip(float_cache, cache):
             with atomic_path(target) as tmp:
                 float16_storage(source, tmp)
-        diff = check_goal_cache_pair(float_cache, tuple(staged.staged(p) for p in cache),
-                                     verification_pairs(info.input_size), str(output))
-    return report, quant, diff
+        diff = check_goal_cache_pair(float_cache, tuple(staged.staged(p) for p in cache), pairs, str(output))
+    return report, quant, max(diff, pair_diff)

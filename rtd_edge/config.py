@@ -23,12 +23,23 @@ MAX_RADIUS = 32         # correlation displacements each way: (2 * 32 + 1) ** 2 
 MAX_NAME_CHARS = 64
 STAGES = 4              # encoder stages and decoder stages; the cross-attentional encoder has one fewer
 
-# Ablations of the paper's Table 2, as config choices.
+# The edge network: the same architecture at a CPU's budget, chosen from measured candidates
+# (benchmarks/edge_candidates.py; the model card's "small" section says why each field).
+SMALL = {
+    "patch_size": 8,                              # 32x32 stage-1 tokens from the full 256x256 image
+    "embed_dims": (32, 64, 160, 256), "serial_depths": (1, 1, 1, 1), "mlp_ratios": (4, 4, 4, 4),
+    "corr_max_displacement": 8,                   # 81 displacements: +-4 cells of the coarser maps
+    "fusion_dims": (32, 64, 160), "bottleneck_dim": 256,
+    "decoder_dims": (160, 64, 32, 16), "decoder_mlp_ratios": (4, 4, 4, 4),
+}
+
+# Networks by name: the paper's model, the ablations of its Table 2, and the edge network.
 VARIANTS = {
     "paper": {},                                  # (iv) serial blocks + cross-attention
     "resblock": {"encoder_block": "residual"},    # (i) residual blocks in the encoder
     "no-ca": {"fusion": "none"},                  # (ii) no cross-attention
     "ca-sa": {"fusion": "cross+self"},            # (iii) cross-attention then self-attention
+    "small": SMALL,                               # the edge network, distilled from the paper model
 }
 
 

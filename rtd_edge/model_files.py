@@ -28,15 +28,62 @@ _PICKLE_PROTOCOL = b"\x80"          # pickle protocol 2 and up: the legacy torch
 _ZIP = b"PK\x03\x04"                 # torch.save's zip format holds ARCHIVE/data.pkl
 _VARINT, _FIXED64, _LENGTH_DELIMITED, _FIXED32 = 0, 1, 2, 5
 
-DEFAULT_MODEL = "models/default.onnx"  # inside the rtd_edge package
+# The bundled models by name: each a file stem inside the rtd_edge package (STEM.onnx and its
+# goal-caching graphs; STEM.pt, its weights, in a checkout). Every --model and open_detector
+# takes these names; DEFAULT_MODEL_NAME is what runs without one (README: "Models").
+BUNDLED_MODELS = {"small": "models/small", "paper": "models/default"}
+DEFAULT_MODEL_NAME = "paper"
+
+
+def bundled_model_path(name: str, suffix: str = ".onnx") -> Path:
+    """The bundled model ``name``'s file (``suffix`` .onnx, or .pt for its weights)."""
+    resource = resources.files("rtd_edge").joinpath(*(BUNDLED_MODELS[name] + suffix).split("/"))
+    if not resource.is_file():
+        what = "weights" if suffix == ".pt" else "model"
+        raise InputError(f"the bundled {name} {what} ({BUNDLED_MODELS[name]}{suffix}) is not in this install; pass --model M")
+    return Path(str(resource))
 
 
 def default_model_path() -> Path:
-    """The bundled model, which ``Detector()`` and every command without --model use."""
-    resource = resources.files("rtd_edge").joinpath(*DEFAULT_MODEL.split("/"))
-    if not resource.is_file():
-        raise InputError("no default model is bundled yet; pass --model MODEL.onnx")
-    return Path(str(resource))
+    """The bundled model that ``open_detector()`` and every command without --model use."""
+    return bundled_model_path(DEFAULT_MODEL_NAME)
+
+
+def bundled_models() -> dict[str, Path]:
+    """The bundled models this install holds, name -> ONNX file, the default first."""
+    names = sorted(BUNDLED_MODELS, key=lambda name: name != DEFAULT_MODEL_NAME)
+    found = {}
+    for name in names:
+        try:
+            found[name] = bundled_model_path(name)
+        except InputError:
+            pass
+    return found
+
+
+def model_path(value: str | os.PathLike, suffix: str = ".onnx") -> Path:
+    """What a --model (or checkpoint) argument names: a bundled model by name (small, paper: its
+    ``suffix`` file), else a path. A file called like a bundled model is ./NAME."""
+    if isinstance(value, str) and value in BUNDLED_MODELS:
+        return bundled_model_path(value, suffix)
+    return Path(value)
+
+
+def checkpoint_path(value: str | os.PathLike) -> Path:
+    """A checkpoint argument (export CKPT, train --init): a bundled model's weights by name, else a path."""
+    return model_path(value, ".pt")
+
+
+def bundled_name(path: Path) -> str | None:
+    """The name of the bundled model whose file ``path`` is, if it is one."""
+    for name in BUNDLED_MODELS:
+        for suffix in (".onnx", ".pt"):
+            try:
+                if path.resolve() == bundled_model_path(name, suffix).resolve():
+                    return name
+            except InputError:
+                continue
+    return None
 
 
 def files_read_by(model: Path | None) -> list[Path]:

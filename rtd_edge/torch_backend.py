@@ -1,10 +1,12 @@
 """The torch backend: a PyTorch checkpoint in the runtime's pipeline (needs the [train] extra).
 
-A checkpoint carries no metadata: it is the reference network, with the reference's contract.
+A checkpoint carries no ONNX metadata: it has the reference's contract (normalisation, class
+order) at the input size its config records, the size it was trained at.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 from rtd_edge.errors import RuntimeFailure, first_line
@@ -17,7 +19,9 @@ def native_precisions() -> tuple[str, ...]:
 
 
 def open_model(path: Path, threads: int | None, precision: str = "float32") -> PairDetector:
-    return PairDetector(REFERENCE, str(path), CheckpointLogits(path, threads), backend="torch")
+    logits = CheckpointLogits(path, threads)
+    info = dataclasses.replace(REFERENCE, input_size=tuple(logits.model.cfg.input_size))
+    return PairDetector(info, str(path), logits, backend="torch")
 
 
 class CheckpointLogits:

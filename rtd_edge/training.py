@@ -38,7 +38,8 @@ from rtd_edge.data import RTDDataset
 from rtd_edge.errors import InputError, RuntimeFailure, first_line
 from rtd_edge.fileio import atomic_path, make_output_folder, write_text_atomic
 from rtd_edge.inputs import open_regular_file
-from rtd_edge.losses import rtd_loss
+from rtd_edge.distill import open_soft_targets, teacher_identity
+from rtd_edge.losses import distillation_loss, rtd_loss
 from rtd_edge.metrics import Metrics
 from rtd_edge.model import RTDNet
 from rtd_edge.recipes import RECIPES, lr_factor
@@ -52,7 +53,10 @@ STATE_ENTRIES = {"settings": dict, "config": dict, "model": dict, "optimizer": d
 # Settings a resumed run keeps from its state (the rest, such as --epochs, may change).
 # --lr on resume is applied after this, as a new base rate.
 RUN_IDENTITY = ("variant", "recipe", "batch_size", "lr", "size", "drop_rate", "patience", "warmup_steps",
-                "schedule", "select", "betas", "seed", "max_train_samples", "init", "bf16")
+                "schedule", "select", "betas", "seed", "max_train_samples", "init", "bf16", "teacher",
+                "distill_weight")
+# Identity settings added after the first states were written: a state without them had their default.
+LATER_IDENTITY = {"teacher": None, "distill_weight": 1.0}
 
 
 @dataclass
@@ -78,6 +82,8 @@ class TrainSettings:
     max_train_samples: int | None = None
     max_val_samples: int | None = None
     init: str | None = None               # weights to start from, e.g. a 128x128 run's best.pt
+    teacher: str | None = None            # soft-targets folder (rtd-edge distill-targets) to distill from
+    distill_weight: float = 1.0           # the distillation term's weight beside CE + Dice
     bf16: bool = True
     workers: int = 1
     checkpoint_every_s: float = 600.0     # state.pt inside an epoch at least this often
@@ -144,11 +150,16 @@ def autocast(device: torch.device, bf16: bool):
     return torch.autocast(device.type, dtype=torch.bfloat16)
 
 
-def split_dataset(data: Path, split: str, limit: int | None, augment: bool, seed: int, size: int):
+def split_dataset(data: Path, split: str, limit: int | None, augment: bool, seed: int, size: int,
+                  teacher: str | None = None):
+    """The split as a Dataset (its first ``limit`` samples), and the whole split's; with ``teacher``,
+    each sample also carries the teacher's soft targets."""
     folder = data / split
     if not folder.is_dir():
         raise InputError(f"{folder}: no '{split}' split in the dataset folder")
     dataset = RTDDataset(folder, augment=augment, seed=seed, size=size)
+    if teacher is not None:
+        dataset.soft_targets = open_soft_targets(Path(teacher), data, split, dataset.names)
     if limit is not None and limit < len(dataset):
         return Subset(dataset, range(limit)), dataset
     return dataset, dataset
@@ -189,8 +200,9 @@ def plot_curves(history: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
-def dataset_provenance(data: Path) -> dict:
-    info = {"path": str(data)}
+def dataset_identity(data: Path) -> dict:
+    """What identifies a dataset (generator version, seed, counts), not where it lay on this machine."""
+    info = {"folder": data.name}
     if not (data / "dataset.json").exists():
         return info
     try:
@@ -221,8 +233,13 @@ class ResumableSampler(Sampler):
 
 
 def build_model(s: TrainSettings) -> RTDNet:
-    """The network a run trains: the variant, with the recipe's dropout, from ``s.init`` if given."""
-    model = RTDNet(RTDConfig.for_variant(s.variant, drop_rate=s.drop_rate))
+    """The network a run trains: the variant at the run's size, with the recipe's dropout, from
+    ``s.init`` if given. The size goes into the config, so the checkpoint exports and runs at it."""
+    try:
+        cfg = RTDConfig.for_variant(s.variant, drop_rate=s.drop_rate, input_size=(s.size, s.size))
+    except ValueError as err:
+        raise InputError(f"--size {s.size}: {first_line(err)}") from None
+    model = RTDNet(cfg)
     if s.init is not None:
         start = load_model(s.init)
         ours, theirs = model.cfg.to_dict(), start.cfg.to_dict()
@@ -239,11 +256,15 @@ def build_optimizer(model: torch.nn.Module, s: TrainSettings) -> torch.optim.Opt
     return torch.optim.Adam(model.parameters(), lr=s.lr, betas=s.betas, fused=True)
 
 
-def training_step(net, optimizer, x: torch.Tensor, y: torch.Tensor, device: torch.device, bf16: bool) -> torch.Tensor:
-    """One optimizer step on a batch; returns the (detached) loss."""
+def training_step(net, optimizer, x: torch.Tensor, y: torch.Tensor, device: torch.device, bf16: bool,
+                  soft: torch.Tensor | None = None, distill_weight: float = 1.0) -> torch.Tensor:
+    """One optimizer step on a batch (with ``soft``, the teacher's probabilities, distilling); returns
+    the (detached) loss."""
     with autocast(device, bf16):
         logits = net(x)
     loss = rtd_loss(logits, y)
+    if soft is not None:
+        loss = loss + distill_weight * distillation_loss(logits, soft)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     optimizer.step()
@@ -316,6 +337,10 @@ def _restore(state: dict, state_path: Path, model, optimizer, scheduler) -> None
         raise InputError(f"{state_path}: damaged training state ({first_line(err)})") from None
 
 
+def _without_size(config: dict) -> dict:
+    return {k: v for k, v in config.items() if k != "input_size"}
+
+
 def _finite_weights(model: torch.nn.Module) -> bool:
     return all(bool(v.isfinite().all()) for v in model.state_dict().values() if v.is_floating_point())
 
@@ -328,7 +353,7 @@ def _not_finite(what: str, state_path: Path, step: int, epoch: int) -> RuntimeFa
 
 def _resumed_settings(s: TrainSettings, state: dict, state_path: Path) -> TrainSettings:
     """The stored run's identity with this call's epochs, workers and stopping options."""
-    stored = state["settings"]
+    stored = {**LATER_IDENTITY, **state["settings"]}
     missing = [k for k in RUN_IDENTITY if k not in stored]
     if missing:
         raise InputError(f"{state_path}: written by an older rtd-edge (no {', '.join(missing)}); start a new run")
@@ -367,7 +392,8 @@ def _train(s: TrainSettings, resume: bool, d: Distributed, new_lr: float | None 
     model = build_model(s if state is None else replace(s, init=None)).to(device)   # a state has weights
     optimizer = build_optimizer(model, s)
 
-    train_set, train_base = split_dataset(data, "train", s.max_train_samples, augment=True, seed=s.seed, size=s.size)
+    train_set, train_base = split_dataset(data, "train", s.max_train_samples, augment=True, seed=s.seed, size=s.size,
+                                          teacher=s.teacher)
     val_set, _ = split_dataset(data, "valid", s.max_val_samples, augment=False, seed=s.seed, size=s.size)
     per_rank = s.batch_size // d.world
     sampler = ResumableSampler(DistributedSampler(train_set, d.world, d.rank, shuffle=True, seed=s.seed,
@@ -386,7 +412,8 @@ def _train(s: TrainSettings, resume: bool, d: Distributed, new_lr: float | None 
 
     progress, start_epoch = _fresh_progress(), 0
     if state is not None:
-        if state["config"] != model.cfg.to_dict():
+        # input_size aside: states written before the config carried the training size have 256 there.
+        if _without_size(state["config"]) != _without_size(model.cfg.to_dict()):
             raise InputError(f"{state_path}: was trained with another variant or config")
         _restore(state, state_path, model, optimizer, scheduler)
         start_epoch, progress = state["epoch"], state["progress"]
@@ -425,11 +452,12 @@ def _train(s: TrainSettings, resume: bool, d: Distributed, new_lr: float | None 
                    initial=progress["step_in_epoch"], total=steps_per_epoch)
         last_saved = wall = time.time()
         cpu = time.process_time()
-        for x, y in bar:
+        for batch in bar:
             if s.stop_after_steps is not None and steps_this_call >= s.stop_after_steps:
                 summary["stopped"] = "step limit"
                 break
-            loss = float(training_step(net, optimizer, x.to(device), y.to(device), device, bf16))
+            x, y, soft = (t.to(device) for t in batch) if len(batch) == 3 else (*(t.to(device) for t in batch), None)
+            loss = float(training_step(net, optimizer, x, y, device, bf16, soft, s.distill_weight))
             # The weights are already updated from it: nothing is saved, so state.pt stays as it was.
             if d.any_flag(not math.isfinite(loss)):
                 raise _not_finite("the training loss is", state_path, scheduler.last_epoch + 1, epoch + 1)
@@ -474,9 +502,10 @@ def _end_epoch(s, d, epoch, model, val_loader, device, bf16, optimizer, progress
     if _improved(s.select, row[s.select], progress["best_value"]):
         progress.update(best_value=row[s.select], bad_epochs=0, best_epoch=epoch + 1)
         save_checkpoint(out / "best.pt", model, meta={
-            "variant": s.variant, "recipe": s.recipe, "epoch": epoch + 1, "data": dataset_provenance(data),
+            "variant": s.variant, "recipe": s.recipe, "epoch": epoch + 1, "data": dataset_identity(data),
             "metrics": {k: row[k] for k in ("val_loss", "val_miou", "val_f1")}, "select": s.select,
-            "size": s.size, "init": s.init, "samples_seen": progress["samples_seen"],
+            "size": s.size, "init": s.init, "teacher": s.teacher and teacher_identity(Path(s.teacher)),
+            "distill_weight": s.distill_weight if s.teacher else None, "samples_seen": progress["samples_seen"],
             "train_wall_s": round(progress["wall_s"], 1), "train_cpu_s": round(progress["cpu_s"], 1),
             "hardware": torch.cuda.get_device_name() if device.type == "cuda" else "cpu",
             "processes": d.world, "lr": s.lr, "bf16": bf16})

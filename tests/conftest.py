@@ -10,6 +10,17 @@ import pytest
 
 from rtd_edge import contract
 
+def pytest_configure(config):
+    """--backend auto by the fixed rule in the suite (tests of the measurement set RTD_EDGE_AUTO
+    themselves), with any cache in a folder of the run's own, never the user's ~/.cache; exported
+    to every rtd-edge process the tests start."""
+    import os
+    import tempfile
+
+    os.environ["RTD_EDGE_AUTO"] = "rule"
+    os.environ["RTD_EDGE_CACHE"] = tempfile.mkdtemp(prefix="rtd-edge-test-cache-")
+
+
 # A pixel is "changed" when goal and current differ by more than this (normalised units, mean over
 # channels): 0.1 * 128 = 12.8 grey levels.
 DIFF_MARGIN = 0.1

@@ -96,6 +96,13 @@ def test_make_dataset_prints_the_preview_path(capsys, tmp_path, monkeypatch):
     assert out.splitlines()[-1] == f"preview in {tmp_path / 'd' / 'preview.png'}"
 
 
+def test_make_dataset_draws_no_bar_into_a_redirected_stderr(tmp_path):
+    run = subprocess.run([sys.executable, "-m", "rtd_edge", "make-dataset", str(tmp_path / "d"), "--train", "1",
+                          "--valid", "0", "--test", "0", "--workers", "1"], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    assert "%|" not in run.stderr and "sample/s" not in run.stderr, run.stderr
+
+
 # --- 4: file kinds -------------------------------------------------------------------------------
 
 @pytest.fixture
@@ -211,7 +218,7 @@ def test_threads_means_the_same_in_every_command():
     threads = {name: next(a for a in parser._actions if "--threads" in a.option_strings)
                for name, parser in subcommands().items()
                if any("--threads" in a.option_strings for a in parser._actions)}
-    assert set(threads) == {"bench", "eval", "infer"}
+    assert set(threads) == {"bench", "distill-targets", "eval", "infer"}
     assert len({(a.help, a.default, a.type) for a in threads.values()}) == 1
 
 

@@ -57,7 +57,7 @@ def test_without_outputs_prints_a_summary(cli, pair, tiny_model):
     code, out, err = cli(*pair, "--model", tiny_model, "--threads", 1)
     assert code == 0, err
     assert re.fullmatch(r"2 regions, \d+\.\d% changed, \d+ ms \(preprocess \d+, inference \d+, postprocess \d+\) "
-                        r"on (onnxruntime|openvino) float32\n", out)
+                        r"on (onnxruntime|openvino) (float32|bfloat16)\n", out)
 
 
 def test_every_output_is_written(cli, pair, tiny_model, tmp_path, scene):
@@ -143,10 +143,10 @@ def test_a_failing_network_exits_1(cli, pair, make_model):
 
 
 def test_without_a_bundled_model_asks_for_one(cli, pair, monkeypatch):
-    monkeypatch.setattr(model_files, "DEFAULT_MODEL", "models/not-shipped.onnx")
+    monkeypatch.setitem(model_files.BUNDLED_MODELS, model_files.DEFAULT_MODEL_NAME, "models/not-shipped")
     code, _, err = cli(*pair)
     assert code == 2
-    assert_one_line_error(err, "no default model is bundled yet", "--model")
+    assert_one_line_error(err, "models/not-shipped.onnx) is not in this install", "--model")
 
 
 def test_the_bundled_model_is_used_without_model(cli, pair, tiny_model, tmp_path, monkeypatch):
@@ -198,10 +198,14 @@ def test_folders_pair_files_by_name_with_one_session(cli, folders, tiny_model, t
     assert any("only_current.png has no file of the same name" in w for w in warnings)
 
 
-def test_folders_without_outputs_print_one_summary_per_pair(cli, folders, tiny_model):
+def test_folders_without_outputs_print_one_summary_per_pair_then_the_totals(cli, folders, tiny_model, tmp_path):
     code, out, _ = cli(*folders, "--model", tiny_model)
     assert code == 0
-    assert [line.split(":")[0] for line in out.splitlines()] == ["a.png", "b.png"]
+    lines = out.splitlines()
+    assert [line.split(":")[0] for line in lines[:2]] == ["a.png", "b.png"]
+    assert re.fullmatch(r"2 pairs, \d+ ms per pair \(median\), 2 without a partner of the same name", lines[2]), out
+    code, out, _ = cli(*folders, "--model", tiny_model, "-o", tmp_path / "m")
+    assert out.splitlines()[-1].endswith(f"; saved to {tmp_path / 'm'}") and len(out.splitlines()) == 3
 
 
 def test_folders_without_any_pair_exit_2(cli, folders, tiny_model, tmp_path):
@@ -215,10 +219,12 @@ def test_folders_without_any_pair_exit_2(cli, folders, tiny_model, tmp_path):
 
 def test_a_broken_pair_is_skipped_and_reported(cli, folders, tiny_model, tmp_path):
     (folders[1] / "b.png").write_bytes(b"corrupt")
-    code, _, err = cli(*folders, "--model", tiny_model, "-o", tmp_path / "out")
+    code, out, err = cli(*folders, "--model", tiny_model, "-o", tmp_path / "out")
     assert code == 2
     assert "skipped b.png" in err
     assert_one_line_error(err, "1 of 2 pairs failed")
+    assert re.fullmatch(r"1 pair, \d+ ms per pair \(median\), 1 failed, 2 without a partner of the same name; "
+                        r"saved to .*out", out.splitlines()[-1]), out
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["a.png"]
 
 
@@ -303,7 +309,8 @@ def test_one_goal_prints_a_line_per_image_then_the_totals(cli, patrol, cached_ti
     lines = out.splitlines()
     assert [line.split(":")[0] for line in lines[:3]] == ["a.png", "b.png", "c.png"]
     assert lines[0].endswith(f"; saved to {tmp_path / 'masks' / 'a.png'}")
-    assert re.fullmatch(PATROL_SUMMARY + r"encoded once in \d+ ms", lines[3]), out
+    assert re.fullmatch(PATROL_SUMMARY + r"encoded once in \d+ ms; saved to " + re.escape(str(tmp_path / "masks")),
+                        lines[3]), out
     assert len(lines) == 4
     code, out, _ = cli(*patrol, "--model", cached_tiny_model, "-o", tmp_path / "masks", "--quiet")
     assert code == 0 and out == ""

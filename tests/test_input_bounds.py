@@ -26,7 +26,7 @@ from rtd_edge.errors import InputError
 from rtd_edge.runtime import Detector, load_image
 from rtd_edge.runtime.detector import available_cpus, check_threads
 from rtd_edge.runtime.model_info import read_model_info
-from rtd_edge.training import dataset_provenance
+from rtd_edge.training import dataset_identity
 
 
 def run(capsys, *args):
@@ -387,7 +387,7 @@ def test_a_fifo_inside_a_dataset_is_refused(tmp_path, toy_dataset):
     os.mkfifo(meta)
     refused_without_blocking(meta, lambda: load_meta(split, "000000"), "is a FIFO")
     os.mkfifo(tmp_path / "dataset.json")
-    refused_without_blocking(tmp_path / "dataset.json", lambda: dataset_provenance(tmp_path), "is a FIFO")
+    refused_without_blocking(tmp_path / "dataset.json", lambda: dataset_identity(tmp_path), "is a FIFO")
 
 
 def test_a_link_to_a_regular_file_is_an_input_like_the_file(tmp_path):

@@ -28,6 +28,27 @@ def progress(command: str, message: str) -> None:
         print(f"rtd-edge {command}: {message}", file=sys.stderr)
 
 
+def model_argument(value: str):
+    """argparse type of --model: a bundled model's name (small, paper) or a path."""
+    from rtd_edge.model_files import model_path
+
+    return _as_argument_error(model_path, value)
+
+
+def checkpoint_argument(value: str):
+    """argparse type of a checkpoint argument: a bundled model's weights by name, or a path."""
+    from rtd_edge.model_files import checkpoint_path
+
+    return _as_argument_error(checkpoint_path, value)
+
+
+def _as_argument_error(resolve, value: str):
+    try:
+        return resolve(value)
+    except RTDError as err:   # a bundled name whose file this install lacks: a usage error, exit 2
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
     """Every option's help ends with its default, except where there is none to show.
 

@@ -6,6 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
+from rtd_edge.cli import model_argument
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     from rtd_edge.runtime.backends import add_threads_argument
@@ -16,7 +18,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "interleaved so that a busy machine slows all alike. A checkpoint is exported "
                                    "to ONNX on the fly and adds the PyTorch eager row; without --model, every "
                                    "configuration of the bundled model, * marking what --backend auto runs.")
-    p.add_argument("--model", type=Path, help=".onnx model, or a checkpoint (exported on the fly) "
+    p.add_argument("--model", type=model_argument, help="a bundled model (small, paper), an .onnx model, or a checkpoint (exported on the fly) "
                                               "(default: the bundled model)")
     p.add_argument("--checkpoint", type=Path, help="weights for the PyTorch eager row, when --model is .onnx")
     p.add_argument("images", nargs="*", type=Path, metavar="GOAL CUR",
@@ -76,20 +78,23 @@ def run(args: argparse.Namespace) -> int:
         with tqdm(total=len(calls) * (args.warmup + args.runs), desc="bench", unit="call", disable=None) as bar:
             stats = time_interleaved(calls, args.runs, args.warmup, after_call=bar.update)
         results = [Result(config.name, config.backend, config.precision, args.threads, end_to_end, inference,
-                          config.input_size, config.goal_cached, config.default)
+                          config.input_size, config.goal_cached, config.default, config.model)
                    for config, inference, end_to_end in zip(configs, stats[0::2], stats[1::2])]
 
-    eager = next((r for r in results if r.backend == "torch"), None)
-    eager_p50 = eager.end_to_end.p50_ms if eager else None
-    print(table(results, eager_p50))
+    print(table(results))
+    for model, reason in dict.fromkeys((c.model, c.auto_reason) for c in configs if c.auto_reason):
+        print(f"{model}: {reason}")
     if args.json:
-        payload = {"machine": machine(), "pair": [str(goal_path), str(current_path)],
+        auto = {c.model: c.auto_reason for c in configs if c.auto_reason}
+        payload = {"machine": machine(), "pair": [str(goal_path), str(current_path)], "auto": auto,
                    "paper_gpu_ms": PAPER_GPU_MS, "results": [r.to_dict() for r in results]}
         write_text_atomic(args.json, json.dumps(payload, indent=2) + "\n")
     if args.require_faster_than_eager:
-        if eager is None:
+        eager = {r.model: r.end_to_end.p50_ms for r in results if r.backend == "torch"}
+        if not eager:
             raise InputError("--require-faster-than-eager needs a PyTorch eager row (torch and a checkpoint)")
-        slow = [r.name for r in results if r.backend == "onnxruntime" and r.end_to_end.p50_ms >= eager_p50]
+        slow = [r.name for r in results if r.backend == "onnxruntime" and r.model in eager
+                and r.end_to_end.p50_ms >= eager[r.model]]
         if slow:
             raise RuntimeFailure(f"not faster than PyTorch eager end to end: {', '.join(slow)}")
         print("ok: every ONNX Runtime configuration is faster than PyTorch eager in this run")

@@ -6,6 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
+from rtd_edge.cli import model_argument
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     from rtd_edge.runtime.backends import add_arguments
@@ -14,7 +16,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Run a model over a dataset split and print the paper's metrics (mIoU, "
                                    "precision, recall, F1) beside the pixel-difference baseline, whose threshold "
                                    "is tuned on the valid split; --report adds an error analysis.")
-    p.add_argument("--model", type=Path, help=".onnx model (no torch needed) or checkpoint "
+    p.add_argument("--model", type=model_argument, help="a bundled model (small, paper), an .onnx model (no torch needed) or checkpoint "
                                               "(default: the bundled model)")
     p.add_argument("--data", type=Path, required=True, help="dataset folder (SPLIT/{goal,current,mask}/)")
     p.add_argument("--split", default="test", help="split to evaluate")

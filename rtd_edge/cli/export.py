@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from rtd_edge.contract import DEFAULT_OPSET, MIN_OPSET
+from rtd_edge.cli import checkpoint_argument
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -13,7 +14,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Export a checkpoint (the authors' .pth or an rtd-edge .pt) to ONNX with the "
                                    "model's input contract in its metadata, and verify the graph against PyTorch "
                                    "before keeping it. Optionally also the goal-caching graphs and an int8 model.")
-    p.add_argument("checkpoint", help="authors' state_dict or rtd-edge checkpoint")
+    p.add_argument("checkpoint", type=checkpoint_argument,
+                   help="authors' state_dict or rtd-edge checkpoint, or a bundled model's weights by name (small, paper)")
     p.add_argument("-o", "--output", help="ONNX file to write (default: CKPT with .onnx)")
     p.add_argument("--opset", type=int, default=DEFAULT_OPSET, help=f"ONNX opset, {MIN_OPSET} or newer")
     p.add_argument("--size", type=int, metavar="N",
@@ -30,9 +32,26 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="write the bundled model's layout instead: OUTPUT the int8 pair graph (for ONNX Runtime), "
                         "OUTPUT.goal.onnx and OUTPUT.detect.onnx the float goal-caching graphs stored as float16 "
                         "(goal caching on both backends, OpenVINO's pair path); needs --calib")
+    p.add_argument("--bundle-pair", choices=("int8", "float"), default="int8",
+                   help="the bundle's pair graph: int8 (needs --calib), or float in float16 storage (the small "
+                        "model's: no faster in int8 on CPUs without VNNI)")
     p.add_argument("--calib", type=Path, help="dataset folder whose pairs calibrate the int8 model")
     p.add_argument("--calib-samples", type=int, default=64, help="calibration pairs")
     p.set_defaults(func=run)
+
+
+def default_output(checkpoint: Path, with_goal_cache: bool) -> Path:
+    """Without -o: CKPT.onnx beside the checkpoint (a bundled model's: NAME.onnx here), never over a file."""
+    from rtd_edge.contract import goal_cache_paths
+    from rtd_edge.errors import InputError
+    from rtd_edge.model_files import bundled_name
+
+    name = bundled_name(checkpoint)
+    output = Path(f"{name}.onnx") if name else checkpoint.with_suffix(".onnx")
+    for path in [output, *(goal_cache_paths(output) if with_goal_cache else [])]:
+        if path.exists():
+            raise InputError(f"{path}: exists; pass -o {path} to replace it, or another -o")
+    return output
 
 
 def run(args: argparse.Namespace) -> int:
@@ -45,9 +64,9 @@ def run(args: argparse.Namespace) -> int:
     from rtd_edge.export.onnx_export import export_onnx
     from rtd_edge.fileio import OutputSet, check_outputs
 
-    output = Path(args.output) if args.output else Path(args.checkpoint).with_suffix(".onnx")
+    output = Path(args.output) if args.output else default_output(Path(args.checkpoint), args.bundle or args.goal_cache)
     int8_path = output.with_suffix(".int8.onnx")
-    quantizing = args.int8 or args.bundle
+    quantizing = args.int8 or (args.bundle and args.bundle_pair == "int8")
     if args.bundle and (args.int8 or args.goal_cache):
         raise InputError("--bundle writes the int8 graph and the goal-caching graphs itself; "
                          "leave out --int8 and --goal-cache")
@@ -90,18 +109,23 @@ def _run_bundle(args: argparse.Namespace, output: Path) -> int:
     from rtd_edge.fileio import check_outputs
 
     goal_path, detect_path = goal_cache_paths(output)
-    check_outputs([output, goal_path, detect_path], inputs=[args.checkpoint], input_dirs=[args.calib])
+    check_outputs([output, goal_path, detect_path], inputs=[args.checkpoint],
+                  input_dirs=[args.calib] if args.calib else [])
+    pair = (f"the pair graph calibrated to int8 on {args.calib}" if args.bundle_pair == "int8"
+            else "the pair graph stored as float16")
     progress("export", f"exporting {args.checkpoint} as a bundle at {output}: float graphs verified against "
-                       f"PyTorch, the pair graph calibrated to int8 on {args.calib}, the goal-caching graphs "
-                       "stored as float16 (a few minutes on a CPU)")
+                       f"PyTorch, {pair}, the goal-caching graphs stored as float16 (minutes on a CPU)")
     report, q, diff = export_bundle(Path(args.checkpoint), output, args.calib, args.calib_samples,
-                                    opset=args.opset, size=args.size, fuse=args.fuse,
+                                    opset=args.opset, size=args.size, fuse=args.fuse, pair=args.bundle_pair,
                                     log=lambda message: progress("export", message))
     print(report.table())
     height, width = report.input_size
-    print(f"wrote {output}: int8 pair graph ({height}x{width}), {q.quantized} layers int8, {len(q.kept_float)} kept "
-          f"float; mask agreement with the float model {100 * q.agreement:.3f} % on held-out pairs "
-          f"(max |dp| {q.max_prob_diff:.3f})")
+    if q is None:
+        print(f"wrote {output}: float pair graph ({height}x{width}) in float16 storage")
+    else:
+        print(f"wrote {output}: int8 pair graph ({height}x{width}), {q.quantized} layers int8, {len(q.kept_float)} "
+              f"kept float; mask agreement with the float model {100 * q.agreement:.3f} % on held-out pairs "
+              f"(max |dp| {q.max_prob_diff:.3f})")
     print(f"wrote {goal_path} and {detect_path}: float graphs in float16 storage, logits within {diff:.2e} of "
           "the float32 export (itself verified against PyTorch)")
     return 0

@@ -31,6 +31,7 @@ from typing import Callable
 from rtd_edge.model_files import files_read_by
 from rtd_edge.runtime.backends import add_arguments, open_detector
 from rtd_edge.errors import InputError, RuntimeFailure
+from rtd_edge.cli import model_argument
 
 STDIO = Path("-")   # GOAL or CUR from stdin, the mask (-o) to stdout
 
@@ -52,7 +53,7 @@ def register(subparsers) -> None:
                              "from stdin)")
     parser.add_argument("current", metavar="CUR", type=Path,
                         help="the room as it is now (image or folder; - reads the image from stdin)")
-    parser.add_argument("--model", "-m", metavar="M", type=Path,
+    parser.add_argument("--model", "-m", metavar="M", type=model_argument,
                         help="an .onnx model (default: the bundled one) or a .pt/.pth checkpoint "
                              "(needs the [train] extra)")
     parser.add_argument("-o", "--output", metavar="MASK.png", type=Path,
@@ -162,8 +163,9 @@ def _run_folders(args: argparse.Namespace, outputs: Outputs) -> int:
     _check_output_folders(outputs, (goal_dir, current_dir), names, files_read_by(args.model))
     detector = open_detector(args.model, args.threads, args.backend, args.precision)
     # Each goal a path: detect reads it, inside the loop, where a broken one is skipped like a current.
-    _, failures = _detect_each(args, detector, outputs, current_dir, names,
-                               lambda name: (goal_dir / name, goal_dir / name))
+    times, failures = _detect_each(args, detector, outputs, current_dir, names,
+                                   lambda name: (goal_dir / name, goal_dir / name))
+    _print_totals(args, outputs, times, failures, unpaired=len(unpaired))
     _raise_failures(failures, len(names))
     return 0
 
@@ -186,11 +188,23 @@ def _run_one_goal(args: argparse.Namespace, outputs: Outputs) -> int:
         goal = detector.encode_goal(goal)
         once = f"the goal encoded once in {_ms_since(start):.0f} ms"
     times, failures = _detect_each(args, detector, outputs, current_dir, names, lambda name: (goal_path, goal))
-    if times and not args.quiet:
-        pairs = f"{len(times)} pair{'s' if len(times) != 1 else ''}"
-        print(f"{pairs}, {statistics.median(times):.0f} ms per pair (median), {once}")
+    _print_totals(args, outputs, times, failures, once=once)
     _raise_failures(failures, len(names))
     return 0
+
+
+def _print_totals(args: argparse.Namespace, outputs: Outputs, times: list[float], failures: list, unpaired: int = 0,
+                  once: str = "") -> None:
+    """Folder modes' closing line: pairs done, their median time, what failed or had no partner, where the
+    results went."""
+    if args.quiet or not (times or failures):
+        return
+    pairs = f"{len(times)} pair{'s' if len(times) != 1 else ''}"
+    median = f", {statistics.median(times):.0f} ms per pair (median)" if times else ""
+    notes = [once] if once else []
+    notes += [f"{len(failures)} failed"] if failures else []
+    notes += [f"{unpaired} without a partner of the same name"] if unpaired else []
+    print(f"{pairs}{median}{''.join(', ' + note for note in notes)}{saved_to(outputs)}")
 
 
 def _ms_since(start: float) -> float:

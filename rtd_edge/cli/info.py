@@ -6,6 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
+from rtd_edge.cli import model_argument
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("info", help="describe a checkpoint or an ONNX model",
@@ -14,7 +16,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "does not use (needs torch). An ONNX model: its input contract, precision, "
                                    "opset, inputs and outputs, the checkpoint it came from and its goal-caching "
                                    "graphs (torch-free).")
-    p.add_argument("model", metavar="MODEL", type=Path, nargs="?",
+    p.add_argument("model", metavar="MODEL", type=model_argument, nargs="?",
                    help="authors' state_dict (.pth), rtd-edge checkpoint (.pt) or rtd-edge ONNX model (.onnx)")
     p.add_argument("--json", nargs="?", const="-", metavar="FILE",
                    help="JSON instead of text: printed, or written to FILE as --json FILE does in other commands")
@@ -22,14 +24,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rtd_edge.errors import InputError
     from rtd_edge.model_files import ONNX, files_read_by, require_model
     from rtd_edge.fileio import check_outputs, write_text_atomic
 
-    if args.model is None:   # the older spelling, info --json MODEL: the flag printed, and took no file
-        if args.json in (None, "-"):
-            raise InputError("give the MODEL to describe")
-        args.model, args.json = Path(args.json), "-"
+    if args.model is None and args.json not in (None, "-"):   # the older spelling, info --json MODEL
+        args.model, args.json = model_argument(args.json), "-"
+    if args.model is None:
+        return describe_bundled(args.json)
     to_file = args.json not in (None, "-")
     if to_file:
         check_outputs([args.json], inputs=files_read_by(args.model))
@@ -42,6 +43,23 @@ def run(args: argparse.Namespace) -> int:
         print(f"{args.model}: described in {args.json}")
     else:
         print(json.dumps(report, indent=2, default=str))
+    return 0
+
+
+def describe_bundled(json_flag: str | None) -> int:
+    """Every bundled model, as ``info NAME`` describes each (the default first)."""
+    from rtd_edge.errors import InputError
+    from rtd_edge.model_files import DEFAULT_MODEL_NAME, bundled_models
+
+    models = bundled_models()
+    if not models:
+        raise InputError("no model is bundled in this install; give a MODEL to describe")
+    reports, blocks = {}, []
+    for name, path in models.items():
+        reports[name], lines = describe_onnx(path)
+        default = " (the default)" if name == DEFAULT_MODEL_NAME else ""
+        blocks.append("\n".join([f"bundled model   {name}{default}", *lines]))
+    print(json.dumps(reports, indent=2, default=str) if json_flag == "-" else "\n\n".join(blocks))
     return 0
 
 
@@ -126,11 +144,12 @@ def describe_onnx(path: Path) -> tuple[dict, list[str]]:
 def _auto_runs_on(path: Path, onnxruntime_detector) -> str:
     """What ``--backend auto`` runs this model on here, in the words infer's summary uses (the model is
     opened a second time only where auto picks another backend than the ONNX Runtime one at hand)."""
-    from rtd_edge.runtime.backends import choose, open_detector
+    from rtd_edge.runtime.backends import auto_choice, open_detector
 
-    if choose()[0].name == "onnxruntime":
+    choice = auto_choice(path, None)
+    if choice.backend == "onnxruntime":
         return onnxruntime_detector.runs_on
-    return open_detector(path, threads=1).runs_on
+    return open_detector(path, None, choice.backend, choice.precision).runs_on
 
 
 def _goal_cache_line(used: list[str], present: list[Path]) -> str:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import math
 
+from rtd_edge.cli import checkpoint_argument
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     from rtd_edge.config import VARIANTS
@@ -29,7 +31,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--warmup-steps", type=int, help="linear warm-up steps (default: the recipe's)")
     p.add_argument("--patience", type=int, help="stop after this many epochs without a better validation "
                                                 "figure (default: the recipe's)")
-    p.add_argument("--init", help="start from these weights (a checkpoint), e.g. a 128x128 run's best.pt")
+    p.add_argument("--init", type=checkpoint_argument,
+                   help="start from these weights (a checkpoint, or a bundled model by name), e.g. a run's best.pt")
+    p.add_argument("--teacher", help="distil from this soft-targets folder (rtd-edge distill-targets): the "
+                                     "teacher's change probabilities as a second target beside the masks")
+    p.add_argument("--distill-weight", type=float, default=1.0,
+                   help="weight of the distillation term (KL to the teacher) beside CE + Dice")
     p.add_argument("--seed", type=int, default=0, help="seed of the weights, the order and the augmentations")
     p.add_argument("--max-train-samples", type=int, help="use only the first N training samples")
     p.add_argument("--max-val-samples", type=int, help="use only the first N validation samples")
@@ -73,14 +80,17 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--dropout must be in [0, 1), got {args.drop_rate}")
     if args.warmup_steps is not None and args.warmup_steps < 0:
         raise InputError(f"--warmup-steps must be at least 0, got {args.warmup_steps}")
+    if not (math.isfinite(args.distill_weight) and args.distill_weight >= 0):
+        raise InputError(f"--distill-weight must be a finite number >= 0, got {args.distill_weight}")
     if not args.checkpoint_minutes > 0:   # refuses NaN too
         raise InputError(f"--checkpoint-minutes must be positive, got {args.checkpoint_minutes}")
     check_run_folder(args)
     settings = TrainSettings(
         data=args.data, out=args.out, variant=args.variant, recipe=args.recipe, epochs=args.epochs,
         batch_size=args.batch_size, val_batch_size=args.val_batch_size, lr=args.lr, size=args.size,
-        drop_rate=args.drop_rate, warmup_steps=args.warmup_steps, patience=args.patience, init=args.init,
-        seed=args.seed, max_train_samples=args.max_train_samples, max_val_samples=args.max_val_samples,
+        drop_rate=args.drop_rate, warmup_steps=args.warmup_steps, patience=args.patience,
+        init=None if args.init is None else str(args.init),
+        teacher=args.teacher, distill_weight=args.distill_weight, seed=args.seed, max_train_samples=args.max_train_samples, max_val_samples=args.max_val_samples,
         bf16=args.bf16, workers=args.workers, checkpoint_every_s=60 * args.checkpoint_minutes,
         stop_after_steps=args.stop_after_steps,
     )
@@ -103,7 +113,8 @@ def check_run_folder(args: argparse.Namespace) -> None:
     from rtd_edge.fileio import check_outputs
 
     out = Path(args.out)
-    check_outputs([out / name for name in RUN_FILES], folders=[out], inputs=[args.init], input_dirs=[args.data])
+    check_outputs([out / name for name in RUN_FILES], folders=[out], inputs=[args.init],
+                  input_dirs=[args.data, *([args.teacher] if args.teacher else [])])
     if args.resume or (out / "state.pt").exists():
         return
     for name in RUN_FILES:

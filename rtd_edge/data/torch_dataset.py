@@ -11,6 +11,7 @@ from torch.utils.data import Dataset
 
 from rtd_edge.contract import OFFSET, SCALE, normalize_pixels
 from rtd_edge.data.layout import load_sample, sample_names
+from rtd_edge.distill import LEVELS
 
 MAX_SHIFT_PX = 8
 BRIGHTNESS = 20.0  # +- levels of 255
@@ -41,31 +42,37 @@ def _shift(image: np.ndarray, dx: int, dy: int, border: int) -> np.ndarray:
     return cv2.warpAffine(image, matrix, (w, h), flags=cv2.INTER_NEAREST, borderMode=border)
 
 
-def augment(rng: np.random.Generator, goal, current, mask):
-    """Photometric jitter (each image its own), then one shift and maybe a horizontal flip for all three."""
+def augment(rng: np.random.Generator, goal, current, mask, soft=None):
+    """Photometric jitter (each image its own), then one shift and maybe a horizontal flip for all
+    three, and for the teacher's soft targets ``soft`` (uint8, as stored) where given."""
     goal, current = _jitter(rng, goal), _jitter(rng, current)
     dx, dy = (int(v) for v in rng.integers(-MAX_SHIFT_PX, MAX_SHIFT_PX + 1, 2))
     goal = _shift(goal, dx, dy, cv2.BORDER_REFLECT)
     current = _shift(current, dx, dy, cv2.BORDER_REFLECT)
     mask = _shift(mask.astype(np.uint8), dx, dy, cv2.BORDER_CONSTANT).astype(bool)
+    if soft is not None:
+        soft = _shift(np.ascontiguousarray(soft), dx, dy, cv2.BORDER_CONSTANT)
     if rng.random() < 0.5:
         goal, current, mask = goal[:, ::-1], current[:, ::-1], mask[:, ::-1]
-    return goal, current, mask
+        soft = soft[:, ::-1] if soft is not None else None
+    return goal, current, mask, soft
 
 
-def resize(goal, current, mask, size: int):
-    """Images by pixel-area averaging, the mask by nearest neighbour (it stays a set of labels)."""
+def resize(goal, current, mask, size: int, soft=None):
+    """Images and soft targets by pixel-area averaging, the mask by nearest neighbour (it stays a set of labels)."""
     if goal.shape[:2] == (size, size):
-        return goal, current, mask
+        return goal, current, mask, soft
     area = lambda image: cv2.resize(np.ascontiguousarray(image), (size, size), interpolation=cv2.INTER_AREA)  # noqa: E731
     mask = cv2.resize(np.ascontiguousarray(mask, dtype=np.uint8), (size, size), interpolation=cv2.INTER_NEAREST).astype(bool)
-    return area(goal), area(current), mask
+    return area(goal), area(current), mask, area(soft) if soft is not None else None
 
 
 class RTDDataset(Dataset):
     """One split folder. ``augment`` turns on the training augmentations, drawn from
     (seed, epoch, index) so a run is repeatable; call ``set_epoch`` to vary them. ``size``
-    resizes every sample to size x size (after augmenting) for training at another size."""
+    resizes every sample to size x size (after augmenting) for training at another size.
+    ``soft_targets`` (rtd_edge.distill: uint8 [N, H, W], one map per sample) adds a third item,
+    the teacher's change probability [H, W] float32, augmented and resized with the mask."""
 
     def __init__(self, split_dir: str | Path, augment: bool = False, seed: int = 0, size: int | None = None):
         self.split_dir = Path(split_dir)
@@ -74,6 +81,7 @@ class RTDDataset(Dataset):
         self.seed = seed
         self.size = size
         self.epoch = 0
+        self.soft_targets: np.ndarray | None = None
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -81,12 +89,16 @@ class RTDDataset(Dataset):
     def __len__(self) -> int:
         return len(self.names)
 
-    def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
+    def __getitem__(self, index: int) -> tuple[torch.Tensor, ...]:
         goal, current, mask = load_sample(self.split_dir, self.names[index])
+        soft = self.soft_targets[index] if self.soft_targets is not None else None
         if self.augment:
             rng = np.random.default_rng([self.seed, self.epoch, index])
-            goal, current, mask = augment(rng, goal, current, mask)
+            goal, current, mask, soft = augment(rng, goal, current, mask, soft)
         if self.size is not None:
-            goal, current, mask = resize(goal, current, mask, self.size)
+            goal, current, mask, soft = resize(goal, current, mask, self.size, soft)
         x = torch.from_numpy(to_input(goal, current))
-        return x, torch.from_numpy(np.ascontiguousarray(mask).astype(np.int64))
+        y = torch.from_numpy(np.ascontiguousarray(mask).astype(np.int64))
+        if soft is None:
+            return x, y
+        return x, y, torch.from_numpy(np.ascontiguousarray(soft, dtype=np.float32) / LEVELS)

@@ -134,7 +134,7 @@ def _run_tasks(tasks: list[tuple[str, int]], out: Path, seed: int, workers: int)
     from tqdm import tqdm
 
     with tempfile.TemporaryDirectory(prefix="rtd-sim-assets-") as cache, \
-            tqdm(total=len(tasks), unit="sample", desc="make-dataset") as bar:
+            tqdm(total=len(tasks), unit="sample", desc="make-dataset", disable=None) as bar:  # a terminal only
         if workers == 1 or len(tasks) < 2:
             _init_worker(cache, str(out), seed)
             try:

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from rtd_edge.errors import InputError
-from rtd_edge.model_files import CHECKPOINT, ONNX, default_model_path, require_model
+from rtd_edge.model_files import CHECKPOINT, ONNX, default_model_path, model_path, require_model
 
 
 @dataclass(frozen=True)
@@ -66,10 +66,10 @@ def choose(backend: str = "auto", precision: str = "auto", kind: str = ONNX,
     """The backend and the precision that ``backend`` and ``precision`` (possibly ``auto``) mean for a
     model of ``kind`` on this machine, checked.
 
-    ``auto``: a checkpoint runs on torch; an ONNX model on OpenVINO where it is installed (it measured
-    faster than ONNX Runtime on both the float and the int8 graph), else on ONNX Runtime; in the
-    precision the backend computes fastest on this CPU (bfloat16 only where it is native: emulated,
-    it is slower than float32). Decided by what is installed and by CPU features, never by timing.
+    ``auto`` here is the fixed rule: a checkpoint runs on torch; an ONNX model on OpenVINO where it
+    is installed, else on ONNX Runtime; in the precision the backend computes fastest on this CPU
+    (bfloat16 only where it is native: emulated, it is slower than float32). ``open_detector``
+    measures instead where a model file is at hand (runtime/auto.py).
     """
     if backend not in CHOICES:
         raise InputError(f"--backend {backend!r}: choose from {', '.join(CHOICES)}")
@@ -94,15 +94,26 @@ def choose(backend: str = "auto", precision: str = "auto", kind: str = ONNX,
 
 def open_detector(model: str | Path | None = None, threads: int | None = None, backend: str = "auto",
                   precision: str = "auto"):
-    """A detector for ``model`` (None: the bundled one; an ONNX model or a checkpoint, told by its
-    bytes), on ``backend`` in ``precision``, as the CLI's --backend and --precision."""
+    """A detector for ``model`` (a bundled model's name, ``small`` or ``paper``; None: the default one;
+    else a path to an ONNX model or a checkpoint, told by its bytes), on ``backend`` in ``precision``,
+    as the CLI's --backend and --precision."""
     from rtd_edge.runtime.detector import check_threads
 
     check_threads(threads)
-    path = Path(model) if model is not None else default_model_path()
+    path = model_path(model) if model is not None else default_model_path()
     kind = require_model(path) if model is not None else ONNX
+    if backend == "auto" and precision == "auto" and kind == ONNX:
+        choice = auto_choice(path, threads)
+        backend, precision = choice.backend, choice.precision
     chosen, precision = choose(backend, precision, kind, str(path))
     return chosen.open(path, threads, precision)
+
+
+def auto_choice(path: Path, threads: int | None):
+    """What --backend auto runs the ONNX model ``path`` on, measured once per CPU and model (runtime/auto.py)."""
+    from rtd_edge.runtime.auto import auto_choice as measured
+
+    return measured(path, threads)
 
 
 def add_arguments(parser) -> None:
@@ -110,8 +121,8 @@ def add_arguments(parser) -> None:
     add_threads_argument(parser)
     parser.add_argument("--backend", choices=CHOICES, default="auto",
                         help="what runs the model; auto (the default): a checkpoint on torch, an .onnx model on "
-                             "openvino where the [openvino] extra is installed, else on onnxruntime (decided by "
-                             "what is installed and the CPU, not by timing)")
+                             "the backend and precision measured fastest for it on this CPU (once; cached, see "
+                             "README: Backends)")
     parser.add_argument("--precision", choices=PRECISION_CHOICES, default="auto",
                         help="what a float graph computes in: bfloat16 (openvino only) uses the CPU's AMX or "
                              "AVX512-BF16 and is not bit-exact; auto (the default): bfloat16 where the CPU has "

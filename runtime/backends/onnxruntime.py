@@ -16,6 +16,7 @@ from onnxruntime.capi.onnxruntime_pybind11_state import InvalidArgument, Invalid
 
 from rtd_edge.errors import InputError, RuntimeFailure, first_line
 from rtd_edge.model_files import ONNX, check_model_file, default_model_path, refuse_other_kind
+from rtd_edge.model_files import model_path as resolve_model   # Detector's argument is called model_path
 from rtd_edge.runtime.detector import PairDetector, check_threads, open_goal_cache
 from rtd_edge.runtime.model_info import read_model_info
 
@@ -31,15 +32,16 @@ def open_model(path: Path, threads: int | None, precision: str = "float32") -> P
 class Detector(PairDetector):
     """An rtd-edge ONNX model in one onnxruntime session on the CPU.
 
-    ``model_path`` defaults to the bundled model. ``threads`` sets the threads one inference
-    may use (default: onnxruntime's choice, one per physical core); the graph runs its nodes
+    ``model_path`` is a path or a bundled model's name (default: the default bundled model).
+    ``threads`` sets the threads one inference may use (default: onnxruntime's choice, one per
+    physical core); the graph runs its nodes
     one after another, so it uses no more. With the goal-caching graphs beside the model
     (``--goal-cache``, and in the bundle), ``encode_goal`` works.
     """
 
     def __init__(self, model_path: str | os.PathLike | None = None, threads: int | None = None):
         check_threads(threads)
-        self.model_path = Path(model_path) if model_path is not None else default_model_path()
+        self.model_path = resolve_model(model_path) if model_path is not None else default_model_path()
         self.session = open_session(self.model_path, threads)
         name = str(self.model_path)
         metadata = self.session.get_modelmeta().custom_metadata_map

@@ -1,0 +1,188 @@
+"""``--backend auto`` by measurement: which backend and precision run an ONNX model fastest on this CPU.
+
+The first time a model file is opened with ``--backend auto`` on a CPU, each candidate (every
+installed ONNX backend, in each precision it computes natively here) is opened and timed on a
+synthetic pair at the model's input size: its pair and its goal-cached path, a few runs each in
+turns, medians compared by their sum. The choice is cached in ``$RTD_EDGE_CACHE``
+(default ``$XDG_CACHE_HOME/rtd-edge``, else ``~/.cache/rtd-edge``) as one JSON file per
+(CPU, its speed features and cores, threads, model content, installed backend versions), written
+atomically, so two processes starting at once both end with a whole file; a file that does not
+parse is measured again and replaced. ``RTD_EDGE_AUTO=rule`` skips the measurement for the fixed
+rule (OpenVINO where installed, in its fastest native precision; else ONNX Runtime).
+Torch-free: the robot's runtime runs it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import statistics
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+FORMAT = "rtd-edge-auto/1"
+RUNS = 7          # timed runs per candidate and path, after WARMUP
+WARMUP = 2
+ROUNDS = 3        # the runs in blocks taken in turn, as rtd-edge bench does
+
+
+@dataclass
+class AutoChoice:
+    backend: str
+    precision: str
+    how: str                                   # "measured", "cached", "rule" or "only"
+    timings_ms: dict[str, list[float]] = field(default_factory=dict)   # "backend precision" -> [pair, cached]
+    cache_file: str | None = None
+
+    def reason(self) -> str:
+        """One line: what auto runs and why."""
+        if self.how in ("rule", "only"):
+            why = "the fixed rule: RTD_EDGE_AUTO=rule" if self.how == "rule" else "the only ONNX backend installed"
+            return f"auto runs {self.backend} {self.precision} ({why})"
+        figures = ", ".join(f"{name} {pair:.1f} / {cached:.1f}" for name, (pair, cached) in self.timings_ms.items())
+        when = "measured now" if self.how == "measured" else f"measured earlier, cached in {self.cache_file}"
+        return (f"auto runs {self.backend} {self.precision}: the fastest pair + goal-cached p50 here "
+                f"({figures} ms; {when})")
+
+
+def cache_folder() -> Path:
+    if os.environ.get("RTD_EDGE_CACHE"):
+        return Path(os.environ["RTD_EDGE_CACHE"])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "rtd-edge"
+
+
+def candidates() -> list[tuple[str, str]]:
+    """(backend, precision) of every installed ONNX backend, in each precision it computes natively here."""
+    from rtd_edge.model_files import ONNX
+    from rtd_edge.runtime.backends import BACKENDS, installed
+
+    found = []
+    for backend in BACKENDS.values():
+        if backend.reads == ONNX and installed(backend.name):
+            native = backend.native_precisions()
+            found += [(backend.name, p) for p in backend.precisions if p in native]
+    return found
+
+
+def cache_key(path: Path, threads: int | None) -> str:
+    """What the measurement depends on: the CPU, the threads, the model's bytes, the backends' versions."""
+    from importlib import metadata
+
+    from rtd_edge.runtime.cpu import cpu_features, cpu_model, physical_cores
+    from rtd_edge.contract import goal_cache_paths
+
+    digest = hashlib.sha256()
+    for file in (path, *goal_cache_paths(path)):
+        if file.is_file():
+            digest.update(file_digest(file).encode())
+    versions = {}
+    for package in ("onnxruntime", "openvino"):
+        try:
+            versions[package] = metadata.version(package)
+        except metadata.PackageNotFoundError:
+            pass
+    identity = {"cpu": cpu_model(), "features": cpu_features(), "cores": physical_cores(), "threads": threads,
+                "model": digest.hexdigest(), "versions": versions, "format": FORMAT}
+    return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:32]
+
+
+def file_digest(path: Path) -> str:
+    """sha256 of a file's bytes (a bundled model's tens of MB: about 0.1 s)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def read_cached(file: Path, allowed: list[tuple[str, str]]) -> AutoChoice | None:
+    """The cached choice, or None where there is none, it does not parse, or it names no candidate now."""
+    try:
+        record = json.loads(file.read_text())
+        choice = AutoChoice(**{k: record[k] for k in ("backend", "precision", "timings_ms")}, how="cached",
+                            cache_file=str(file))
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return choice if (choice.backend, choice.precision) in allowed and record.get("format") == FORMAT else None
+
+
+def write_cached(file: Path, choice: AutoChoice) -> None:
+    """Atomically (a temporary file in the same folder, then a rename); a cache that cannot be written is
+    no failure: the next process measures again."""
+    try:
+        file.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=file.parent, prefix=".auto-", suffix=".tmp")
+        with os.fdopen(fd, "w") as f:
+            json.dump({"format": FORMAT, **{k: v for k, v in asdict(choice).items() if k not in ("how", "cache_file")}},
+                      f, indent=1)
+        os.replace(tmp, file)
+    except OSError:
+        try:
+            os.unlink(tmp)
+        except (OSError, UnboundLocalError):
+            pass
+
+
+def measure(path: Path, threads: int | None, options: list[tuple[str, str]]) -> dict[str, list[float]]:
+    """Median ms of each candidate's pair and goal-cached path on a synthetic pair at the model's size."""
+    from rtd_edge.runtime.backends import BACKENDS
+
+    detectors = {f"{b} {p}": BACKENDS[b].open(path, threads, p) for b, p in options}
+    first = next(iter(detectors.values()))
+    height, width = first.info.input_size
+    rng = np.random.default_rng(0)
+    goal = rng.integers(0, 256, (height, width, 3), dtype=np.uint8)
+    current = goal.copy()
+    current[height // 4: height // 2, width // 4: width // 2] = 255 - current[height // 4: height // 2, width // 4: width // 2]
+    calls = {}
+    for name, detector in detectors.items():
+        features = detector.encode_goal(goal) if detector.caches_goals else goal
+        calls[name] = (lambda d=detector: d.detect(goal, current), lambda d=detector, f=features: d.detect(f, current))
+    times = {name: ([], []) for name in calls}
+    for name, fns in calls.items():
+        for fn in fns:
+            for _ in range(WARMUP):
+                fn()
+    for block in np.array_split(np.arange(RUNS), ROUNDS):
+        for name, fns in calls.items():
+            for fn, samples in zip(fns, times[name]):
+                for _ in block:
+                    start = time.perf_counter()
+                    fn()
+                    samples.append((time.perf_counter() - start) * 1e3)
+    return {name: [statistics.median(pair), statistics.median(cached)] for name, (pair, cached) in times.items()}
+
+
+def fixed_rule() -> tuple[str, str]:
+    """OpenVINO where installed, in its fastest native precision; else ONNX Runtime (backends.choose)."""
+    from rtd_edge.runtime.backends import choose
+
+    backend, precision = choose()
+    return backend.name, precision
+
+
+def auto_choice(path: Path, threads: int | None) -> AutoChoice:
+    """What ``--backend auto`` runs the ONNX model ``path`` on (see the module's docstring)."""
+    options = candidates()
+    if not options:
+        from rtd_edge.errors import InputError
+
+        raise InputError(f"{path}: no ONNX backend is installed (pip install rtd-edge)")
+    if os.environ.get("RTD_EDGE_AUTO") == "rule" or len(options) == 1:
+        return AutoChoice(*fixed_rule(), how="rule" if len(options) > 1 else "only")
+    file = cache_folder() / f"{cache_key(path, threads)}.json"
+    cached = read_cached(file, options)
+    if cached is not None:
+        return cached
+    timings = measure(path, threads, options)
+    best = min(timings, key=lambda name: sum(timings[name]))
+    backend, precision = best.split(" ")
+    choice = AutoChoice(backend, precision, "measured", timings, str(file))
+    write_cached(file, choice)
+    return choice
