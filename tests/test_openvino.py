@@ -1,5 +1,9 @@
 """The OpenVINO backend: the same ONNX file, the same pipeline, the same masks in float32."""
 
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -98,3 +102,16 @@ def test_detectors_closed_in_any_order_leave_the_signal_stack_usable(tiny_model)
     """)
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0 and done.stdout == "handled\n", (done.returncode, done.stderr[-500:])
+
+
+def test_no_run_sends_openvino_telemetry(tiny_model, tmp_path):
+    """OpenVINO's import sends a telemetry event (and writes ~/intel/stats) unless opted out: nothing of ours may."""
+    home = tmp_path / "home"
+    home.mkdir()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("OPENVINO_TELEMETRY")}
+    env.update(HOME=str(home), RTD_EDGE_AUTO="measure", RTD_EDGE_CACHE=str(tmp_path / "cache"))
+    for args in (["info", str(tiny_model)], ["bench", "--model", str(tiny_model), "--runs", "1", "--warmup", "0"]):
+        done = subprocess.run([sys.executable, "-m", "rtd_edge", *args], env=env, capture_output=True, text=True,
+                              timeout=300)
+        assert done.returncode == 0, done.stderr
+    assert not (home / "intel").exists(), sorted(p.name for p in (home / "intel").iterdir())

@@ -13,7 +13,8 @@ backend is one module and one line below.
 from __future__ import annotations
 
 import importlib
-from dataclasses import dataclass
+import os
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from rtd_edge.errors import InputError
@@ -28,6 +29,8 @@ class Backend:
     missing: str                  # the line to say where that package is not installed ({model}: the model)
     reads: str                    # the kind of model file it opens (model_files.ONNX or CHECKPOINT)
     precisions: tuple[str, ...]   # what --precision may ask of it, in the contract's words (float32, bfloat16)
+    # Set before its package is first imported (OpenVINO's import sends a telemetry event unless opted out).
+    environment: dict[str, str] = field(default_factory=dict)
 
     def native_precisions(self) -> tuple[str, ...]:
         return importlib.import_module(self.module).native_precisions()
@@ -42,7 +45,7 @@ BACKENDS = {backend.name: backend for backend in (
             "--backend onnxruntime needs onnxruntime (pip install rtd-edge)", ONNX, ("float32",)),
     Backend("openvino", "rtd_edge.runtime.backends.openvino", "openvino",
             "--backend openvino needs the [openvino] extra (pip install 'rtd-edge[openvino]')", ONNX,
-            ("float32", "bfloat16")),
+            ("float32", "bfloat16"), {"OPENVINO_TELEMETRY_OPTOUT": "1"}),
     # Torch code lives in rtd_edge/, outside the torch-free runtime.
     Backend("torch", "rtd_edge.torch_backend", "torch",
             "{model}: a PyTorch checkpoint needs the [train] extra (pip install 'rtd-edge[train]'); or export it "
@@ -54,8 +57,10 @@ PRECISION_CHOICES = ("auto", "float32", "bfloat16")   # --precision
 
 def installed(name: str) -> bool:
     """Whether the backend's package imports (imported, not looked up: a broken install is not one)."""
+    backend = BACKENDS[name]
+    os.environ.update(backend.environment)   # nothing leaves the machine: before the first import
     try:
-        importlib.import_module(BACKENDS[name].library)
+        importlib.import_module(backend.library)
     except ImportError:
         return False
     return True
