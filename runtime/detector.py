@@ -3,6 +3,7 @@ backend shares (runtime/backends/ holds the backends)."""
 
 from __future__ import annotations
 
+import numbers
 import os
 import time
 from dataclasses import dataclass, field
@@ -99,6 +100,18 @@ class PairDetector:
         self.backend = backend
         self._pair_logits = pair_logits
         self._goal_cache = goal_cache
+        self.closed = False
+
+    def close(self) -> None:
+        """Release the backend's sessions; the detector answers no more pairs (idempotent)."""
+        self._pair_logits = self._goal_cache = None
+        self.closed = True
+
+    def __enter__(self) -> "PairDetector":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     @property
     def runs_on(self) -> str:
@@ -116,6 +129,8 @@ class PairDetector:
 
     def encode_goal(self, goal: ImageSource) -> GoalFeatures:
         """The goal lane's maps, to pass to ``detect`` in place of the goal image."""
+        if self.closed:
+            raise InputError(f"{self.name}: this detector was closed")
         if self._goal_cache is None:
             raise InputError(f"{self.name}: no goal-lane graph beside it (export with --goal-cache)")
         x = preprocess(load_image(goal, "goal image"), self.info)
@@ -123,6 +138,8 @@ class PairDetector:
 
     def logits(self, goal: np.ndarray | GoalFeatures, current: np.ndarray) -> np.ndarray:
         """The backend alone on preprocessed inputs (e.g. for timing without pre- and postprocessing)."""
+        if self.closed:
+            raise InputError(f"{self.name}: this detector was closed")
         if not isinstance(goal, GoalFeatures):
             return self._pair_logits(goal, current)
         if goal.model != self.name or self._goal_cache is None:
@@ -184,9 +201,15 @@ def decide(
     return probability, mask
 
 
+def _is_integer(value) -> bool:
+    """An int or a numpy integer; not a bool."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_))
+
+
 def check_threshold(threshold: float | None) -> None:
-    if threshold is not None and not (0.0 <= threshold <= 1.0):
-        raise InputError(f"threshold must be between 0 and 1, got {threshold}")
+    is_number = isinstance(threshold, numbers.Real) and not isinstance(threshold, (bool, np.bool_))
+    if threshold is not None and not (is_number and 0.0 <= threshold <= 1.0):
+        raise InputError(f"threshold must be a number between 0 and 1 (None: argmax), got {threshold!r}")
 
 
 def available_cpus() -> int:
@@ -198,7 +221,7 @@ def available_cpus() -> int:
 
 
 def check_min_area(min_area: int) -> None:
-    if isinstance(min_area, bool) or not isinstance(min_area, int) or min_area < 0:
+    if not _is_integer(min_area) or min_area < 0:
         raise InputError(f"min_area must be a whole number of pixels, 0 or more, got {min_area!r}")
 
 
@@ -211,6 +234,6 @@ def check_threads(threads: int | None) -> None:
     if threads is None:
         return
     limit = available_cpus()
-    if isinstance(threads, bool) or not isinstance(threads, int) or not 1 <= threads <= limit:
+    if not _is_integer(threads) or not 1 <= threads <= limit:
         raise InputError(f"threads must be a positive integer up to {limit} (the CPUs this process may use), "
                          f"got {threads!r}")

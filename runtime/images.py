@@ -66,6 +66,8 @@ def load_image(source: ImageSource, name: str | None = None) -> np.ndarray:
     if isinstance(source, np.ndarray):
         return to_bgr8(source, name or "image")
     if isinstance(source, (str, os.PathLike)):
+        if not os.fspath(source):   # Path("") is ".": the folder, which would be the wrong complaint
+            raise InputError(f"{name or 'image'}: an empty path")
         return to_bgr8(read_image(source), str(source))
     raise InputError(f"{name or 'image'}: expected an image path or a numpy array, got {type(source).__name__}")
 

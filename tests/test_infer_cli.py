@@ -107,7 +107,7 @@ def test_a_bad_output_path_fails_before_touching_the_others(cli, pair, tiny_mode
 
 
 @pytest.mark.parametrize("args, fragments", [
-    (["--threshold", "1.5"], ["threshold must be between 0 and 1"]),
+    (["--threshold", "1.5"], ["threshold must be a number between 0 and 1"]),
     (["--threads", "0"], ["threads must be a positive integer"]),
     (["-o", "mask.jpg"], ["give it a .png name"]),
 ])

@@ -327,7 +327,7 @@ def test_threshold_differs_from_argmax_on_the_detector(detector, scene):
 def test_bad_settings_are_input_errors(tiny_model, detector, scene):
     goal, current, _ = scene
     for threshold in (-0.1, 1.5, float("nan")):
-        with pytest.raises(InputError, match="threshold must be between 0 and 1"):
+        with pytest.raises(InputError, match="threshold must be a number between 0 and 1"):
             detector.detect(goal, current, threshold=threshold)
     for threads in (0, -2, 1.5):
         with pytest.raises(InputError, match="threads must be a positive integer"):
@@ -475,3 +475,35 @@ def test_the_runtime_loads_each_piece_on_first_use():
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert done.stdout.splitlines() == ["[]", "False", "True rtd_edge.runtime.backends.onnxruntime"]
+
+
+def test_api_arguments_take_numpy_integers_and_refuse_booleans_and_strings(tiny_model, scene):
+    import numpy as np
+
+    from rtd_edge.errors import InputError
+    from rtd_edge.runtime import open_detector
+
+    goal, current, _ = scene
+    detector = open_detector(tiny_model, threads=np.int64(1))
+    assert detector.detect(goal, current, min_area=np.int64(10)).mask.shape == current.shape[:2]
+    assert detector.detect(goal, current, threshold=np.float32(0.5)).mask.any()
+    for bad in (True, "0.5"):
+        with pytest.raises(InputError, match="threshold must be a number between 0 and 1"):
+            detector.detect(goal, current, threshold=bad)
+    with pytest.raises(InputError, match="min_area"):
+        detector.detect(goal, current, min_area=np.bool_(True))
+    with pytest.raises(InputError, match="current image: an empty path"):
+        detector.detect(goal, "")
+
+
+def test_a_detector_closes_and_is_a_context_manager(tiny_model, scene):
+    from rtd_edge.errors import InputError
+    from rtd_edge.runtime import open_detector
+
+    goal, current, _ = scene
+    with open_detector(tiny_model, threads=1) as detector:
+        assert detector.detect(goal, current).mask.any()
+    assert detector.closed
+    with pytest.raises(InputError, match="this detector was closed"):
+        detector.detect(goal, current)
+    detector.close()   # twice is fine

@@ -62,6 +62,10 @@ class Detector(PairDetector):
         goal_cache = open_goal_cache(self.model_path, metadata, info.output, read, compile_graph)
         super().__init__(info, name, pair_logits, goal_cache, backend="onnxruntime")
 
+    def close(self) -> None:
+        super().close()
+        self.session = None
+
     def _run(self, session: ort.InferenceSession, outputs: list[str], feeds: dict) -> list[np.ndarray]:
         try:
             return session.run(outputs, feeds)
