@@ -409,3 +409,20 @@ def test_base_install_runs_onnx_and_explains_checkpoints(tmp_path, pair, tiny_mo
     assert torch_run.returncode == 2
     assert "Traceback" not in torch_run.stderr
     assert_one_line_error(torch_run.stderr, f"{checkpoint}: a PyTorch checkpoint needs the [train] extra", "ONNX")
+
+
+def test_odd_file_names_cannot_split_or_abort_the_output(tiny_model, tmp_path, scene):
+    goal, current, _ = scene
+    goals, nows = tmp_path / "goals", tmp_path / "nows"
+    for folder in (goals, nows):
+        folder.mkdir()
+        for name in ("a\nforged: 0 regions.png", "Ä.png"):
+            cv2.imwrite(str(folder / name), goal if folder == goals else current)
+    env = {**__import__("os").environ, "PYTHONIOENCODING": "ascii"}
+    done = subprocess.run([sys.executable, "-m", "rtd_edge", "infer", str(goals), str(nows), "--model",
+                           str(tiny_model), "-o", str(tmp_path / "masks")], capture_output=True, text=True,
+                          env=env, timeout=120)
+    assert done.returncode == 0, done.stderr
+    lines = done.stdout.splitlines()
+    assert len(lines) == 3 and lines[0].startswith("a\\nforged: 0 regions.png: ") and lines[1].startswith("\\xc4.png: ")
+    assert sorted(p.name for p in (tmp_path / "masks").iterdir()) == sorted(["a\nforged: 0 regions.png", "Ä.png"])

@@ -97,6 +97,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    for stream in (sys.stdout, sys.stderr):   # a name the terminal's encoding lacks prints as \xNN, not a crash
+        if hasattr(stream, "reconfigure"):
+            stream.reconfigure(errors="backslashreplace")
     parser = build_parser()
     args = parser.parse_args(argv)
     previous_sigterm = _sigterm_raises()
@@ -128,8 +131,14 @@ def fail(args: argparse.Namespace, message: str, exit_code: int) -> int:
     """One line on stderr (after the traceback with --debug); the exit code is the same either way."""
     if args.debug:
         traceback.print_exc()
-    print(f"rtd-edge {args.command}: {message}", file=sys.stderr)
+    print(f"rtd-edge {args.command}: {printable(message)}", file=sys.stderr)
     return exit_code
+
+
+def printable(text: str) -> str:
+    """``text`` fit for one line of output: control characters escaped (a file name with a newline
+    would split a result line in two, or forge one)."""
+    return "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in text)
 
 
 def stdout_closed() -> int:

@@ -31,7 +31,7 @@ from typing import Callable
 from rtd_edge.model_files import files_read_by
 from rtd_edge.runtime.backends import add_arguments, open_detector
 from rtd_edge.errors import InputError, RuntimeFailure
-from rtd_edge.cli import model_argument
+from rtd_edge.cli import model_argument, printable
 
 STDIO = Path("-")   # GOAL or CUR from stdin, the mask (-o) to stdout
 
@@ -157,7 +157,8 @@ def _run_folders(args: argparse.Namespace, outputs: Outputs) -> int:
                          f"by name, or one goal image and a folder)")
     names, unpaired = pair_names(goal_dir, current_dir)
     for path, other in unpaired:
-        print(f"rtd-edge infer: warning: {path} has no file of the same name in {other}", file=sys.stderr)
+        print(f"rtd-edge infer: warning: {printable(str(path))} has no file of the same name in "
+              f"{printable(str(other))}", file=sys.stderr)
     if not names:
         raise InputError(f"no file name is in both {goal_dir} and {current_dir}")
     _check_output_folders(outputs, (goal_dir, current_dir), names, files_read_by(args.model))
@@ -239,10 +240,10 @@ def _detect_each(args: argparse.Namespace, detector, outputs: Outputs, current_d
                   model=detector.name, threshold=args.threshold, min_area=args.min_area)
             times.append(sum(result.timings.values()))
             if not args.quiet:
-                tqdm.write(f"{name}: {summary(result)}{saved_to(written)}", file=sys.stdout)
+                tqdm.write(f"{printable(name)}: {summary(result)}{saved_to(written)}", file=sys.stdout)
         except (InputError, RuntimeFailure) as err:
             failures.append(err)
-            tqdm.write(f"rtd-edge infer: warning: skipped {name}: {err}", file=sys.stderr)
+            tqdm.write(printable(f"rtd-edge infer: warning: skipped {name}: {err}"), file=sys.stderr)
     return times, failures
 
 
@@ -283,7 +284,7 @@ def summary(result) -> str:
 def saved_to(outputs: Outputs) -> str:
     """The end of a pair's line: where its results went (nothing where none was asked for)."""
     paths = ["stdout" if path == STDIO else str(path) for path in outputs.given().values()]
-    return f"; saved to {', '.join(paths)}" if paths else ""
+    return f"; saved to {printable(', '.join(paths))}" if paths else ""
 
 
 def _save(outputs: Outputs, current_image, result, **report_extra) -> None:
