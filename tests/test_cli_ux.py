@@ -74,7 +74,7 @@ def test_folder_mode_prints_one_line_per_pair_with_its_files(cli, folders, tiny_
     code, out, err = cli(*folders, "--model", tiny_model, "-o", masks)
     assert code == 0, err
     lines = out.splitlines()
-    assert len(lines) == 2
+    assert len(lines) == 3 and lines[2].startswith("2 pairs, ")     # then the totals
     for line, name in zip(lines, ("a", "b")):
         assert re.fullmatch(f"{name}.png: " + SUMMARY + re.escape(f"; saved to {masks / (name + '.png')}"), line)
     code, out, _ = cli(*folders, "--model", tiny_model, "-o", masks, "-q")
