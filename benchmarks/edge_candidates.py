@@ -4,7 +4,7 @@
 
 Each candidate is a named ``RTDConfig`` (below): the same code as the paper model, other widths,
 depths, correlation radius and input size. For each, random weights are exported with
-``--goal-cache`` into DIR/NAME/ (reused by later runs) and the table reports parameters,
+``--goal-cache`` into DIR/NAME-CONFIGHASH/ (reused by later runs) and the table reports parameters,
 multiply-adds (counted), the operators of the pair and detect-from-goal graphs, and the
 end-to-end p50 of the pair and of the goal-cached path on every installed float32 backend,
 timed interleaved like ``rtd-edge bench``. Latency does not depend on the weights' values, so
@@ -14,13 +14,15 @@ the figures hold for the trained network. Run on a quiet machine; compare within
 from __future__ import annotations
 
 import argparse
+import hashlib
 import sys
 from pathlib import Path
 
 from rtd_edge.config import VARIANTS, RTDConfig
 from rtd_edge.errors import InputError
 
-# Fields that differ from the paper's RTDConfig; "small" is the shipped edge network.
+# Fields that differ from the paper's RTDConfig; "small" is the shipped edge network (half width, depth 1,
+# radius 8, patch 8 at 256x256).
 CANDIDATES = {
     "paper-128": {"input_size": (128, 128)},
     "half-128": {"embed_dims": (32, 64, 160, 256), "fusion_dims": (32, 64, 160), "bottleneck_dim": 256,
@@ -40,9 +42,6 @@ CANDIDATES = {
     "half-d1-r8-p8-192": {"embed_dims": (32, 64, 160, 256), "fusion_dims": (32, 64, 160), "bottleneck_dim": 256,
                           "decoder_dims": (160, 64, 32, 16), "mlp_ratios": (4, 4, 4, 4), "patch_size": 8,
                           "serial_depths": (1, 1, 1, 1), "corr_max_displacement": 8, "input_size": (192, 192)},
-    "half-d1-r8-p8-256": {"embed_dims": (32, 64, 160, 256), "fusion_dims": (32, 64, 160), "bottleneck_dim": 256,
-                          "decoder_dims": (160, 64, 32, 16), "mlp_ratios": (4, 4, 4, 4), "patch_size": 8,
-                          "serial_depths": (1, 1, 1, 1), "corr_max_displacement": 8, "input_size": (256, 256)},
     "half-d1-r8-w1-128": {"embed_dims": (32, 64, 160, 256), "fusion_dims": (32, 64, 160), "bottleneck_dim": 256,
                           "decoder_dims": (160, 64, 32, 16), "mlp_ratios": (4, 4, 4, 4), "crpe_window": ((3, 8),),
                           "serial_depths": (1, 1, 1, 1), "corr_max_displacement": 8, "input_size": (128, 128)},
@@ -62,7 +61,7 @@ def candidate_config(name: str) -> RTDConfig:
 
 
 def export_candidate(name: str, work: Path, log) -> tuple[Path, dict]:
-    """DIR/NAME/model.onnx with its goal-caching graphs (random weights, seed 0), and its costs."""
+    """DIR/NAME-CONFIGHASH/model.onnx with its goal-caching graphs (random weights, seed 0), and its costs."""
     import onnx
     import torch
 
@@ -75,7 +74,7 @@ def export_candidate(name: str, work: Path, log) -> tuple[Path, dict]:
     torch.manual_seed(0)
     cfg = candidate_config(name)
     model = RTDNet(cfg).eval()
-    folder = work / name
+    folder = work / f"{name}-{hashlib.sha256(cfg.to_json().encode()).hexdigest()[:8]}"   # a changed config: anew
     path = folder / "model.onnx"
     if not all(p.is_file() for p in (path, *contract.goal_cache_paths(path))):
         folder.mkdir(parents=True, exist_ok=True)

@@ -18,6 +18,7 @@ import hashlib
 import json
 import os
 import statistics
+import sys
 import tempfile
 import time
 from dataclasses import asdict, dataclass, field
@@ -180,6 +181,9 @@ def auto_choice(path: Path, threads: int | None) -> AutoChoice:
     cached = read_cached(file, options)
     if cached is not None:
         return cached
+    if sys.stderr.isatty():   # a person waiting: say why the first run takes seconds longer
+        print(f"rtd-edge: timing {', '.join(' '.join(o) for o in options)} on {path.name} to choose --backend auto "
+              f"(once per CPU and model; cached in {file.parent})", file=sys.stderr)
     timings = measure(path, threads, options)
     best = min(timings, key=lambda name: sum(timings[name]))
     backend, precision = best.split(" ")

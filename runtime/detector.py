@@ -33,7 +33,7 @@ class DetectionResult:
 
     def to_dict(self) -> dict:
         return {
-            "image_size": list(self.mask.shape),
+            "image_size": {"width": self.mask.shape[1], "height": self.mask.shape[0]},   # docs/infer-json.md
             "changed_fraction": self.changed_fraction,
             "regions": [region.to_dict() for region in self.regions],
             "timings_ms": dict(self.timings),

@@ -358,7 +358,7 @@ def test_outputs_round_trip(detector, scene, tmp_path):
 
     save_report(tmp_path / "r.json", result, goal="g.png")
     report = json.loads((tmp_path / "r.json").read_text())
-    assert report["goal"] == "g.png" and report["image_size"] == [384, 512]
+    assert report["goal"] == "g.png" and report["image_size"] == {"width": 512, "height": 384}
     assert [r["bbox"] for r in report["regions"]] == [list(r.bbox) for r in result.regions]
     assert set(report["timings_ms"]) == {"preprocess", "inference", "postprocess"}
 
