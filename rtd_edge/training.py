@@ -32,7 +32,7 @@ from torch.utils.data import DataLoader, Sampler, Subset
 from torch.utils.data.distributed import DistributedSampler
 from tqdm import tqdm
 
-from rtd_edge.checkpoint import load_model, read_checkpoint, save_checkpoint
+from rtd_edge.checkpoint import load_model, read_checkpoint, save_checkpoint, sha256_of
 from rtd_edge.config import RTDConfig
 from rtd_edge.data import RTDDataset
 from rtd_edge.errors import InputError, RuntimeFailure, first_line
@@ -212,6 +212,11 @@ def dataset_identity(data: Path) -> dict:
     except (OSError, ValueError):
         pass
     return info
+
+
+def file_identity(path: Path) -> dict:
+    """What identifies a file a run started from (its name and content), not where it lay."""
+    return {"file": path.name, "sha256": sha256_of(path)}
 
 
 class ResumableSampler(Sampler):
@@ -504,7 +509,8 @@ def _end_epoch(s, d, epoch, model, val_loader, device, bf16, optimizer, progress
         save_checkpoint(out / "best.pt", model, meta={
             "variant": s.variant, "recipe": s.recipe, "epoch": epoch + 1, "data": dataset_identity(data),
             "metrics": {k: row[k] for k in ("val_loss", "val_miou", "val_f1")}, "select": s.select,
-            "size": s.size, "init": s.init, "teacher": s.teacher and teacher_identity(Path(s.teacher)),
+            "size": s.size, "init": s.init and file_identity(Path(s.init)),
+            "teacher": s.teacher and teacher_identity(Path(s.teacher)),
             "distill_weight": s.distill_weight if s.teacher else None, "samples_seen": progress["samples_seen"],
             "train_wall_s": round(progress["wall_s"], 1), "train_cpu_s": round(progress["cpu_s"], 1),
             "hardware": torch.cuda.get_device_name() if device.type == "cuda" else "cpu",

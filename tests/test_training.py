@@ -76,6 +76,8 @@ def test_init_starts_from_another_runs_weights(toy_dataset, tmp_path):
     first, second = tmp_path / "first", tmp_path / "second"
     assert train(toy_dataset, first, "--epochs", "1", "--recipe", "cpu", "--size", "64") == 0
     assert train(toy_dataset, second, "--epochs", "1", "--init", first / "best.pt", "--lr", "1e-12") == 0
+    init = load_checkpoint(second / "best.pt").meta["init"]
+    assert init["file"] == "best.pt" and len(init["sha256"]) == 64 and str(tmp_path) not in str(init)
     a, b = (dict(load_model(run / "best.pt").named_parameters()) for run in (first, second))
     # With lr 1e-12 the parameters barely move (BatchNorm's running statistics do, so they are
     # left out): the second run started from the first's weights.

@@ -18,9 +18,11 @@ def test_base_install_from_the_wheel_runs_the_bundled_model(tmp_path):
     wheel = next(wheels.glob("rtd_edge-*.whl"))
     with zipfile.ZipFile(wheel) as archive:
         models = {Path(i.filename).name: i.file_size for i in archive.infolist() if "/models/" in i.filename}
-    # the bundle: int8 pair graph and the float goal-caching graphs; no torch weights, within 80 MB
-    assert sorted(models) == ["default.detect.onnx", "default.goal.onnx", "default.onnx"]
-    assert sum(models.values()) <= 80_000_000
+    # both bundled models' graphs (paper: int8 pair graph and the float goal-caching graphs; small: its
+    # float graphs), no torch weights, within 100 MB (the lean model store is to bring this down)
+    assert sorted(models) == ["default.detect.onnx", "default.goal.onnx", "default.onnx",
+                              "small.detect.onnx", "small.goal.onnx", "small.onnx"]
+    assert sum(models.values()) <= 100_000_000
     env_dir = tmp_path / "robot"
     venv.create(env_dir, with_pip=True)
     python = env_dir / "bin" / "python"
@@ -36,6 +38,9 @@ def test_base_install_from_the_wheel_runs_the_bundled_model(tmp_path):
     written = cv2.imread(str(mask), cv2.IMREAD_UNCHANGED)
     assert written.ndim == 2 and set(written.ravel().tolist()) <= {0, 255}
     assert "on onnxruntime int8; saved to" in done.stdout   # no OpenVINO in the base install
+    small = subprocess.run([str(env_dir / "bin" / "rtd-edge"), "infer", str(examples[0][0]), str(examples[1][0]),
+                            "--model", "small"], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert small.returncode == 0 and "on onnxruntime float32" in small.stdout, small.stderr   # the edge model by name
     # goal caching on the bundled model, torch-free: the goal encoded once, then the current lane alone
     script = ("from rtd_edge.runtime import Detector; import sys; d = Detector(); "
               "f = d.encode_goal(sys.argv[1]); r = d.detect(f, sys.argv[2]); print(r.ran_on, r.mask.shape)")
