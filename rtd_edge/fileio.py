@@ -56,6 +56,21 @@ def check_output_path(path: str | os.PathLike) -> Path:
     return path
 
 
+# What _new_temp adds to a name: ".NAME.PID.XXXXXXXX.tmp" + the suffix (mkstemp's 8 random characters,
+# a process id of at most 7 digits).
+TEMP_NAME_OVERHEAD = len("..1234567.abcdefgh.tmp")
+NAME_MAX = 255   # bytes of one path component on Linux, macOS and Windows file systems alike
+
+
+def check_name_length(path: Path) -> None:
+    """Refuse before any work a name whose temporary file the file system could not create."""
+    name_bytes = len(os.fsencode(path.name))
+    longest = NAME_MAX - TEMP_NAME_OVERHEAD - len(os.fsencode(path.suffix))
+    if name_bytes > longest:
+        raise InputError(f"{path.name[:40]}...: file name too long ({name_bytes} bytes; at most {longest}, "
+                         "as it is first written under a longer temporary name)")
+
+
 def check_output_folder(folder: str | os.PathLike) -> Path:
     """Fail early when ``folder`` is no folder, or neither it nor the folder it would be made in is writable."""
     folder = Path(folder)
@@ -94,6 +109,7 @@ def check_outputs(files: Iterable[str | os.PathLike] = (), folders: Iterable[str
         check_output_folder(folder)
     made_later = {os.path.realpath(f) for f in folders if not f.exists()}
     for path in files:
+        check_name_length(path)
         if real_parent(path.parent) not in made_later:
             check_output_path(path)
     for folder in {p.parent for p in files} | set(folders):

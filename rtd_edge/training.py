@@ -1,7 +1,8 @@
 """``rtd-edge train``: a recipe (rtd_edge/recipes.py), resumable to the step, on a CPU, a GPU,
 or several processes.
 
-Loss: cross-entropy + soft Dice; optimizer Adam; batch 16. ``--recipe paper`` is the authors'
+Loss: cross-entropy + soft Dice (with ``--teacher``, plus the KL divergence to a teacher's soft
+targets: rtd_edge/distill.py); optimizer Adam; batch 16. ``--recipe paper`` is the authors'
 released code (learning rate 1e-4 with its linear decay, dropout 0.1, 256x256, early stopping
 after 5 epochs without a lower validation loss); ``--recipe cpu`` is the small-budget recipe
 this project measured (warm-up plus cosine at 1e-3, no dropout, 128x128, best validation mIoU).
@@ -461,7 +462,8 @@ def _train(s: TrainSettings, resume: bool, d: Distributed, new_lr: float | None 
             if s.stop_after_steps is not None and steps_this_call >= s.stop_after_steps:
                 summary["stopped"] = "step limit"
                 break
-            x, y, soft = (t.to(device) for t in batch) if len(batch) == 3 else (*(t.to(device) for t in batch), None)
+            batch = [t.to(device) for t in batch]
+            x, y, soft = batch if len(batch) == 3 else (*batch, None)   # soft: the teacher's, with --teacher
             loss = float(training_step(net, optimizer, x, y, device, bf16, soft, s.distill_weight))
             # The weights are already updated from it: nothing is saved, so state.pt stays as it was.
             if d.any_flag(not math.isfinite(loss)):

@@ -42,11 +42,44 @@ def render_overlay(image: np.ndarray, result: DetectionResult) -> np.ndarray:
     tinted = cv2.addWeighted(image, 1.0 - TINT_ALPHA, np.full_like(image, TINT_BGR), TINT_ALPHA, 0.0)
     overlay = np.where(result.mask[:, :, None], tinted, image)
     style = LabelStyle.for_image(image.shape[:2])
-    for number, region in enumerate(result.regions, start=1):
-        x, y, w, h = region.bbox
+    boxes = [region.bbox for region in result.regions]
+    texts = [region_label(number, region) for number, region in enumerate(result.regions, start=1)]
+    for x, y, w, h in boxes:
         cv2.rectangle(overlay, (x, y), (x + w - 1, y + h - 1), BOX_BGR, style.thickness)
-        _draw_label(overlay, region_label(number, region), (x, y), style)
+    sizes = [style.label_size(text) for text in texts]
+    for text, (x, top) in zip(texts, place_labels(boxes, sizes, image.shape[:2])):
+        _draw_label(overlay, text, (x, top), style)
     return overlay
+
+
+Rect = tuple[int, int, int, int]   # x, y, width, height
+
+
+def place_labels(boxes: list[Rect], sizes: list[tuple[int, int]], shape: tuple[int, int]) -> list[tuple[int, int]]:
+    """The top-left corner of each box's label: inside the image, over no other label and off its own box.
+
+    Tried in turn, largest region first: above the box's left end, below it, above and below its
+    right end, then stacked further above and below; the first spot that collides with nothing
+    placed so far wins (where none is free, the first that fits the image).
+    """
+    height, width = shape
+    placed: list[Rect] = []
+    corners = []
+    for (x, y, w, h), (label_w, label_h) in zip(boxes, sizes):
+        spots = [(x, y - label_h), (x, y + h), (x + w - label_w, y - label_h), (x + w - label_w, y + h)]
+        spots += [(x, y - label_h * k) for k in range(2, 6)] + [(x, y + h + label_h * (k - 1)) for k in range(2, 6)]
+        inside = [(min(max(sx, 0), max(width - label_w, 0)), min(max(sy, 0), max(height - label_h, 0)))
+                  for sx, sy in spots]
+        free = [c for c in inside if not any(_overlap((*c, label_w, label_h), r) for r in placed)]
+        clear = [c for c in free if not _overlap((*c, label_w, label_h), (x, y, w, h))]
+        corner = (clear or free or inside)[0]
+        placed.append((*corner, label_w, label_h))
+        corners.append(corner)
+    return corners
+
+
+def _overlap(a: Rect, b: Rect) -> bool:
+    return a[0] < b[0] + b[2] and b[0] < a[0] + a[2] and a[1] < b[1] + b[3] and b[1] < a[1] + a[3]
 
 
 def region_label(number: int, region) -> str:
@@ -61,6 +94,11 @@ class LabelStyle:
     thickness: int
     font_scale: float
 
+    def label_size(self, text: str) -> tuple[int, int]:
+        """(width, height) of ``text``'s filled label box, in pixels."""
+        (text_w, text_h), baseline = cv2.getTextSize(text, FONT, self.font_scale, self.thickness)
+        return text_w + 3, text_h + baseline + 2
+
     @classmethod
     def for_image(cls, shape: tuple[int, int]) -> "LabelStyle":
         # About 1 pixel of line per 256 of the shorter side, so boxes stay visible on large images;
@@ -70,12 +108,11 @@ class LabelStyle:
 
 
 def _draw_label(overlay: np.ndarray, text: str, corner: tuple[int, int], style: LabelStyle) -> None:
-    """``text`` on a filled box above ``corner`` (below it where the top edge leaves no room)."""
-    (text_w, text_h), baseline = cv2.getTextSize(text, FONT, style.font_scale, style.thickness)
-    x, y = corner
-    height = text_h + baseline + 2
-    top = y - height if y >= height else y
-    cv2.rectangle(overlay, (x, top), (x + text_w + 2, top + height - 1), BOX_BGR, cv2.FILLED)
+    """``text`` on a filled box whose top-left corner is ``corner`` (see place_labels)."""
+    (_, text_h), _ = cv2.getTextSize(text, FONT, style.font_scale, style.thickness)
+    label_w, label_h = style.label_size(text)
+    x, top = corner
+    cv2.rectangle(overlay, (x, top), (x + label_w - 1, top + label_h - 1), BOX_BGR, cv2.FILLED)
     cv2.putText(overlay, text, (x + 1, top + text_h + 1), FONT, style.font_scale, LABEL_BGR, style.thickness,
                 cv2.LINE_AA)
 

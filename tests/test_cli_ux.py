@@ -415,3 +415,31 @@ def test_info_json_prints_or_writes_a_file(tiny_model, tmp_path, capsys):
     assert json.loads(capsys.readouterr().out) == printed
     assert rtd_edge.cli.main(["info", str(tiny_model), "--json", str(tiny_model)]) == 2   # never over its input
     assert "is an input" in capsys.readouterr().err
+
+
+def test_labels_of_close_regions_do_not_cover_each_other_or_their_own_box():
+    from rtd_edge.runtime.outputs import place_labels
+
+    style = LabelStyle.for_image((300, 451))
+    # five boxes side by side and stacked, 6 pixels apart (the newcomer's 451x300 photo had such a cluster)
+    boxes = [(100 + 40 * i, 120, 30, 20) for i in range(3)] + [(100, 146, 30, 20), (140, 146, 30, 20)]
+    sizes = [style.label_size(f"{i + 1} 0.87") for i in range(len(boxes))]
+    corners = place_labels(boxes, sizes, (300, 451))
+    rects = [(*c, w, h) for c, (w, h) in zip(corners, sizes)]
+    for i, a in enumerate(rects):
+        assert 0 <= a[0] and a[0] + a[2] <= 451 and 0 <= a[1] and a[1] + a[3] <= 300
+        assert not any(overlapping(a, b) for b in rects[i + 1:]), (i, rects)
+        assert not overlapping(a, boxes[i])
+
+
+def test_a_label_at_the_images_edge_stays_inside_it():
+    from rtd_edge.runtime.outputs import place_labels
+
+    style = LabelStyle.for_image((64, 96))
+    size = style.label_size("1 0.99")
+    (x, y), = place_labels([(90, 0, 6, 10)], [size], (64, 96))
+    assert x + size[0] <= 96 and y >= 10        # right-aligned into the image, below the box at the top edge
+
+
+def overlapping(a, b) -> bool:
+    return a[0] < b[0] + b[2] and b[0] < a[0] + a[2] and a[1] < b[1] + b[3] and b[1] < a[1] + a[3]

@@ -333,3 +333,18 @@ def test_temporary_files_carry_the_pid_of_their_writer(tmp_path):
 
     with atomic_path(tmp_path / "r.json") as tmp:
         assert tmp.name.startswith(f".r.json.{os.getpid()}.") and tmp.name.endswith(".tmp.json")
+
+
+def test_an_output_name_too_long_for_its_temporary_file_is_refused_before_the_work(tmp_path, capsys):
+    import rtd_edge.cli
+    from rtd_edge.fileio import NAME_MAX, TEMP_NAME_OVERHEAD
+
+    longest = NAME_MAX - TEMP_NAME_OVERHEAD - len(".png")
+    goal = tmp_path / "g.png"
+    cv2.imwrite(str(goal), np.zeros((32, 32, 3), np.uint8))
+    for stem_length in (244, 304):   # legal but too long for the temporary name; past NAME_MAX itself
+        target = tmp_path / ("m" * (stem_length - 4) + ".png")
+        code = rtd_edge.cli.main(["infer", str(goal), str(goal), "-o", str(target)])
+        err = capsys.readouterr().err
+        assert code == 2 and "file name too long" in err and f"at most {longest}" in err, err
+        assert "internal error" not in err and len(list(tmp_path.iterdir())) == 1

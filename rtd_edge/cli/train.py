@@ -18,7 +18,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "out take the recipe's value.")
     p.add_argument("--data", required=True, help="dataset folder with train/ and valid/ splits")
     p.add_argument("-o", "--out", required=True, help="run folder: state.pt, best.pt, log.jsonl, curves.png")
-    p.add_argument("--variant", choices=list(VARIANTS), default="paper", help="the paper's Table 2 variants")
+    p.add_argument("--variant", choices=list(VARIANTS), default="paper",
+                   help="the network: the paper's, its Table 2 ablations, or small (the edge network)")
     p.add_argument("--recipe", choices=list(RECIPES), default="paper",
                    help="learning rate, schedule, dropout, size and selection (rtd_edge/recipes.py)")
     p.add_argument("--epochs", type=int, default=100, help="epochs in all (the cosine schedule spans them)")
