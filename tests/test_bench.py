@@ -54,3 +54,17 @@ def test_configurations_are_timed_in_turns():
     # warm-up once each, then blocks of 3 and 2 runs, each configuration in turn
     assert "".join(calls) == "ab" + "aaabbb" + "aabb"
     assert [s.runs for s in stats] == [5, 5] and all(s.p50_ms <= s.p99_ms for s in stats)
+
+
+def test_the_table_names_each_rows_thread_count_and_aligns_long_names():
+    from rtd_edge.benchmarks.latency import Result, Stats, table
+    from rtd_edge.runtime.cpu import physical_cores
+
+    stats = Stats(10.0, 11.0, 12.0, 10.5, 100.0, 5)
+    rows = [Result("paper openvino float32, goal cached, a long name", "openvino", "float32", None, stats, stats,
+                   default=True, model="paper"),
+            Result("small onnxruntime float32", "onnxruntime", "float32", 2, stats, stats, model="small")]
+    lines = table(rows).splitlines()
+    assert len({len(line) for line in lines[:1] + lines[2:4]}) == 1        # header and rows align
+    threads_column = [line.split()[-10] for line in lines[2:4]]    # nine numeric columns follow thr
+    assert threads_column == [str(physical_cores() or "-"), "2"] and "all" not in lines[2]
