@@ -34,7 +34,7 @@ def export_at(checkpoint: Path, data: Path, work: Path, size: int, layout: str, 
     it times ONNX Runtime in float32, not int8; OpenVINO and the accuracy on it are the same.
     """
     from rtd_edge import contract
-    from rtd_edge.checkpoint import sha256_of
+    from rtd_edge.inputs import sha256_of
     from rtd_edge.export.bundle import export_bundle
     from rtd_edge.export.onnx_export import export_onnx
     from rtd_edge.runtime import Detector

@@ -20,7 +20,8 @@ import torch
 
 from rtd_edge import contract
 from rtd_edge.contract import DEFAULT_OPSET, MIN_OPSET
-from rtd_edge.checkpoint import build_model, load_checkpoint, sha256_of
+from rtd_edge.checkpoint import build_model, load_checkpoint
+from rtd_edge.inputs import sha256_of
 from rtd_edge.config import RTDConfig
 from rtd_edge.errors import InputError, RuntimeFailure, first_line
 from rtd_edge.fileio import OutputSet, atomic_path, check_outputs

@@ -13,13 +13,11 @@ code can run:
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import pickle
 import re
 from importlib import resources
-from pathlib import Path
 from typing import Any
 
 import torch
@@ -159,14 +157,6 @@ def read_checkpoint(path: str | os.PathLike) -> Any:
         raise InputError(f"{path}: not a PyTorch checkpoint ({first_line(err)})") from None
     except Exception as err:  # torch.load fails on junk bytes in many ways (IndexError, EOFError, ...)
         raise InputError(f"{path}: not a PyTorch checkpoint ({first_line(err)})") from None
-
-
-def sha256_of(path: str | os.PathLike) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 class LoadedCheckpoint:

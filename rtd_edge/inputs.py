@@ -7,6 +7,7 @@ also checks what it opened, so that a path swapped for a FIFO after the check ca
 
 from __future__ import annotations
 
+import hashlib
 import os
 import stat
 from pathlib import Path
@@ -71,3 +72,12 @@ def _check_mode(path: Path, mode: int) -> None:
     if stat.S_ISREG(mode):
         return
     raise NotARegularFile(path, next((words for test, words in _KINDS if test(mode)), "is not a regular file"))
+
+
+def sha256_of(path: str | os.PathLike) -> str:
+    """The SHA-256 of a file's bytes, read in 1 MiB chunks (a model's tens of MB: about 0.1 s)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()

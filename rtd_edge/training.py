@@ -33,12 +33,12 @@ from torch.utils.data import DataLoader, Sampler, Subset
 from torch.utils.data.distributed import DistributedSampler
 from tqdm import tqdm
 
-from rtd_edge.checkpoint import load_model, read_checkpoint, save_checkpoint, sha256_of
+from rtd_edge.checkpoint import load_model, read_checkpoint, save_checkpoint
 from rtd_edge.config import RTDConfig
 from rtd_edge.data import RTDDataset
 from rtd_edge.errors import InputError, RuntimeFailure, first_line
 from rtd_edge.fileio import atomic_path, make_output_folder, write_text_atomic
-from rtd_edge.inputs import open_regular_file
+from rtd_edge.inputs import open_regular_file, sha256_of
 from rtd_edge.distill import open_soft_targets, teacher_identity
 from rtd_edge.losses import distillation_loss, rtd_loss
 from rtd_edge.metrics import Metrics

@@ -77,11 +77,12 @@ def cache_key(path: Path, threads: int | None) -> str:
 
     from rtd_edge.runtime.cpu import cpu_features, cpu_model, physical_cores
     from rtd_edge.contract import goal_cache_paths
+    from rtd_edge.inputs import sha256_of
 
     digest = hashlib.sha256()
     for file in (path, *goal_cache_paths(path)):
         if file.is_file():
-            digest.update(file_digest(file).encode())
+            digest.update(sha256_of(file).encode())
     versions = {}
     for package in ("onnxruntime", "openvino"):
         try:
@@ -91,15 +92,6 @@ def cache_key(path: Path, threads: int | None) -> str:
     identity = {"cpu": cpu_model(), "features": cpu_features(), "cores": physical_cores(), "threads": threads,
                 "model": digest.hexdigest(), "versions": versions, "format": FORMAT}
     return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:32]
-
-
-def file_digest(path: Path) -> str:
-    """sha256 of a file's bytes (a bundled model's tens of MB: about 0.1 s)."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def read_cached(file: Path, allowed: list[tuple[str, str]]) -> AutoChoice | None:

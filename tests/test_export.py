@@ -16,7 +16,8 @@ import torch
 import rtd_edge.cli
 from reference_fixture import CURRENT, EXPECTED_LOGITS, GOAL, authors_checkpoint  # noqa: F401
 from rtd_edge import contract
-from rtd_edge.checkpoint import load_model, save_checkpoint, sha256_of
+from rtd_edge.checkpoint import load_model, save_checkpoint
+from rtd_edge.inputs import sha256_of
 from rtd_edge.errors import InputError, RuntimeFailure
 from rtd_edge.export import onnx_export
 from rtd_edge.export.verify import MAX_LOGIT_DIFF

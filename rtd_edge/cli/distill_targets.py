@@ -25,7 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rtd_edge.checkpoint import sha256_of
+    from rtd_edge.inputs import sha256_of
     from rtd_edge.distill import TARGETS_FILE, write_soft_targets
     from rtd_edge.errors import InputError
     from rtd_edge.fileio import check_outputs
