@@ -89,7 +89,8 @@ def export_candidate(name: str, work: Path, log) -> tuple[Path, dict]:
 
 
 def main(argv=None) -> int:
-    from rtd_edge.benchmarks.latency import machine, time_interleaved
+    from rtd_edge.benchmarks.latency import machine
+    from rtd_edge.runtime.timing import time_interleaved
     from rtd_edge.contract import reference_pair
     from rtd_edge.runtime import backends
     from rtd_edge.runtime.images import load_image

@@ -1,67 +1,20 @@
-"""Latency measurement: repeated timed calls, percentiles, the machine they ran on, a table.
+"""Latency results: one configuration's figures, the machine they ran on, a table.
 
-Figures are medians and percentiles of wall-clock time over repeated runs after warm-up;
-on a shared machine compare configurations measured in the same run, by their ratios.
+Figures are medians and percentiles of wall-clock time over repeated runs after warm-up
+(``rtd_edge.runtime.timing``); on a shared machine compare configurations measured in the same
+run, by their ratios.
 """
 
 from __future__ import annotations
 
 import os
 import platform
-import time
 from dataclasses import asdict, dataclass
-from typing import Callable
-
-import numpy as np
 
 from rtd_edge.runtime.cpu import cpu_features, cpu_model, physical_cores
+from rtd_edge.runtime.timing import Stats
 
 PAPER_GPU_MS = 18.0   # the paper's figure on an RTX 3090
-
-
-@dataclass
-class Stats:
-    p50_ms: float
-    p90_ms: float
-    p99_ms: float
-    mean_ms: float
-    pairs_per_s: float
-    runs: int
-
-
-ROUNDS = 5  # blocks per configuration, taken in turn (see time_interleaved)
-
-
-def _stats(ms: np.ndarray) -> Stats:
-    return Stats(float(np.percentile(ms, 50)), float(np.percentile(ms, 90)), float(np.percentile(ms, 99)),
-                 float(ms.mean()), float(1e3 / np.median(ms)), len(ms))
-
-
-def time_interleaved(fns: list[Callable[[], object]], runs: int, warmup: int = 3,
-                     rounds: int = ROUNDS, after_call: Callable[[], object] = lambda: None) -> list[Stats]:
-    """Time each call ``runs`` times, in ``rounds`` blocks taken in turn (fn 1, fn 2, ..., fn 1, ...).
-
-    On a shared machine a burst of load then slows one block of each configuration at most,
-    not all of one configuration's runs, so medians measured side by side stay comparable.
-    Each block is consecutive calls of one configuration: backends that keep their threads
-    spinning after a call (OpenMP, onnxruntime) disturb only the first call of the next block.
-    ``after_call`` runs after each call, outside the timed span (a progress bar's update).
-    """
-    for fn in fns:
-        for _ in range(warmup):
-            fn()
-            after_call()
-    rounds = max(1, min(rounds, runs))
-    blocks = [len(b) for b in np.array_split(np.arange(runs), rounds)]
-    times: list[list[float]] = [[] for _ in fns]
-    for size in blocks:
-        for fn, samples in zip(fns, times):
-            for _ in range(size):
-                start = time.perf_counter()
-                fn()
-                samples.append(time.perf_counter() - start)
-                after_call()
-    return [_stats(np.asarray(samples) * 1e3) for samples in times]
 
 
 @dataclass

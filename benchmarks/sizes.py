@@ -70,7 +70,8 @@ def measure_latency(models: dict[int, Path], threads: int | None, runs: int, log
     """Every size's configurations, timed in turns on the fixture pair (see rtd_edge.benchmarks.latency)."""
     from rtd_edge import contract
     from rtd_edge.benchmarks.configurations import model_configurations
-    from rtd_edge.benchmarks.latency import Result, time_interleaved
+    from rtd_edge.benchmarks.latency import Result
+    from rtd_edge.runtime.timing import time_interleaved
     from rtd_edge.runtime.images import load_image
 
     goal_path, current_path = contract.reference_pair()

@@ -86,11 +86,8 @@ def check_goal_cache_pair(reference: tuple[Path, Path], candidate: tuple[Path, P
         return detect.run([contract.OUTPUT_NAME], feeds)[0]
 
     reference, candidate = sessions(reference), sessions(candidate)   # opened once, for every pair
-    diff = max(float(np.abs(logits(reference, g, c) - logits(candidate, g, c)).max()) for g, c in pairs.values())
-    if diff > MAX_LOGIT_DIFF:
-        raise RuntimeFailure(f"{name}: float16 storage changes the logits by {diff:.2e} "
-                             f"(more than {MAX_LOGIT_DIFF:g}); nothing written")
-    return diff
+    return within_tolerance(max(float(np.abs(logits(reference, g, c) - logits(candidate, g, c)).max())
+                                for g, c in pairs.values()), name)
 
 
 def check_pair(reference: Path, candidate: Path, pairs: dict[str, tuple[np.ndarray, np.ndarray]], name: str) -> float:
@@ -98,8 +95,16 @@ def check_pair(reference: Path, candidate: Path, pairs: dict[str, tuple[np.ndarr
     from rtd_edge.runtime.backends.onnxruntime import open_session
 
     graphs = open_session(reference), open_session(candidate)
-    diff = max(float(np.abs(a - b).max()) for g, c in pairs.values()
-               for a, b in [[s.run([contract.OUTPUT_NAME], dict(zip(contract.INPUT_NAMES, (g, c))))[0] for s in graphs]])
+
+    def logits(session, goal: np.ndarray, current: np.ndarray) -> np.ndarray:
+        return session.run([contract.OUTPUT_NAME], dict(zip(contract.INPUT_NAMES, (goal, current))))[0]
+
+    return within_tolerance(max(float(np.abs(logits(graphs[0], g, c) - logits(graphs[1], g, c)).max())
+                                for g, c in pairs.values()), name)
+
+
+def within_tolerance(diff: float, name: str) -> float:
+    """``diff``, the largest logit change float16 storage made; RuntimeFailure above the export's tolerance."""
     if diff > MAX_LOGIT_DIFF:
         raise RuntimeFailure(f"{name}: float16 storage changes the logits by {diff:.2e} "
                              f"(more than {MAX_LOGIT_DIFF:g}); nothing written")

@@ -17,10 +17,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import statistics
 import sys
 import tempfile
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -29,7 +27,7 @@ import numpy as np
 FORMAT = "rtd-edge-auto/1"
 RUNS = 7          # timed runs per candidate and path, after WARMUP
 WARMUP = 2
-ROUNDS = 3        # the runs in blocks taken in turn, as rtd-edge bench does
+ROUNDS = 3        # the runs in blocks taken in turn (runtime/timing.py), as rtd-edge bench does
 
 
 @dataclass
@@ -125,6 +123,7 @@ def write_cached(file: Path, choice: AutoChoice) -> None:
 def measure(path: Path, threads: int | None, options: list[tuple[str, str]]) -> dict[str, list[float]]:
     """Median ms of each candidate's pair and goal-cached path on a synthetic pair at the model's size."""
     from rtd_edge.runtime.backends import BACKENDS
+    from rtd_edge.runtime.timing import time_interleaved
 
     detectors = {f"{b} {p}": BACKENDS[b].open(path, threads, p) for b, p in options}
     first = next(iter(detectors.values()))
@@ -132,24 +131,14 @@ def measure(path: Path, threads: int | None, options: list[tuple[str, str]]) -> 
     rng = np.random.default_rng(0)
     goal = rng.integers(0, 256, (height, width, 3), dtype=np.uint8)
     current = goal.copy()
-    current[height // 4: height // 2, width // 4: width // 2] = 255 - current[height // 4: height // 2, width // 4: width // 2]
-    calls = {}
-    for name, detector in detectors.items():
+    moved = current[height // 4: height // 2, width // 4: width // 2]
+    moved[...] = 255 - moved   # a changed patch, so decision and regions have work as in real use
+    calls = []
+    for detector in detectors.values():
         features = detector.encode_goal(goal) if detector.caches_goals else goal
-        calls[name] = (lambda d=detector: d.detect(goal, current), lambda d=detector, f=features: d.detect(f, current))
-    times = {name: ([], []) for name in calls}
-    for name, fns in calls.items():
-        for fn in fns:
-            for _ in range(WARMUP):
-                fn()
-    for block in np.array_split(np.arange(RUNS), ROUNDS):
-        for name, fns in calls.items():
-            for fn, samples in zip(fns, times[name]):
-                for _ in block:
-                    start = time.perf_counter()
-                    fn()
-                    samples.append((time.perf_counter() - start) * 1e3)
-    return {name: [statistics.median(pair), statistics.median(cached)] for name, (pair, cached) in times.items()}
+        calls += [lambda d=detector: d.detect(goal, current), lambda d=detector, f=features: d.detect(f, current)]
+    stats = time_interleaved(calls, RUNS, WARMUP, rounds=ROUNDS)
+    return {name: [pair.p50_ms, cached.p50_ms] for name, pair, cached in zip(detectors, stats[0::2], stats[1::2])}
 
 
 def fixed_rule() -> tuple[str, str]:

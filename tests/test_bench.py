@@ -47,7 +47,7 @@ def test_eager_requirement_needs_an_eager_row(tmp_path, tiny_model, capsys):
 
 
 def test_configurations_are_timed_in_turns():
-    from rtd_edge.benchmarks.latency import time_interleaved
+    from rtd_edge.runtime.timing import time_interleaved
 
     calls = []
     stats = time_interleaved([lambda: calls.append("a"), lambda: calls.append("b")], runs=5, warmup=1, rounds=2)
@@ -57,7 +57,8 @@ def test_configurations_are_timed_in_turns():
 
 
 def test_the_table_names_each_rows_thread_count_and_aligns_long_names():
-    from rtd_edge.benchmarks.latency import Result, Stats, table
+    from rtd_edge.benchmarks.latency import Result, table
+    from rtd_edge.runtime.timing import Stats
     from rtd_edge.runtime.cpu import physical_cores
 
     stats = Stats(10.0, 11.0, 12.0, 10.5, 100.0, 5)

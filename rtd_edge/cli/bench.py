@@ -39,7 +39,8 @@ def run(args: argparse.Namespace) -> int:
 
     from rtd_edge import contract
     from rtd_edge.benchmarks.configurations import configurations
-    from rtd_edge.benchmarks.latency import PAPER_GPU_MS, Result, machine, table, time_interleaved
+    from rtd_edge.benchmarks.latency import PAPER_GPU_MS, Result, machine, table
+    from rtd_edge.runtime.timing import time_interleaved
     from rtd_edge.cli import progress
     from rtd_edge.model_files import files_read_by
     from rtd_edge.errors import InputError, RuntimeFailure
@@ -82,10 +83,10 @@ def run(args: argparse.Namespace) -> int:
                    for config, inference, end_to_end in zip(configs, stats[0::2], stats[1::2])]
 
     print(table(results))
-    for model, reason in dict.fromkeys((c.model, c.auto_reason) for c in configs if c.auto_reason):
+    auto = {c.model: c.auto_reason for c in configs if c.auto_reason}   # what auto chose for each model, and why
+    for model, reason in auto.items():
         print(f"{model}: {reason}")
     if args.json:
-        auto = {c.model: c.auto_reason for c in configs if c.auto_reason}
         payload = {"machine": machine(), "pair": [str(goal_path), str(current_path)], "auto": auto,
                    "paper_gpu_ms": PAPER_GPU_MS, "results": [r.to_dict() for r in results]}
         write_text_atomic(args.json, json.dumps(payload, indent=2) + "\n")

@@ -29,7 +29,7 @@ def run(args: argparse.Namespace) -> int:
     from rtd_edge.distill import TARGETS_FILE, write_soft_targets
     from rtd_edge.errors import InputError
     from rtd_edge.fileio import check_outputs
-    from rtd_edge.model_files import default_model_path, files_read_by
+    from rtd_edge.model_files import files_read_by
     from rtd_edge.runtime.backends import open_detector
 
     if not args.data.is_dir():
@@ -37,8 +37,6 @@ def run(args: argparse.Namespace) -> int:
     outputs = [args.out / f"{split}.npy" for split in args.splits] + [args.out / TARGETS_FILE]
     check_outputs(outputs, folders=[args.out], inputs=files_read_by(args.model), input_dirs=[args.data])
     detector = open_detector(args.model, args.threads, args.backend, args.precision)
-    path = args.model or default_model_path()
-    teacher = {"model": path.name, "sha256": sha256_of(path), "ran_on": detector.runs_on}
-    write_soft_targets(detector, args.data, args.out, tuple(args.splits), teacher,
-                       progress=print)
+    teacher = {"model": args.model.name, "sha256": sha256_of(args.model), "ran_on": detector.runs_on}
+    write_soft_targets(detector, args.data, args.out, tuple(args.splits), teacher, progress=print)
     return 0

@@ -32,6 +32,11 @@ class Backend:
     # Set before its package is first imported (OpenVINO's import sends a telemetry event unless opted out).
     environment: dict[str, str] = field(default_factory=dict)
 
+    def import_library(self):
+        """The backend's package, imported with its environment set first (nothing leaves the machine)."""
+        os.environ.update(self.environment)
+        return importlib.import_module(self.library)
+
     def native_precisions(self) -> tuple[str, ...]:
         return importlib.import_module(self.module).native_precisions()
 
@@ -57,10 +62,8 @@ PRECISION_CHOICES = ("auto", "float32", "bfloat16")   # --precision
 
 def installed(name: str) -> bool:
     """Whether the backend's package imports (imported, not looked up: a broken install is not one)."""
-    backend = BACKENDS[name]
-    os.environ.update(backend.environment)   # nothing leaves the machine: before the first import
     try:
-        importlib.import_module(backend.library)
+        BACKENDS[name].import_library()
     except ImportError:
         return False
     return True

@@ -39,14 +39,9 @@ def shared_core():
     stack, and the next signal handled there (Ctrl-C, a child's exit) kills the process with
     SIGSEGV. One Core for the process's lifetime swaps once.
     """
-    import os
-
     from rtd_edge.runtime.backends import BACKENDS
 
-    os.environ.update(BACKENDS["openvino"].environment)   # its telemetry off, whichever path imports it first
-    import openvino as ov
-
-    return ov.Core()
+    return BACKENDS["openvino"].import_library().Core()   # its telemetry off, whichever path imports it first
 
 
 def native_precisions() -> tuple[str, ...]:
