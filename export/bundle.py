@@ -25,6 +25,7 @@ from onnx import TensorProto, helper, numpy_helper
 from rtd_edge import contract
 from rtd_edge.errors import RuntimeFailure
 from rtd_edge.export.verify import MAX_LOGIT_DIFF
+from rtd_edge.model_digest import write_sealed
 
 # Initializers smaller than this stay float32: scalars and shape-like constants are not worth a Cast node.
 MIN_FLOAT16_ELEMENTS = 16
@@ -42,7 +43,7 @@ def compact(path: Path) -> None:
     """``path`` rewritten in place without its debug records."""
     model = onnx.load(str(path))
     drop_debug_records(model)
-    onnx.save(model, str(path))
+    write_sealed(model, path)
 
 
 def float16_storage(source: Path, target: Path) -> int:
@@ -66,7 +67,7 @@ def float16_storage(source: Path, target: Path) -> int:
     graph.node.extend(nodes)
     drop_debug_records(model)
     onnx.checker.check_model(model)
-    onnx.save(model, str(target))
+    write_sealed(model, target)
     return len(casts)
 
 

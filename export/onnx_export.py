@@ -26,6 +26,7 @@ from rtd_edge.config import RTDConfig
 from rtd_edge.errors import InputError, RuntimeFailure, first_line
 from rtd_edge.fileio import OutputSet, atomic_path, check_outputs
 from rtd_edge.model import inference
+from rtd_edge.model_digest import write_sealed
 from rtd_edge.export.graph import DetectFromGoalGraph, GoalLaneGraph, PairGraph
 from rtd_edge.export.verify import (
     MAX_LOGIT_DIFF, PairCheck, check_finite_weights, check_onnx_file, compare, run_onnxruntime, verification_pairs,
@@ -120,7 +121,7 @@ def write_metadata(path: Path, props: dict[str, str]) -> None:
 
     model = onnx.load(str(path))
     contract.set_metadata_props(model, props)
-    onnx.save(model, str(path))
+    write_sealed(model, path)
 
 
 def at_size(config: RTDConfig, size: int | None) -> RTDConfig:

@@ -24,6 +24,7 @@ from rtd_edge import contract
 from rtd_edge.data.layout import load_sample, sample_names
 from rtd_edge.errors import InputError, RuntimeFailure
 from rtd_edge.fileio import atomic_path
+from rtd_edge.model_digest import write_sealed
 from rtd_edge.runtime.images import preprocess
 from rtd_edge.runtime.model_info import ModelInfo
 
@@ -169,5 +170,5 @@ def quantize_int8(float_path: Path, output: Path, data: Path, info: ModelInfo, c
                                                       "agreement": agreement, "kept_float": kept})
         contract.set_metadata_props(model, props)
         with atomic_path(output) as tmp:
-            onnx.save(model, str(tmp))
+            write_sealed(model, tmp)
     return report

@@ -15,10 +15,13 @@ strings (ONNX metadata is string-to-string); structured values are JSON.
 | rtd_edge.config           | JSON of RTDConfig                      | the network's hyperparameters             |
 | rtd_edge.source_sha256    | hex digest                             | SHA-256 of the checkpoint it came from    |
 | rtd_edge.precision        | "float32" or "int8"                    | what the graph computes in                |
+| rtd_edge.content_sha256   | hex digest                             | SHA-256 of the file's other bytes (last)  |
 """
 
 PREFIX = "rtd_edge."
 FORMAT_VERSION = "1"
+# Written last into every ONNX file rtd-edge writes, checked by every backend (rtd_edge/model_digest.py).
+DIGEST_KEY = PREFIX + "content_sha256"
 
 # The reference's contract (docs/parity-fixture.md): cv2.imread BGR uint8, x / 128 - 1.
 INPUT_SIZE = (256, 256)
@@ -99,7 +102,10 @@ def metadata_props(input_size, config_json: str, source_sha256: str, precision: 
 
 
 def set_metadata_props(model, props: dict[str, str]) -> None:
-    """Make ``props`` the metadata_props of the ONNX ModelProto ``model`` (the one writer of them)."""
+    """Make ``props`` the metadata_props of the ONNX ModelProto ``model`` (the one writer of them).
+    A content digest among them is dropped: it belongs to the file it was read from, and writing
+    the model seals it anew (rtd_edge/model_digest.py)."""
     del model.metadata_props[:]
     for key, value in props.items():
-        model.metadata_props.add(key=key, value=value)
+        if key != DIGEST_KEY:
+            model.metadata_props.add(key=key, value=value)

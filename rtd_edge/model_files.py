@@ -152,9 +152,9 @@ def onnx_opsets(path: str | os.PathLike) -> dict[str, int]:
     """The operator sets an ONNX model imports, domain ("" for the default one) -> version."""
     opsets = {}
     with open(path, "rb") as f:
-        for field, payload in _fields(f, os.fstat(f.fileno()).st_size, read=(_OPSET_IMPORT,)):
+        for field, payload, _ in protobuf_fields(f, os.fstat(f.fileno()).st_size, read=(_OPSET_IMPORT,)):
             if field == _OPSET_IMPORT:
-                entry = dict(_fields(io.BytesIO(payload), len(payload), read=(_DOMAIN,)))
+                entry = {k: v for k, v, _ in protobuf_fields(io.BytesIO(payload), len(payload), read=(_DOMAIN,))}
                 opsets[entry.get(_DOMAIN, b"").decode("utf-8", "replace")] = entry.get(_VERSION, 0)
     return opsets
 
@@ -162,34 +162,36 @@ def onnx_opsets(path: str | os.PathLike) -> dict[str, int]:
 def _is_onnx(f, size: int) -> bool:
     """Whether the file parses, at its top level, as protobuf fields ending exactly at EOF, ir_version and graph among them."""
     try:
-        seen = {field for field, _ in _fields(f, size)}
+        seen = {field for field, _, _ in protobuf_fields(f, size)}
     except ValueError:
         return False
     return {_IR_VERSION, _GRAPH} <= seen
 
 
-def _fields(f, size: int, read: tuple[int, ...] = ()):
-    """(field number, value) of each top-level protobuf field: varints as int, the bytes of length-delimited
-    fields listed in ``read``, None for others (skipped unread). ValueError where the bytes are not protobuf."""
+def protobuf_fields(f, size: int, read: tuple[int, ...] = ()):
+    """(field number, value, offset of its tag) of each top-level protobuf field: varints as int, the bytes
+    of length-delimited fields listed in ``read``, None for others (skipped unread). ValueError where the
+    bytes are not protobuf."""
     while f.tell() < size:
+        start = f.tell()
         tag = _read_varint(f)
         field, wire_type = tag >> 3, tag & 7
         if field == 0:
             raise ValueError("field number 0")
         if wire_type == _VARINT:
-            yield field, _read_varint(f)
+            yield field, _read_varint(f), start
         elif wire_type == _LENGTH_DELIMITED:
             length = _read_varint(f)
             if f.tell() + length > size:
                 raise ValueError("field runs past the end")
             if field in read:
-                yield field, f.read(length)
+                yield field, f.read(length), start
             else:
                 f.seek(length, os.SEEK_CUR)
-                yield field, None
+                yield field, None, start
         elif wire_type in (_FIXED64, _FIXED32):
             f.seek(8 if wire_type == _FIXED64 else 4, os.SEEK_CUR)
-            yield field, None
+            yield field, None, start
         else:
             raise ValueError(f"wire type {wire_type}")
     if f.tell() != size:

@@ -14,6 +14,7 @@ import numpy as np
 
 from rtd_edge import contract
 from rtd_edge.errors import InputError, RuntimeFailure
+from rtd_edge.model_digest import verify_model
 from rtd_edge.runtime.images import ImageSource, load_image, preprocess, resize_nearest
 from rtd_edge.runtime.model_info import ModelInfo
 from rtd_edge.runtime.regions import Region, drop_specks, find_regions
@@ -46,7 +47,8 @@ class GoalFeatures:
     """The goal lane's maps for one goal image (``encode_goal``): encode once, detect often."""
 
     maps: tuple[np.ndarray, ...]
-    model: str                          # the model file that made them
+    model: str                          # the model file that made them, for messages
+    identity: str                       # the content digest of the goal-lane graph that made them
 
 
 Logits = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -61,6 +63,7 @@ class GoalCache:
 
     goal_lane: Run          # {goal input: x} -> the maps contract.GOAL_FEATURES
     detect_from_goal: Run   # {GOAL_FEATURES..., current input: x} -> [logits]
+    identity: str           # the goal-lane graph's content digest: features fit where it is the same
     precision: str = "float32"   # what the two compute in (the bundle's are float beside an int8 pair graph)
 
 
@@ -69,20 +72,24 @@ def open_goal_cache(path: Path, metadata: dict, output: str, read: Callable, com
     """A backend's goal-caching graphs beside the pair model ``path``, where both are there.
 
     ``read(file) -> (graph, its metadata)`` opens one; ``compile_graph(graph, outputs, file) -> Run``
-    makes it runnable, after the check that it comes from the same checkpoint as the pair model
-    (``metadata``). ``precision``: what the two compute in (None: what their metadata says).
+    makes it runnable, after the checks that it is undamaged, comes from the same checkpoint as the
+    pair model (``metadata``) and takes the same input size. ``precision``: what the two compute in
+    (None: what their metadata says).
     """
     goal_path, detect_path = contract.goal_cache_paths(path)
     if not (goal_path.is_file() and detect_path.is_file()):
         return None
-    runs = []
-    key = contract.PREFIX + "source_sha256"
+    runs, digests = [], []
     for sibling, outputs in ((goal_path, list(contract.GOAL_FEATURES)), (detect_path, [output])):
+        digests.append(verify_model(sibling))   # first: damage may make the metadata undecodable
         graph, sibling_metadata = read(sibling)
-        if sibling_metadata.get(key) != metadata.get(key):
-            raise InputError(f"{sibling}: comes from another checkpoint than {path}; re-export both")
+        for key, problem in (("source_sha256", "comes from another checkpoint than"),
+                             ("input_size", "was exported at another input size than")):
+            if sibling_metadata.get(contract.PREFIX + key) != metadata.get(contract.PREFIX + key):
+                raise InputError(f"{sibling}: {problem} {path}; re-export both")
         runs.append(compile_graph(graph, outputs, sibling))
-    return GoalCache(*runs, precision=precision or sibling_metadata.get(contract.PREFIX + "precision", "float32"))
+    return GoalCache(*runs, identity=digests[0],
+                     precision=precision or sibling_metadata.get(contract.PREFIX + "precision", "float32"))
 
 
 class PairDetector:
@@ -134,7 +141,8 @@ class PairDetector:
         if self._goal_cache is None:
             raise InputError(f"{self.name}: no goal-lane graph beside it (export with --goal-cache)")
         x = preprocess(load_image(goal, "goal image"), self.info)
-        return GoalFeatures(tuple(self._goal_cache.goal_lane({self.info.inputs[0]: x})), self.name)
+        maps = tuple(self._goal_cache.goal_lane({self.info.inputs[0]: x}))
+        return GoalFeatures(maps, self.name, self._goal_cache.identity)
 
     def logits(self, goal: np.ndarray | GoalFeatures, current: np.ndarray) -> np.ndarray:
         """The backend alone on preprocessed inputs (e.g. for timing without pre- and postprocessing)."""
@@ -142,8 +150,9 @@ class PairDetector:
             raise InputError(f"{self.name}: this detector was closed")
         if not isinstance(goal, GoalFeatures):
             return self._pair_logits(goal, current)
-        if goal.model != self.name or self._goal_cache is None:
-            raise InputError(f"{self.name}: goal features from {goal.model} do not fit this model")
+        if self._goal_cache is None or goal.identity != self._goal_cache.identity:
+            raise InputError(f"{self.name}: goal features from {goal.model} do not fit this model "
+                             f"(encoded by another goal-lane graph)")
         feeds = {**dict(zip(contract.GOAL_FEATURES, goal.maps)), self.info.inputs[1]: current}
         return self._goal_cache.detect_from_goal(feeds)[0]
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from rtd_edge import contract
+from rtd_edge.model_digest import write_sealed
 
 def pytest_configure(config):
     """--backend auto by the fixed rule in the suite (tests of the measurement set RTD_EDGE_AUTO
@@ -97,7 +98,7 @@ def build_model(
         metadata = contract_metadata(input_size=input_size, changed_class=changed_class)
     helper.set_model_props(model, metadata)
     onnx.checker.check_model(model)
-    onnx.save(model, str(path))
+    write_sealed(model, path)
     return path
 
 
@@ -138,7 +139,7 @@ def build_goal_cache(model_path: Path, input_size=(256, 256)) -> tuple[Path, Pat
         model.ir_version = 8
         helper.set_model_props(model, contract_metadata(input_size=input_size))
         onnx.checker.check_model(model)
-        onnx.save(model, str(path))
+        write_sealed(model, path)
     return paths
 
 

@@ -57,10 +57,40 @@ def test_graphs_of_another_checkpoint_are_refused(cached_model, tmp_path):
         Detector(tmp_path / "m.onnx")
 
 
-def test_features_of_one_model_do_not_feed_another(cached_model, tmp_path, scene):
-    copy = tmp_path / "copy.onnx"
+def export_other(folder):
+    """Another checkpoint's model with goal-caching graphs, in ``folder``."""
+    folder.mkdir()
+    save_checkpoint(folder / "other.pt", RTDNet(tiny("paper")))
+    assert rtd_edge.cli.main(["export", str(folder / "other.pt"), "-o", str(folder / "other.onnx"),
+                              "--goal-cache"]) == 0
+    return folder / "other.onnx"
+
+
+def copy_model(source, target):
     for suffix in (".onnx", ".goal.onnx", ".detect.onnx"):
-        shutil.copy(cached_model.with_suffix(suffix), copy.with_suffix(suffix))
-    features = Detector(cached_model).encode_goal(scene[0])
+        shutil.copy(source.with_suffix(suffix), target.with_suffix(suffix))
+
+
+def test_features_are_matched_to_the_model_by_content_not_by_path(cached_model, tmp_path, scene, monkeypatch):
+    # Model A's features, then model B copied over A's files and opened under the same path: refused.
+    a = tmp_path / "a.onnx"
+    copy_model(cached_model, a)
+    features = Detector(a).encode_goal(scene[0])
+    copy_model(export_other(tmp_path / "b"), a)
     with pytest.raises(InputError, match="do not fit"):
-        Detector(copy).detect(features, scene[1])
+        Detector(a).detect(features, scene[1])
+    # The same model again, by a relative path from elsewhere: its own features fit.
+    copy_model(cached_model, a)
+    monkeypatch.chdir(tmp_path)
+    relative = Detector("a.onnx")
+    assert np.array_equal(relative.detect(features, scene[1]).mask, Detector(cached_model).detect(*scene[:2]).mask)
+
+
+def test_goal_graphs_of_another_input_size_are_refused(cached_model, tmp_path):
+    # The same checkpoint's goal-caching graphs at 32 x 32 beside its 64 x 64 pair model.
+    smaller = tmp_path / "m.onnx"
+    assert rtd_edge.cli.main(["export", str(cached_model.with_suffix(".pt")), "-o", str(smaller), "--goal-cache",
+                              "--size", "32"]) == 0
+    shutil.copy(cached_model, smaller)
+    with pytest.raises(InputError, match="another input size"):
+        Detector(smaller)

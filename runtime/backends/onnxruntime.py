@@ -15,6 +15,7 @@ import onnxruntime as ort
 from onnxruntime.capi.onnxruntime_pybind11_state import InvalidArgument, InvalidProtobuf
 
 from rtd_edge.errors import InputError, RuntimeFailure, first_line
+from rtd_edge.model_digest import verify_model
 from rtd_edge.model_files import ONNX, check_model_file, default_model_path, refuse_other_kind
 from rtd_edge.model_files import model_path as resolve_model   # Detector's argument is called model_path
 from rtd_edge.runtime.detector import PairDetector, check_threads, open_goal_cache
@@ -43,6 +44,7 @@ class Detector(PairDetector):
         check_threads(threads)
         self.model_path = resolve_model(model_path) if model_path is not None else default_model_path()
         self.session = open_session(self.model_path, threads)
+        verify_model(self.model_path)   # before reading metadata that damage may have made undecodable
         name = str(self.model_path)
         metadata = self.session.get_modelmeta().custom_metadata_map
         info = read_model_info(name, metadata, self.session.get_inputs(), self.session.get_outputs())

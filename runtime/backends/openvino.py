@@ -22,6 +22,7 @@ import numpy as np
 
 from rtd_edge import contract
 from rtd_edge.errors import InputError, RuntimeFailure, first_line
+from rtd_edge.model_digest import verify_model
 from rtd_edge.model_files import check_model_file
 from rtd_edge.runtime.detector import PairDetector, open_goal_cache
 from rtd_edge.runtime.model_info import read_model_info
@@ -89,7 +90,7 @@ class _CompiledGraph:
 
 
 def _read(core, path: Path):
-    """(OpenVINO model, the ONNX metadata_props) of an ONNX file."""
+    """(OpenVINO model, the ONNX metadata_props) of an ONNX file (its content digest checked first by the caller)."""
     try:
         model = core.read_model(str(path))
     except RuntimeError as err:
@@ -103,6 +104,7 @@ def open_model(path: Path, threads: int | None, precision: str = "float32") -> P
     (options as ``runtime.backends.choose`` checked them)."""
     path = check_model_file(path)
     core = shared_core()
+    verify_model(path)   # first: damage may make the metadata undecodable
     model, metadata = _read(core, path)
     info = read_model_info(str(path), metadata, _ports(model.inputs), _ports(model.outputs))
     config = {"INFERENCE_PRECISION_HINT": HINTS[precision], "PERFORMANCE_HINT": "LATENCY"}

@@ -1,0 +1,94 @@
+"""A model file's content digest: what lets a backend tell a damaged ONNX file from the one rtd-edge wrote.
+
+Every ONNX file rtd-edge writes (export, int8 quantization, the bundle) ends with one
+metadata_props entry, ``rtd_edge.content_sha256``: the sha256 of all of the file's other bytes.
+Appending a top-level field is valid protobuf (a repeated field's entries may come anywhere), so
+sealing never re-serialises a model and checking needs neither the onnx package nor a session.
+Every backend checks each file it opens (``verify_model``): a flipped byte anywhere in weights,
+graph or metadata is refused in one line naming the file, instead of silently changing the answer.
+Torch-free.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import os
+from pathlib import Path
+
+from rtd_edge.contract import DIGEST_KEY
+from rtd_edge.errors import InputError
+from rtd_edge.inputs import open_regular_file
+from rtd_edge.model_files import protobuf_fields
+
+_METADATA_PROPS = 14         # ModelProto.metadata_props (onnx.proto)
+_KEY, _VALUE = 1, 2          # StringStringEntryProto's fields
+_LENGTH_DELIMITED = 2
+
+
+def seal(serialized: bytes) -> bytes:
+    """A serialised ModelProto with its digest entry (any older one dropped) appended."""
+    body = b"".join(_pieces_without(serialized, _digest_entries(serialized)))
+    digest = hashlib.sha256(body).hexdigest().encode("ascii")
+    entry = _length_delimited(_KEY, DIGEST_KEY.encode("ascii")) + _length_delimited(_VALUE, digest)
+    return body + _length_delimited(_METADATA_PROPS, entry)
+
+
+def write_sealed(model, path: str | os.PathLike) -> None:
+    """Write the ONNX ModelProto ``model`` to ``path``, sealed (the one way rtd-edge writes an ONNX file)."""
+    Path(path).write_bytes(seal(model.SerializeToString()))
+
+
+def verify_model(path: str | os.PathLike) -> str:
+    """The sha256 of ``path``'s content after checking it against the digest the file carries;
+    InputError naming the file where it carries none or its bytes have changed since it was written."""
+    with open_regular_file(path, "model file") as f:
+        data = f.read()
+    try:
+        entries = _digest_entries(data)
+    except ValueError:
+        raise InputError(f"{path}: damaged model: not a complete ONNX file") from None
+    if not entries:
+        raise InputError(f"{path}: carries no content digest ({DIGEST_KEY}): not written by this rtd-edge, "
+                         f"or damaged; re-export it (rtd-edge export)")
+    digest = hashlib.sha256()
+    for piece in _pieces_without(data, entries):
+        digest.update(piece)
+    if len(entries) > 1 or entries[0][2] != digest.hexdigest().encode("ascii"):
+        raise InputError(f"{path}: damaged model: its bytes differ from the content digest written with it; "
+                         f"reinstall or re-export it")
+    return digest.hexdigest()
+
+
+def _digest_entries(data: bytes) -> list[tuple[int, int, bytes]]:
+    """(start, end, value) of each top-level metadata_props entry keyed DIGEST_KEY."""
+    f = io.BytesIO(data)
+    found = []
+    for field, payload, start in protobuf_fields(f, len(data), read=(_METADATA_PROPS,)):
+        if field == _METADATA_PROPS and payload is not None:
+            entry = {k: v for k, v, _ in protobuf_fields(io.BytesIO(payload), len(payload), read=(_KEY, _VALUE))}
+            if entry.get(_KEY) == DIGEST_KEY.encode("ascii"):
+                found.append((start, f.tell(), entry.get(_VALUE, b"")))   # f is at the field's end here
+    return found
+
+
+def _pieces_without(data: bytes, spans: list[tuple[int, int, bytes]]) -> list[memoryview]:
+    view, pieces, at = memoryview(data), [], 0
+    for start, end, _ in spans:
+        pieces.append(view[at:start])
+        at = end
+    pieces.append(view[at:])
+    return pieces
+
+
+def _length_delimited(field: int, payload: bytes) -> bytes:
+    return _varint(field << 3 | _LENGTH_DELIMITED) + _varint(len(payload)) + payload
+
+
+def _varint(value: int) -> bytes:
+    out = bytearray()
+    while True:
+        low, value = value & 0x7F, value >> 7
+        out.append(low | (0x80 if value else 0))
+        if not value:
+            return bytes(out)
