@@ -265,6 +265,15 @@ class OutputSet:
         self._staged[key] = (path, tmp)
 
     def _commit(self) -> None:
+        # Of a set of several files, the old ones go first, then the new ones come: a kill between
+        # two renames leaves part of one run's outputs, never one run's files beside another's.
+        if len(self._staged) > 1:
+            for path, _ in self._staged.values():
+                try:
+                    if os.path.lexists(path):
+                        os.unlink(path)
+                except OSError as err:
+                    raise RuntimeFailure(f"{path}: cannot replace ({err.strerror or err})") from None
         for key, (path, tmp) in list(self._staged.items()):
             try:
                 _rename_into_place(tmp, path)

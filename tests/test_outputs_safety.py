@@ -348,3 +348,33 @@ def test_an_output_name_too_long_for_its_temporary_file_is_refused_before_the_wo
         err = capsys.readouterr().err
         assert code == 2 and "file name too long" in err and f"at most {longest}" in err, err
         assert "internal error" not in err and len(list(tmp_path.iterdir())) == 1
+
+
+def test_a_kill_between_the_renames_of_one_infer_never_mixes_two_runs(pair, tiny_model, tmp_path):
+    # A first run's outputs, then a second run (other images) killed -9 at its second rename.
+    goal, current = pair
+    outs = {"-o": tmp_path / "m.png", "--probs": tmp_path / "p.npy", "--overlay": tmp_path / "o.png",
+            "--json": tmp_path / "r.json"}
+    args = [str(a) for option, path in outs.items() for a in (option, path)]
+    assert rtd_edge.cli.main(["infer", str(goal), str(current), "--model", str(tiny_model), *args]) == 0
+    first = {path: path.read_bytes() for path in outs.values()}
+    cv2.imwrite(str(tmp_path / "other.png"), np.full((64, 64, 3), 200, np.uint8))
+    script = textwrap.dedent("""
+        import os, signal, sys
+        import rtd_edge.cli, rtd_edge.fileio as fileio
+        renames, rename = [], fileio._rename_into_place
+
+        def killed_at_the_second(tmp, path):
+            renames.append(path)
+            if len(renames) == 2:
+                os.kill(os.getpid(), signal.SIGKILL)
+            rename(tmp, path)
+
+        fileio._rename_into_place = killed_at_the_second
+        sys.exit(rtd_edge.cli.main(sys.argv[1:]))
+    """)
+    result = subprocess.run([sys.executable, "-c", script, "infer", str(goal), str(tmp_path / "other.png"),
+                             "--model", str(tiny_model), *args], capture_output=True, text=True, timeout=60)
+    assert result.returncode == -signal.SIGKILL, result.stderr
+    left = [path for path in outs.values() if path.exists()]
+    assert len(left) == 1 and left[0].read_bytes() != first[left[0]]   # one new file, no old one beside it
