@@ -27,31 +27,33 @@ def write_soft_targets(detector, data: Path, out: Path, splits: tuple[str, ...],
     from tqdm import tqdm
 
     from rtd_edge.data.layout import load_sample, sample_names
-    from rtd_edge.fileio import atomic_path, make_output_folder, write_text_atomic
+    from rtd_edge.fileio import atomic_path, make_output_folder, one_writer, write_text_atomic
     from rtd_edge.runtime.images import preprocess
     from rtd_edge.runtime.detector import decide
     from rtd_edge.training import dataset_identity
 
     make_output_folder(out)
-    record = {"format": FORMAT, "teacher": teacher, "data": dataset_identity(data), "splits": {}}
-    for split in splits:
-        names = sample_names(data / split)
-        if not names:
-            raise InputError(f"{data / split}: no samples")
-        height, width = load_sample(data / split, names[0])[2].shape
-        with atomic_path(out / f"{split}.npy") as tmp:
-            targets = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.uint8, shape=(len(names), height, width))
-            for i, name in enumerate(tqdm(names, desc=f"soft targets {split}", unit="pair", disable=None)):
-                goal, current, mask = load_sample(data / split, name)
-                logits = detector.logits(preprocess(goal, detector.info), preprocess(current, detector.info))
-                probability = decide(logits, detector.info.changed_class, name=detector.name)[0]
-                targets[i] = to_levels(resize_probability(probability, (height, width)))
-            targets.flush()
-            del targets
-        record["splits"][split] = names
-        if progress:
-            progress(f"distill-targets: {split}: {len(names)} pairs -> {out / (split + '.npy')}")
-    write_text_atomic(out / TARGETS_FILE, json.dumps(record, indent=1) + "\n")
+    with one_writer(out, "soft-targets folder"):
+        record = {"format": FORMAT, "teacher": teacher, "data": dataset_identity(data), "splits": {}}
+        for split in splits:
+            names = sample_names(data / split)
+            if not names:
+                raise InputError(f"{data / split}: no samples")
+            height, width = load_sample(data / split, names[0])[2].shape
+            with atomic_path(out / f"{split}.npy") as tmp:
+                shape = (len(names), height, width)
+                targets = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.uint8, shape=shape)
+                for i, name in enumerate(tqdm(names, desc=f"soft targets {split}", unit="pair", disable=None)):
+                    goal, current, mask = load_sample(data / split, name)
+                    logits = detector.logits(preprocess(goal, detector.info), preprocess(current, detector.info))
+                    probability = decide(logits, detector.info.changed_class, name=detector.name)[0]
+                    targets[i] = to_levels(resize_probability(probability, (height, width)))
+                targets.flush()
+                del targets
+            record["splits"][split] = names
+            if progress:
+                progress(f"distill-targets: {split}: {len(names)} pairs -> {out / (split + '.npy')}")
+        write_text_atomic(out / TARGETS_FILE, json.dumps(record, indent=1) + "\n")
     return record
 
 

@@ -94,6 +94,34 @@ def make_output_folder(folder: str | os.PathLike) -> Path:
     return folder
 
 
+@contextlib.contextmanager
+def one_writer(folder: str | os.PathLike, what: str) -> Iterator[None]:
+    """Hold ``folder`` (it exists) for this process alone while the block writes into it: a second
+    rtd-edge process writing the same ``what`` (a run folder, a dataset folder) is refused at once.
+
+    The lock is flock(2) on the folder itself: nothing is written into the folder, and the kernel
+    releases it when its holder exits however it dies, so a killed writer leaves nothing stuck.
+    """
+    try:
+        import fcntl
+    except ImportError:   # Windows: no flock; one writer is the user's to keep
+        yield
+        return
+    try:
+        fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError as err:
+        raise InputError(f"{folder}: cannot open the {what} ({err.strerror or err})") from None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise InputError(f"{folder}: another rtd-edge process is writing this {what}; "
+                             "wait for it to end, or stop it first") from None
+        yield
+    finally:
+        os.close(fd)
+
+
 def check_outputs(files: Iterable[str | os.PathLike] = (), folders: Iterable[str | os.PathLike] = (),
                   inputs: Iterable[str | os.PathLike | None] = (),
                   input_dirs: Iterable[str | os.PathLike | None] = ()) -> None:

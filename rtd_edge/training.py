@@ -37,7 +37,7 @@ from rtd_edge.checkpoint import load_model, read_checkpoint, save_checkpoint
 from rtd_edge.config import RTDConfig
 from rtd_edge.data import RTDDataset
 from rtd_edge.errors import InputError, RuntimeFailure, first_line
-from rtd_edge.fileio import atomic_path, make_output_folder, write_text_atomic
+from rtd_edge.fileio import atomic_path, make_output_folder, one_writer, write_text_atomic
 from rtd_edge.inputs import open_regular_file, sha256_of
 from rtd_edge.distill import open_soft_targets, teacher_identity
 from rtd_edge.losses import distillation_loss, rtd_loss
@@ -313,7 +313,9 @@ def train(settings: TrainSettings, resume: bool = False, new_lr: float | None = 
     run's base learning rate from the next epoch on (the decay schedule continues)."""
     d = Distributed()
     try:
-        return _train(settings, resume, d, new_lr)
+        out = make_output_folder(settings.out)   # on every process: all of them fail alike where it cannot be made
+        with one_writer(out, "run folder") if d.main else contextlib.nullcontext():   # rank 0 writes the folder
+            return _train(settings, resume, d, new_lr)
     finally:
         d.close()
 
@@ -383,7 +385,6 @@ def _train(s: TrainSettings, resume: bool, d: Distributed, new_lr: float | None 
         raise InputError(f"{data}: no such dataset folder")
     if s.batch_size % d.world:
         raise InputError(f"--batch-size {s.batch_size} does not split over {d.world} processes")
-    make_output_folder(out)   # on every process, so that all of them fail alike where it cannot be made
     state_path = out / "state.pt"
     if not resume and state_path.exists():
         raise InputError(f"{state_path}: a run is already there; pass --resume to continue it or choose another --out")

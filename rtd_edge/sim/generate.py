@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing
+import os
 import sys
 import tempfile
 import time
@@ -15,7 +16,7 @@ import numpy as np
 from rtd_edge.contract import INPUT_SIZE
 from rtd_edge.errors import InputError, first_line
 from rtd_edge.fileio import (
-    check_output_folder, make_output_folder, save_image, temp_file_pattern, write_text_atomic,
+    check_output_folder, make_output_folder, one_writer, save_image, temp_file_pattern, write_text_atomic,
 )
 from rtd_edge.sim import GENERATOR_VERSION
 from rtd_edge.sim.seeding import SPLITS
@@ -36,6 +37,21 @@ def _init_worker(cache: str, out: str, seed: int) -> None:
     from rtd_edge.sim.bodies import Builder
 
     _worker = (Builder(p.connect(p.DIRECT), AssetCache(Path(cache))), Path(out), seed)
+
+
+def _init_pool_worker(cache: str, out: str, seed: int) -> None:
+    """A pool worker that dies with its parent: killed, the parent leaves no worker writing on into the
+    folder beside the writer started after it (Linux: PR_SET_PDEATHSIG; elsewhere workers end at their
+    next task, when the parent's pipe is gone)."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+        if os.getppid() != multiprocessing.parent_process().pid:   # it died before prctl: no signal will come
+            os._exit(1)
+    _init_worker(cache, out, seed)
 
 
 def _make_one(task: tuple[str, int]) -> str:
@@ -149,7 +165,7 @@ def _run_tasks(tasks: list[tuple[str, int]], out: Path, seed: int, workers: int)
             return
         # spawn, not fork: workers start clean whatever threads the parent runs (tqdm has one).
         ctx = multiprocessing.get_context("spawn")
-        with ctx.Pool(workers, initializer=_init_worker, initargs=(cache, str(out), seed)) as pool:
+        with ctx.Pool(workers, initializer=_init_pool_worker, initargs=(cache, str(out), seed)) as pool:
             for _ in pool.imap_unordered(_make_one, tasks, chunksize=4):
                 bar.update()
 
@@ -185,8 +201,13 @@ def make_dataset(out: Path, counts: dict[str, int], seed: int = 0, workers: int 
                  preview: bool = False) -> dict:
     counts = {split: counts.get(split, 0) for split in SPLITS}
     _check(out, counts, workers, seed)
-    _check_resume(out, counts, seed)
     make_output_folder(out)
+    with one_writer(out, "dataset folder"):
+        _check_resume(out, counts, seed)   # under the lock: a second writer cannot slip in after the check
+        return _make(out, counts, seed, workers, preview)
+
+
+def _make(out: Path, counts: dict[str, int], seed: int, workers: int, preview: bool) -> dict:
     from rtd_edge.sim.sample import sample_name
 
     tasks = []

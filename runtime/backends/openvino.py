@@ -89,12 +89,16 @@ class _CompiledGraph:
             raise RuntimeFailure(f"{self.name}: OpenVINO inference failed ({_openvino_reason(err)})") from None
 
 
-def _read(core, path: Path):
-    """(OpenVINO model, the ONNX metadata_props) of an ONNX file (its content digest checked first by the caller)."""
+def _read(core, path: Path, verified: bool = True):
+    """(OpenVINO model, the ONNX metadata_props) of an ONNX file; ``verified``: its content digest was
+    checked before (else it is checked here, after OpenVINO has said whether it is ONNX at all and
+    before the metadata, which damage may have made undecodable, is read)."""
     try:
         model = core.read_model(str(path))
     except RuntimeError as err:
         raise InputError(f"{path}: not an ONNX model OpenVINO can read ({_openvino_reason(err)})") from None
+    if not verified:
+        verify_model(path)
     framework = model.get_rt_info()["framework"] if "framework" in model.get_rt_info() else {}
     return model, {key: str(value.astype(str)) for key, value in framework.items()}
 
@@ -104,8 +108,7 @@ def open_model(path: Path, threads: int | None, precision: str = "float32") -> P
     (options as ``runtime.backends.choose`` checked them)."""
     path = check_model_file(path)
     core = shared_core()
-    verify_model(path)   # first: damage may make the metadata undecodable
-    model, metadata = _read(core, path)
+    model, metadata = _read(core, path, verified=False)
     info = read_model_info(str(path), metadata, _ports(model.inputs), _ports(model.outputs))
     config = {"INFERENCE_PRECISION_HINT": HINTS[precision], "PERFORMANCE_HINT": "LATENCY"}
     if threads:
