@@ -13,6 +13,7 @@ code can run:
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import pickle
@@ -240,5 +241,13 @@ def save_checkpoint(path: str | os.PathLike, model: RTDNet, meta: dict | None = 
              for k, v in model.state_dict().items()}
     payload = {"format": FORMAT, "config": model.cfg.to_dict(), "state_dict": state,
                "meta": dict(meta or {}), **extra}
+    save_torch_file(payload, path)
+
+
+def save_torch_file(payload, path: Path) -> None:
+    """torch.save into ``path``, atomically. Serialised in memory first, then written by Python: a full
+    disk then raises OSError (named by atomic_path), not torch's "unexpected pos" from a short write."""
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
     with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
+        tmp.write_bytes(buffer.getbuffer())

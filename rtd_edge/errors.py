@@ -17,6 +17,11 @@ class InputError(RTDError):
     exit_code = 2
 
 
+class WriteFailure(InputError):
+    """An output that cannot be written for a reason outside the command that will not go away by
+    itself (a full disk, a quota, a read-only file system): exit 2, and folder mode stops at the first."""
+
+
 class RuntimeFailure(RTDError):
     """The input was fine but the work failed (verification failed, out of memory): exit 1."""
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
+import errno
 import functools
 import os
 import re
@@ -25,7 +26,7 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from rtd_edge.errors import InputError, RuntimeFailure
+from rtd_edge.errors import InputError, RuntimeFailure, WriteFailure
 
 SPECIAL_FILES = ((stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
                  (stat.S_ISFIFO, "a FIFO"), (stat.S_ISSOCK, "a socket"))
@@ -239,7 +240,11 @@ def remove_stale_temps(path: Path) -> None:
 
 def _new_temp(path: Path) -> Path:
     remove_stale_temps(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp" + path.suffix, dir=path.parent)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp" + path.suffix,
+                                   dir=path.parent)
+    except OSError as err:
+        raise write_error(path, err) from None
     os.close(fd)
     return Path(tmp)
 
@@ -306,8 +311,18 @@ class OutputSet:
             try:
                 _rename_into_place(tmp, path)
             except OSError as err:
-                raise RuntimeFailure(f"{path}: cannot write ({err.strerror or err})") from None
+                raise write_error(path, err) from None
             del self._staged[key]
+
+
+# Write errors that retrying the next output will not cure.
+LASTING_WRITE_ERRORS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS})
+
+
+def write_error(path: Path, err: OSError) -> InputError | RuntimeFailure:
+    """The one line for an output ``path`` that could not be written."""
+    kind = WriteFailure if err.errno in LASTING_WRITE_ERRORS else RuntimeFailure
+    return kind(f"{path}: cannot write ({err.strerror or err})")
 
 
 @contextlib.contextmanager
@@ -320,7 +335,12 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     path = check_output_path(path)
     tmp: Path | None = _new_temp(path)
     try:
-        yield tmp
+        try:
+            yield tmp
+        except OSError as err:
+            if err.errno in LASTING_WRITE_ERRORS:   # only writing fails so: it was the output's
+                raise write_error(path, err) from None
+            raise
         output_set = _open_set.get()
         if output_set is None:
             _rename_into_place(tmp, path)

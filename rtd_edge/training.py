@@ -33,7 +33,7 @@ from torch.utils.data import DataLoader, Sampler, Subset
 from torch.utils.data.distributed import DistributedSampler
 from tqdm import tqdm
 
-from rtd_edge.checkpoint import load_model, read_checkpoint, save_checkpoint
+from rtd_edge.checkpoint import load_model, read_checkpoint, save_checkpoint, save_torch_file
 from rtd_edge.config import RTDConfig
 from rtd_edge.data import RTDDataset
 from rtd_edge.errors import InputError, RuntimeFailure, first_line
@@ -304,8 +304,7 @@ def save_state(path: Path, model, optimizer, scheduler, epoch: int, progress: di
         "torch_rng": torch.get_rng_state(),
         "progress": progress,
     }
-    with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
+    save_torch_file(payload, path)
 
 
 def train(settings: TrainSettings, resume: bool = False, new_lr: float | None = None) -> dict:

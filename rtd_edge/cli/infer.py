@@ -30,7 +30,7 @@ from typing import Callable
 
 from rtd_edge.model_files import files_read_by
 from rtd_edge.runtime.backends import add_arguments, open_detector
-from rtd_edge.errors import InputError, RuntimeFailure
+from rtd_edge.errors import InputError, RuntimeFailure, WriteFailure
 from rtd_edge.cli import model_argument, printable
 
 STDIO = Path("-")   # GOAL or CUR from stdin, the mask (-o) to stdout
@@ -218,7 +218,8 @@ def _detect_each(args: argparse.Namespace, detector, outputs: Outputs, current_d
 
     ``goal_of(name)`` gives the goal's path (for the report) and what ``detect`` takes as the goal:
     a path it reads, or the goal read or encoded once. Returns each done pair's time (ms) and
-    the failures, each already reported and skipped.
+    the failures, each already reported and skipped; an output that cannot be written for a lasting reason
+    (a full disk) stops it.
     """
     from tqdm import tqdm
 
@@ -241,6 +242,8 @@ def _detect_each(args: argparse.Namespace, detector, outputs: Outputs, current_d
             times.append(sum(result.timings.values()))
             if not args.quiet:
                 tqdm.write(f"{printable(name)}: {summary(result)}{saved_to(written)}", file=sys.stdout)
+        except WriteFailure as err:   # a full disk or the like: every later pair would fail alike
+            raise WriteFailure(f"{err}; stopped after {len(times)} of {len(names)} pairs") from None
         except (InputError, RuntimeFailure) as err:
             failures.append(err)
             tqdm.write(printable(f"rtd-edge infer: warning: skipped {name}: {err}"), file=sys.stderr)
