@@ -4,6 +4,7 @@ backend."""
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -226,6 +227,23 @@ def test_a_broken_pair_is_skipped_and_reported(cli, folders, tiny_model, tmp_pat
     assert re.fullmatch(r"1 pair, \d+ ms per pair \(median\), 1 failed, 2 without a partner of the same name; "
                         r"saved to .*out", out.splitlines()[-1]), out
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["a.png"]
+
+
+@pytest.mark.parametrize("mode", ["two folders", "one goal"])
+def test_links_to_nothing_and_special_files_named_like_images_are_reported(cli, folders, tiny_model, tmp_path, mode):
+    goals, currents = folders
+    (currents / "broken.png").symlink_to(tmp_path / "nowhere.png")
+    (currents / "loop.png").symlink_to(currents / "loop.png")
+    os.mkfifo(currents / "fifo.png")
+    first = [goals] if mode == "two folders" else [goals / "a.png"]
+    code, _, err = cli(*first, currents, "--model", tiny_model, "-o", tmp_path / "out")
+    assert code == 0, err
+    skipped = sorted(line for line in err.splitlines() if "skipped" in line)
+    assert skipped == [f"rtd-edge infer: warning: skipped {currents / 'broken.png'}: a link that leads nowhere "
+                       "(broken or looping)",
+                       f"rtd-edge infer: warning: skipped {currents / 'fifo.png'}: not a regular file",
+                       f"rtd-edge infer: warning: skipped {currents / 'loop.png'}: a link that leads nowhere "
+                       "(broken or looping)"]
 
 
 def test_folder_outputs_must_not_be_an_input_folder(cli, folders, tiny_model):

@@ -3,6 +3,7 @@ containers and dtypes, non-finite losses and weights, --debug, a closed stdout (
 
 import dataclasses
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -428,3 +429,25 @@ def test_openvino_inference_failure_gives_its_reason(openvino):
 
     with pytest.raises(RuntimeFailure, match=r"inference failed \(wrong input shape\)"):
         _CompiledGraph(Compiled(), ["out"], "m.onnx")({})
+
+
+# --- a deleted working directory ----------------------------------------------------------------
+
+@pytest.mark.parametrize("command", [["infer", "GOAL", "CUR", "-o", "/dev/shm/never.png"],
+                                     ["export", "small", "-o", "/dev/shm/never.onnx"]])
+def test_a_deleted_working_directory_is_one_line(tmp_path, command):
+    from rtd_edge.contract import reference_pair
+
+    goal, cur = (str(p) for p in reference_pair())
+    args = [goal if a == "GOAL" else cur if a == "CUR" else a for a in command]
+    gone = tmp_path / "gone"
+    gone.mkdir()
+    script = ("import os, sys; os.chdir(sys.argv[1]); os.rmdir(sys.argv[1]); import rtd_edge.cli; "
+              "sys.exit(rtd_edge.cli.main(sys.argv[2:]))")
+    result = subprocess.run([sys.executable, "-c", script, str(gone), *args], capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.strip().splitlines() == [
+        f"rtd-edge {command[0]}: error: the working directory no longer exists (it was deleted); cd to a folder "
+        "that exists and rerun"]
+    assert not os.path.exists(args[-1])

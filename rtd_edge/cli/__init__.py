@@ -15,7 +15,7 @@ import sys
 import threading
 import traceback
 
-from rtd_edge.errors import RTDError, first_line
+from rtd_edge.errors import InputError, RTDError, first_line
 
 # 128 + SIGPIPE: what a shell reports for a process that a closed pipe ended.
 EXIT_STDOUT_CLOSED = 141
@@ -78,6 +78,16 @@ def _sigterm_raises():
     return signal.signal(signal.SIGTERM, _raise_terminated)
 
 
+def check_working_directory() -> None:
+    """Refuse to start in a deleted working directory: relative paths would name nothing (or, after a
+    chdir elsewhere, other files), and importing torch aborts the process there (oneMKL's loader)."""
+    try:
+        os.getcwd()
+    except FileNotFoundError:
+        raise InputError("the working directory no longer exists (it was deleted); cd to a folder that "
+                         "exists and rerun") from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     import functools
     import importlib
@@ -104,6 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     previous_sigterm = _sigterm_raises()
     try:
+        check_working_directory()
         code = int(args.func(args) or 0)
         sys.stdout.flush()   # so that a reader gone away shows here, not at interpreter exit
         return code

@@ -266,12 +266,21 @@ def pair_names(goal_dir: Path, current_dir: Path) -> tuple[list[str], list[tuple
 
 
 def _image_names(folder: Path) -> set[str]:
+    """Names in ``folder`` of image files (by suffix; hidden ones left out). One named like an image that
+    is no regular file (a broken or looping link, a FIFO, a folder) is skipped with a warning naming it."""
     from rtd_edge.runtime.images import IMAGE_SUFFIXES
 
-    return {
-        p.name for p in folder.iterdir()
-        if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in IMAGE_SUFFIXES
-    }
+    names = set()
+    for p in sorted(folder.iterdir()):
+        if p.name.startswith(".") or p.suffix.lower() not in IMAGE_SUFFIXES:
+            continue
+        if p.is_file():
+            names.add(p.name)
+            continue
+        what = "a link that leads nowhere (broken or looping)" if p.is_symlink() and not p.exists() else \
+            "not a regular file"
+        print(f"rtd-edge infer: warning: skipped {printable(str(p))}: {what}", file=sys.stderr)
+    return names
 
 
 def summary(result) -> str:
