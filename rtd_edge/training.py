@@ -22,6 +22,7 @@ import contextlib
 import json
 import math
 import os
+import signal
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -378,6 +379,14 @@ def _improved(select: str, value: float, best: float | None) -> bool:
     return value > best if select == "val_miou" else value < best
 
 
+def end_quietly_on_sigterm(worker_id: int) -> None:
+    """A data-loading worker that a kill of the whole process group (systemd's stop, ``kill -- -PGID``)
+    reaches ends quietly, so that the run stops through its main process (exit 143, state kept)
+    instead of with the loader's error about a worker killed by a signal. (torch's own handler ends a
+    worker quietly only for its parent's SIGTERM; the CLI's covers the moments before this runs.)"""
+    signal.signal(signal.SIGTERM, lambda *_: os._exit(0))
+
+
 def _train(s: TrainSettings, resume: bool, d: Distributed, new_lr: float | None = None) -> dict:
     data, out = Path(s.data), Path(s.out)
     if not data.is_dir():
@@ -407,8 +416,9 @@ def _train(s: TrainSettings, resume: bool, d: Distributed, new_lr: float | None 
     # The loader's own generator: worker seeds are drawn from it, not from the global RNG that
     # dropout uses, so a run resumed mid-epoch draws the same dropout masks as one that was not.
     loader = DataLoader(train_set, batch_size=per_rank, sampler=sampler, num_workers=s.workers, drop_last=True,
-                        generator=torch.Generator().manual_seed(s.seed))
-    val_loader = DataLoader(val_set, batch_size=s.val_batch_size, num_workers=s.workers)
+                        generator=torch.Generator().manual_seed(s.seed), worker_init_fn=end_quietly_on_sigterm)
+    val_loader = DataLoader(val_set, batch_size=s.val_batch_size, num_workers=s.workers,
+                            worker_init_fn=end_quietly_on_sigterm)
     steps_per_epoch = len(sampler.base) // per_rank
     if steps_per_epoch == 0:
         raise InputError(f"{data / 'train'}: fewer training samples than one batch of {s.batch_size}")

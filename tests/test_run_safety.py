@@ -451,3 +451,29 @@ def test_a_deleted_working_directory_is_one_line(tmp_path, command):
         f"rtd-edge {command[0]}: error: the working directory no longer exists (it was deleted); cd to a folder "
         "that exists and rerun"]
     assert not os.path.exists(args[-1])
+
+
+# --- a stop signal to the whole process group, data-loading workers included ---------------------
+
+def loader_workers(pid: int) -> list[int]:
+    """The processes ``pid`` forked (its DataLoader workers)."""
+    children = Path(f"/proc/{pid}/task/{pid}/children")
+    return [int(c) for c in children.read_text().split()] if children.exists() else []
+
+
+@pytest.mark.parametrize("stop, code, word", [("SIGTERM", 143, "terminated"), ("SIGINT", 130, "interrupted")])
+def test_stopping_train_and_its_loader_workers_together_is_a_clean_stop(toy_dataset, tmp_path, stop, code, word):
+    import signal
+    import time
+
+    train = subprocess.Popen(
+        [sys.executable, "-m", "rtd_edge", "train", "--data", str(toy_dataset), "--out", str(tmp_path / "run"),
+         "--variant", "small", "--recipe", "cpu", "--size", "64", "--epochs", "1000", "--batch-size", "2",
+         "--workers", "1"], stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.monotonic() + 120
+    while not (tmp_path / "run" / "log.jsonl").exists() or not loader_workers(train.pid):   # mid-epoch
+        assert train.poll() is None and time.monotonic() < deadline, train.stderr.read()
+        time.sleep(0.01)
+    os.killpg(train.pid, getattr(signal, stop))   # as Ctrl-C or `kill -- -PGID` do: every process of the run
+    _, err = train.communicate(timeout=60)
+    assert train.returncode == code and err.strip().splitlines() == [f"rtd-edge train: {word}"], err

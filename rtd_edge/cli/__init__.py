@@ -67,15 +67,44 @@ class Terminated(BaseException):
     """SIGTERM, raised where the command is, so that its ``finally`` blocks remove temporary files."""
 
 
+_command_pid: int | None = None   # the process that installed the handlers
+_stopping: str | None = None       # "terminated" or "interrupted" once a stop signal came
+
+
+def in_forked_child() -> bool:
+    """Whether this is a process forked from the command (a DataLoader worker), not the command itself."""
+    return _command_pid is not None and os.getpid() != _command_pid
+
+
+def _stop(how: str, exception: type[BaseException]):
+    global _stopping
+    if in_forked_child():
+        # Reached by a signal to the whole process group (Ctrl-C, systemd's stop, kill -- -PGID): it
+        # ends quietly, and the command reports the stop, not a worker's death by signal.
+        os._exit(0)
+    _stopping = how
+    # What fails while the command unwinds (a data loader's clean-up finding its workers gone) is
+    # part of the stop, not news.
+    sys.unraisablehook = lambda unraisable: None
+    raise exception
+
+
 def _raise_terminated(signum, frame):
-    raise Terminated
+    _stop("terminated", Terminated)
 
 
-def _sigterm_raises():
-    """Install the SIGTERM handler; returns the one it replaced (None off the main thread: no signals there)."""
+def _raise_interrupted(signum, frame):
+    _stop("interrupted", KeyboardInterrupt)
+
+
+def _stop_signals_raise():
+    """Install the SIGTERM and SIGINT handlers; returns the ones they replaced (None off the main
+    thread: no signals there)."""
+    global _command_pid, _stopping
     if threading.current_thread() is not threading.main_thread():
         return None
-    return signal.signal(signal.SIGTERM, _raise_terminated)
+    _command_pid, _stopping = os.getpid(), None
+    return signal.signal(signal.SIGTERM, _raise_terminated), signal.signal(signal.SIGINT, _raise_interrupted)
 
 
 def check_working_directory() -> None:
@@ -112,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
             stream.reconfigure(errors="backslashreplace")
     parser = build_parser()
     args = parser.parse_args(argv)
-    previous_sigterm = _sigterm_raises()
+    previous_handlers, previous_unraisablehook = _stop_signals_raise(), sys.unraisablehook
     try:
         check_working_directory()
         code = int(args.func(args) or 0)
@@ -131,11 +160,16 @@ def main(argv: list[str] | None = None) -> int:
     except MemoryError:
         return fail(args, "error: out of memory", 1)
     except Exception as err:  # a bug of ours: still one line, with the way to see more
+        if _stopping is not None:   # raised while stopping (a loader's error about its stopped workers)
+            print(f"rtd-edge {args.command}: {_stopping}", file=sys.stderr)
+            return 143 if _stopping == "terminated" else 130
         more = "" if args.debug else " (rerun with --debug)"
         return fail(args, f"internal error: {type(err).__name__}: {first_line(err)}{more}", 1)
     finally:
-        if previous_sigterm is not None:
-            signal.signal(signal.SIGTERM, previous_sigterm)
+        sys.unraisablehook = previous_unraisablehook
+        if previous_handlers is not None:
+            signal.signal(signal.SIGTERM, previous_handlers[0])
+            signal.signal(signal.SIGINT, previous_handlers[1])
 
 
 def fail(args: argparse.Namespace, message: str, exit_code: int) -> int:
