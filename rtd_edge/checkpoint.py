@@ -244,7 +244,7 @@ def save_checkpoint(path: str | os.PathLike, model: RTDNet, meta: dict | None = 
     save_torch_file(payload, path)
 
 
-def save_torch_file(payload, path: Path) -> None:
+def save_torch_file(payload, path: str | os.PathLike) -> None:
     """torch.save into ``path``, atomically. Serialised in memory first, then written by Python: a full
     disk then raises OSError (named by atomic_path), not torch's "unexpected pos" from a short write."""
     buffer = io.BytesIO()

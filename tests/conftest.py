@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -225,3 +226,84 @@ def toy_dataset(tmp_path_factory) -> Path:
     for split, n, seed in (("train", 4, 0), ("valid", 2, 1), ("test", 3, 2)):
         write_toy_split(root / split, n, seed)
     return root
+
+
+# --- shared by several test modules ------------------------------------------------------------
+
+def tiny(variant: str):
+    """A tiny configuration of ``variant``: the same code as the paper's network, a fraction of the time."""
+    from rtd_edge.config import RTDConfig
+
+    return RTDConfig.for_variant(variant, input_size=(64, 64), embed_dims=(16, 32, 40, 64),
+                                 serial_depths=(1, 1, 1, 1), fusion_dims=(16, 32, 40), bottleneck_dim=64,
+                                 decoder_dims=(40, 32, 16, 16))
+
+
+@pytest.fixture(scope="session")
+def cached_model(tmp_path_factory):
+    """A tiny paper-variant network's checkpoint (tiny.pt) exported with its goal-caching graphs (tiny.onnx)."""
+    import torch
+
+    import rtd_edge.cli
+    from rtd_edge.checkpoint import save_checkpoint
+    from rtd_edge.model import RTDNet
+
+    torch.manual_seed(1)
+    folder = tmp_path_factory.mktemp("goal_cache")
+    save_checkpoint(folder / "tiny.pt", RTDNet(tiny("paper")))
+    assert rtd_edge.cli.main(["export", str(folder / "tiny.pt"), "-o", str(folder / "tiny.onnx"),
+                              "--goal-cache"]) == 0
+    return folder / "tiny.onnx"
+
+
+@pytest.fixture(scope="session")
+def authors_checkpoint(tmp_path_factory) -> Path:
+    """The seeded checkpoint, saved as the authors save theirs: torch.save(state_dict)."""
+    import torch
+
+    from reference_fixture import build_authors_state_dict
+
+    path = tmp_path_factory.mktemp("authors") / "ckpt.pth"
+    torch.save(build_authors_state_dict(), path)
+    return path
+
+
+@pytest.fixture
+def cli(capsys):
+    """cli(*args) -> (exit code, stdout, stderr) of ``rtd-edge infer ARGS`` in this process."""
+
+    import rtd_edge.cli
+
+    def run(*args):
+        code = rtd_edge.cli.main(["infer", *map(str, args)])
+        out, err = capsys.readouterr()
+        return code, out, err
+
+    return run
+
+
+@pytest.fixture
+def pair(tmp_path, scene):
+    """goal.png (256 x 256) and current.png (512 x 512, so the mask must be resized back to it).
+
+    Each current pixel is doubled, so shrinking it to the model's 256 x 256 gives the scene back exactly.
+    """
+    goal, current, _ = scene
+    cv2.imwrite(str(tmp_path / "goal.png"), goal)
+    cv2.imwrite(str(tmp_path / "current.png"), cv2.resize(current, (512, 512), interpolation=cv2.INTER_NEAREST))
+    return tmp_path / "goal.png", tmp_path / "current.png"
+
+
+@pytest.fixture
+def folders(tmp_path, scene):
+    """goals/ and currents/ with pairs a and b, one unpaired file on each side and a non-image."""
+    goal, current, _ = scene
+    goals, currents = tmp_path / "goals", tmp_path / "currents"
+    goals.mkdir()
+    currents.mkdir()
+    for name in ("a.png", "b.png", "only_goal.png"):
+        cv2.imwrite(str(goals / name), goal)
+    for name in ("a.png", "b.png", "only_current.png"):
+        cv2.imwrite(str(currents / name), current)
+    (goals / "notes.txt").write_text("not an image")
+    return goals, currents

@@ -11,7 +11,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import pytest
 import torch
 
 from rtd_edge.checkpoint import authors_schema
@@ -56,14 +55,6 @@ def fixture_input() -> np.ndarray:
     goal = cv2.imread(str(GOAL), cv2.IMREAD_COLOR).astype(np.float32) / 128.0 - 1.0
     cur = cv2.imread(str(CURRENT), cv2.IMREAD_COLOR).astype(np.float32) / 128.0 - 1.0
     return np.concatenate([goal.transpose(2, 0, 1), cur.transpose(2, 0, 1)])[None]
-
-
-@pytest.fixture(scope="session")
-def authors_checkpoint(tmp_path_factory) -> Path:
-    """The seeded checkpoint, saved as the authors save theirs: torch.save(state_dict)."""
-    path = tmp_path_factory.mktemp("authors") / "ckpt.pth"
-    torch.save(build_authors_state_dict(), path)
-    return path
 
 
 if __name__ == "__main__":

@@ -4,7 +4,6 @@ import json
 
 import rtd_edge.cli
 from rtd_edge.runtime import BACKENDS
-from reference_fixture import authors_checkpoint  # noqa: F401
 
 FIELDS = {"name", "backend", "precision", "threads", "p50_ms", "p90_ms", "p99_ms", "mean_ms", "pairs_per_s"}
 

@@ -14,7 +14,7 @@ from rtd_edge.checkpoint import save_checkpoint
 from rtd_edge.errors import InputError
 from rtd_edge.model import RTDNet
 from rtd_edge.runtime import Detector
-from test_model import tiny
+from conftest import tiny
 
 
 @pytest.fixture(scope="module")

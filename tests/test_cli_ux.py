@@ -25,7 +25,6 @@ from rtd_edge.errors import InputError
 from rtd_edge.model_files import CHECKPOINT, ONNX, default_model_path, model_kind, onnx_opsets
 from rtd_edge.runtime import Detector, render_overlay
 from rtd_edge.runtime.outputs import MIN_FONT_SCALE, LabelStyle, region_label
-from test_infer_cli import cli, folders, pair  # noqa: F401  (fixtures)
 
 SUMMARY = (r"\d+ regions?, \d+\.\d% changed, \d+ ms \(preprocess \d+, inference \d+, postprocess \d+\) "
            r"on (onnxruntime|openvino|torch) (int8|float32|bfloat16)")

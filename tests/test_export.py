@@ -14,7 +14,7 @@ import pytest
 import torch
 
 import rtd_edge.cli
-from reference_fixture import CURRENT, EXPECTED_LOGITS, GOAL, authors_checkpoint  # noqa: F401
+from reference_fixture import CURRENT, EXPECTED_LOGITS, GOAL
 from rtd_edge import contract
 from rtd_edge.checkpoint import load_model, save_checkpoint
 from rtd_edge.inputs import sha256_of
@@ -22,7 +22,7 @@ from rtd_edge.errors import InputError, RuntimeFailure
 from rtd_edge.export import onnx_export
 from rtd_edge.export.verify import MAX_LOGIT_DIFF
 from rtd_edge.model import RTDNet
-from test_model import tiny
+from conftest import tiny
 
 # What a portable runtime (onnxruntime, OpenVINO, TensorRT) runs natively; nothing custom or contrib.
 PORTABLE_OPS = {

@@ -17,7 +17,7 @@ import torch
 
 from rtd_edge.checkpoint import save_checkpoint
 from rtd_edge.model import RTDNet
-from test_model import tiny
+from conftest import tiny
 
 pytestmark = pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("unshare"),
                                 reason="mounting a full tmpfs needs root and unshare")

@@ -4,24 +4,13 @@ import shutil
 
 import numpy as np
 import pytest
-import torch
 
 import rtd_edge.cli
 from rtd_edge.checkpoint import save_checkpoint
 from rtd_edge.errors import InputError
 from rtd_edge.model import RTDNet
 from rtd_edge.runtime import Detector
-from test_model import tiny
-
-
-@pytest.fixture(scope="module")
-def cached_model(tmp_path_factory):
-    torch.manual_seed(1)
-    folder = tmp_path_factory.mktemp("goal_cache")
-    save_checkpoint(folder / "tiny.pt", RTDNet(tiny("paper")))
-    assert rtd_edge.cli.main(["export", str(folder / "tiny.pt"), "-o", str(folder / "tiny.onnx"),
-                              "--goal-cache"]) == 0
-    return folder / "tiny.onnx"
+from conftest import tiny
 
 
 def test_export_writes_both_graphs(cached_model):

@@ -15,35 +15,10 @@ import numpy as np
 import onnxruntime
 import pytest
 
-import rtd_edge.cli
 from rtd_edge import model_files
 from rtd_edge.runtime.detector import GoalFeatures, PairDetector
 
 from conftest import build_goal_cache
-
-
-@pytest.fixture
-def cli(capsys):
-    """cli(*args) -> (exit code, stdout, stderr) of ``rtd-edge infer ARGS`` in this process."""
-
-    def run(*args):
-        code = rtd_edge.cli.main(["infer", *map(str, args)])
-        out, err = capsys.readouterr()
-        return code, out, err
-
-    return run
-
-
-@pytest.fixture
-def pair(tmp_path, scene):
-    """goal.png (256 x 256) and current.png (512 x 512, so the mask must be resized back to it).
-
-    Each current pixel is doubled, so shrinking it to the model's 256 x 256 gives the scene back exactly.
-    """
-    goal, current, _ = scene
-    cv2.imwrite(str(tmp_path / "goal.png"), goal)
-    cv2.imwrite(str(tmp_path / "current.png"), cv2.resize(current, (512, 512), interpolation=cv2.INTER_NEAREST))
-    return tmp_path / "goal.png", tmp_path / "current.png"
 
 
 def assert_one_line_error(err: str, *fragments: str) -> None:
@@ -161,21 +136,6 @@ def test_the_bundled_model_is_used_without_model(cli, pair, tiny_model, tmp_path
 
 
 # --- folder mode -----------------------------------------------------------------------------------
-
-@pytest.fixture
-def folders(tmp_path, scene):
-    """goals/ and currents/ with pairs a and b, one unpaired file on each side and a non-image."""
-    goal, current, _ = scene
-    goals, currents = tmp_path / "goals", tmp_path / "currents"
-    goals.mkdir()
-    currents.mkdir()
-    for name in ("a.png", "b.png", "only_goal.png"):
-        cv2.imwrite(str(goals / name), goal)
-    for name in ("a.png", "b.png", "only_current.png"):
-        cv2.imwrite(str(currents / name), current)
-    (goals / "notes.txt").write_text("not an image")
-    return goals, currents
-
 
 def test_folders_pair_files_by_name_with_one_session(cli, folders, tiny_model, tmp_path, monkeypatch):
     sessions = []

@@ -3,6 +3,7 @@
 import pytest
 import torch
 
+from conftest import tiny
 from rtd_edge.config import VARIANTS, RTDConfig
 from rtd_edge.losses import rtd_loss, soft_dice_loss
 from rtd_edge.model import RTDNet
@@ -36,12 +37,6 @@ def test_correlation_matches_definition(size):
 def test_correlation_of_paper_size_has_441_channels():
     a = torch.randn(1, 16, 8, 8)
     assert Correlation()(a, a).shape == (1, 441, 8, 8)
-
-
-def tiny(variant: str) -> RTDConfig:
-    return RTDConfig.for_variant(variant, input_size=(64, 64), embed_dims=(16, 32, 40, 64),
-                                 serial_depths=(1, 1, 1, 1), fusion_dims=(16, 32, 40), bottleneck_dim=64,
-                                 decoder_dims=(40, 32, 16, 16))
 
 
 @pytest.mark.parametrize("variant", list(VARIANTS))

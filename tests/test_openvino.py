@@ -10,7 +10,6 @@ import pytest
 import rtd_edge.cli
 from rtd_edge.errors import InputError
 from rtd_edge.runtime import Detector, open_detector
-from test_goal_cache import cached_model  # noqa: F401
 
 
 def test_float32_matches_onnxruntime(tiny_model, scene):

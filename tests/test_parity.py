@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from reference_fixture import EXPECTED_LOGITS, authors_checkpoint, build_authors_state_dict, fixture_input  # noqa: F401
+from reference_fixture import EXPECTED_LOGITS, build_authors_state_dict, fixture_input
 from rtd_edge.checkpoint import load_model
 
 TOLERANCE = 1e-4

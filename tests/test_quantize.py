@@ -13,7 +13,7 @@ from rtd_edge.errors import RuntimeFailure
 from rtd_edge.export import quantize
 from rtd_edge.model import RTDNet
 from rtd_edge.runtime.model_info import REFERENCE
-from test_model import tiny
+from conftest import tiny
 
 
 @pytest.fixture(scope="module")

@@ -1,5 +1,5 @@
 """Silent wrong results and bad input taken for bugs: resumed datasets and runs, checkpoint
-containers and dtypes, non-finite losses and weights, --debug, a closed stdout (issue 12)."""
+containers and dtypes, non-finite losses and weights, --debug, a closed stdout."""
 
 import dataclasses
 import json
@@ -18,7 +18,7 @@ from reference_fixture import build_authors_state_dict
 from rtd_edge.checkpoint import load_model, save_checkpoint
 from rtd_edge.errors import InputError, RuntimeFailure, first_line
 from rtd_edge.model import RTDNet
-from test_model import tiny
+from conftest import tiny
 
 
 def run(capsys, *args):
@@ -121,7 +121,10 @@ def test_our_weights_must_be_floating_point(ours, tmp_path, dtype):
 def test_half_and_double_weights_still_load(ours, tmp_path):
     state = {k: v.double() if v.is_floating_point() else v for k, v in ours["state_dict"].items()}
     state["head.classifier.weight"] = state["head.classifier.weight"].to(torch.bfloat16)
-    load_model(saved(tmp_path, edited(ours, state_dict=state)))
+    model = load_model(saved(tmp_path, edited(ours, state_dict=state)))
+    loaded = model.state_dict()
+    assert all(v.dtype == torch.float32 for v in loaded.values() if v.is_floating_point())
+    assert torch.equal(loaded["head.classifier.weight"], state["head.classifier.weight"].float())
 
 
 @pytest.fixture(scope="module")

@@ -49,9 +49,7 @@ def detector(tiny_model):
 
 def test_fixture_pair_is_preprocessed_bit_exactly_as_the_reference():
     for resource in reference_pair():
-        path = Path(str(resource))
-        if not path.is_file():
-            pytest.skip("the reference fixture pair is not in this checkout")
+        path = Path(str(resource))   # package data: always installed
         expected = reference_input(cv2.imread(str(path), cv2.IMREAD_COLOR))
         got = preprocess(load_image(path), REFERENCE)
         assert got.dtype == np.float32 and got.shape == (1, 3, 256, 256)
