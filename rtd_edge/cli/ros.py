@@ -1,0 +1,49 @@
+"""``rtd-edge ros``: run the detector as a ROS 2 node (rtd_edge/runtime/ros_node.py)."""
+
+from __future__ import annotations
+
+import argparse
+
+from rtd_edge.cli import model_argument
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from rtd_edge.runtime.backends import CHOICES, add_threads_argument
+
+    p = sub.add_parser("ros", help="run as a ROS 2 node: goal_image + current_image in, change_mask out",
+                       description="A ROS 2 node named rtd_edge (the [ros] extra): subscribes goal_image "
+                                   "(transient-local) and current_image (sensor_msgs/Image), publishes "
+                                   "change_mask (mono8), change_regions (std_msgs/String, infer --json's JSON) "
+                                   "and with --overlay change_overlay (bgr8). Each option is also a ROS parameter "
+                                   "(--ros-args -p threshold:=0.4); ROS arguments go after --ros-args "
+                                   "(-r current_image:=/camera/image). Stops on Ctrl-C or SIGTERM.")
+    p.add_argument("--model", type=model_argument, help="a bundled model (small, paper) or an .onnx model "
+                                                        "(default: the bundled model)")
+    p.add_argument("--backend", choices=CHOICES, default="auto", help="what runs the model (as in infer)")
+    add_threads_argument(p)
+    p.add_argument("--threshold", type=float, help="changed where the probability exceeds T (default: argmax)")
+    p.add_argument("--min-area", type=int, default=0, help="drop regions of fewer pixels (of the current image)")
+    p.add_argument("--overlay", action="store_true", help="also publish change_overlay")
+    p.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=[],
+                   help="the rest of the command line goes to ROS (remappings, parameters, log levels)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from rtd_edge.errors import InputError
+    from rtd_edge.runtime.detector import check_min_area, check_threads, check_threshold
+
+    check_threads(args.threads)
+    check_threshold(args.threshold)
+    check_min_area(args.min_area)
+    try:
+        from rtd_edge.runtime.ros_node import Settings, run_node
+    except ImportError:
+        raise InputError("rtd-edge ros needs ROS 2's Python packages: pip install 'rtd-edge[ros]'") from None
+    from rtd_edge.runtime.backends import open_detector
+
+    settings = Settings(model=str(args.model or ""), backend=args.backend, threads=args.threads or 0,
+                        threshold=-1.0 if args.threshold is None else args.threshold, min_area=args.min_area,
+                        overlay=args.overlay)
+    run_node(settings, args.ros_args, open_detector)
+    return 0

@@ -1,0 +1,213 @@
+"""``rtd-edge ros``: the detector as a ROS 2 node (extra ``[ros]``), where a robot's software lives.
+
+Topics (relative names, so they remap the ROS way: ``--ros-args -r goal_image:=/camera/goal``):
+
+    goal_image      sensor_msgs/Image in; transient-local, so a goal published before the node
+                    started still arrives; each new goal is encoded once (goal caching)
+    current_image   sensor_msgs/Image in; each is compared with the latest goal
+    change_mask     sensor_msgs/Image out, mono8 0/255 at the current image's size, its header
+    change_regions  std_msgs/String out, the JSON that ``rtd-edge infer --json`` writes
+    change_overlay  sensor_msgs/Image out, bgr8 (with ``overlay``)
+
+Images are converted from bgr8, rgb8, bgra8, rgba8, mono8, mono16 and the 16-bit colour
+encodings; a message that cannot be an image (unknown encoding, ``step`` or ``data`` that do not
+fit its size, past the runtime's limits) is logged in one line and dropped. Detection runs on a
+worker thread of its own: the executor never waits on it, and a current image that arrives while
+one is being processed replaces the waiting one instead of queueing without bound.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import rclpy
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import Image
+from std_msgs.msg import String
+
+from rtd_edge.errors import InputError, RTDError
+from rtd_edge.runtime.images import MAX_PIXELS, load_image
+from rtd_edge.runtime.outputs import render_overlay
+
+# encoding -> (channels, dtype, the OpenCV channel order it converts to by reversing: True for RGB(A))
+ENCODINGS = {
+    "bgr8": (3, np.uint8, False), "rgb8": (3, np.uint8, True), "bgra8": (4, np.uint8, False),
+    "rgba8": (4, np.uint8, True), "mono8": (1, np.uint8, False), "mono16": (1, np.uint16, False),
+    "bgr16": (3, np.uint16, False), "rgb16": (3, np.uint16, True), "bgra16": (4, np.uint16, False),
+    "rgba16": (4, np.uint16, True),
+}
+NODE_NAME = "rtd_edge"
+
+
+def image_from_msg(msg: Image, name: str) -> np.ndarray:
+    """A sensor_msgs/Image as an OpenCV-layout array (grey, BGR or BGRA; 8- or 16-bit), checked."""
+    if msg.encoding not in ENCODINGS:
+        raise InputError(f"{name}: encoding {msg.encoding!r} is not supported (one of {', '.join(ENCODINGS)})")
+    channels, dtype, reversed_order = ENCODINGS[msg.encoding]
+    height, width, step = int(msg.height), int(msg.width), int(msg.step)
+    if height < 1 or width < 1:
+        raise InputError(f"{name}: empty image ({width}x{height})")
+    if width * height > MAX_PIXELS:
+        raise InputError(f"{name}: image is {width}x{height} pixels, more than the limit of "
+                         f"{MAX_PIXELS / 1e6:g} megapixels")
+    row = width * channels * np.dtype(dtype).itemsize
+    if step < row:
+        raise InputError(f"{name}: step {step} is shorter than a row of {width} {msg.encoding} pixels ({row} bytes)")
+    if len(msg.data) != step * height:
+        raise InputError(f"{name}: {len(msg.data)} bytes of data, expected step x height = {step * height}")
+    rows = np.frombuffer(bytes(msg.data), np.uint8).reshape(height, step)[:, :row]
+    pixels = rows.copy().view(np.dtype(dtype).newbyteorder(">" if msg.is_bigendian else "<"))
+    image = pixels.astype(dtype).reshape(height, width, channels)
+    if reversed_order:
+        image = image[:, :, [2, 1, 0, 3][:channels]]
+    return image[:, :, 0] if channels == 1 else image
+
+
+def image_msg(array: np.ndarray, encoding: str, header) -> Image:
+    """A mono8 or bgr8 uint8 array as a sensor_msgs/Image with ``header``."""
+    msg = Image()
+    msg.header = header
+    msg.height, msg.width = array.shape[:2]
+    msg.encoding = encoding
+    msg.is_bigendian = 0
+    msg.step = array.shape[1] * (array.shape[2] if array.ndim == 3 else 1)
+    msg.data = np.ascontiguousarray(array).tobytes()
+    return msg
+
+
+@dataclass
+class Settings:
+    """The node's settings: the CLI's options, overridable as ROS parameters (``-p threshold:=0.4``)."""
+
+    model: str = ""            # "" : the default bundled model
+    backend: str = "auto"
+    threads: int = 0           # 0: the backend's choice
+    threshold: float = -1.0    # below 0: argmax
+    min_area: int = 0
+    overlay: bool = False
+
+
+class LatestOnly:
+    """A one-message slot per kind: a new message replaces the one still waiting (no unbounded queue)."""
+
+    def __init__(self):
+        self._waiting: dict[str, Image] = {}
+        self._changed = threading.Condition()
+        self.closed = False
+
+    def put(self, kind: str, msg: Image) -> None:
+        with self._changed:
+            self._waiting[kind] = msg
+            self._changed.notify()
+
+    def take(self) -> tuple[str, Image] | None:
+        """The waiting goal first, else the waiting current image; None once closed."""
+        with self._changed:
+            while not self._waiting and not self.closed:
+                self._changed.wait()
+            if self.closed:
+                return None
+            kind = "goal" if "goal" in self._waiting else "current"
+            return kind, self._waiting.pop(kind)
+
+    def close(self) -> None:
+        with self._changed:
+            self.closed = True
+            self._changed.notify_all()
+
+
+class RTDNode(Node):
+    """Subscribes the two image topics, detects on a worker thread, publishes mask, regions, overlay."""
+
+    def __init__(self, settings: Settings, open_detector):
+        super().__init__(NODE_NAME)
+        self.settings = Settings(**{name: self.declare_parameter(name, value).value
+                                    for name, value in vars(settings).items()})
+        s = self.settings
+        self.detector = open_detector(s.model or None, s.threads or None, s.backend)
+        self.goal = None              # the goal's features (or its image, for a model without goal caching)
+        self._warned_no_goal = False
+        self._slot = LatestOnly()
+        latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                             reliability=ReliabilityPolicy.RELIABLE)
+        self.create_subscription(Image, "goal_image", lambda m: self._slot.put("goal", m), latched)
+        self.create_subscription(Image, "current_image", lambda m: self._slot.put("current", m), 1)
+        self.mask_pub = self.create_publisher(Image, "change_mask", 10)
+        self.regions_pub = self.create_publisher(String, "change_regions", 10)
+        self.overlay_pub = self.create_publisher(Image, "change_overlay", 10) if s.overlay else None
+        self._worker = threading.Thread(target=self._work, name="rtd_edge-detect", daemon=True)
+        self._worker.start()
+        self.get_logger().info(f"ready: {self.detector.name} on {self.detector.runs_on}")
+
+    def stop(self) -> None:
+        """End the worker thread (after its current message) and release the detector."""
+        self._slot.close()
+        self._worker.join()
+        self.detector.close()
+
+    def _work(self) -> None:
+        while (item := self._slot.take()) is not None:
+            kind, msg = item
+            try:
+                if kind == "goal":
+                    self._set_goal(msg)
+                else:
+                    self._detect(msg)
+            except RTDError as err:   # bad input: one line, dropped; the node answers the next one
+                self.get_logger().warning(f"dropped a {kind} image: {err}")
+
+    def _set_goal(self, msg: Image) -> None:
+        start = time.perf_counter()
+        image = load_image(image_from_msg(msg, "goal_image"), "goal_image")
+        self.goal = self.detector.encode_goal(image) if self.detector.caches_goals else image
+        how = "encoded" if self.detector.caches_goals else "read"
+        self.get_logger().info(f"new goal image {how} in {(time.perf_counter() - start) * 1e3:.0f} ms")
+
+    def _detect(self, msg: Image) -> None:
+        if self.goal is None:
+            if not self._warned_no_goal:
+                self.get_logger().warning("a current image before any goal image: dropped (and others, until a goal)")
+                self._warned_no_goal = True
+            return
+        s = self.settings
+        current = load_image(image_from_msg(msg, "current_image"), "current_image")
+        result = self.detector.detect(self.goal, current, threshold=s.threshold if s.threshold >= 0 else None,
+                                      min_area=s.min_area)
+        self.mask_pub.publish(image_msg(result.mask.view(np.uint8) * np.uint8(255), "mono8", msg.header))
+        report = {"model": self.detector.name, "threshold": s.threshold if s.threshold >= 0 else None,
+                  "min_area": s.min_area, **result.to_dict()}
+        self.regions_pub.publish(String(data=json.dumps(report)))
+        if self.overlay_pub is not None:
+            self.overlay_pub.publish(image_msg(render_overlay(current, result), "bgr8", msg.header))
+
+
+def run_node(settings: Settings, ros_args: list[str], open_detector) -> None:
+    """Start the node and spin it until Ctrl-C or SIGTERM (raised in this thread by the CLI), then shut
+    down in the order rclpy needs: executor, spin thread, node, rclpy (the other way round aborts)."""
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
+
+    # The CLI's own handlers stop the command; rclpy's would shut the context down under the executor.
+    rclpy.init(args=["rtd-edge", "--ros-args", *ros_args], signal_handler_options=SignalHandlerOptions.NO)
+    node = executor = spin = None
+    try:
+        node = RTDNode(settings, open_detector)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        spin = threading.Thread(target=executor.spin, name="rtd_edge-spin", daemon=True)
+        spin.start()
+        threading.Event().wait()   # until a signal raises here
+    finally:
+        if executor is not None:
+            executor.shutdown()
+        if spin is not None:
+            spin.join()
+        if node is not None:
+            node.stop()
+            node.destroy_node()
+        rclpy.shutdown()

@@ -1,0 +1,106 @@
+"""One run of `rtd-edge ros` on a real ROS 2 graph; test_ros.py starts it inside a loopback-only
+network namespace and checks what it prints (JSON on the last line of stdout).
+
+    python tests/ros_scenario.py GOAL CUR -- NODE_ARGS...
+
+It publishes the goal before the node starts (transient-local must deliver it), starts the node,
+sends bad messages between good current images, collects change_mask and change_regions, then stops
+the node with Ctrl-C's SIGINT.
+"""
+
+import json
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import cv2
+import numpy as np
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import Image
+from std_msgs.msg import String
+
+
+def image_msg(array: np.ndarray, encoding: str, **override) -> Image:
+    msg = Image()
+    msg.height, msg.width = array.shape[:2]
+    msg.encoding = encoding
+    msg.is_bigendian = 0
+    msg.step = array.strides[0]
+    msg.data = array.tobytes()
+    for key, value in override.items():
+        setattr(msg, key, value)
+    return msg
+
+
+def wait_for(condition, seconds: float, what: str) -> None:
+    deadline = time.monotonic() + seconds
+    while not condition():
+        if time.monotonic() > deadline:
+            raise SystemExit(f"timed out waiting for {what}")
+        time.sleep(0.02)
+
+
+def main() -> None:
+    goal_path, current_path, _, *node_args = sys.argv[1:]
+    goal, current = cv2.imread(goal_path, cv2.IMREAD_COLOR), cv2.imread(current_path, cv2.IMREAD_COLOR)
+    rclpy.init()
+    node = Node("rtd_edge_test")
+    masks, regions = [], []
+    node.create_subscription(Image, "change_mask", masks.append, 10)
+    node.create_subscription(String, "change_regions", lambda m: regions.append(json.loads(m.data)), 10)
+    latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
+    goal_pub = node.create_publisher(Image, "goal_image", latched)
+    current_pub = node.create_publisher(Image, "current_image", 10)
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    spin = threading.Thread(target=executor.spin, daemon=True)
+    spin.start()
+
+    # The goal as rgb8, before the node exists: transient-local keeps it for the late subscriber.
+    goal_pub.publish(image_msg(np.ascontiguousarray(goal[:, :, ::-1]), "rgb8"))
+    rtd = subprocess.Popen([sys.executable, "-m", "rtd_edge", "ros", *node_args], stderr=subprocess.PIPE, text=True)
+    wait_for(lambda: current_pub.get_subscription_count() > 0, 60, "the node's current_image subscription")
+    wait_for(lambda: node.count_publishers("change_mask") > 0, 60, "the node's change_mask publisher")
+
+    def send(msg: Image, answers: int) -> None:
+        current_pub.publish(msg)
+        wait_for(lambda: len(masks) >= answers, 60, f"answer {answers}")
+
+    bad = [
+        image_msg(current, "yuv422"),                                  # an encoding it does not read
+        image_msg(current, "bgr8", step=10),                           # step shorter than a row
+        image_msg(current, "bgr8", data=current.tobytes()[:-7]),       # data short of step x height
+        image_msg(current, "bgr8", height=200_000, width=200_000),     # past the runtime's pixel limit
+    ]
+    time.sleep(1.0)                                                    # the goal arrived and was encoded
+    send(image_msg(current, "bgr8"), 1)
+    for msg in bad:
+        current_pub.publish(msg)
+        time.sleep(0.3)
+    send(image_msg(np.ascontiguousarray(current[:, :, ::-1]), "rgb8"), 2)   # still answering after them
+    send(image_msg(np.ascontiguousarray(current.astype(np.uint16) * 257), "bgr16"), 3)
+
+    rtd.send_signal(signal.SIGINT)
+    _, log = rtd.communicate(timeout=60)
+    executor.shutdown()
+    spin.join()
+    node.destroy_node()
+    rclpy.shutdown()
+    first = masks[0]
+    print(json.dumps({
+        "masks": [{"encoding": m.encoding, "shape": [m.height, m.width],
+                   "same_as_first": bytes(m.data) == bytes(first.data)} for m in masks],
+        "first_mask": np.frombuffer(bytes(first.data), np.uint8).reshape(first.height, first.width).tolist(),
+        "regions": regions,
+        "log": log,
+        "exit_code": rtd.returncode,
+    }))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,137 @@
+"""`rtd-edge ros` on a real ROS 2 graph, in a network namespace with loopback only (nothing reaches the
+host's network; DDS discovery sends to every interface it sees). Needs root for unshare, as CI has:
+where unshare is refused, these tests fail saying so."""
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+import rtd_edge.cli
+from rtd_edge.contract import reference_pair
+
+SCENARIO = Path(__file__).with_name("ros_scenario.py")
+# A fresh network namespace with loopback alone (multicast on: discovery in milliseconds), a private
+# /dev/shm, and a check that lo is the only interface before anything starts.
+NAMESPACE = ('ip link set lo up && ip link set lo multicast on && mount -t tmpfs tmpfs /dev/shm && '
+             'test "$(ip -o link | wc -l)" = 1 && ip -o link | grep -q " lo:" && exec "$@"')
+
+
+def in_loopback_namespace(*command: str, timeout: float = 240) -> subprocess.CompletedProcess:
+    if shutil.which("unshare") is None or shutil.which("ip") is None:
+        pytest.fail("the ROS tests need unshare and ip (util-linux, iproute2) to keep DDS off the network")
+    result = subprocess.run(["unshare", "-n", "-m", "--propagation", "private", "sh", "-c", NAMESPACE, "sh",
+                             *command], capture_output=True, text=True, timeout=timeout)
+    if "unshare failed" in result.stderr or "Operation not permitted" in result.stderr:
+        pytest.fail(f"cannot make a loopback-only network namespace here (root needed): {result.stderr.strip()}")
+    return result
+
+
+def test_the_namespace_has_loopback_only():
+    result = in_loopback_namespace("ip", "-o", "link")
+    assert result.returncode == 0, result.stderr
+    assert [line.split(":")[1].strip() for line in result.stdout.splitlines()] == ["lo"]
+
+
+@pytest.fixture(scope="module")
+def scenario(tmp_path_factory):
+    """The scenario's report, and infer's mask and JSON for the same pair and model."""
+    pytest.importorskip("rclpy")
+    folder = tmp_path_factory.mktemp("ros")
+    goal, current = (str(p) for p in reference_pair())
+    assert rtd_edge.cli.main(["infer", goal, current, "--model", "small", "--backend", "onnxruntime",
+                              "-o", str(folder / "mask.png"), "--json", str(folder / "r.json")]) == 0
+    result = in_loopback_namespace(sys.executable, str(SCENARIO), goal, current, "--", "--model", "small",
+                                   "--backend", "onnxruntime")
+    assert result.returncode == 0, result.stderr + result.stdout
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    return report, cv2.imread(str(folder / "mask.png"), cv2.IMREAD_UNCHANGED), json.loads((folder / "r.json").read_text())
+
+
+def test_the_mask_is_infers_byte_for_byte(scenario):
+    report, mask, _ = scenario
+    assert np.array_equal(np.array(report["first_mask"], np.uint8), mask)
+    # The same current as rgb8 and as bgr16 gives the same mask; all three answered, all mono8.
+    assert [(m["encoding"], m["same_as_first"]) for m in report["masks"]] == [("mono8", True)] * 3
+
+
+def test_the_regions_json_is_infers(scenario):
+    report, _, infer_json = scenario
+    for published in report["regions"]:
+        for key in ("regions", "image_size", "changed_fraction", "model", "threshold", "min_area", "ran_on"):
+            if key == "model":
+                assert Path(published[key]) == Path(infer_json[key])
+            else:
+                assert published[key] == infer_json[key], key
+
+
+def test_the_goal_is_encoded_once_for_every_current_image(scenario):
+    report, _, _ = scenario
+    assert report["log"].count("new goal image encoded") == 1   # published before the node started, too
+
+
+def test_each_bad_message_is_dropped_in_one_line_and_the_node_answers_on(scenario):
+    report, _, _ = scenario
+    dropped = [line for line in report["log"].splitlines() if "dropped a current image" in line]
+    assert len(dropped) == 4, report["log"]
+    for fragment in ("encoding 'yuv422' is not supported", "step 10 is shorter than a row",
+                     "bytes of data, expected step x height", "more than the limit of 100 megapixels"):
+        assert sum(fragment in line for line in dropped) == 1, (fragment, dropped)
+    assert len(report["masks"]) == 3   # and it answered the good one after them
+
+
+def test_ctrl_c_stops_the_node_cleanly(scenario):
+    report, _, _ = scenario
+    assert report["exit_code"] == 130, report["log"]
+    assert "Traceback" not in report["log"] and report["log"].strip().endswith("rtd-edge ros: interrupted")
+
+
+# --- the node's parts, without a graph ----------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def ros_node():
+    pytest.importorskip("rclpy")
+    from rtd_edge.runtime import ros_node
+
+    return ros_node
+
+
+def test_a_new_current_image_replaces_the_waiting_one_and_the_goal_goes_first(ros_node):
+    slot = ros_node.LatestOnly()
+    for i in range(5):
+        slot.put("current", f"current {i}")
+    slot.put("goal", "goal")
+    assert slot.take() == ("goal", "goal")
+    assert slot.take() == ("current", "current 4")   # one waiting, the newest: no queue without bound
+    slot.close()
+    assert slot.take() is None
+
+
+@pytest.mark.parametrize("encoding, bigendian", [("mono16", 0), ("mono16", 1), ("rgba16", 1), ("bgra8", 0)])
+def test_messages_convert_to_the_images_infer_reads(ros_node, encoding, bigendian):
+    from sensor_msgs.msg import Image
+
+    rng = np.random.default_rng(0)
+    channels, dtype, reverse = ros_node.ENCODINGS[encoding]
+    image = rng.integers(0, np.iinfo(dtype).max, (5, 7, channels), dtype=dtype)
+    wire = image[:, :, [2, 1, 0, 3][:channels]] if reverse else image
+    wire = wire.astype(wire.dtype.newbyteorder(">" if bigendian else "<"))
+    padded = np.zeros((5, wire.shape[1] * channels * wire.itemsize + 3), np.uint8)   # step past the row
+    padded[:, :-3] = wire.reshape(5, -1).view(np.uint8)
+    msg = Image(height=5, width=7, encoding=encoding, is_bigendian=bigendian, step=padded.shape[1],
+                data=padded.tobytes())
+    got = ros_node.image_from_msg(msg, "current_image")
+    assert got.dtype == dtype and np.array_equal(got, image[:, :, 0] if channels == 1 else image)
+
+
+def test_without_the_ros_extra_the_command_says_how_to_install_it(monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "rclpy", None)        # as if not installed: importing it fails
+    monkeypatch.delitem(sys.modules, "rtd_edge.runtime.ros_node", raising=False)
+    assert rtd_edge.cli.main(["ros"]) == 2
+    assert capsys.readouterr().err.strip() == ("rtd-edge ros: error: rtd-edge ros needs ROS 2's Python packages: "
+                                               "pip install 'rtd-edge[ros]'")
