@@ -23,6 +23,7 @@ import threading
 import time
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import rclpy
 from rclpy.node import Node
@@ -30,7 +31,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
 
-from rtd_edge.errors import InputError, RTDError
+from rtd_edge.errors import InputError, RTDError, first_line
 from rtd_edge.runtime.images import MAX_PIXELS, load_image
 from rtd_edge.runtime.outputs import render_overlay
 
@@ -60,12 +61,17 @@ def image_from_msg(msg: Image, name: str) -> np.ndarray:
         raise InputError(f"{name}: step {step} is shorter than a row of {width} {msg.encoding} pixels ({row} bytes)")
     if len(msg.data) != step * height:
         raise InputError(f"{name}: {len(msg.data)} bytes of data, expected step x height = {step * height}")
-    rows = np.frombuffer(bytes(msg.data), np.uint8).reshape(height, step)[:, :row]
-    pixels = rows.copy().view(np.dtype(dtype).newbyteorder(">" if msg.is_bigendian else "<"))
-    image = pixels.astype(dtype).reshape(height, width, channels)
-    if reversed_order:
-        image = image[:, :, [2, 1, 0, 3][:channels]]
-    return image[:, :, 0] if channels == 1 else image
+    rows = np.frombuffer(msg.data, np.uint8).reshape(height, step)[:, :row]   # a view of the message
+    if np.dtype(dtype).itemsize == 1:
+        image = rows.reshape(height, width, channels)
+    else:   # 16-bit: to this machine's byte order
+        wire = np.dtype(dtype).newbyteorder(">" if msg.is_bigendian else "<")
+        image = np.ascontiguousarray(rows).view(wire).astype(dtype).reshape(height, width, channels)
+    if channels == 1:
+        return image[:, :, 0]
+    if reversed_order:   # RGB(A) to OpenCV's BGR(A); cvtColor is several times faster than a reversed copy
+        return cv2.cvtColor(image, cv2.COLOR_RGB2BGR if channels == 3 else cv2.COLOR_RGBA2BGRA)
+    return image
 
 
 def image_msg(array: np.ndarray, encoding: str, header) -> Image:
@@ -160,6 +166,9 @@ class RTDNode(Node):
                     self._detect(msg)
             except RTDError as err:   # bad input: one line, dropped; the node answers the next one
                 self.get_logger().warning(f"dropped a {kind} image: {err}")
+            except Exception as err:   # a bug of ours: said so, and the worker (and the node) go on
+                self.get_logger().error(f"dropped a {kind} image: internal error: {type(err).__name__}: "
+                                        f"{first_line(err)}")
 
     def _set_goal(self, msg: Image) -> None:
         start = time.perf_counter()
