@@ -18,7 +18,9 @@ import json
 import os
 import pickle
 import re
+import zipfile
 from importlib import resources
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -148,6 +150,7 @@ def read_checkpoint(path: str | os.PathLike) -> Any:
     if path.stat().st_size == 0:
         raise InputError(f"{path}: empty file, not a checkpoint")
     refuse_other_kind(path, CHECKPOINT)
+    check_archive_crcs(path)
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as err:
@@ -158,6 +161,21 @@ def read_checkpoint(path: str | os.PathLike) -> Any:
         raise InputError(f"{path}: not a PyTorch checkpoint ({first_line(err)})") from None
     except Exception as err:  # torch.load fails on junk bytes in many ways (IndexError, EOFError, ...)
         raise InputError(f"{path}: not a PyTorch checkpoint ({first_line(err)})") from None
+
+
+def check_archive_crcs(path: Path) -> None:
+    """torch.save's zip format stores a CRC-32 with every record, and torch.load does not check them:
+    a flipped byte in the weights loads silently. Check them here (the legacy pickle format has none)."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            damaged = archive.testzip()
+    except zipfile.BadZipFile:
+        return   # not a zip (the legacy format) or not one at all: torch.load says which
+    except OSError as err:
+        raise InputError(f"{path}: cannot read ({err.strerror or err})") from None
+    if damaged is not None:
+        raise InputError(f"{path}: damaged checkpoint: record {damaged.split('/', 1)[-1]} fails its CRC-32 check; "
+                         "restore or re-save it")
 
 
 class LoadedCheckpoint:

@@ -85,3 +85,16 @@ def test_sealing_again_replaces_the_digest(tmp_path):
     assert keys.count(contract.DIGEST_KEY) == 1
     (tmp_path / "r.onnx").write_bytes(resealed)
     assert verify_model(tmp_path / "r.onnx") != verify_model(model)
+
+
+def test_a_flipped_byte_in_a_checkpoint_is_refused(tmp_path, capsys):
+    from rtd_edge.model_files import bundled_model_path
+
+    copy = tmp_path / "copy.pt"
+    shutil.copy(bundled_model_path("small", ".pt"), copy)     # 7.8 MB, nearly all of it weights
+    flip_byte(copy, 0.5)
+    for command in (["info", str(copy)], ["export", str(copy), "-o", str(tmp_path / "m.onnx")]):
+        assert rtd_edge.cli.main(command) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and f"{copy}: damaged checkpoint: record data/" in err, err
+    assert not (tmp_path / "m.onnx").exists()
