@@ -375,8 +375,8 @@ def encode_png(image: np.ndarray, path: str | os.PathLike) -> bytes:
 
 
 def write_output(path: str | os.PathLike, data: bytes) -> None:
-    """``write_bytes_atomic``, with a write that fails said in one line (a RuntimeFailure)."""
+    """``write_bytes_atomic``, with a write that fails said in one line (``write_error``)."""
     try:
         write_bytes_atomic(path, data)
-    except OSError as err:  # disk full, folder removed meanwhile: the old file, if any, is intact
-        raise RuntimeFailure(f"{path}: cannot write ({err.strerror or err})") from None
+    except OSError as err:  # folder removed meanwhile, and the like: the old file, if any, is intact
+        raise write_error(Path(path), err) from None

@@ -18,7 +18,7 @@ import pytest
 
 from conftest import DIFF_MARGIN
 from rtd_edge.contract import reference_pair
-from rtd_edge.errors import InputError, RuntimeFailure
+from rtd_edge.errors import InputError, RuntimeFailure, WriteFailure
 from rtd_edge.runtime import (
     REFERENCE, Detector, decide, find_regions, load_image, preprocess, render_overlay,
     save_mask, save_overlay, save_probability, save_report,
@@ -393,7 +393,7 @@ def test_a_failed_write_leaves_the_existing_file_untouched(detector, scene, tmp_
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(Path, "write_bytes", write_half_then_fail)
-    with pytest.raises(RuntimeFailure, match=r"mask.png: cannot write \(No space left on device\)"):
+    with pytest.raises(WriteFailure, match=r"mask.png: cannot write \(No space left on device\)"):
         save_mask(target, result.mask)
     assert target.read_bytes() == b"the previous mask"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mask.png"]  # no temporary file left
