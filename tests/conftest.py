@@ -240,6 +240,20 @@ def tiny(variant: str):
 
 
 @pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory):
+    """A checkpoint of the tiny paper-variant network (64 x 64, seed 0): quick to load and export."""
+    import torch
+
+    from rtd_edge.checkpoint import save_checkpoint
+    from rtd_edge.model import RTDNet
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("tiny_checkpoint") / "tiny.pt"
+    save_checkpoint(path, RTDNet(tiny("paper")))
+    return path
+
+
+@pytest.fixture(scope="session")
 def cached_model(tmp_path_factory):
     """A tiny paper-variant network's checkpoint (tiny.pt) exported with its goal-caching graphs (tiny.onnx)."""
     import torch

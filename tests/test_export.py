@@ -16,13 +16,11 @@ import torch
 import rtd_edge.cli
 from reference_fixture import CURRENT, EXPECTED_LOGITS, GOAL
 from rtd_edge import contract
-from rtd_edge.checkpoint import load_model, save_checkpoint
+from rtd_edge.checkpoint import load_model
 from rtd_edge.inputs import sha256_of
 from rtd_edge.errors import InputError, RuntimeFailure
 from rtd_edge.export import onnx_export
 from rtd_edge.export.verify import MAX_LOGIT_DIFF
-from rtd_edge.model import RTDNet
-from conftest import tiny
 
 # What a portable runtime (onnxruntime, OpenVINO, TensorRT) runs natively; nothing custom or contrib.
 PORTABLE_OPS = {
@@ -109,15 +107,6 @@ def test_runtime_without_torch_reproduces_the_reference(exported, tmp_path, torc
     import cv2
 
     assert np.array_equal(cv2.imread(str(mask), cv2.IMREAD_UNCHANGED) == 255, logits[1] > logits[0])
-
-
-@pytest.fixture(scope="module")
-def tiny_checkpoint(tmp_path_factory):
-    """A small network configured at 64 x 64: quick to export at another size."""
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("sized") / "tiny.pt"
-    save_checkpoint(path, RTDNet(tiny("paper")))
-    return path
 
 
 @pytest.fixture(scope="module")

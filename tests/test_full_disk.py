@@ -13,11 +13,6 @@ import sys
 import cv2
 import numpy as np
 import pytest
-import torch
-
-from rtd_edge.checkpoint import save_checkpoint
-from rtd_edge.model import RTDNet
-from conftest import tiny
 
 pytestmark = pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("unshare"),
                                 reason="mounting a full tmpfs needs root and unshare")
@@ -43,14 +38,6 @@ def full_disk_error(result, target) -> str:
     return lines[0]
 
 
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("full_disk") / "tiny.pt"
-    save_checkpoint(path, RTDNet(tiny("paper")))
-    return path
-
-
 def test_train_on_a_full_disk_names_the_file(tmp_path, toy_dataset):
     full = tmp_path / "full"
     result = on_full_disk(full, "train", "--data", toy_dataset, "--out", full / "run", "--variant", "small",
@@ -60,9 +47,9 @@ def test_train_on_a_full_disk_names_the_file(tmp_path, toy_dataset):
     assert ".pt: cannot write" in full_disk_error(result, full / "run")   # a checkpoint, by torch.save
 
 
-def test_export_on_a_full_disk_names_the_file(tmp_path, checkpoint):
+def test_export_on_a_full_disk_names_the_file(tmp_path, tiny_checkpoint):
     full = tmp_path / "full"
-    result = on_full_disk(full, "export", checkpoint, "-o", full / "m.onnx")
+    result = on_full_disk(full, "export", tiny_checkpoint, "-o", full / "m.onnx")
     full_disk_error(result, full / "m.onnx")
 
 
