@@ -1,5 +1,3 @@
-import sys
+from rtd_edge.cli import console_main
 
-from rtd_edge.cli import main
-
-sys.exit(main())
+console_main()

@@ -64,6 +64,19 @@ def main() -> None:
     # The goal as rgb8, before the node exists: transient-local keeps it for the late subscriber.
     goal_pub.publish(image_msg(np.ascontiguousarray(goal[:, :, ::-1]), "rgb8"))
     rtd = subprocess.Popen([sys.executable, "-m", "rtd_edge", "ros", *node_args], stderr=subprocess.PIPE, text=True)
+    try:
+        run_scenario(rtd, node, masks, regions, goal_pub, current_pub, current)
+    finally:
+        if rtd.poll() is None:   # failed before its Ctrl-C: the node is not left running
+            rtd.kill()
+            rtd.wait()
+        executor.shutdown()
+        spin.join()
+        node.destroy_node()
+        rclpy.shutdown()
+
+
+def run_scenario(rtd, node, masks, regions, goal_pub, current_pub, current) -> None:
     wait_for(lambda: current_pub.get_subscription_count() > 0, 60, "the node's current_image subscription")
     wait_for(lambda: node.count_publishers("change_mask") > 0, 60, "the node's change_mask publisher")
 
@@ -87,10 +100,6 @@ def main() -> None:
 
     rtd.send_signal(signal.SIGINT)
     _, log = rtd.communicate(timeout=60)
-    executor.shutdown()
-    spin.join()
-    node.destroy_node()
-    rclpy.shutdown()
     first = masks[0]
     print(json.dumps({
         "masks": [{"encoding": m.encoding, "shape": [m.height, m.width],

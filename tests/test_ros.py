@@ -3,7 +3,9 @@ host's network; DDS discovery sends to every interface it sees). Needs root for 
 where unshare is refused, these tests fail saying so."""
 
 import json
+import os
 import shutil
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -25,8 +27,16 @@ NAMESPACE = ('ip link set lo up && ip link set lo multicast on && mount -t tmpfs
 def in_loopback_namespace(*command: str, timeout: float = 240) -> subprocess.CompletedProcess:
     if shutil.which("unshare") is None or shutil.which("ip") is None:
         pytest.fail("the ROS tests need unshare and ip (util-linux, iproute2) to keep DDS off the network")
-    result = subprocess.run(["unshare", "-n", "-m", "--propagation", "private", "sh", "-c", NAMESPACE, "sh",
-                             *command], capture_output=True, text=True, timeout=timeout)
+    process = subprocess.Popen(["unshare", "-n", "-m", "--propagation", "private", "sh", "-c", NAMESPACE, "sh",
+                                *command], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               start_new_session=True)
+    try:
+        out, err = process.communicate(timeout=timeout)
+    finally:   # on a timeout (or any failure here), nothing of it is left running: the node included
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
+    result = subprocess.CompletedProcess(process.args, process.returncode, out, err)
     if "unshare failed" in result.stderr or "Operation not permitted" in result.stderr:
         pytest.fail(f"cannot make a loopback-only network namespace here (root needed): {result.stderr.strip()}")
     return result

@@ -473,10 +473,18 @@ def test_stopping_train_and_its_loader_workers_together_is_a_clean_stop(toy_data
         [sys.executable, "-m", "rtd_edge", "train", "--data", str(toy_dataset), "--out", str(tmp_path / "run"),
          "--variant", "small", "--recipe", "cpu", "--size", "64", "--epochs", "1000", "--batch-size", "2",
          "--workers", "1"], stderr=subprocess.PIPE, text=True, start_new_session=True)
-    deadline = time.monotonic() + 120
-    while not (tmp_path / "run" / "log.jsonl").exists() or not loader_workers(train.pid):   # mid-epoch
-        assert train.poll() is None and time.monotonic() < deadline, train.stderr.read()
-        time.sleep(0.01)
-    os.killpg(train.pid, getattr(signal, stop))   # as Ctrl-C or `kill -- -PGID` do: every process of the run
-    _, err = train.communicate(timeout=60)
+    try:
+        deadline = time.monotonic() + 120
+        while not (tmp_path / "run" / "log.jsonl").exists() or not loader_workers(train.pid):   # mid-epoch
+            assert train.poll() is None and time.monotonic() < deadline, train.stderr.read()
+            time.sleep(0.01)
+        os.killpg(train.pid, getattr(signal, stop))   # as Ctrl-C or `kill -- -PGID` do: every process of the run
+        try:
+            _, err = train.communicate(timeout=60)
+        except subprocess.TimeoutExpired as timeout:
+            raise AssertionError(f"train did not stop within 60 s of {stop}: {timeout.stderr}") from None
+    finally:   # a run that did not stop is not left behind
+        if train.poll() is None:
+            os.killpg(train.pid, signal.SIGKILL)
+            train.wait()
     assert train.returncode == code and err.strip().splitlines() == [f"rtd-edge train: {word}"], err

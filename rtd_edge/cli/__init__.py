@@ -9,6 +9,7 @@ install without torch.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import signal
 import sys
@@ -68,12 +69,20 @@ class Terminated(BaseException):
 
 
 _command_pid: int | None = None   # the process that installed the handlers
+_command = ""                      # and the command it runs, for the watchdog's line
 _stopping: str | None = None       # "terminated" or "interrupted" once a stop signal came
+STOP_CODES = {"interrupted": 130, "terminated": 143}
 
 
 def in_forked_child() -> bool:
     """Whether this is a process forked from the command (a DataLoader worker), not the command itself."""
     return _command_pid is not None and os.getpid() != _command_pid
+
+
+# A stopped command that has not exited this long after the signal leaves anyway: the exception the
+# signal raised can be swallowed where Python ignores exceptions (a finalizer) or the unwinding can
+# block on a queue the signal interrupted. Its temporary files then go at the next write to their targets.
+STOP_GRACE_S = 10.0
 
 
 def _stop(how: str, exception: type[BaseException]):
@@ -82,11 +91,21 @@ def _stop(how: str, exception: type[BaseException]):
         # Reached by a signal to the whole process group (Ctrl-C, systemd's stop, kill -- -PGID): it
         # ends quietly, and the command reports the stop, not a worker's death by signal.
         os._exit(0)
-    _stopping = how
-    # What fails while the command unwinds (a data loader's clean-up finding its workers gone) is
-    # part of the stop, not news.
-    sys.unraisablehook = lambda unraisable: None
+    if _stopping is None:
+        _stopping = how
+        # What fails while the command unwinds (a data loader's clean-up finding its workers gone) is
+        # part of the stop, not news.
+        sys.unraisablehook = lambda unraisable: None
+        watchdog = threading.Timer(STOP_GRACE_S, _leave_now, args=(how,))
+        watchdog.daemon = True
+        watchdog.start()
     raise exception
+
+
+def _leave_now(how: str) -> None:
+    with contextlib.suppress(OSError, ValueError):
+        print(f"rtd-edge {_command}: {how}", file=sys.stderr, flush=True)
+    os._exit(STOP_CODES[how])
 
 
 def _raise_terminated(signum, frame):
@@ -97,13 +116,13 @@ def _raise_interrupted(signum, frame):
     _stop("interrupted", KeyboardInterrupt)
 
 
-def _stop_signals_raise():
+def _stop_signals_raise(command: str):
     """Install the SIGTERM and SIGINT handlers; returns the ones they replaced (None off the main
     thread: no signals there)."""
-    global _command_pid, _stopping
+    global _command_pid, _command, _stopping
     if threading.current_thread() is not threading.main_thread():
         return None
-    _command_pid, _stopping = os.getpid(), None
+    _command_pid, _command, _stopping = os.getpid(), command, None
     return signal.signal(signal.SIGTERM, _raise_terminated), signal.signal(signal.SIGINT, _raise_interrupted)
 
 
@@ -141,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
             stream.reconfigure(errors="backslashreplace")
     parser = build_parser()
     args = parser.parse_args(argv)
-    previous_handlers, previous_unraisablehook = _stop_signals_raise(), sys.unraisablehook
+    previous_handlers, previous_unraisablehook = _stop_signals_raise(args.command), sys.unraisablehook
     try:
         check_working_directory()
         code = int(args.func(args) or 0)
@@ -162,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as err:  # a bug of ours: still one line, with the way to see more
         if _stopping is not None:   # raised while stopping (a loader's error about its stopped workers)
             print(f"rtd-edge {args.command}: {_stopping}", file=sys.stderr)
-            return 143 if _stopping == "terminated" else 130
+            return STOP_CODES[_stopping]
         more = "" if args.debug else " (rerun with --debug)"
         return fail(args, f"internal error: {type(err).__name__}: {first_line(err)}{more}", 1)
     finally:
@@ -170,6 +189,20 @@ def main(argv: list[str] | None = None) -> int:
         if previous_handlers is not None:
             signal.signal(signal.SIGTERM, previous_handlers[0])
             signal.signal(signal.SIGINT, previous_handlers[1])
+
+
+def console_main() -> None:
+    """The ``rtd-edge`` command: ``main``, then exit with its code. After a stop signal the process
+    leaves at once (streams flushed; its temporary files were removed as the command unwound): the
+    interpreter's exit-time joins can otherwise wait forever on a data-loader queue that the signal
+    interrupted mid-operation."""
+    code = main()
+    if _stopping is not None:
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(OSError, ValueError):   # a reader gone, a stream closed
+                stream.flush()
+        os._exit(code)
+    sys.exit(code)
 
 
 def fail(args: argparse.Namespace, message: str, exit_code: int) -> int:
