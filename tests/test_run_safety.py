@@ -458,6 +458,17 @@ def test_a_deleted_working_directory_is_one_line(tmp_path, command):
 
 # --- a stop signal to the whole process group, data-loading workers included ---------------------
 
+def all_pids() -> list[int]:
+    return [int(p.name) for p in Path("/proc").iterdir() if p.name.isdigit()]
+
+
+def cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
+
+
 def loader_workers(pid: int) -> list[int]:
     """The processes ``pid`` forked (its DataLoader workers)."""
     children = Path(f"/proc/{pid}/task/{pid}/children")
@@ -488,3 +499,4 @@ def test_stopping_train_and_its_loader_workers_together_is_a_clean_stop(toy_data
             os.killpg(train.pid, signal.SIGKILL)
             train.wait()
     assert train.returncode == code and err.strip().splitlines() == [f"rtd-edge train: {word}"], err
+    assert not any(f"--out {tmp_path / 'run'}" in cmdline(pid) for pid in all_pids()), "a worker outlived the run"

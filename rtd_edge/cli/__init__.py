@@ -105,7 +105,17 @@ def _stop(how: str, exception: type[BaseException]):
 def _leave_now(how: str) -> None:
     with contextlib.suppress(OSError, ValueError):
         print(f"rtd-edge {_command}: {how}", file=sys.stderr, flush=True)
-    os._exit(STOP_CODES[how])
+    _exit_now(STOP_CODES[how])
+
+
+def _exit_now(code: int) -> None:
+    """os._exit, after ending the processes the command started (data-loader workers): the exit-time
+    clean-up that would end them is what os._exit skips."""
+    if "multiprocessing" in sys.modules:
+        for child in sys.modules["multiprocessing"].active_children():
+            with contextlib.suppress(OSError):
+                child.kill()
+    os._exit(code)
 
 
 def _raise_terminated(signum, frame):
@@ -201,7 +211,7 @@ def console_main() -> None:
         for stream in (sys.stdout, sys.stderr):
             with contextlib.suppress(OSError, ValueError):   # a reader gone, a stream closed
                 stream.flush()
-        os._exit(code)
+        _exit_now(code)
     sys.exit(code)
 
 
