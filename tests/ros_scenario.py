@@ -50,9 +50,10 @@ def main() -> None:
     goal, current = cv2.imread(goal_path, cv2.IMREAD_COLOR), cv2.imread(current_path, cv2.IMREAD_COLOR)
     rclpy.init()
     node = Node("rtd_edge_test")
-    masks, regions = [], []
+    masks, regions, overlays = [], [], []
     node.create_subscription(Image, "change_mask", masks.append, 10)
     node.create_subscription(String, "change_regions", lambda m: regions.append(json.loads(m.data)), 10)
+    node.create_subscription(Image, "change_overlay", overlays.append, 10)
     latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
     goal_pub = node.create_publisher(Image, "goal_image", latched)
     current_pub = node.create_publisher(Image, "current_image", 10)
@@ -65,7 +66,7 @@ def main() -> None:
     goal_pub.publish(image_msg(np.ascontiguousarray(goal[:, :, ::-1]), "rgb8"))
     rtd = subprocess.Popen([sys.executable, "-m", "rtd_edge", "ros", *node_args], stderr=subprocess.PIPE, text=True)
     try:
-        run_scenario(rtd, node, masks, regions, goal_pub, current_pub, current)
+        run_scenario(rtd, node, masks, regions, overlays, goal_pub, current_pub, current)
     finally:
         if rtd.poll() is None:   # failed before its Ctrl-C: the node is not left running
             rtd.kill()
@@ -76,11 +77,12 @@ def main() -> None:
         rclpy.shutdown()
 
 
-def run_scenario(rtd, node, masks, regions, goal_pub, current_pub, current) -> None:
+def run_scenario(rtd, node, masks, regions, overlays, goal_pub, current_pub, current) -> None:
     wait_for(lambda: current_pub.get_subscription_count() > 0, 60, "the node's current_image subscription")
     wait_for(lambda: node.count_publishers("change_mask") > 0, 60, "the node's change_mask publisher")
 
     def send(msg: Image, answers: int) -> None:
+        msg.header.frame_id = "camera_optical"   # to come back on what answers it
         current_pub.publish(msg)
         wait_for(lambda: len(masks) >= answers, 60, f"answer {answers}")
 
@@ -98,14 +100,17 @@ def run_scenario(rtd, node, masks, regions, goal_pub, current_pub, current) -> N
     send(image_msg(np.ascontiguousarray(current[:, :, ::-1]), "rgb8"), 2)   # still answering after them
     send(image_msg(np.ascontiguousarray(current.astype(np.uint16) * 257), "bgr16"), 3)
 
+    wait_for(lambda: len(regions) >= 3 and len(overlays) >= 3, 60, "the regions and overlays of all three")
     rtd.send_signal(signal.SIGINT)
     _, log = rtd.communicate(timeout=60)
     first = masks[0]
     print(json.dumps({
-        "masks": [{"encoding": m.encoding, "shape": [m.height, m.width],
+        "masks": [{"encoding": m.encoding, "shape": [m.height, m.width], "frame_id": m.header.frame_id,
                    "same_as_first": bytes(m.data) == bytes(first.data)} for m in masks],
         "first_mask": np.frombuffer(bytes(first.data), np.uint8).reshape(first.height, first.width).tolist(),
         "regions": regions,
+        "overlays": [{"encoding": m.encoding, "shape": [m.height, m.width],
+                      "frame_id": m.header.frame_id} for m in overlays],
         "log": log,
         "exit_code": rtd.returncode,
     }))

@@ -57,7 +57,7 @@ def scenario(tmp_path_factory):
     assert rtd_edge.cli.main(["infer", goal, current, "--model", "small", "--backend", "onnxruntime",
                               "-o", str(folder / "mask.png"), "--json", str(folder / "r.json")]) == 0
     result = in_loopback_namespace(sys.executable, str(SCENARIO), goal, current, "--", "--model", "small",
-                                   "--backend", "onnxruntime")
+                                   "--backend", "onnxruntime", "--overlay")
     assert result.returncode == 0, result.stderr + result.stdout
     report = json.loads(result.stdout.strip().splitlines()[-1])
     return report, cv2.imread(str(folder / "mask.png"), cv2.IMREAD_UNCHANGED), json.loads((folder / "r.json").read_text())
@@ -68,6 +68,12 @@ def test_the_mask_is_infers_byte_for_byte(scenario):
     assert np.array_equal(np.array(report["first_mask"], np.uint8), mask)
     # The same current as rgb8 and as bgr16 gives the same mask; all three answered, all mono8.
     assert [(m["encoding"], m["same_as_first"]) for m in report["masks"]] == [("mono8", True)] * 3
+    assert {(tuple(m["shape"]), m["frame_id"]) for m in report["masks"]} == {(mask.shape, "camera_optical")}
+
+
+def test_with_overlay_each_answer_has_one_at_the_current_images_size_and_header(scenario):
+    report, mask, _ = scenario
+    assert report["overlays"] == [{"encoding": "bgr8", "shape": list(mask.shape), "frame_id": "camera_optical"}] * 3
 
 
 def test_the_regions_json_is_infers(scenario):
