@@ -18,6 +18,7 @@ one is being processed replaces the waiting one instead of queueing without boun
 
 from __future__ import annotations
 
+import contextlib
 import json
 import threading
 import time
@@ -26,6 +27,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 import rclpy
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image
@@ -43,6 +45,8 @@ ENCODINGS = {
     "rgba16": (4, np.uint16, True),
 }
 NODE_NAME = "rtd_edge"
+# goal_image's: a goal published before a subscriber started still reaches it (publishers must match).
+GOAL_QOS = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
 
 
 def image_from_msg(msg: Image, name: str) -> np.ndarray:
@@ -139,9 +143,7 @@ class RTDNode(Node):
         self.goal = None              # the goal's features (or its image, for a model without goal caching)
         self._warned_no_goal = False
         self._slot = LatestOnly()
-        latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                             reliability=ReliabilityPolicy.RELIABLE)
-        self.create_subscription(Image, "goal_image", lambda m: self._slot.put("goal", m), latched)
+        self.create_subscription(Image, "goal_image", lambda m: self._slot.put("goal", m), GOAL_QOS)
         self.create_subscription(Image, "current_image", lambda m: self._slot.put("current", m), 1)
         self.mask_pub = self.create_publisher(Image, "change_mask", 10)
         self.regions_pub = self.create_publisher(String, "change_regions", 10)
@@ -184,39 +186,46 @@ class RTDNode(Node):
                 self._warned_no_goal = True
             return
         s = self.settings
+        threshold = s.threshold if s.threshold >= 0 else None
         current = load_image(image_from_msg(msg, "current_image"), "current_image")
-        result = self.detector.detect(self.goal, current, threshold=s.threshold if s.threshold >= 0 else None,
-                                      min_area=s.min_area)
+        result = self.detector.detect(self.goal, current, threshold=threshold, min_area=s.min_area)
         self.mask_pub.publish(image_msg(result.mask.view(np.uint8) * np.uint8(255), "mono8", msg.header))
-        report = {"model": self.detector.name, "threshold": s.threshold if s.threshold >= 0 else None,
-                  "min_area": s.min_area, **result.to_dict()}
+        report = {"model": self.detector.name, "threshold": threshold, "min_area": s.min_area, **result.to_dict()}
         self.regions_pub.publish(String(data=json.dumps(report)))
         if self.overlay_pub is not None:
             self.overlay_pub.publish(image_msg(render_overlay(current, result), "bgr8", msg.header))
 
 
+@contextlib.contextmanager
+def spinning(node: Node):
+    """``node``'s callbacks run by an executor on a thread of its own for the block; after it, the
+    executor is shut down and the thread joined, the first half of rclpy's shutdown order (executor,
+    spin thread, node, rclpy: the other way round aborts the process)."""
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    spin = threading.Thread(target=executor.spin, name=f"{node.get_name()}-spin", daemon=True)
+    spin.start()
+    try:
+        yield
+    finally:
+        executor.shutdown()
+        spin.join()
+
+
 def run_node(settings: Settings, ros_args: list[str], open_detector) -> None:
     """Start the node and spin it until Ctrl-C or SIGTERM (raised in this thread by the CLI), then shut
-    down in the order rclpy needs: executor, spin thread, node, rclpy (the other way round aborts)."""
-    from rclpy.executors import SingleThreadedExecutor
+    down in the order rclpy needs: executor, spin thread, node, rclpy."""
     from rclpy.signals import SignalHandlerOptions
 
     # The CLI's own handlers stop the command; rclpy's would shut the context down under the executor.
     rclpy.init(args=["rtd-edge", "--ros-args", *ros_args], signal_handler_options=SignalHandlerOptions.NO)
-    node = executor = spin = None
     try:
         node = RTDNode(settings, open_detector)
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        spin = threading.Thread(target=executor.spin, name="rtd_edge-spin", daemon=True)
-        spin.start()
-        threading.Event().wait()   # until a signal raises here
-    finally:
-        if executor is not None:
-            executor.shutdown()
-        if spin is not None:
-            spin.join()
-        if node is not None:
+        try:
+            with spinning(node):
+                threading.Event().wait()   # until a signal raises here
+        finally:
             node.stop()
             node.destroy_node()
+    finally:
         rclpy.shutdown()

@@ -12,17 +12,16 @@ import json
 import signal
 import subprocess
 import sys
-import threading
 import time
 
 import cv2
 import numpy as np
 import rclpy
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
+
+from rtd_edge.runtime.ros_node import GOAL_QOS, spinning
 
 
 def image_msg(array: np.ndarray, encoding: str, **override) -> Image:
@@ -54,27 +53,21 @@ def main() -> None:
     node.create_subscription(Image, "change_mask", masks.append, 10)
     node.create_subscription(String, "change_regions", lambda m: regions.append(json.loads(m.data)), 10)
     node.create_subscription(Image, "change_overlay", overlays.append, 10)
-    latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
-    goal_pub = node.create_publisher(Image, "goal_image", latched)
+    goal_pub = node.create_publisher(Image, "goal_image", GOAL_QOS)
     current_pub = node.create_publisher(Image, "current_image", 10)
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    spin = threading.Thread(target=executor.spin, daemon=True)
-    spin.start()
-
-    # The goal as rgb8, before the node exists: transient-local keeps it for the late subscriber.
-    goal_pub.publish(image_msg(np.ascontiguousarray(goal[:, :, ::-1]), "rgb8"))
-    rtd = subprocess.Popen([sys.executable, "-m", "rtd_edge", "ros", *node_args], stderr=subprocess.PIPE, text=True)
-    try:
-        run_scenario(rtd, node, masks, regions, overlays, goal_pub, current_pub, current)
-    finally:
-        if rtd.poll() is None:   # failed before its Ctrl-C: the node is not left running
-            rtd.kill()
-            rtd.wait()
-        executor.shutdown()
-        spin.join()
-        node.destroy_node()
-        rclpy.shutdown()
+    with spinning(node):
+        # The goal as rgb8, before the node exists: transient-local keeps it for the late subscriber.
+        goal_pub.publish(image_msg(np.ascontiguousarray(goal[:, :, ::-1]), "rgb8"))
+        rtd = subprocess.Popen([sys.executable, "-m", "rtd_edge", "ros", *node_args], stderr=subprocess.PIPE,
+                               text=True)
+        try:
+            run_scenario(rtd, node, masks, regions, overlays, goal_pub, current_pub, current)
+        finally:
+            if rtd.poll() is None:   # failed before its Ctrl-C: the node is not left running
+                rtd.kill()
+                rtd.wait()
+    node.destroy_node()
+    rclpy.shutdown()
 
 
 def run_scenario(rtd, node, masks, regions, overlays, goal_pub, current_pub, current) -> None:
