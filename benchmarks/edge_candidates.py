@@ -53,6 +53,7 @@ CANDIDATES = {
                              "patch_size": 8, "serial_depths": (1, 1, 1, 1), "corr_max_displacement": 8,
                              "input_size": (256, 256)},
     "small": VARIANTS["small"],
+    "small+detail": VARIANTS["small+detail"],
 }
 
 

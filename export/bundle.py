@@ -82,8 +82,9 @@ def check_goal_cache_pair(reference: tuple[Path, Path], candidate: tuple[Path, P
 
     def logits(graphs: tuple, goal: np.ndarray, current: np.ndarray) -> np.ndarray:
         goal_lane, detect = graphs
-        maps = goal_lane.run(list(contract.GOAL_FEATURES), {contract.INPUT_NAMES[0]: goal})
-        feeds = {**dict(zip(contract.GOAL_FEATURES, maps)), contract.INPUT_NAMES[1]: current}
+        features = [o.name for o in goal_lane.get_outputs()]   # contract.goal_features, as exported
+        maps = goal_lane.run(features, {contract.INPUT_NAMES[0]: goal})
+        feeds = {**dict(zip(features, maps)), contract.INPUT_NAMES[1]: current}
         return detect.run([contract.OUTPUT_NAME], feeds)[0]
 
     reference, candidate = sessions(reference), sessions(candidate)   # opened once, for every pair

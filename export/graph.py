@@ -23,7 +23,7 @@ class PairGraph(nn.Module):
 
 
 class GoalLaneGraph(nn.Module):
-    """goal [1, 3, H, W] -> the goal lane's four maps: what a robot can compute once per viewpoint."""
+    """goal [1, 3, H, W] -> the goal lane's maps: what a robot can compute once per viewpoint."""
 
     def __init__(self, model: RTDNet):
         super().__init__()
@@ -34,11 +34,12 @@ class GoalLaneGraph(nn.Module):
 
 
 class DetectFromGoalGraph(nn.Module):
-    """(goal maps h1..h4, current [1, 3, H, W]) -> logits: the current lane and the fusion only."""
+    """(the goal lane's maps, current [1, 3, H, W]) -> logits: the current lane and the fusion only."""
 
     def __init__(self, model: RTDNet):
         super().__init__()
         self.model = model
 
-    def forward(self, h1, h2, h3, h4, current):
-        return self.model.detect([h1, h2, h3, h4], current)
+    def forward(self, *maps_then_current: torch.Tensor) -> torch.Tensor:
+        *goal_maps, current = maps_then_current
+        return self.model.detect(goal_maps, current)

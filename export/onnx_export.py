@@ -97,19 +97,20 @@ def export_goal_cache(model, output: Path, opset: int, props: dict[str, str],
     from rtd_edge.runtime.backends.onnxruntime import open_session
 
     goal_path, detect_path = contract.goal_cache_paths(output)
+    features = list(contract.goal_features(model.cfg.to_dict()))
     with torch.no_grad():
         maps = tuple(model.encode_goal(image_example(model)))
     with atomic_path(goal_path) as goal_tmp, atomic_path(detect_path) as detect_tmp:
         trace_graph(GoalLaneGraph(model), (image_example(model),), [contract.INPUT_NAMES[0]],
-                    list(contract.GOAL_FEATURES), goal_tmp, opset, str(goal_path))
+                    features, goal_tmp, opset, str(goal_path))
         trace_graph(DetectFromGoalGraph(model), (*maps, image_example(model)),
-                    [*contract.GOAL_FEATURES, contract.INPUT_NAMES[1]], [contract.OUTPUT_NAME], detect_tmp, opset,
+                    [*features, contract.INPUT_NAMES[1]], [contract.OUTPUT_NAME], detect_tmp, opset,
                     str(detect_path))
         write_metadata(goal_tmp, {**props, contract.PREFIX + "role": "goal_lane"})
         write_metadata(detect_tmp, {**props, contract.PREFIX + "role": "detect_from_goal"})
         goal_session, detect_session = open_session(goal_tmp), open_session(detect_tmp)
-        features = goal_session.run(list(contract.GOAL_FEATURES), {contract.INPUT_NAMES[0]: fixture[0]})
-        feeds = {**dict(zip(contract.GOAL_FEATURES, features)), contract.INPUT_NAMES[1]: fixture[1]}
+        goal_maps = goal_session.run(features, {contract.INPUT_NAMES[0]: fixture[0]})
+        feeds = {**dict(zip(features, goal_maps)), contract.INPUT_NAMES[1]: fixture[1]}
         diff = float(np.abs(detect_session.run([contract.OUTPUT_NAME], feeds)[0] - expected).max())
         if diff > MAX_LOGIT_DIFF:
             raise RuntimeFailure(f"{output}: goal-cached graphs disagree with PyTorch by {diff:.2e}; nothing written")

@@ -22,6 +22,7 @@ MAX_KERNEL = 15
 MAX_RADIUS = 32         # correlation displacements each way: (2 * 32 + 1) ** 2 channels
 MAX_NAME_CHARS = 64
 STAGES = 4              # encoder stages and decoder stages; the cross-attentional encoder has one fewer
+DETAIL_STRIDE = 4       # the detail path's maps are 1/4 of the input's side
 
 # The edge network: the same architecture at a CPU's budget, chosen from measured candidates
 # (benchmarks/edge_candidates.py; the model card's "small" section says why each field).
@@ -40,6 +41,7 @@ VARIANTS = {
     "no-ca": {"fusion": "none"},                  # (ii) no cross-attention
     "ca-sa": {"fusion": "cross+self"},            # (iii) cross-attention then self-attention
     "small": SMALL,                               # the edge network, distilled from the paper model
+    "small+detail": {**SMALL, "detail_dim": 24},  # the edge network with a stride-4 detail path
 }
 
 
@@ -75,6 +77,10 @@ class RTDConfig:
     decoder_dims: tuple[int, ...] = (320, 128, 64, 32)
     decoder_mlp_ratios: tuple[int, ...] = (4, 4, 8, 8)
 
+    # Detail path (not in the paper): a stride-4 conv stem per lane whose maps, and their difference,
+    # refine the decoder's output where coarse patches blur small targets. 0: none (the paper).
+    detail_dim: int = 0
+
     # Regularisation: dropout after attention projections and in the MLPs (inactive in eval mode)
     drop_rate: float = 0.1
 
@@ -103,6 +109,9 @@ class RTDConfig:
         if any(side % stride for side in size):
             raise ValueError(f"config input_size {list(size)}: each side must be a multiple of {stride} "
                              f"(patch_size {self.patch_size} times {2 ** (STAGES - 1)})")
+        if _int("detail_dim", self.detail_dim, 0, MAX_WIDTH) and self.patch_size % DETAIL_STRIDE:
+            raise ValueError(f"config detail_dim {self.detail_dim} needs a patch_size that is a multiple of "
+                             f"{DETAIL_STRIDE} (the detail maps' stride), got {self.patch_size}")
         _number("patch_norm_eps", self.patch_norm_eps, 0, 1, low_open=True)
         _number("block_norm_eps", self.block_norm_eps, 0, 1, low_open=True)
         _int("corr_stride", self.corr_stride, 1, MAX_RADIUS)

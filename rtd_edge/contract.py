@@ -69,8 +69,15 @@ def reference_pair():
 
 
 # Goal caching: the goal lane and the rest of the network as two graphs beside the pair model
-# (metadata rtd_edge.role "goal_lane" and "detect_from_goal"), joined by the goal lane's maps.
+# (metadata rtd_edge.role "goal_lane" and "detect_from_goal"), joined by the goal lane's maps:
+# h1..h4, and the detail map where the network has a detail path.
 GOAL_FEATURES = ("goal_h1", "goal_h2", "goal_h3", "goal_h4")
+GOAL_DETAIL = "goal_detail"
+
+
+def goal_features(config: dict) -> tuple[str, ...]:
+    """The goal lane's maps, in order, for a network's config (the checkpoint's, or the metadata's)."""
+    return GOAL_FEATURES + ((GOAL_DETAIL,) if config.get("detail_dim") else ())
 
 
 def goal_cache_paths(model_path):

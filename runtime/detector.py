@@ -3,6 +3,7 @@ backend shares (runtime/backends/ holds the backends)."""
 
 from __future__ import annotations
 
+import json
 import numbers
 import os
 import time
@@ -61,10 +62,15 @@ Run = Callable[[dict[str, np.ndarray]], list[np.ndarray]]   # one graph: named i
 class GoalCache:
     """A backend's two goal-caching graphs (exported with --goal-cache), named as the contract says."""
 
-    goal_lane: Run          # {goal input: x} -> the maps contract.GOAL_FEATURES
-    detect_from_goal: Run   # {GOAL_FEATURES..., current input: x} -> [logits]
+    goal_lane: Run          # {goal input: x} -> the maps named ``features``
+    detect_from_goal: Run   # {features..., current input: x} -> [logits]
     identity: str           # the goal-lane graph's content digest: features fit where it is the same
+    features: tuple[str, ...]    # the maps' names, in order (contract.goal_features)
     precision: str = "float32"   # what the two compute in (the bundle's are float beside an int8 pair graph)
+
+    def detect(self, maps: tuple[np.ndarray, ...], current_name: str, current: np.ndarray) -> np.ndarray:
+        """Logits from the goal lane's maps and the preprocessed current image."""
+        return self.detect_from_goal({**dict(zip(self.features, maps)), current_name: current})[0]
 
 
 def open_goal_cache(path: Path, metadata: dict, output: str, read: Callable, compile_graph: Callable,
@@ -79,8 +85,12 @@ def open_goal_cache(path: Path, metadata: dict, output: str, read: Callable, com
     goal_path, detect_path = contract.goal_cache_paths(path)
     if not (goal_path.is_file() and detect_path.is_file()):
         return None
+    try:
+        features = contract.goal_features(json.loads(metadata.get(contract.PREFIX + "config") or "{}"))
+    except (ValueError, AttributeError):   # not JSON, or JSON but not an object
+        raise InputError(f"{path}: its metadata's config is not a JSON object; re-export it") from None
     runs, digests = [], []
-    for sibling, outputs in ((goal_path, list(contract.GOAL_FEATURES)), (detect_path, [output])):
+    for sibling, outputs in ((goal_path, list(features)), (detect_path, [output])):
         digests.append(verify_model(sibling))   # first: damage may make the metadata undecodable
         graph, sibling_metadata = read(sibling)
         for key, problem in (("source_sha256", "comes from another checkpoint than"),
@@ -88,7 +98,7 @@ def open_goal_cache(path: Path, metadata: dict, output: str, read: Callable, com
             if sibling_metadata.get(contract.PREFIX + key) != metadata.get(contract.PREFIX + key):
                 raise InputError(f"{sibling}: {problem} {path}; re-export both")
         runs.append(compile_graph(graph, outputs, sibling))
-    return GoalCache(*runs, identity=digests[0],
+    return GoalCache(*runs, identity=digests[0], features=features,
                      precision=precision or sibling_metadata.get(contract.PREFIX + "precision", "float32"))
 
 
@@ -153,8 +163,7 @@ class PairDetector:
         if self._goal_cache is None or goal.identity != self._goal_cache.identity:
             raise InputError(f"{self.name}: goal features from {goal.model} do not fit this model "
                              f"(encoded by another goal-lane graph)")
-        feeds = {**dict(zip(contract.GOAL_FEATURES, goal.maps)), self.info.inputs[1]: current}
-        return self._goal_cache.detect_from_goal(feeds)[0]
+        return self._goal_cache.detect(goal.maps, self.info.inputs[1], current)
 
     def detect(self, goal: ImageSource | GoalFeatures, current: ImageSource,
                threshold: float | None = None, min_area: int = 0) -> DetectionResult:

@@ -83,3 +83,23 @@ def test_goal_graphs_of_another_input_size_are_refused(cached_model, tmp_path):
     shutil.copy(cached_model, smaller)
     with pytest.raises(InputError, match="another input size"):
         Detector(smaller)
+
+
+@pytest.mark.parametrize("backend", ["onnxruntime", "openvino"])
+def test_a_detail_network_caches_its_detail_map_too(tmp_path, scene, backend):
+    import torch
+
+    from rtd_edge.runtime import open_detector
+
+    torch.manual_seed(0)
+    model = RTDNet(tiny("small+detail")).eval()
+    torch.nn.init.normal_(model.decoder.refine.out.weight, std=0.1)   # trained-like: the detail path counts
+    save_checkpoint(tmp_path / "detail.pt", model)
+    assert rtd_edge.cli.main(["export", str(tmp_path / "detail.pt"), "-o", str(tmp_path / "detail.onnx"),
+                              "--goal-cache"]) == 0
+    goal, current, _ = scene
+    detector = open_detector(tmp_path / "detail.onnx", backend=backend, precision="float32")
+    features = detector.encode_goal(goal)
+    assert len(features.maps) == 5 and features.maps[4].shape[-2:] == (16, 16)   # 64 x 64 at stride 4
+    direct, cached = detector.detect(goal, current), detector.detect(features, current)
+    assert np.abs(direct.probability - cached.probability).max() < 1e-4

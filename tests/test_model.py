@@ -57,6 +57,12 @@ def test_variants_differ_in_structure():
     assert not any("cross_attention" in k for k in names["no-ca"])
     assert any("self_attention" in k for k in names["ca-sa"])
     assert any("bn1" in k for k in names["resblock"]) and not any("bn1" in k for k in names["paper"])
+    assert any(".detail." in k for k in names["small+detail"]) and not any(".detail." in k for k in names["small"])
+
+
+def test_a_detail_path_needs_a_patch_size_of_its_stride():
+    with pytest.raises(ValueError, match="detail_dim 8 needs a patch_size that is a multiple of 4"):
+        RTDConfig(detail_dim=8, patch_size=2)
 
 
 def test_unknown_variant_is_refused():

@@ -84,6 +84,24 @@ def test_init_starts_from_another_runs_weights(toy_dataset, tmp_path):
     assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
 
 
+def test_init_adds_a_detail_path_to_a_network_without_one(tmp_path):
+    from rtd_edge.model import RTDNet
+    from rtd_edge.checkpoint import save_checkpoint
+    from rtd_edge.training import TrainSettings, build_model
+    from conftest import tiny
+
+    torch.manual_seed(0)
+    start = RTDNet(tiny("small"))
+    save_checkpoint(tmp_path / "small.pt", start)
+    grown = build_model(TrainSettings(data="-", out="-", variant="small+detail", size=64, drop_rate=0.0,
+                                      init=str(tmp_path / "small.pt")))
+    ours, theirs = grown.state_dict(), start.state_dict()
+    assert all(torch.equal(ours[k], v) for k, v in theirs.items())          # every weight it had
+    new = sorted(set(ours) - set(theirs))
+    assert new and all(".detail." in k or k.startswith("decoder.refine.") for k in new)
+    assert not grown.decoder.refine.out.weight.any()                         # the path starts silent
+
+
 def test_a_second_run_into_the_same_folder_is_refused(toy_dataset, tmp_path, capsys):
     out = tmp_path / "run"
     assert train(toy_dataset, out, "--epochs", "1") == 0

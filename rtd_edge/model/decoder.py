@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from rtd_edge.config import RTDConfig
+from rtd_edge.config import DETAIL_STRIDE, RTDConfig
 from rtd_edge.model.attention import ConvAttentionBlock, ConvPosEnc, ConvRelPosEnc, PatchEmbed, tokens_to_map
 from rtd_edge.model.fusion import FusedMaps, fused_channels
 
@@ -33,20 +33,45 @@ class DecoderStage(nn.Module):
         return tokens_to_map(self.block(tokens, size), size)
 
 
+class DetailRefine(nn.Module):
+    """The decoder's output at the detail maps' scale plus a correction from both lanes' detail maps
+    and their difference: t + conv3x3(relu(bn(conv1x1(cat(t, d_goal, d_cur, |d_goal - d_cur|))))).
+
+    Its last conv starts at zero (``init_weights``), so a network warm-started without it begins
+    with the outputs it had.
+    """
+
+    def __init__(self, dim: int, detail_dim: int):
+        super().__init__()
+        hidden = 2 * dim
+        self.mix = nn.Sequential(nn.Conv2d(dim + 3 * detail_dim, hidden, 1, bias=False),
+                                 nn.BatchNorm2d(hidden), nn.ReLU(inplace=True))
+        self.out = nn.Conv2d(hidden, dim, 3, 1, 1)
+
+    def forward(self, t: torch.Tensor, goal: torch.Tensor, current: torch.Tensor) -> torch.Tensor:
+        return t + self.out(self.mix(torch.cat([t, goal, current, (goal - current).abs()], dim=1)))
+
+
 class Decoder(nn.Module):
     def __init__(self, cfg: RTDConfig):
         super().__init__()
         c1, c2, c3, c4 = fused_channels(cfg)
         d, r, corr = cfg.decoder_dims, cfg.decoder_mlp_ratios, cfg.corr_channels
+        self.refine = DetailRefine(d[3], cfg.detail_dim) if cfg.detail_dim else None
+        self.detail_upsample = cfg.patch_size // DETAIL_STRIDE     # stage 1's scale -> the detail maps'
         self.final_upsample = cfg.patch_size
         self.stage4 = DecoderStage(cfg.bottleneck_dim + c4 + corr, d[0], r[0], cfg)   # 8x8
         self.stage3 = DecoderStage(d[0] + c3, d[1], r[1], cfg)                        # 16x16
         self.stage2 = DecoderStage(d[1] + c2 + corr, d[2], r[2], cfg)                 # 32x32
         self.stage1 = DecoderStage(d[2] + c1, d[3], r[3], cfg)                        # 64x64
 
-    def forward(self, fused: FusedMaps, corr4: torch.Tensor, corr2: torch.Tensor) -> torch.Tensor:
+    def forward(self, fused: FusedMaps, corr4: torch.Tensor, corr2: torch.Tensor,
+                detail: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         t = self.stage4(torch.cat([fused.z, fused.x4, corr4], dim=1))
         t = self.stage3(torch.cat([upsample(t, 2), fused.x3], dim=1))
         t = self.stage2(torch.cat([upsample(t, 2), fused.x2, corr2], dim=1))
         t = self.stage1(torch.cat([upsample(t, 2), fused.x1], dim=1))
-        return upsample(t, self.final_upsample)          # [B, 32, 256, 256]
+        if self.refine is None:
+            return upsample(t, self.final_upsample)      # [B, 32, 256, 256]
+        t = self.refine(upsample(t, self.detail_upsample), *detail)   # [B, 32, H/4, W/4]
+        return upsample(t, DETAIL_STRIDE)

@@ -1,7 +1,8 @@
 """Serial Encoder: one lane per image, four stages, each a patch embedding plus blocks.
 
 A lane maps a [B, 3, 256, 256] image to the multi-scale maps
-h1 [B, 64, 64, 64], h2 [B, 128, 32, 32], h3 [B, 320, 16, 16], h4 [B, 512, 8, 8].
+h1 [B, 64, 64, 64], h2 [B, 128, 32, 32], h3 [B, 320, 16, 16], h4 [B, 512, 8, 8],
+and, where the config has a detail path, d [B, detail_dim, 64, 64] from a small conv stem.
 """
 
 from __future__ import annotations
@@ -66,6 +67,25 @@ class ResidualStage(nn.Module):
         return self.blocks(tokens_to_map(tokens, size))
 
 
+class DetailStem(nn.Module):
+    """Two 3x3 stride-2 convs, each with BatchNorm and ReLU: [B, 3, H, W] -> [B, D, H/4, W/4].
+
+    Cheap local features at a finer grid than the first patch embedding's (8x8 pixels in the
+    small network), where an object a few pixels wide is still its own cell.
+    """
+
+    def __init__(self, in_chans: int, dim: int):
+        super().__init__()
+        mid = (dim + 1) // 2
+        self.layers = nn.Sequential(
+            nn.Conv2d(in_chans, mid, 3, 2, 1, bias=False), nn.BatchNorm2d(mid), nn.ReLU(inplace=True),
+            nn.Conv2d(mid, dim, 3, 2, 1, bias=False), nn.BatchNorm2d(dim), nn.ReLU(inplace=True),
+        )
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        return self.layers(image)
+
+
 STAGES = {"serial": SerialStage, "residual": ResidualStage}
 
 
@@ -83,6 +103,7 @@ class SerialEncoder(nn.Module):
             stage(i, d, p, depth, r, cfg)
             for i, d, p, depth, r in zip(in_dims, cfg.embed_dims, patches, cfg.serial_depths, cfg.mlp_ratios)
         )
+        self.detail = DetailStem(cfg.in_chans, cfg.detail_dim) if cfg.detail_dim else None
 
     def forward(self, image: torch.Tensor) -> list[torch.Tensor]:
         maps = []
@@ -90,4 +111,6 @@ class SerialEncoder(nn.Module):
         for stage in self.stages:
             x = stage(x)
             maps.append(x)
-        return maps                                      # [h1, h2, h3, h4]
+        if self.detail is not None:
+            maps.append(self.detail(image))
+        return maps                                      # [h1, h2, h3, h4] (+ [d])

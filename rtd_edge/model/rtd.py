@@ -3,6 +3,7 @@
     goal [B,3,H,W] --SerialEncoder(goal lane)----> h1..h4 (goal) --+--> Correlation(h4), Correlation(h2)
     cur  [B,3,H,W] --SerialEncoder(current lane)-> h1..h4 (cur) ---+--> CrossAttentionalEncoder -> x1..x4, z
                                                        Decoder(z, x*, correlations) -> [B,32,H,W]
+                                                       (+ DetailRefine at H/4 from both lanes' detail maps)
                                                        SegmentationHead -> logits [B,2,H,W]
 """
 
@@ -13,7 +14,7 @@ from torch import nn
 
 from rtd_edge.config import RTDConfig
 from rtd_edge.model.correlation import Correlation
-from rtd_edge.model.decoder import Decoder
+from rtd_edge.model.decoder import Decoder, DetailRefine
 from rtd_edge.model.encoder import SerialEncoder
 from rtd_edge.model.fusion import CrossAttentionalEncoder
 
@@ -52,8 +53,9 @@ class RTDNet(nn.Module):
         cur_maps = self.encoder_current(current)
         corr4 = self.correlation(goal_maps[3], cur_maps[3])   # [B, 441, 8, 8]
         corr2 = self.correlation(goal_maps[1], cur_maps[1])   # [B, 441, 32, 32]
-        fused = self.fusion(goal_maps, cur_maps)
-        return self.head(self.decoder(fused, corr4, corr2))
+        fused = self.fusion(goal_maps[:4], cur_maps[:4])
+        detail = (goal_maps[4], cur_maps[4]) if self.cfg.detail_dim else None
+        return self.head(self.decoder(fused, corr4, corr2, detail))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x [B, 6, H, W]: goal channels first, then current (BGR, /128 - 1) -> logits [B, 2, H, W]."""
@@ -77,3 +79,7 @@ def init_weights(model: nn.Module) -> None:
     for name, p in model.named_parameters():
         if name.endswith("cls_token"):
             nn.init.trunc_normal_(p, std=0.02)
+    for m in model.modules():
+        if isinstance(m, DetailRefine):
+            nn.init.zeros_(m.out.weight)
+            nn.init.zeros_(m.out.bias)

@@ -20,7 +20,6 @@ from pathlib import Path
 
 import numpy as np
 
-from rtd_edge import contract
 from rtd_edge.errors import InputError, RuntimeFailure, first_line
 from rtd_edge.model_digest import verify_model
 from rtd_edge.model_files import check_model_file
@@ -129,7 +128,7 @@ def open_model(path: Path, threads: int | None, precision: str = "float32") -> P
     if info.precision == "int8" and goal_cache is not None:   # the bundle: the float graphs, chained
         def pair_logits(goal, current):
             maps = goal_cache.goal_lane({goal_name: goal})
-            return goal_cache.detect_from_goal({**dict(zip(contract.GOAL_FEATURES, maps)), current_name: current})[0]
+            return goal_cache.detect(maps, current_name, current)
     elif info.precision == "int8" and precision == "bfloat16":
         raise InputError(f"{path}: OpenVINO's bfloat16 mode cannot run an int8 graph; use --precision float32, or "
                          "export the float goal-caching graphs beside it (rtd-edge export --goal-cache)")
