@@ -15,6 +15,10 @@ slows all of them alike; the figure is the median block. Rows:
 * ``paper``: the paper recipe as trained now (depthwise convolutions in float32, freed memory kept);
 * ``cpu``: the small-budget recipe (no dropout), as trained now.
 
+The older behaviours are replayed by this module, not kept in the training code:
+``plain_autocast_depthwise`` (the depthwise convs under plain autocast) and
+``return_freed_memory`` (glibc's heap rule).
+
 The heap's behaviour is the process's, so it is set before each block, and a block that follows
 one of the other behaviour starts with an untimed step (its first step re-grows or trims the heap).
 
@@ -34,12 +38,41 @@ import statistics
 import time
 
 import torch
+from torch import nn
 from tqdm import tqdm
 
 from rtd_edge.complexity import count_macs
-from rtd_edge.heap import keep_freed_memory, return_freed_memory
+from rtd_edge.heap import M_MMAP_MAX, M_MMAP_THRESHOLD, M_TRIM_THRESHOLD, _apply, keep_freed_memory
 from rtd_edge.model.attention import DepthwiseConv2d
 from rtd_edge.training import TrainSettings, build_model, build_optimizer, training_step, use_bf16
+
+# Where glibc's own dynamic rule settles under a training step: each freed mmapped chunk raises
+# the mmap threshold to its size up to 32 MiB, and the trim threshold to twice that, so every
+# tensor above 32 MiB is mmapped and unmapped (the behaviour before ``keep_freed_memory``).
+GLIBC_STEADY = {M_MMAP_MAX: 65536, M_MMAP_THRESHOLD: 32 * 2**20, M_TRIM_THRESHOLD: 64 * 2**20}
+
+
+def return_freed_memory() -> bool:
+    """glibc's own behaviour under training, back (the rows that time the code before
+    ``keep_freed_memory``, and the end of a measurement). False where this is not glibc."""
+    return _apply(GLIBC_STEADY)
+
+
+class AutocastDepthwiseConv2d(DepthwiseConv2d):
+    """A depthwise conv under plain autocast, bfloat16 in training: the baseline's, as the code
+    ran before ``DepthwiseConv2d`` kept these convs in float32."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return nn.Conv2d.forward(self, x)
+
+
+def plain_autocast_depthwise(model: nn.Module) -> nn.Module:
+    """``model`` (changed in place) with each ``DepthwiseConv2d`` under plain autocast."""
+    for m in model.modules():
+        if type(m) is DepthwiseConv2d:
+            m.__class__ = AutocastDepthwiseConv2d
+    return model
+
 
 # name: (recipe, depthwise convs in float32 under autocast, freed memory kept in the heap)
 CONFIGURATIONS = {
@@ -57,9 +90,8 @@ class Configuration:
         settings = TrainSettings(data="", out="", recipe=recipe, size=size, batch_size=batch, seed=seed)
         torch.manual_seed(seed)
         self.model = build_model(settings).train()
-        for m in self.model.modules():
-            if isinstance(m, DepthwiseConv2d):
-                m.autocast_float32 = depthwise_float32
+        if not depthwise_float32:
+            plain_autocast_depthwise(self.model)
         self.optimizer = build_optimizer(self.model, settings)
         self.device = torch.device("cpu")
         self.bf16 = use_bf16(settings, self.device)

@@ -16,16 +16,13 @@ import ctypes
 import ctypes.util
 import functools
 
+# mallopt's parameters, as glibc's malloc.h numbers them.
 M_TRIM_THRESHOLD = -1
 M_MMAP_THRESHOLD = -3
 M_MMAP_MAX = -4
 
 # Freed memory stays in the heap (trimmed only past 2 GiB free at its top), nothing is mmapped.
 KEPT = {M_MMAP_MAX: 0, M_TRIM_THRESHOLD: 2**31 - 1}
-# Where glibc's own dynamic rule settles under a training step: each freed mmapped chunk raises
-# the mmap threshold to its size up to 32 MiB, and the trim threshold to twice that, so every
-# tensor above 32 MiB is mmapped and unmapped (the behaviour before ``keep_freed_memory``).
-GLIBC_STEADY = {M_MMAP_MAX: 65536, M_MMAP_THRESHOLD: 32 * 2**20, M_TRIM_THRESHOLD: 64 * 2**20}
 
 
 @functools.cache
@@ -50,8 +47,3 @@ def keep_freed_memory() -> bool:
     """From now on, this process keeps what it frees for its next allocations (``rtd-edge train``
     calls it; a library caller decides for its own process). False where this is not glibc."""
     return _apply(KEPT)
-
-
-def return_freed_memory() -> bool:
-    """glibc's behaviour under training, back (the benchmark's rows that time the code before)."""
-    return _apply(GLIBC_STEADY)

@@ -75,7 +75,7 @@ def _check_mode(path: Path, mode: int) -> None:
 
 
 def sha256_of(path: str | os.PathLike) -> str:
-    """The SHA-256 of a file's bytes, read in 1 MiB chunks (a model's tens of MB: about 0.1 s)."""
+    """The SHA-256 of a file's bytes, read in 1 MiB chunks (memory stays flat whatever the file's size)."""
     digest = hashlib.sha256()
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):

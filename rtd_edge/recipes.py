@@ -6,10 +6,11 @@ validation loss kept.
 
 ``cpu`` is for a small compute budget (two CPU cores, hours rather than the paper's GPU day),
 chosen by measurement (models/README.md, "How it was trained"): a ten times higher learning
-rate with a linear warm-up and a cosine decay to zero over the run, no dropout (a third of a
-CPU step is drawing dropout masks, and a short run underfits rather than overfits), training
-at 128x128 (four times cheaper; the network is size-agnostic) and the checkpoint with the best
-validation mIoU kept. Fine-tune at 256x256 afterwards with ``--init`` and ``--size 256``.
+rate with a linear warm-up and a cosine decay to zero over the run, no dropout (its masks are
+drawn by a single-threaded random generator, a large share of a CPU step: benchmarks/train_speed.md;
+and a short run underfits rather than overfits), training at 128x128 (a quarter of the pixels;
+the network is size-agnostic) and the checkpoint with the best validation mIoU kept. Fine-tune
+at 256x256 afterwards with ``--init`` and ``--size 256``.
 """
 
 from __future__ import annotations

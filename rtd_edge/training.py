@@ -264,8 +264,8 @@ def build_model(s: TrainSettings) -> RTDNet:
 
 
 def build_optimizer(model: torch.nn.Module, s: TrainSettings) -> torch.optim.Optimizer:
-    # fused: one kernel for all parameters instead of ~10 small ops each (a third of the step's
-    # optimizer time on CPU; benchmarks/train_speed.md).
+    # fused: one kernel for all parameters instead of ~10 small ops each, whose per-op overhead
+    # dominates the optimizer step on a CPU (benchmarks/train_speed.md).
     return torch.optim.Adam(model.parameters(), lr=s.lr, betas=s.betas, fused=True)
 
 
@@ -286,7 +286,7 @@ def training_step(net, optimizer, x: torch.Tensor, y: torch.Tensor, device: torc
 
 def use_bf16(s: TrainSettings, device: torch.device) -> bool:
     """bfloat16 autocast where the hardware computes it: a GPU, or a CPU with AMX or AVX512-BF16.
-    Elsewhere oneDNN emulates it, which measured 1.5x slower than float32 (benchmarks/train_speed.md)."""
+    Elsewhere oneDNN emulates it, slower than float32 itself (benchmarks/train_speed.md)."""
     if not s.bf16:
         return False
     return device.type == "cuda" or (torch.backends.mkldnn.is_available() and cpu_has_bf16())

@@ -1,5 +1,5 @@
 """A full disk is named as such: the file that could not be written and why, exit 2, and folder-mode
-infer stops at the first output it cannot write (issue 25, items 7 and 8).
+infer stops at the first output it cannot write (a full disk fails every pair after it alike).
 
 Each command runs in a private mount namespace on a tmpfs that is already full (a real ENOSPC,
 not a mock); that needs root, as on the machines this project's CI runs on.

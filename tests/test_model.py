@@ -1,4 +1,5 @@
-"""The network's parts: the correlation against its definition, the ablations, one training step."""
+"""The network's parts: the correlation against its definition, the ablations, one training step,
+the depthwise convs' precision under autocast."""
 
 import pytest
 import torch
@@ -7,6 +8,7 @@ from conftest import tiny
 from rtd_edge.config import VARIANTS, RTDConfig
 from rtd_edge.losses import rtd_loss, soft_dice_loss
 from rtd_edge.model import RTDNet
+from rtd_edge.model.attention import DepthwiseConv2d
 from rtd_edge.model.correlation import Correlation
 
 
@@ -92,6 +94,18 @@ def test_soft_dice_by_hand():
     target = torch.tensor([[[0, 1]]])
     # class 0: 2 * 0.5 / (1 + 1) = 0.5; class 1 likewise; loss = 1 - 0.5
     assert soft_dice_loss(logits, target).item() == pytest.approx(0.5, abs=1e-6)
+
+
+def test_depthwise_convs_compute_in_float32_under_bfloat16_autocast():
+    torch.manual_seed(0)
+    conv = DepthwiseConv2d(8, 8, 3, 1, 1, groups=8)
+    x = torch.randn(2, 8, 6, 6)
+    with torch.no_grad():
+        plain = conv(x)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            from_float, from_bfloat16 = conv(x), conv(x.bfloat16())
+    assert from_float.dtype == torch.float32 and torch.equal(from_float, plain)
+    assert from_bfloat16.dtype == torch.float32 and torch.equal(from_bfloat16, conv(x.bfloat16().float()))
 
 
 def test_config_json_round_trip():

@@ -1,6 +1,6 @@
 """One writer per folder: a second train, make-dataset or distill-targets on a folder another rtd-edge
 process is writing is refused at once, a killed writer leaves nothing stuck, and make-dataset's pool
-workers die with it (rtd_edge.fileio.one_writer; issue 25, items 5 and 6)."""
+workers die with it (rtd_edge.fileio.one_writer): two writers would mix their files in one folder."""
 
 import os
 import signal

@@ -1,11 +1,15 @@
-"""The training-speed benchmark times the training code's own step and writes its JSON."""
+"""The training-speed benchmark times the training code's own step and writes its JSON; its
+baseline's depthwise convs follow autocast, as the code's did before DepthwiseConv2d."""
 
+import copy
 import json
 
 import pytest
+import torch
 
 from rtd_edge.benchmarks import train_speed
 from rtd_edge.complexity import count_macs
+from rtd_edge.model.attention import DepthwiseConv2d
 
 
 def test_the_benchmark_writes_one_row_per_size_and_configuration(tmp_path):
@@ -31,8 +35,8 @@ def test_the_floor_counts_three_times_the_multiply_adds_that_info_reports():
 
 def test_the_baseline_differs_from_the_current_code_in_its_depthwise_precision_and_heap():
     baseline, current = (train_speed.Configuration(name, 32, 2) for name in ("baseline", "paper"))
-    flags = lambda c: {m.autocast_float32 for m in c.model.modules() if hasattr(m, "autocast_float32")}  # noqa: E731
-    assert flags(baseline) == {False} and flags(current) == {True}
+    depthwise = lambda c: {type(m) for m in c.model.modules() if isinstance(m, DepthwiseConv2d)}  # noqa: E731
+    assert depthwise(baseline) == {train_speed.AutocastDepthwiseConv2d} and depthwise(current) == {DepthwiseConv2d}
     assert (baseline.keep_heap, current.keep_heap) == (False, True)
     assert baseline.model.cfg == current.model.cfg
 
@@ -42,3 +46,15 @@ def test_cpu_returned_differs_from_cpu_only_in_its_heap():
     assert (returned.keep_heap, current.keep_heap) == (False, True)
     assert returned.model.cfg == current.model.cfg
     assert [type(m) for m in returned.model.modules()] == [type(m) for m in current.model.modules()]
+
+
+def test_the_baselines_depthwise_convs_follow_autocast_and_are_the_same_conv_outside_it():
+    torch.manual_seed(0)
+    conv = DepthwiseConv2d(8, 8, 3, 1, 1, groups=8)
+    replay = train_speed.plain_autocast_depthwise(copy.deepcopy(conv))
+    assert type(replay) is train_speed.AutocastDepthwiseConv2d and type(conv) is DepthwiseConv2d
+    x = torch.randn(2, 8, 6, 6)
+    with torch.no_grad():
+        assert torch.equal(replay(x), conv(x))
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            assert replay(x).dtype == torch.bfloat16 and conv(x).dtype == torch.float32

@@ -43,8 +43,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-val-samples", type=int, help="use only the first N validation samples")
     p.add_argument("--workers", type=int, default=1, help="data-loading processes")
     p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=True,
-                   help="bfloat16 autocast where the CPU computes it (AMX or AVX512-BF16: about 2x faster); "
-                        "elsewhere training stays float32, as emulated bfloat16 is slower")
+                   help="bfloat16 autocast where the CPU computes it natively (AMX or AVX512-BF16), which "
+                        "trains faster; elsewhere training stays float32, as emulated bfloat16 is slower "
+                        "(benchmarks/train_speed.md)")
     p.add_argument("--checkpoint-minutes", type=float, default=10.0,
                    help="write state.pt inside an epoch at least this often")
     p.add_argument("--stop-after-steps", type=int, help="write state.pt and stop after N steps (resume later)")

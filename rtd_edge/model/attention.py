@@ -29,16 +29,14 @@ def map_to_tokens(feat: torch.Tensor) -> torch.Tensor:
 class DepthwiseConv2d(nn.Conv2d):
     """A depthwise conv that runs in float32 under autocast (training), unchanged otherwise.
 
-    On CPUs, bfloat16 depthwise kernels are 2 to 4 times slower forward and backward than
-    float32 on the channels-last maps that ``tokens_to_map`` already gives
-    (benchmarks/train_speed.md); eval-mode graphs and exports never see autocast.
-    ``autocast_float32 = False`` restores plain autocast (the benchmark's baseline).
+    On CPUs, the bfloat16 depthwise kernels are slower forward and backward than the float32
+    ones on the channels-last maps that ``tokens_to_map`` already gives, by more than the casts
+    to float32 and back cost (benchmarks/train_speed.md); eval-mode graphs and exports never
+    see autocast.
     """
 
-    autocast_float32 = True
-
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.autocast_float32 and torch.is_autocast_enabled(x.device.type):
+        if torch.is_autocast_enabled(x.device.type):
             with torch.autocast(x.device.type, enabled=False):
                 return super().forward(x.float())
         return super().forward(x)

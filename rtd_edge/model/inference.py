@@ -11,10 +11,10 @@ from rtd_edge.model.attention import ConvRelPosEnc, FactorAttnConvRelPosEnc
 from rtd_edge.model.rtd import RTDNet
 
 
-# Attention of at most this many channels computes its heads in one product (merge_heads).
-# Measured on 2 cores (fixture weights, OpenVINO bfloat16, p50): 39.7 ms unmerged, 37.8 ms up
-# to 64 channels, 37.2 ms up to 128 (the 64x64 and 32x32 maps), 39.3 ms up to 320; ONNX
-# Runtime float32 is within noise of unmerged at 64 and 128 and slower at 320.
+# Attention of at most this many channels computes its heads in one product (merge_heads): in
+# the narrow stages the maps are large and the channels few, so the head split and merge cost
+# more than the extra multiply-adds of the [C, C] products; in the wide stages it is the other
+# way round. The limit that was fastest: benchmarks/results.md, "Inference graph rewrites".
 MERGE_HEADS_MAX_DIM = 128
 
 
