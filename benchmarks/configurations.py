@@ -21,7 +21,7 @@ class Configuration:
     name: str
     backend: str
     precision: str              # what it computes in (contract words: float32, bfloat16, int8)
-    detector: object            # a runtime PairDetector
+    detector: object            # a runtime Detector
     goal_cached: bool = False   # time detect(goal features, current): the goal encoded beforehand
     default: bool = False       # what --backend auto runs (its pair row and its goal-cached twin)
     requested: str = "float32"  # the --precision it was opened with

@@ -37,11 +37,11 @@ def export_at(checkpoint: Path, data: Path, work: Path, size: int, layout: str, 
     from rtd_edge.inputs import sha256_of
     from rtd_edge.export.bundle import export_bundle
     from rtd_edge.export.onnx_export import export_onnx
-    from rtd_edge.runtime import Detector
+    from rtd_edge.model_files import onnx_interface
 
     path = work / layout / str(size) / "model.onnx"
     if all(p.is_file() for p in (path, *contract.goal_cache_paths(path))):
-        metadata = Detector(path, 1).session.get_modelmeta().custom_metadata_map
+        metadata = onnx_interface(path)[0]
         if metadata.get(contract.PREFIX + "source_sha256") == sha256_of(checkpoint):
             return path
     path.parent.mkdir(parents=True, exist_ok=True)

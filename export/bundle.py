@@ -128,7 +128,7 @@ def export_bundle(checkpoint: Path, output: Path, calib: Path | None, calib_samp
     from rtd_edge.export.quantize import quantize_int8
     from rtd_edge.export.verify import verification_pairs
     from rtd_edge.fileio import OutputSet, atomic_path
-    from rtd_edge.runtime import Detector
+    from rtd_edge.runtime import read_model_file
 
     # One set for all: the scratch float graphs too, so that a caller's open set cannot hold them back.
     with tempfile.TemporaryDirectory(prefix="rtd-bundle-") as scratch, OutputSet() as staged:
@@ -136,7 +136,7 @@ def export_bundle(checkpoint: Path, output: Path, calib: Path | None, calib_samp
         report = export_onnx(checkpoint, float_path, opset=opset, fuse=fuse, goal_cache=True, size=size)
         float_graph = staged.staged(float_path)
         float_cache = tuple(staged.staged(p) for p in contract.goal_cache_paths(float_path))
-        info = Detector(float_graph).info
+        info = read_model_file(float_graph)
         pairs = verification_pairs(info.input_size)
         if pair == "int8":
             quant = quantize_int8(float_graph, output, calib, info, calib_samples, log=log)

@@ -23,7 +23,7 @@ LEVELS = 255
 
 
 def write_soft_targets(detector, data: Path, out: Path, splits: tuple[str, ...], teacher: dict, progress=None) -> dict:
-    """Run ``detector`` (a runtime PairDetector) on every pair of each split; return what targets.json says."""
+    """Run ``detector`` (a runtime Detector) on every pair of each split; return what targets.json says."""
     from tqdm import tqdm
 
     from rtd_edge.data.layout import load_sample, sample_names

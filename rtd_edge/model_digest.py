@@ -19,10 +19,7 @@ from pathlib import Path
 from rtd_edge.contract import DIGEST_KEY
 from rtd_edge.errors import InputError
 from rtd_edge.inputs import open_regular_file
-from rtd_edge.model_files import protobuf_fields
-
-_METADATA_PROPS = 14         # ModelProto.metadata_props (onnx.proto)
-_KEY, _VALUE = 1, 2          # StringStringEntryProto's fields
+from rtd_edge.model_files import _KEY, _METADATA_PROPS, _VALUE, protobuf_fields
 _LENGTH_DELIMITED = 2
 
 

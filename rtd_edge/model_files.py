@@ -11,6 +11,7 @@ from __future__ import annotations
 import io
 import os
 import zipfile
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
@@ -24,6 +25,12 @@ CHECKPOINT = "a PyTorch checkpoint"
 # OperatorSetIdProto's, an opset_import entry's.
 _IR_VERSION, _GRAPH, _OPSET_IMPORT = 1, 7, 8
 _DOMAIN, _VERSION = 1, 2
+_METADATA_PROPS, _KEY, _VALUE = 14, 1, 2       # ModelProto.metadata_props: StringStringEntryProto
+_GRAPH_INPUT, _GRAPH_OUTPUT = 11, 12           # GraphProto.input, .output: ValueInfoProto
+_NAME, _TYPE, _TENSOR_TYPE, _ELEM_TYPE, _SHAPE = 1, 2, 1, 1, 2   # ValueInfoProto -> TypeProto -> Tensor
+_DIM, _DIM_VALUE, _DIM_PARAM = 1, 1, 2         # TensorShapeProto.dim: Dimension
+_ELEMENT_TYPES = {1: "float", 2: "uint8", 3: "int8", 6: "int32", 7: "int64", 9: "bool", 10: "float16",
+                  11: "double", 16: "bfloat16"}   # TensorProto.DataType, as onnxruntime names them
 _PICKLE_PROTOCOL = b"\x80"          # pickle protocol 2 and up: the legacy torch.save format
 _ZIP = b"PK\x03\x04"                 # torch.save's zip format holds ARCHIVE/data.pkl
 _VARINT, _FIXED64, _LENGTH_DELIMITED, _FIXED32 = 0, 1, 2, 5
@@ -157,6 +164,58 @@ def onnx_opsets(path: str | os.PathLike) -> dict[str, int]:
                 entry = {k: v for k, v, _ in protobuf_fields(io.BytesIO(payload), len(payload), read=(_DOMAIN,))}
                 opsets[entry.get(_DOMAIN, b"").decode("utf-8", "replace")] = entry.get(_VERSION, 0)
     return opsets
+
+
+@dataclass(frozen=True)
+class GraphArg:
+    """A graph input or output as the ONNX file declares it (the fields of onnxruntime's NodeArg)."""
+
+    name: str
+    type: str                                  # "tensor(float)", ...
+    shape: tuple[int | str | None, ...]        # a symbolic dimension by its name, an unnamed one None
+
+
+def onnx_interface(path: str | os.PathLike) -> tuple[dict[str, str], list[GraphArg], list[GraphArg]]:
+    """(metadata_props, graph inputs, graph outputs) of an ONNX model, parsed from its protobuf without
+    a session: the graph's nodes and weights are skipped unread. ValueError where the bytes are not an
+    ONNX model's."""
+    metadata, inputs, outputs = {}, [], []
+    with open(path, "rb") as f:
+        for field, payload, start in protobuf_fields(f, os.fstat(f.fileno()).st_size, read=(_METADATA_PROPS,)):
+            if field == _METADATA_PROPS:
+                entry = _message(payload, (_KEY, _VALUE))
+                metadata[entry.get(_KEY, b"").decode()] = entry.get(_VALUE, b"").decode()
+            elif field == _GRAPH:
+                end = f.tell()
+                f.seek(start)
+                _read_varint(f)                                  # the tag, then the graph's length
+                graph_end = _read_varint(f) + f.tell()
+                for graph_field, value, _ in protobuf_fields(f, graph_end, read=(_GRAPH_INPUT, _GRAPH_OUTPUT)):
+                    if graph_field in (_GRAPH_INPUT, _GRAPH_OUTPUT):
+                        (inputs if graph_field == _GRAPH_INPUT else outputs).append(_graph_arg(value))
+                f.seek(end)
+    return metadata, inputs, outputs
+
+
+def _message(payload: bytes, read: tuple[int, ...]) -> dict[int, int | bytes | None]:
+    """The fields of one embedded message, the last of each number (as protobuf merges them)."""
+    return {k: v for k, v, _ in protobuf_fields(io.BytesIO(payload), len(payload), read=read)}
+
+
+def _graph_arg(payload: bytes) -> GraphArg:
+    """A ValueInfoProto: name, and the element type and shape of a tensor type."""
+    fields = _message(payload, (_NAME, _TYPE))
+    tensor = _message(_message(fields.get(_TYPE) or b"", (_TENSOR_TYPE,)).get(_TENSOR_TYPE) or b"",
+                      (_SHAPE,))
+    shape = []
+    for field, dim, _ in protobuf_fields(io.BytesIO(tensor.get(_SHAPE) or b""), len(tensor.get(_SHAPE) or b""),
+                                         read=(_DIM,)):
+        if field == _DIM:
+            value = _message(dim, (_DIM_PARAM,))
+            shape.append(value[_DIM_VALUE] if _DIM_VALUE in value else
+                         value[_DIM_PARAM].decode() if _DIM_PARAM in value else None)
+    element = _ELEMENT_TYPES.get(tensor.get(_ELEM_TYPE), "unknown")
+    return GraphArg((fields.get(_NAME) or b"").decode(), f"tensor({element})", tuple(shape))
 
 
 def _is_onnx(f, size: int) -> bool:

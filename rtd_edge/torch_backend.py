@@ -10,7 +10,7 @@ import dataclasses
 from pathlib import Path
 
 from rtd_edge.errors import RuntimeFailure, first_line
-from rtd_edge.runtime.detector import PairDetector
+from rtd_edge.runtime.detector import Detector
 from rtd_edge.runtime.model_info import REFERENCE
 
 
@@ -18,10 +18,10 @@ def native_precisions() -> tuple[str, ...]:
     return ("float32",)
 
 
-def open_model(path: Path, threads: int | None, precision: str = "float32") -> PairDetector:
+def open_model(path: Path, threads: int | None, precision: str = "float32") -> Detector:
     logits = CheckpointLogits(path, threads)
     info = dataclasses.replace(REFERENCE, input_size=tuple(logits.model.cfg.input_size))
-    return PairDetector(info, str(path), logits, backend="torch")
+    return Detector(info, str(path), logits, backend="torch")
 
 
 class CheckpointLogits:

@@ -1,8 +1,8 @@
 """The torch-free runtime: an rtd-edge ONNX model on the robot's CPU.
 
-    from rtd_edge.runtime import Detector, open_detector, save_mask
+    from rtd_edge.runtime import open_detector, save_mask
     detector = open_detector(threads=2)         # the bundled model on the fastest backend installed
-    detector = Detector("model.onnx", threads=2)   # or a model on ONNX Runtime itself
+    detector = open_detector("model.onnx", backend="onnxruntime")   # or a model on a backend you name
     result = detector.detect("goal.png", "current.png")
     save_mask("moved.png", result.mask)
 
@@ -18,10 +18,9 @@ import importlib
 
 _HOMES = {
     "rtd_edge.runtime.backends": ("BACKENDS", "open_detector"),
-    "rtd_edge.runtime.backends.onnxruntime": ("Detector",),
-    "rtd_edge.runtime.detector": ("DetectionResult", "GoalFeatures", "PairDetector", "decide"),
+    "rtd_edge.runtime.detector": ("DetectionResult", "Detector", "GoalFeatures", "decide"),
     "rtd_edge.runtime.images": ("IMAGE_SUFFIXES", "MAX_PIXELS", "load_image", "preprocess", "read_image"),
-    "rtd_edge.runtime.model_info": ("REFERENCE", "ModelInfo", "read_model_info"),
+    "rtd_edge.runtime.model_info": ("REFERENCE", "ModelInfo", "read_model_file", "read_model_info"),
     "rtd_edge.runtime.outputs": ("render_overlay", "save_image", "save_mask", "save_overlay", "save_probability",
                                  "save_report"),
     "rtd_edge.runtime.regions": ("Region", "find_regions"),

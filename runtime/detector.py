@@ -102,16 +102,17 @@ def open_goal_cache(path: Path, metadata: dict, output: str, read: Callable, com
                      precision=precision or sibling_metadata.get(contract.PREFIX + "precision", "float32"))
 
 
-class PairDetector:
+class Detector:
     """The pipeline every backend shares: read, preprocess, run the network, decide, find regions.
 
     ``pair_logits`` is the backend: float32 [1, 3, h, w] goal and current tensors -> [1, 2, h', w']
     logits; ``goal_cache`` its goal-caching graphs, if it has them. ``name`` is what error
     messages call the model (its path); ``backend`` what runs it (onnxruntime, openvino, torch).
+    A backend's ``open_model`` makes one; callers ask ``open_detector`` (runtime/backends).
     """
 
-    def __init__(self, info: ModelInfo, name: str, pair_logits: Logits, goal_cache: GoalCache | None = None,
-                 backend: str = "onnxruntime"):
+    def __init__(self, info: ModelInfo, name: str, pair_logits: Logits, goal_cache: GoalCache | None = None, *,
+                 backend: str):
         self.info = info
         self.name = name
         self.backend = backend
@@ -124,7 +125,7 @@ class PairDetector:
         self._pair_logits = self._goal_cache = None
         self.closed = True
 
-    def __enter__(self) -> "PairDetector":
+    def __enter__(self) -> "Detector":
         return self
 
     def __exit__(self, *exc) -> None:

@@ -144,3 +144,17 @@ def _check_graph(info: ModelInfo, graph_inputs, graph_outputs, fail) -> None:
 def _shape_fits(shape: Sequence[int | str | None], expected: Sequence[int]) -> bool:
     """Symbolic dimensions (strings or None) fit any size; fixed ones must be equal."""
     return len(shape) == len(expected) and all(not isinstance(d, int) or d == e for d, e in zip(shape, expected))
+
+
+def read_model_file(path) -> ModelInfo:
+    """The contract of the ONNX model at ``path``, checked against its graph, without opening a session
+    (for those that only describe or convert a model); its content digest is checked first."""
+    from rtd_edge.model_digest import verify_model
+    from rtd_edge.model_files import onnx_interface
+
+    verify_model(path)
+    try:
+        metadata, inputs, outputs = onnx_interface(path)
+    except ValueError:
+        raise InputError(f"{path}: not an ONNX model (its bytes do not parse as one)") from None
+    return read_model_info(str(path), metadata, inputs, outputs)

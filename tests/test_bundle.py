@@ -13,7 +13,6 @@ from rtd_edge.runtime import backends, open_detector
 from rtd_edge.checkpoint import save_checkpoint
 from rtd_edge.errors import InputError
 from rtd_edge.model import RTDNet
-from rtd_edge.runtime import Detector
 from conftest import tiny
 
 
@@ -41,7 +40,7 @@ def _bgr(scene):
 def test_bundle_writes_int8_pair_and_float16_goal_cache_graphs(bundle):
     out, _ = bundle
     assert sorted(p.name for p in out.parent.iterdir()) == ["tiny.detect.onnx", "tiny.goal.onnx", "tiny.onnx"]
-    assert Detector(out).info.precision == "int8"
+    assert open_detector(out, backend="onnxruntime").info.precision == "int8"
     for sibling in contract.goal_cache_paths(out):
         model = onnx.load(str(sibling))
         floats = [init.data_type for init in model.graph.initializer
@@ -54,7 +53,7 @@ def test_bundle_writes_int8_pair_and_float16_goal_cache_graphs(bundle):
 def test_bundle_goal_cache_matches_the_float_export(bundle, scene):
     out, reference = bundle
     goal, current = _bgr(scene)
-    bundled, exported = Detector(out), Detector(reference)
+    bundled, exported = open_detector(out, backend="onnxruntime"), open_detector(reference, backend="onnxruntime")
     a = bundled.detect(bundled.encode_goal(goal), current)
     b = exported.detect(exported.encode_goal(goal), current)
     assert np.abs(a.probability - b.probability).max() < 1e-4
@@ -67,7 +66,7 @@ def test_openvino_answers_pairs_through_the_float_graphs(bundle, scene):
     goal, current = _bgr(scene)
     chained = open_detector(out, 1, "openvino", "float32")
     assert chained.runs_on == "openvino float32" and chained.caches_goals
-    expected = Detector(reference).detect(goal, current).probability
+    expected = open_detector(reference, backend="onnxruntime").detect(goal, current).probability
     assert np.abs(chained.detect(goal, current).probability - expected).max() < 1e-3
     cached = chained.detect(chained.encode_goal(goal), current).probability
     assert np.abs(cached - expected).max() < 1e-3
@@ -157,7 +156,7 @@ def test_size_table_exports_each_size_once_and_measures_both(bundle, toy_dataset
     assert {tuple(r["input_size"]) for r in report["latency"]} == {(64, 64), (96, 96)}
     assert any(r["goal_cached"] for r in report["latency"])
     exported = tmp_path / "bundle" / "96" / "model.onnx"
-    assert Detector(exported).info.input_size == (96, 96) and Detector(exported).info.precision == "int8"
+    assert open_detector(exported, backend="onnxruntime").info.input_size == (96, 96) and open_detector(exported, backend="onnxruntime").info.precision == "int8"
     stamp = exported.stat().st_mtime_ns
     assert sizes.main([*args[:7], "--measure", "accuracy"]) == 0        # the exports are reused
     assert exported.stat().st_mtime_ns == stamp

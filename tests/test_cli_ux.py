@@ -23,7 +23,7 @@ from rtd_edge import model_files
 from rtd_edge.runtime import backends
 from rtd_edge.errors import InputError
 from rtd_edge.model_files import CHECKPOINT, ONNX, default_model_path, model_kind, onnx_opsets
-from rtd_edge.runtime import Detector, render_overlay
+from rtd_edge.runtime import open_detector, render_overlay
 from rtd_edge.runtime.outputs import MIN_FONT_SCALE, LabelStyle, region_label
 
 SUMMARY = (r"\d+ regions?, \d+\.\d% changed, \d+ ms \(preprocess \d+, inference \d+, postprocess \d+\) "
@@ -39,8 +39,7 @@ def run_cli(capsys, *args):
 # --- 1: the Python API ---------------------------------------------------------------------------
 
 def test_detector_without_a_path_opens_the_bundled_model():
-    detector = Detector(threads=1)
-    assert detector.model_path == default_model_path()
+    detector = open_detector(threads=1, backend="onnxruntime")
     assert detector.name == str(default_model_path())
 
 
@@ -136,7 +135,10 @@ def test_an_onnx_model_given_as_a_checkpoint_is_called_one(capsys, tmp_path, tin
 
 def test_a_checkpoint_given_as_an_onnx_model_is_called_one(checkpoint):
     with pytest.raises(InputError) as err:
-        Detector(checkpoint)
+        open_detector(checkpoint, backend="onnxruntime")
+    assert str(err.value).startswith(f"{checkpoint}: --backend onnxruntime cannot run a PyTorch checkpoint")
+    with pytest.raises(InputError) as err:
+        backends.BACKENDS["onnxruntime"].open(checkpoint, None, "float32")   # the backend alone says so too
     assert str(err.value).startswith(f"{checkpoint}: is a PyTorch checkpoint, not an ONNX model")
 
 
@@ -236,7 +238,7 @@ def test_folder_mode_refuses_an_output_folder_named_like_a_file(cli, folders, ti
 
 def test_min_area_drops_smaller_regions_from_mask_and_regions(tiny_model, scene):
     goal, current, boxes = scene
-    detector = Detector(tiny_model, threads=1)
+    detector = open_detector(tiny_model, threads=1, backend="onnxruntime")
     areas = [w * h for _, _, w, h in boxes]
     everything = detector.detect(goal, current)
     assert sorted(r.area for r in everything.regions) == sorted(areas)
@@ -260,7 +262,7 @@ def test_infer_min_area_reaches_the_report(cli, pair, tiny_model, tmp_path, scen
 
 def test_the_overlay_labels_each_box_with_its_number_and_probability(tiny_model, scene):
     goal, current, boxes = scene
-    result = Detector(tiny_model, threads=1).detect(goal, current)
+    result = open_detector(tiny_model, threads=1, backend="onnxruntime").detect(goal, current)
     assert region_label(1, result.regions[0]) == f"1 {result.regions[0].mean_probability:.2f}"
     overlay = render_overlay(current, result)
     x, y, _, _ = result.regions[0].bbox

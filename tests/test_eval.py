@@ -10,12 +10,12 @@ import rtd_edge.cli
 from rtd_edge.data import load_sample, sample_names
 from rtd_edge.evaluation import DEFAULT_PIXEL_THRESHOLD, PIXEL_THRESHOLDS, pixel_difference
 from rtd_edge.metrics import Metrics
-from rtd_edge.runtime import Detector
+from rtd_edge.runtime import open_detector
 
 
 def direct_metrics(model, split_dir):
     """What eval must report, computed here sample by sample."""
-    detector, metrics = Detector(model), Metrics()
+    detector, metrics = open_detector(model, backend="onnxruntime"), Metrics()
     for name in sample_names(split_dir):
         goal, current, mask = load_sample(split_dir, name)
         metrics.update(detector.detect(goal, current).mask[None], mask[None])

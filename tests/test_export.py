@@ -135,11 +135,11 @@ def test_export_at_another_size_says_it_everywhere(exported_160):
 
 def test_runtime_runs_the_sized_export_as_pytorch_does(exported_160, tiny_checkpoint):
     """The torch-free runtime resizes any image to 160 x 160; its logits are PyTorch's on the same input."""
-    from rtd_edge.runtime import Detector
+    from rtd_edge.runtime import open_detector
     from rtd_edge.runtime.images import preprocess
 
     path, _ = exported_160
-    detector = Detector(path)
+    detector = open_detector(path, backend="onnxruntime")
     model = load_model(tiny_checkpoint)   # the checkpoint's own weights, run at 160
     goal, current = (cv2.imread(str(p), cv2.IMREAD_COLOR) for p in (GOAL, CURRENT))
     wide = tuple(cv2.resize(image, (300, 180), interpolation=cv2.INTER_AREA) for image in (goal, current))

@@ -9,7 +9,7 @@ import rtd_edge.cli
 from rtd_edge.checkpoint import save_checkpoint
 from rtd_edge.errors import InputError
 from rtd_edge.model import RTDNet
-from rtd_edge.runtime import Detector
+from rtd_edge.runtime import open_detector
 from conftest import tiny
 
 
@@ -19,7 +19,7 @@ def test_export_writes_both_graphs(cached_model):
 
 def test_cached_goal_gives_the_same_detection(cached_model, scene):
     goal, current, _ = scene
-    detector = Detector(cached_model)
+    detector = open_detector(cached_model, backend="onnxruntime")
     assert detector.caches_goals
     features = detector.encode_goal(goal)
     direct, cached = detector.detect(goal, current), detector.detect(features, current)
@@ -31,7 +31,7 @@ def test_cached_goal_gives_the_same_detection(cached_model, scene):
 def test_without_the_graphs_encoding_a_goal_is_refused(cached_model, tmp_path, scene):
     alone = tmp_path / "alone.onnx"
     shutil.copy(cached_model, alone)
-    detector = Detector(alone)
+    detector = open_detector(alone, backend="onnxruntime")
     assert not detector.caches_goals
     with pytest.raises(InputError, match="export with --goal-cache"):
         detector.encode_goal(scene[0])
@@ -43,7 +43,7 @@ def test_graphs_of_another_checkpoint_are_refused(cached_model, tmp_path):
     assert rtd_edge.cli.main(["export", str(other), "-o", str(tmp_path / "m.onnx"), "--goal-cache"]) == 0
     shutil.copy(cached_model, tmp_path / "m.onnx")      # the pair model of one checkpoint, lanes of another
     with pytest.raises(InputError, match="another checkpoint"):
-        Detector(tmp_path / "m.onnx")
+        open_detector(tmp_path / "m.onnx", backend="onnxruntime")
 
 
 def export_other(folder):
@@ -64,15 +64,15 @@ def test_features_are_matched_to_the_model_by_content_not_by_path(cached_model, 
     # Model A's features, then model B copied over A's files and opened under the same path: refused.
     a = tmp_path / "a.onnx"
     copy_model(cached_model, a)
-    features = Detector(a).encode_goal(scene[0])
+    features = open_detector(a, backend="onnxruntime").encode_goal(scene[0])
     copy_model(export_other(tmp_path / "b"), a)
     with pytest.raises(InputError, match="do not fit"):
-        Detector(a).detect(features, scene[1])
+        open_detector(a, backend="onnxruntime").detect(features, scene[1])
     # The same model again, by a relative path from elsewhere: its own features fit.
     copy_model(cached_model, a)
     monkeypatch.chdir(tmp_path)
-    relative = Detector("a.onnx")
-    assert np.array_equal(relative.detect(features, scene[1]).mask, Detector(cached_model).detect(*scene[:2]).mask)
+    relative = open_detector("a.onnx", backend="onnxruntime")
+    assert np.array_equal(relative.detect(features, scene[1]).mask, open_detector(cached_model, backend="onnxruntime").detect(*scene[:2]).mask)
 
 
 def test_goal_graphs_of_another_input_size_are_refused(cached_model, tmp_path):
@@ -82,7 +82,7 @@ def test_goal_graphs_of_another_input_size_are_refused(cached_model, tmp_path):
                               "--size", "32"]) == 0
     shutil.copy(cached_model, smaller)
     with pytest.raises(InputError, match="another input size"):
-        Detector(smaller)
+        open_detector(smaller, backend="onnxruntime")
 
 
 @pytest.mark.parametrize("backend", ["onnxruntime", "openvino"])

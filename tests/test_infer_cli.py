@@ -16,7 +16,7 @@ import onnxruntime
 import pytest
 
 from rtd_edge import model_files
-from rtd_edge.runtime.detector import GoalFeatures, PairDetector
+from rtd_edge.runtime.detector import Detector, GoalFeatures
 
 from conftest import build_goal_cache
 
@@ -263,8 +263,8 @@ def count_calls(monkeypatch, owner, name):
 
 def test_one_goal_is_encoded_once_for_a_folder(cli, patrol, cached_tiny_model, tmp_path, monkeypatch):
     goal, nows = patrol
-    encodes = count_calls(monkeypatch, PairDetector, "encode_goal")
-    detects = count_calls(monkeypatch, PairDetector, "detect")
+    encodes = count_calls(monkeypatch, Detector, "encode_goal")
+    detects = count_calls(monkeypatch, Detector, "detect")
     masks, reports = tmp_path / "masks", tmp_path / "reports"
     code, out, err = cli(goal, nows, "--model", cached_tiny_model, "-o", masks, "--json", reports)
     assert code == 0, err
@@ -298,7 +298,7 @@ def test_one_goal_without_a_goal_cache_is_read_once(cli, patrol, tiny_model, mon
     from rtd_edge.runtime import images
 
     goal, nows = patrol
-    encodes = count_calls(monkeypatch, PairDetector, "encode_goal")
+    encodes = count_calls(monkeypatch, Detector, "encode_goal")
     reads = count_calls(monkeypatch, images, "read_image")
     code, out, err = cli(goal, nows, "--model", tiny_model)
     assert code == 0, err

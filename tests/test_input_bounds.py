@@ -23,7 +23,7 @@ from rtd_edge.checkpoint import FORMAT, build_model, parse_checkpoint, read_chec
 from rtd_edge.config import RTDConfig
 from rtd_edge.data.layout import load_meta, sample_names
 from rtd_edge.errors import InputError
-from rtd_edge.runtime import Detector, load_image
+from rtd_edge.runtime import load_image, open_detector
 from rtd_edge.runtime.detector import available_cpus, check_threads
 from rtd_edge.runtime.model_info import read_model_info
 from rtd_edge.training import dataset_identity
@@ -206,7 +206,7 @@ def test_every_backend_checks_its_thread_count(tiny_model, tmp_path):
     checkpoint = tmp_path / "junk.pt"
     checkpoint.write_bytes(b"not a checkpoint")
     too_many = available_cpus() + 1
-    for opening in (lambda: Detector(tiny_model, threads=too_many),
+    for opening in (lambda: open_detector(tiny_model, threads=too_many, backend="onnxruntime"),
                     lambda: open_detector(checkpoint, too_many),
                     lambda: open_detector(tiny_model, too_many, "openvino")):
         with pytest.raises(InputError, match="threads must be a positive integer up to"):
@@ -254,7 +254,7 @@ def test_contract_values_are_bounded(key, value, problem):
 
 def test_a_model_declaring_a_huge_input_is_refused_on_opening(make_model):
     with pytest.raises(InputError, match="input_size must be"):
-        Detector(make_model(input_size=(30000, 30000)))
+        open_detector(make_model(input_size=(30000, 30000)), backend="onnxruntime")
 
 
 def checkpoint_with(**config) -> dict:
@@ -365,7 +365,7 @@ def refused_without_blocking(fifo: Path, call, match: str) -> None:
 def test_a_fifo_as_an_image_model_or_checkpoint_is_refused(tmp_path):
     from rtd_edge.runtime import open_detector
 
-    for name, call in (("image.png", load_image), ("model.onnx", Detector),
+    for name, call in (("image.png", load_image), ("model.onnx", lambda p: open_detector(p, backend="onnxruntime")),
                        ("weights.pt", read_checkpoint), ("weights.pth", lambda p: open_detector(p, None))):
         fifo = tmp_path / name
         os.mkfifo(fifo)

@@ -9,12 +9,12 @@ import pytest
 
 import rtd_edge.cli
 from rtd_edge.errors import InputError
-from rtd_edge.runtime import Detector, open_detector
+from rtd_edge.runtime import open_detector
 
 
 def test_float32_matches_onnxruntime(tiny_model, scene):
     goal, current, boxes = scene
-    ours, reference = open_detector(tiny_model, 1, "openvino", "float32"), Detector(tiny_model, threads=1)
+    ours, reference = open_detector(tiny_model, 1, "openvino", "float32"), open_detector(tiny_model, threads=1, backend="onnxruntime")
     a, b = ours.detect(goal, current), reference.detect(goal, current)
     assert np.abs(a.probability - b.probability).max() < 1e-5
     assert np.array_equal(a.mask, b.mask)
@@ -24,7 +24,7 @@ def test_float32_matches_onnxruntime(tiny_model, scene):
 
 def test_goal_caching_matches_the_pair_graph_and_onnxruntime(cached_model, scene):  # noqa: F811
     goal, current, _ = scene
-    ours, reference = open_detector(cached_model, 1, "openvino", "float32"), Detector(cached_model, threads=1)
+    ours, reference = open_detector(cached_model, 1, "openvino", "float32"), open_detector(cached_model, threads=1, backend="onnxruntime")
     assert ours.caches_goals
     direct, cached = ours.detect(goal, current), ours.detect(ours.encode_goal(goal), current)
     onnxruntime_cached = reference.detect(reference.encode_goal(goal), current)

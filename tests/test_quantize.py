@@ -26,10 +26,10 @@ def tiny_float_model(tmp_path_factory):
 
 
 def test_int8_model_is_calibrated_checked_and_labelled(tiny_float_model, toy_dataset, tmp_path):
-    from rtd_edge.runtime import Detector
+    from rtd_edge.runtime import open_detector
 
     out = tmp_path / "tiny.int8.onnx"
-    report = quantize.quantize_int8(tiny_float_model, out, toy_dataset, Detector(tiny_float_model).info,
+    report = quantize.quantize_int8(tiny_float_model, out, toy_dataset, open_detector(tiny_float_model, backend="onnxruntime").info,
                                     calib_samples=4, check_samples=2)
     assert report.agreement >= quantize.MIN_AGREEMENT
     model = onnx.load(str(out))
@@ -38,17 +38,17 @@ def test_int8_model_is_calibrated_checked_and_labelled(tiny_float_model, toy_dat
     meta = {p.key: p.value for p in model.metadata_props}
     assert meta["rtd_edge.precision"] == "int8"
     assert json.loads(meta["rtd_edge.int8"])["calibration"] == "train/ x4"   # calibration split != check split
-    assert Detector(out).info.precision == "int8"
+    assert open_detector(out, backend="onnxruntime").info.precision == "int8"
 
 
 def test_int8_under_the_floor_writes_nothing(tiny_float_model, toy_dataset, tmp_path, monkeypatch):
-    from rtd_edge.runtime import Detector
+    from rtd_edge.runtime import open_detector
 
     monkeypatch.setattr(quantize, "MIN_AGREEMENT", 1.01)       # no model can agree on 101 % of pixels
     monkeypatch.setattr(quantize, "EXCLUSION_ROUNDS", (0, 2))
     out = tmp_path / "never.int8.onnx"
     with pytest.raises(RuntimeFailure, match="stays under"):
-        quantize.quantize_int8(tiny_float_model, out, toy_dataset, Detector(tiny_float_model).info,
+        quantize.quantize_int8(tiny_float_model, out, toy_dataset, open_detector(tiny_float_model, backend="onnxruntime").info,
                                calib_samples=2, check_samples=2)
     assert not out.exists() and list(tmp_path.iterdir()) == []
 

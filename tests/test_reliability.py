@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 import rtd_edge.cli
 from rtd_edge.data import load_sample
 from rtd_edge.errors import InputError
-from rtd_edge.runtime import Detector, outputs
+from rtd_edge.runtime import open_detector, outputs
 from rtd_edge.runtime.images import load_image, preprocess, read_image
 from rtd_edge.runtime.model_info import REFERENCE, read_model_info
 
@@ -27,7 +27,7 @@ def random_pair(seed: int):
 
 
 def test_one_detector_from_many_threads_matches_serial_use(tiny_model):
-    detector = Detector(tiny_model, threads=1)
+    detector = open_detector(tiny_model, threads=1, backend="onnxruntime")
     pairs = [random_pair(i) for i in range(16)]
     serial = [detector.detect(g, c).mask for g, c in pairs]
     concurrent = [None] * len(pairs)

@@ -20,7 +20,7 @@ from conftest import DIFF_MARGIN
 from rtd_edge.contract import reference_pair
 from rtd_edge.errors import InputError, RuntimeFailure, WriteFailure
 from rtd_edge.runtime import (
-    REFERENCE, Detector, decide, find_regions, load_image, preprocess, render_overlay,
+    REFERENCE, decide, find_regions, open_detector, load_image, preprocess, render_overlay,
     save_mask, save_overlay, save_probability, save_report,
 )
 from rtd_edge.runtime import backends, images
@@ -42,7 +42,7 @@ def expected_probability(goal: np.ndarray, current: np.ndarray) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def detector(tiny_model):
-    return Detector(tiny_model, threads=1)
+    return open_detector(tiny_model, threads=1, backend="onnxruntime")
 
 
 # --- images -----------------------------------------------------------------------------------
@@ -170,16 +170,20 @@ def test_non_onnx_file_is_refused(tmp_path, content):
     path = tmp_path / "model.onnx"
     path.write_bytes(content)
     with pytest.raises(InputError) as err:
-        Detector(path)
+        open_detector(path, backend="onnxruntime")   # told by its bytes before any backend opens it
+    message = str(err.value)
+    assert message.startswith(f"{path}: ") and "neither an ONNX model nor" in message and "\n" not in message
+    with pytest.raises(InputError) as err:
+        backends.BACKENDS["onnxruntime"].open(path, None, "float32")   # the backend alone says so too
     message = str(err.value)
     assert message.startswith(f"{path}: not an ONNX model (") and "\n" not in message
 
 
 def test_missing_model_and_folder_are_refused(tmp_path):
     with pytest.raises(InputError, match="no such model file"):
-        Detector(tmp_path / "absent.onnx")
+        open_detector(tmp_path / "absent.onnx", backend="onnxruntime")
     with pytest.raises(InputError, match="is a folder"):
-        Detector(tmp_path)
+        open_detector(tmp_path, backend="onnxruntime")
 
 
 @pytest.mark.parametrize("options, problem", [
@@ -198,18 +202,18 @@ def test_missing_model_and_folder_are_refused(tmp_path):
 def test_model_without_a_valid_contract_is_refused(make_model, options, problem):
     path = make_model(**options)
     with pytest.raises(InputError, match=problem) as err:
-        Detector(path)
+        open_detector(path, backend="onnxruntime")
     assert str(err.value).startswith(f"{path}: ")
 
 
 def test_contract_is_read_from_the_metadata(tiny_model):
-    info = Detector(tiny_model).info
+    info = open_detector(tiny_model, backend="onnxruntime").info
     assert info == REFERENCE
 
 
 def test_input_size_comes_from_the_metadata(make_model, scene):
     goal, current, _ = scene
-    result = Detector(make_model(input_size=(64, 48)), threads=1).detect(goal, current)
+    result = open_detector(make_model(input_size=(64, 48)), threads=1, backend="onnxruntime").detect(goal, current)
     assert result.probability.shape == (64, 48)
     assert result.mask.shape == (256, 256)
 
@@ -217,15 +221,15 @@ def test_input_size_comes_from_the_metadata(make_model, scene):
 def test_normalization_comes_from_the_metadata(make_model, scene):
     goal, current, boxes = scene
     path = make_model(meta={"normalization": json.dumps({"scale": 1 / 255, "offset": 0.5})})
-    probability = Detector(path, threads=1).detect(goal, current).probability
+    probability = open_detector(path, threads=1, backend="onnxruntime").detect(goal, current).probability
     logit = (np.abs(goal.astype(np.float64) - current) / 255).mean(axis=2) - DIFF_MARGIN
     np.testing.assert_allclose(probability, 1 / (1 + np.exp(-logit)), rtol=1e-6)
 
 
 def test_changed_class_comes_from_the_metadata(tiny_model, make_model, scene):
     goal, current, _ = scene
-    class_one = Detector(tiny_model, threads=1).detect(goal, current)
-    class_zero = Detector(make_model(changed_class=0), threads=1).detect(goal, current)
+    class_one = open_detector(tiny_model, threads=1, backend="onnxruntime").detect(goal, current)
+    class_zero = open_detector(make_model(changed_class=0), threads=1, backend="onnxruntime").detect(goal, current)
     assert class_one.mask.any() and not class_one.mask.all()
     assert np.array_equal(class_zero.mask, class_one.mask)
     np.testing.assert_allclose(class_zero.probability, class_one.probability, rtol=1e-6)
@@ -236,7 +240,7 @@ def test_colour_order_comes_from_the_metadata(make_model, order, changed):
     red = np.zeros((256, 256, 3), np.uint8)
     red[:, :, 2] = 255  # BGR: red is the last channel
     path = make_model(graph="channel0", meta={"color_order": order})
-    assert Detector(path, threads=1).detect(red, red).mask.all() == changed
+    assert open_detector(path, threads=1, backend="onnxruntime").detect(red, red).mask.all() == changed
 
 
 # --- detection ---------------------------------------------------------------------------------
@@ -329,13 +333,13 @@ def test_bad_settings_are_input_errors(tiny_model, detector, scene):
             detector.detect(goal, current, threshold=threshold)
     for threads in (0, -2, 1.5):
         with pytest.raises(InputError, match="threads must be a positive integer"):
-            Detector(tiny_model, threads=threads)
+            open_detector(tiny_model, threads=threads, backend="onnxruntime")
 
 
 def test_a_network_that_outputs_nan_is_a_runtime_failure(make_model, scene):
     goal, current, _ = scene
     with pytest.raises(RuntimeFailure, match="non-finite logits"):
-        Detector(make_model(graph="nan")).detect(goal, current)
+        open_detector(make_model(graph="nan"), backend="onnxruntime").detect(goal, current)
 
 
 # --- outputs -----------------------------------------------------------------------------------
@@ -439,9 +443,9 @@ def test_runtime_detects_where_torch_cannot_be_imported(tmp_path, tiny_model, sc
             pass
         else:
             sys.exit("torch is importable: the test proves nothing")
-        from rtd_edge.runtime import BACKENDS, Detector, backends, open_detector, save_mask
+        from rtd_edge.runtime import BACKENDS, backends, open_detector, save_mask
         goal, current = {str(tmp_path / 'goal.png')!r}, {str(tmp_path / 'current.png')!r}
-        result = Detector({str(tiny_model)!r}, threads=1).detect(goal, current)
+        result = open_detector({str(tiny_model)!r}, threads=1, backend="onnxruntime").detect(goal, current)
         save_mask({str(tmp_path / 'mask.png')!r}, result.mask)
         # every torch-free backend installed here answers the same
         others = [name for name in BACKENDS if name != "torch" and backends.installed(name)]
@@ -458,7 +462,7 @@ def test_runtime_detects_where_torch_cannot_be_imported(tmp_path, tiny_model, sc
     assert (tmp_path / "mask.png").is_file()
 
 
-def test_the_runtime_loads_each_piece_on_first_use():
+def test_the_runtime_loads_each_piece_on_first_use(tiny_model):
     """The CLI's parser (--backend choices from the registry) loads no numpy, OpenCV or onnxruntime, and
     the dataset engine writes its PNGs without onnxruntime (rtd_edge.runtime imports its names lazily)."""
     script = textwrap.dedent("""
@@ -470,10 +474,12 @@ def test_the_runtime_loads_each_piece_on_first_use():
         print("onnxruntime" in sys.modules)
         from rtd_edge.runtime import Detector, open_detector
         print("onnxruntime" in sys.modules, Detector.__module__)
+        open_detector(sys.argv[1], backend="onnxruntime")
+        print("onnxruntime" in sys.modules)
     """)
-    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    done = subprocess.run([sys.executable, "-c", script, str(tiny_model)], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
-    assert done.stdout.splitlines() == ["[]", "False", "True rtd_edge.runtime.backends.onnxruntime"]
+    assert done.stdout.splitlines() == ["[]", "False", "False rtd_edge.runtime.detector", "True"]
 
 
 def test_api_arguments_take_numpy_integers_and_refuse_booleans_and_strings(tiny_model, scene):
@@ -506,3 +512,23 @@ def test_a_detector_closes_and_is_a_context_manager(tiny_model, scene):
     with pytest.raises(InputError, match="this detector was closed"):
         detector.detect(goal, current)
     detector.close()   # twice is fine
+
+
+def test_the_contract_is_read_without_a_session_as_onnxruntime_reads_it(cached_model, tmp_path):
+    import onnxruntime as ort
+
+    from rtd_edge import contract
+    from rtd_edge.model_files import onnx_interface
+    from rtd_edge.runtime import read_model_file
+
+    for path in (cached_model, *contract.goal_cache_paths(cached_model)):
+        metadata, inputs, outputs = onnx_interface(path)
+        session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        assert metadata == session.get_modelmeta().custom_metadata_map
+        for ours, theirs in ((inputs, session.get_inputs()), (outputs, session.get_outputs())):
+            assert [(a.name, a.type, list(a.shape)) for a in ours] == [(a.name, a.type, a.shape) for a in theirs]
+    assert read_model_file(cached_model) == open_detector(cached_model, backend="onnxruntime").info
+    text = tmp_path / "notes.onnx"
+    text.write_bytes(b"\xff" * 64)
+    with pytest.raises(InputError, match="notes.onnx"):
+        read_model_file(text)

@@ -42,7 +42,7 @@ def test_base_install_from_the_wheel_runs_the_bundled_model(tmp_path):
                             "--model", "small"], capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert small.returncode == 0 and "on onnxruntime float32" in small.stdout, small.stderr   # the edge model by name
     # goal caching on the bundled model, torch-free: the goal encoded once, then the current lane alone
-    script = ("from rtd_edge.runtime import Detector; import sys; d = Detector(); "
+    script = ("from rtd_edge.runtime import open_detector; import sys; d = open_detector(backend='onnxruntime'); "
               "f = d.encode_goal(sys.argv[1]); r = d.detect(f, sys.argv[2]); print(r.ran_on, r.mask.shape)")
     cached = subprocess.run([str(python), "-c", script, str(examples[0][0]), str(examples[1][0])],
                             capture_output=True, text=True, timeout=300, cwd=tmp_path)

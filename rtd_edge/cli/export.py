@@ -135,8 +135,8 @@ def _quantize(float_model: Path, int8_path: Path, args: argparse.Namespace):
     """The int8 model of ``float_model`` (not yet in its place) into ``int8_path``."""
     from rtd_edge.cli import progress
     from rtd_edge.export.quantize import quantize_int8
-    from rtd_edge.runtime import Detector
+    from rtd_edge.runtime import read_model_file
 
     progress("export", f"calibrating {int8_path} on {args.calib}, then checking it on held-out pairs")
-    return quantize_int8(float_model, int8_path, args.calib, Detector(float_model).info,
+    return quantize_int8(float_model, int8_path, args.calib, read_model_file(float_model),
                          args.calib_samples)

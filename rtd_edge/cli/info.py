@@ -99,21 +99,23 @@ def describe_checkpoint(path: Path) -> tuple[dict, list[str]]:
 
 def describe_onnx(path: Path) -> tuple[dict, list[str]]:
     from rtd_edge import contract
-    from rtd_edge.model_files import onnx_opsets
-    from rtd_edge.runtime import Detector
+    from rtd_edge.model_files import onnx_interface, onnx_opsets
+    from rtd_edge.runtime import read_model_file
+    from rtd_edge.runtime.backends import auto_choice, open_detector
 
-    # Opening it checks its contract against its graph and its goal-caching graphs' source.
-    detector = Detector(path, threads=1)
-    info = detector.info
-    metadata = detector.session.get_modelmeta().custom_metadata_map
+    info = read_model_file(path)   # its contract, checked against its graph
+    metadata, inputs, outputs = onnx_interface(path)
+    # Opening it as --backend auto does checks its goal-caching graphs' source too.
+    choice = auto_choice(path, None)
+    detector = open_detector(path, None, choice.backend, choice.precision)
     siblings = [p for p in contract.goal_cache_paths(path) if p.is_file()]
     report = {
         "model": str(path),
         "size_bytes": path.stat().st_size,
         "precision": info.precision,
         "opsets": onnx_opsets(path),
-        "inputs": {arg.name: arg.shape for arg in detector.session.get_inputs()},
-        "outputs": {arg.name: arg.shape for arg in detector.session.get_outputs()},
+        "inputs": {arg.name: list(arg.shape) for arg in inputs},
+        "outputs": {arg.name: list(arg.shape) for arg in outputs},
         "input_size": list(info.input_size),
         "color_order": info.color_order,
         "normalization": {"scale": info.scale, "offset": info.offset},
@@ -121,7 +123,7 @@ def describe_onnx(path: Path) -> tuple[dict, list[str]]:
         "source_sha256": metadata.get(contract.PREFIX + "source_sha256"),
         "config": metadata.get(contract.PREFIX + "config"),
         "goal_cache": [str(p) for p in siblings] if detector.caches_goals else [],
-        "auto_backend": _auto_runs_on(path, detector),
+        "auto_backend": detector.runs_on,
     }
     h, w = info.input_size
     opsets = ", ".join(f"{domain or 'ai.onnx'} {version}" for domain, version in report["opsets"].items())
@@ -139,17 +141,6 @@ def describe_onnx(path: Path) -> tuple[dict, list[str]]:
     if report["config"]:
         lines.append("config          " + report["config"])
     return report, lines
-
-
-def _auto_runs_on(path: Path, onnxruntime_detector) -> str:
-    """What ``--backend auto`` runs this model on here, in the words infer's summary uses (the model is
-    opened a second time only where auto picks another backend than the ONNX Runtime one at hand)."""
-    from rtd_edge.runtime.backends import auto_choice, open_detector
-
-    choice = auto_choice(path, None)
-    if choice.backend == "onnxruntime":
-        return onnxruntime_detector.runs_on
-    return open_detector(path, None, choice.backend, choice.precision).runs_on
 
 
 def _goal_cache_line(used: list[str], present: list[Path]) -> str:

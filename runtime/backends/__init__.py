@@ -2,7 +2,7 @@
 
 Each backend is one module with two functions:
 
-    open_model(path, threads, precision) -> PairDetector   # the pipeline of runtime/detector.py
+    open_model(path, threads, precision) -> Detector         # the pipeline of runtime/detector.py
     native_precisions() -> tuple[str, ...]                  # what this CPU computes natively, fastest first
 
 ``open_detector`` (the Python API), the CLI's ``--backend``/``--precision`` and ``rtd-edge bench``

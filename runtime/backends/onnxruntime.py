@@ -6,7 +6,6 @@ verification, int8 calibration and the profiler all use it, so their checks cove
 
 from __future__ import annotations
 
-import os
 import re
 from pathlib import Path
 
@@ -16,9 +15,8 @@ from onnxruntime.capi.onnxruntime_pybind11_state import InvalidArgument, Invalid
 
 from rtd_edge.errors import InputError, RuntimeFailure, first_line
 from rtd_edge.model_digest import verify_model
-from rtd_edge.model_files import ONNX, check_model_file, default_model_path, refuse_other_kind
-from rtd_edge.model_files import model_path as resolve_model   # Detector's argument is called model_path
-from rtd_edge.runtime.detector import PairDetector, check_threads, open_goal_cache
+from rtd_edge.model_files import ONNX, check_model_file, refuse_other_kind
+from rtd_edge.runtime.detector import Detector, check_threads, open_goal_cache
 from rtd_edge.runtime.model_info import read_model_info
 
 
@@ -26,55 +24,43 @@ def native_precisions() -> tuple[str, ...]:
     return ("float32",)   # and int8, which is the graph's, not a choice
 
 
-def open_model(path: Path, threads: int | None, precision: str = "float32") -> PairDetector:
-    return Detector(path, threads)
+def open_model(path: Path, threads: int | None, precision: str = "float32") -> Detector:
+    """The pair model in one onnxruntime session on the CPU, and its goal-caching graphs where they
+    lie beside it. ``threads``: what one inference may use (None: onnxruntime's choice, one per
+    physical core); the graph runs its nodes one after another, so it uses no more."""
+    check_threads(threads)
+    session = open_session(path, threads)
+    verify_model(path)   # before reading metadata that damage may have made undecodable
+    name = str(path)
+    metadata = session.get_modelmeta().custom_metadata_map
+    info = read_model_info(name, metadata, session.get_inputs(), session.get_outputs())
+    goal_name, current_name = info.inputs
+    run_pair = _runner(session, [info.output], name)
+
+    def pair_logits(goal: np.ndarray, current: np.ndarray) -> np.ndarray:
+        return run_pair({goal_name: goal, current_name: current})[0]
+
+    def read(sibling: Path):
+        sibling_session = open_session(sibling, threads)
+        return sibling_session, sibling_session.get_modelmeta().custom_metadata_map
+
+    def compile_graph(sibling_session, outputs: list[str], sibling: Path):
+        return _runner(sibling_session, outputs, name)
+
+    goal_cache = open_goal_cache(path, metadata, info.output, read, compile_graph)
+    return Detector(info, name, pair_logits, goal_cache, backend="onnxruntime")
 
 
-class Detector(PairDetector):
-    """An rtd-edge ONNX model in one onnxruntime session on the CPU.
-
-    ``model_path`` is a path or a bundled model's name (default: the default bundled model).
-    ``threads`` sets the threads one inference may use (default: onnxruntime's choice, one per
-    physical core); the graph runs its nodes
-    one after another, so it uses no more. With the goal-caching graphs beside the model
-    (``--goal-cache``, and in the bundle), ``encode_goal`` works.
-    """
-
-    def __init__(self, model_path: str | os.PathLike | None = None, threads: int | None = None):
-        check_threads(threads)
-        self.model_path = resolve_model(model_path) if model_path is not None else default_model_path()
-        self.session = open_session(self.model_path, threads)
-        verify_model(self.model_path)   # before reading metadata that damage may have made undecodable
-        name = str(self.model_path)
-        metadata = self.session.get_modelmeta().custom_metadata_map
-        info = read_model_info(name, metadata, self.session.get_inputs(), self.session.get_outputs())
-        goal_name, current_name = info.inputs
-        self.name = name  # before super().__init__: _run's errors name the model
-
-        def pair_logits(goal: np.ndarray, current: np.ndarray) -> np.ndarray:
-            return self._run(self.session, [info.output], {goal_name: goal, current_name: current})[0]
-
-        def read(sibling: Path):
-            session = open_session(sibling, threads)
-            return session, session.get_modelmeta().custom_metadata_map
-
-        def compile_graph(session, outputs: list[str], sibling: Path):
-            return lambda feeds: self._run(session, outputs, feeds)
-
-        goal_cache = open_goal_cache(self.model_path, metadata, info.output, read, compile_graph)
-        super().__init__(info, name, pair_logits, goal_cache, backend="onnxruntime")
-
-    def close(self) -> None:
-        super().close()
-        self.session = None
-
-    def _run(self, session: ort.InferenceSession, outputs: list[str], feeds: dict) -> list[np.ndarray]:
+def _runner(session: ort.InferenceSession, outputs: list[str], name: str):
+    """{input: array} -> the ``outputs``; a failure is one line naming the model ``name``."""
+    def run(feeds: dict) -> list[np.ndarray]:
         try:
             return session.run(outputs, feeds)
         except MemoryError:
             raise
         except Exception as err:  # onnxruntime's own error types carry no common base
-            raise RuntimeFailure(f"{self.name}: inference failed ({_ort_reason(err)})") from None
+            raise RuntimeFailure(f"{name}: inference failed ({_ort_reason(err)})") from None
+    return run
 
 
 def open_session(path: Path, threads: int | None = None, profile_prefix: str | None = None) -> ort.InferenceSession:

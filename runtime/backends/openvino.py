@@ -23,7 +23,7 @@ import numpy as np
 from rtd_edge.errors import InputError, RuntimeFailure, first_line
 from rtd_edge.model_digest import verify_model
 from rtd_edge.model_files import check_model_file
-from rtd_edge.runtime.detector import PairDetector, open_goal_cache
+from rtd_edge.runtime.detector import Detector, open_goal_cache
 from rtd_edge.runtime.model_info import read_model_info
 
 HINTS = {"float32": "f32", "bfloat16": "bf16"}   # OpenVINO's own words for INFERENCE_PRECISION_HINT
@@ -102,7 +102,7 @@ def _read(core, path: Path, verified: bool = True):
     return model, {key: str(value.astype(str)) for key, value in framework.items()}
 
 
-def open_model(path: Path, threads: int | None, precision: str = "float32") -> PairDetector:
+def open_model(path: Path, threads: int | None, precision: str = "float32") -> Detector:
     """The pair model on OpenVINO's CPU plugin, and its goal-caching graphs where they lie beside it
     (options as ``runtime.backends.choose`` checked them)."""
     path = check_model_file(path)
@@ -139,6 +139,6 @@ def open_model(path: Path, threads: int | None, precision: str = "float32") -> P
 
         def pair_logits(goal, current):
             return pair({goal_name: goal, current_name: current})[0]
-    return PairDetector(dataclasses.replace(info, precision=label), str(path), pair_logits, goal_cache,
+    return Detector(dataclasses.replace(info, precision=label), str(path), pair_logits, goal_cache,
                         backend="openvino")
 
