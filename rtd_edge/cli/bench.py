@@ -30,7 +30,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--warmup", type=int, default=3, help="untimed runs per configuration before the timed ones")
     p.add_argument("--json", type=Path, help="write the results as JSON")
     p.add_argument("--require-faster-than-eager", action="store_true",
-                   help="exit 1 unless every ONNX Runtime configuration beats PyTorch eager end to end")
+                   help="exit 1 unless every configuration of the exported model (each backend and precision) "
+                        "beats PyTorch eager end to end")
     p.set_defaults(func=run)
 
 
@@ -42,7 +43,8 @@ def run(args: argparse.Namespace) -> int:
     from rtd_edge.benchmarks.latency import PAPER_GPU_MS, Result, machine, table
     from rtd_edge.runtime.timing import time_interleaved
     from rtd_edge.cli import progress
-    from rtd_edge.model_files import files_read_by
+    from rtd_edge.model_files import ONNX, files_read_by
+    from rtd_edge.runtime.backends import BACKENDS
     from rtd_edge.errors import InputError, RuntimeFailure
     from rtd_edge.fileio import check_outputs, write_text_atomic
     from rtd_edge.runtime.detector import check_threads
@@ -94,9 +96,9 @@ def run(args: argparse.Namespace) -> int:
         eager = {r.model: r.end_to_end.p50_ms for r in results if r.backend == "torch"}
         if not eager:
             raise InputError("--require-faster-than-eager needs a PyTorch eager row (torch and a checkpoint)")
-        slow = [r.name for r in results if r.backend == "onnxruntime" and r.model in eager
-                and r.end_to_end.p50_ms >= eager[r.model]]
+        exported = [r for r in results if BACKENDS[r.backend].reads == ONNX and r.model in eager]
+        slow = [r.name for r in exported if r.end_to_end.p50_ms >= eager[r.model]]
         if slow:
             raise RuntimeFailure(f"not faster than PyTorch eager end to end: {', '.join(slow)}")
-        print("ok: every ONNX Runtime configuration is faster than PyTorch eager in this run")
+        print(f"ok: every exported-model configuration ({len(exported)}) is faster than PyTorch eager in this run")
     return 0

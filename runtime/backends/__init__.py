@@ -29,6 +29,7 @@ class Backend:
     missing: str                  # the line to say where that package is not installed ({model}: the model)
     reads: str                    # the kind of model file it opens (model_files.ONNX or CHECKPOINT)
     precisions: tuple[str, ...]   # what --precision may ask of it, in the contract's words (float32, bfloat16)
+    rank: int                     # the fixed auto rule's preference among installed backends of one kind: lowest
     # Set before its package is first imported (OpenVINO's import sends a telemetry event unless opted out).
     environment: dict[str, str] = field(default_factory=dict)
 
@@ -47,17 +48,17 @@ class Backend:
 BACKENDS = {backend.name: backend for backend in (
     # ONNX Runtime runs a graph in the precision it was exported in (float32, or int8 after quantization).
     Backend("onnxruntime", "rtd_edge.runtime.backends.onnxruntime", "onnxruntime",
-            "--backend onnxruntime needs onnxruntime (pip install rtd-edge)", ONNX, ("float32",)),
+            "--backend onnxruntime needs onnxruntime (pip install rtd-edge)", ONNX, ("float32",), rank=2),
     Backend("openvino", "rtd_edge.runtime.backends.openvino", "openvino",
             "--backend openvino needs the [openvino] extra (pip install 'rtd-edge[openvino]')", ONNX,
-            ("float32", "bfloat16"), {"OPENVINO_TELEMETRY_OPTOUT": "1"}),
+            ("float32", "bfloat16"), rank=1, environment={"OPENVINO_TELEMETRY_OPTOUT": "1"}),
     # Torch code lives in rtd_edge/, outside the torch-free runtime.
     Backend("torch", "rtd_edge.torch_backend", "torch",
             "{model}: a PyTorch checkpoint needs the [train] extra (pip install 'rtd-edge[train]'); or export it "
-            "to ONNX first (rtd-edge export) and pass the .onnx file", CHECKPOINT, ("float32",)),
+            "to ONNX first (rtd-edge export) and pass the .onnx file", CHECKPOINT, ("float32",), rank=1),
 )}
 CHOICES = ("auto", *BACKENDS)                      # --backend
-PRECISION_CHOICES = ("auto", "float32", "bfloat16")   # --precision
+PRECISION_CHOICES = ("auto", *dict.fromkeys(p for b in BACKENDS.values() for p in b.precisions))   # --precision
 
 
 def installed(name: str) -> bool:
@@ -74,8 +75,9 @@ def choose(backend: str = "auto", precision: str = "auto", kind: str = ONNX,
     """The backend and the precision that ``backend`` and ``precision`` (possibly ``auto``) mean for a
     model of ``kind`` on this machine, checked.
 
-    ``auto`` here is the fixed rule: a checkpoint runs on torch; an ONNX model on OpenVINO where it
-    is installed, else on ONNX Runtime; in the precision the backend computes fastest on this CPU
+    ``auto`` here is the fixed rule: the installed backend of the lowest ``rank`` among those that read
+    the model's kind (a checkpoint: torch; an ONNX model: OpenVINO, else ONNX Runtime), in the precision
+    it computes fastest on this CPU
     (bfloat16 only where it is native: emulated, it is slower than float32). ``open_detector``
     measures instead where a model file is at hand (runtime/auto.py).
     """
@@ -84,7 +86,8 @@ def choose(backend: str = "auto", precision: str = "auto", kind: str = ONNX,
     if precision not in PRECISION_CHOICES:
         raise InputError(f"--precision {precision!r}: choose from {', '.join(PRECISION_CHOICES)}")
     if backend == "auto":
-        backend = "torch" if kind == CHECKPOINT else "openvino" if installed("openvino") else "onnxruntime"
+        readers = sorted((b for b in BACKENDS.values() if b.reads == kind), key=lambda b: b.rank)
+        backend = next((b.name for b in readers if installed(b.name)), readers[0].name)   # none: say what to install
     chosen = BACKENDS[backend]
     if chosen.reads != kind:
         hint = "; export the checkpoint first (rtd-edge export)" if kind == CHECKPOINT else ""
