@@ -9,7 +9,7 @@ from rtd_edge.model import RTDNet
 
 
 class PairGraph(nn.Module):
-    """goal [1, 3, H, W], current [1, 3, H, W] (normalised) -> logits [1, 2, H, W].
+    """goal [1, 3, H, W], current [1, 3, H, W] (normalized) -> logits [1, 2, H, W].
 
     Two inputs instead of one 6-channel tensor, so the goal lane can be run on its own later.
     """

@@ -26,7 +26,7 @@ class PairCheck:
         return self.max_abs_diff <= MAX_LOGIT_DIFF and self.mask_agreement >= MIN_MASK_AGREEMENT
 
 
-def normalise(bgr: np.ndarray) -> np.ndarray:
+def normalize(bgr: np.ndarray) -> np.ndarray:
     """uint8 HxWx3 BGR -> float32 [1, 3, H, W] by the reference's contract."""
     return contract.normalize_pixels(bgr, contract.SCALE, contract.OFFSET).transpose(2, 0, 1)[None]
 
@@ -40,11 +40,11 @@ def verification_pairs(size: tuple[int, int], random_pairs: int = 3, seed: int =
     if goal.shape[:2] != size:
         goal = cv2.resize(goal, size[::-1], interpolation=cv2.INTER_AREA)
         current = cv2.resize(current, size[::-1], interpolation=cv2.INTER_AREA)
-    pairs["fixture"] = (normalise(goal), normalise(current))
+    pairs["fixture"] = (normalize(goal), normalize(current))
     rng = np.random.default_rng(seed)
     for i in range(random_pairs):
         g, c = (rng.integers(0, 256, (*size, 3), dtype=np.uint8) for _ in range(2))
-        pairs[f"random{i}"] = (normalise(g), normalise(c))
+        pairs[f"random{i}"] = (normalize(g), normalize(c))
     return pairs
 
 

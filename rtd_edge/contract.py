@@ -51,7 +51,7 @@ KEYS = (
 def normalize_pixels(pixels, scale: float, offset: float):
     """uint8 pixels (any shape) -> float32 ``pixels * scale + offset``: the model's input values.
 
-    The runtime, the exporter's verification and the training data all normalise through this one
+    The runtime, the exporter's verification and the training data all normalize through this one
     function, so the graph sees in use the values it was trained and verified on.
     """
     import numpy as np  # here, not above: the CLI's parser imports this module and stays numpy-free

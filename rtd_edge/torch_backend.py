@@ -1,6 +1,6 @@
 """The torch backend: a PyTorch checkpoint in the runtime's pipeline (needs the [train] extra).
 
-A checkpoint carries no ONNX metadata: it has the reference's contract (normalisation, class
+A checkpoint carries no ONNX metadata: it has the reference's contract (normalization, class
 order) at the input size its config records, the size it was trained at.
 """
 

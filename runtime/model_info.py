@@ -1,7 +1,7 @@
 """The input/output contract of a model, read from its ONNX metadata (see ``rtd_edge.contract``).
 
 The runtime assumes nothing about a model that its metadata does not say: a future export
-with another input size, normalisation or class order runs unchanged, and a file that does
+with another input size, normalization or class order runs unchanged, and a file that does
 not carry the contract is refused with one line naming it.
 """
 
@@ -16,7 +16,7 @@ from rtd_edge.errors import InputError
 
 REQUIRED_KEYS = ("format", "inputs", "output", "input_size", "color_order", "normalization", "changed_class")
 COLOR_ORDERS = ("BGR", "RGB")
-# Scale and offset beyond this are no normalisation of 8-bit pixels; they would overflow float32.
+# Scale and offset beyond this are no normalization of 8-bit pixels; they would overflow float32.
 MAX_NORMALIZATION = 1e6
 
 

@@ -23,7 +23,7 @@ def pytest_configure(config):
     os.environ["RTD_EDGE_CACHE"] = tempfile.mkdtemp(prefix="rtd-edge-test-cache-")
 
 
-# A pixel is "changed" when goal and current differ by more than this (normalised units, mean over
+# A pixel is "changed" when goal and current differ by more than this (normalized units, mean over
 # channels): 0.1 * 128 = 12.8 grey levels.
 DIFF_MARGIN = 0.1
 

@@ -57,9 +57,9 @@ CASES = [
     ("train bad batch", lambda f: ["train", "--data", f["dir"], "--out", f["dir"] / "r", "--batch-size", "0"], 2,
      "at least 1"),
     ("train no splits", lambda f: ["train", "--data", f["empty_dir"], "--out", f["dir"] / "r"], 2, "no 'train' split"),
-    ("make-dataset onto a file", lambda f: ["make-dataset", f["text"], "--train", "1", "--valid", "0", "--test", "0"],
+    ("make-dataset onto a file", lambda f: ["make-dataset", "-o", f["text"], "--train", "1", "--valid", "0", "--test", "0"],
      2, "notes.txt"),
-    ("make-dataset negative count", lambda f: ["make-dataset", f["dir"] / "d", "--train", "-1"], 2, ""),
+    ("make-dataset negative count", lambda f: ["make-dataset", "-o", f["dir"] / "d", "--train", "-1"], 2, ""),
 ]
 
 

@@ -88,14 +88,14 @@ def test_make_dataset_prints_the_preview_path(capsys, tmp_path, monkeypatch):
         return {"statistics": {"all": {"targets_per_kind": {}, "mask_cover": {"mean": 0.0}}}}
 
     monkeypatch.setattr(rtd_edge.sim, "make_dataset", fake_make_dataset)
-    code, out, err = run_cli(capsys, "make-dataset", tmp_path / "d", "--train", 1, "--valid", 0, "--test", 0,
+    code, out, err = run_cli(capsys, "make-dataset", "-o", tmp_path / "d", "--train", 1, "--valid", 0, "--test", 0,
                              "--preview")
     assert code == 0, err
     assert out.splitlines()[-1] == f"preview in {tmp_path / 'd' / 'preview.png'}"
 
 
 def test_make_dataset_draws_no_bar_into_a_redirected_stderr(tmp_path):
-    run = subprocess.run([sys.executable, "-m", "rtd_edge", "make-dataset", str(tmp_path / "d"), "--train", "1",
+    run = subprocess.run([sys.executable, "-m", "rtd_edge", "make-dataset", "-o", str(tmp_path / "d"), "--train", "1",
                           "--valid", "0", "--test", "0", "--workers", "1"], capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr
     assert "%|" not in run.stderr and "sample/s" not in run.stderr, run.stderr
@@ -381,28 +381,33 @@ def test_folder_mode_refuses_stdout(tmp_path, tiny_model):
     (["train", "--data", "d", "--out", "r"], "out", "r"),
     (["eval", "--data", "d", "-o", "rep"], "report", Path("rep")),
     (["eval", "--data", "d", "--report", "rep"], "report", Path("rep")),
-    (["make-dataset", "-o", "ds"], "out_option", Path("ds")),
-    (["make-dataset", "ds"], "out", Path("ds")),
+    (["make-dataset", "-o", "ds"], "out", Path("ds")),
+    (["make-dataset", "--out", "ds"], "out", Path("ds")),
     (["bench", "g.png", "c.png"], "images", [Path("g.png"), Path("c.png")]),
     (["info", "m.onnx", "--json"], "json", "-"),
     (["info", "m.onnx", "--json", "r.json"], "json", "r.json"),
 ])
-def test_old_and_new_spellings_parse_alike(argv, dest, value):
+def test_each_option_parses_as_its_help_says(argv, dest, value):
     assert getattr(rtd_edge.cli.build_parser().parse_args(argv), dest) == value
 
 
 @pytest.mark.parametrize("argv, problem", [
-    (["make-dataset", "a", "-o", "b"], "give the output folder once"),
-    (["make-dataset"], "give the output folder once"),
-    (["bench", "g.png"], "give the pair once"),
-    (["bench", "g.png", "c.png", "--pair", "g.png", "c.png"], "give the pair once"),
+    (["make-dataset"], "the following arguments are required: -o/--out"),
+    (["make-dataset", "-o", "ds", "more"], "unrecognized arguments: more"),
+    (["bench", "g.png"], "give the pair as GOAL CUR (two images), got 1"),
+    (["bench", "g.png", "c.png", "--pair", "g.png", "c.png"], "unrecognized arguments: --pair"),
+    (["info", "--json", "m.onnx"], "--json m.onnx: give the MODEL first"),
 ])
-def test_an_output_or_pair_given_twice_or_half_is_one_line(argv, problem, capsys):
+def test_an_output_or_pair_given_wrongly_is_one_error_line(argv, problem, capsys):
     if argv[0] == "make-dataset":
         pytest.importorskip("pybullet")
-    assert rtd_edge.cli.main(argv) == 2
+    try:
+        code = rtd_edge.cli.main(argv)
+    except SystemExit as stop:   # argparse's own refusals: its usage line, then the one error line
+        code = stop.code
+    assert code == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and problem in err[0]
+    assert problem in err[-1] and [line for line in err if "error:" in line] == err[-1:]
 
 
 def test_info_json_prints_or_writes_a_file(tiny_model, tmp_path, capsys):
@@ -412,8 +417,10 @@ def test_info_json_prints_or_writes_a_file(tiny_model, tmp_path, capsys):
     assert rtd_edge.cli.main(["info", str(tiny_model), "--json", str(report)]) == 0
     assert f"described in {report}" in capsys.readouterr().out
     assert json.loads(report.read_text()) == printed
-    assert rtd_edge.cli.main(["info", "--json", str(tiny_model)]) == 0           # the older spelling still prints
-    assert json.loads(capsys.readouterr().out) == printed
+    before = tiny_model.read_bytes()
+    assert rtd_edge.cli.main(["info", "--json", str(tiny_model)]) == 2           # a FILE before any MODEL: refused,
+    assert "give the MODEL first" in capsys.readouterr().err                       # and the file left as it was
+    assert tiny_model.read_bytes() == before
     assert rtd_edge.cli.main(["info", str(tiny_model), "--json", str(tiny_model)]) == 2   # never over its input
     assert "is an input" in capsys.readouterr().err
 

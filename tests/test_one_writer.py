@@ -56,7 +56,7 @@ def test_a_second_train_on_a_run_folder_is_refused(capsys, held, toy_dataset):
 def test_a_second_make_dataset_into_a_folder_is_refused(capsys, held):
     pytest.importorskip("pybullet")
     folder, _ = held
-    refused(capsys, "make-dataset", folder, "--train", "2", "--workers", "1")
+    refused(capsys, "make-dataset", "-o", folder, "--train", "2", "--workers", "1")
     assert list(folder.iterdir()) == []
 
 
@@ -80,14 +80,14 @@ def test_a_killed_writer_leaves_the_folder_free(held):
 def test_two_real_make_datasets_into_one_folder(tmp_path, capsys):
     pytest.importorskip("pybullet")
     out = tmp_path / "data"
-    first = subprocess.Popen([sys.executable, "-m", "rtd_edge", "make-dataset", str(out), "--train", "200",
+    first = subprocess.Popen([sys.executable, "-m", "rtd_edge", "make-dataset", "-o", str(out), "--train", "200",
                               "--workers", "1", "--seed", "0"], stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 120
         while not any((out / "train" / "meta").glob("*.json")):   # the first one is writing
             assert first.poll() is None and time.monotonic() < deadline
             time.sleep(0.2)
-        refused(capsys, "make-dataset", out, "--train", "20", "--workers", "1", "--seed", "1")
+        refused(capsys, "make-dataset", "-o", out, "--train", "20", "--workers", "1", "--seed", "1")
     finally:
         first.kill()
         first.wait()
@@ -118,7 +118,7 @@ def alive(pid: int) -> bool:
 def test_make_dataset_workers_die_with_a_killed_parent(tmp_path):
     pytest.importorskip("pybullet")
     out = tmp_path / "data"
-    parent = subprocess.Popen([sys.executable, "-m", "rtd_edge", "make-dataset", str(out), "--train", "400",
+    parent = subprocess.Popen([sys.executable, "-m", "rtd_edge", "make-dataset", "-o", str(out), "--train", "400",
                                "--workers", "2"], stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 120
     while not any((out / "train" / "meta").glob("*.json")):   # the pool is at work

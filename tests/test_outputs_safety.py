@@ -181,7 +181,7 @@ def test_make_dataset_refuses_an_unrelated_folder(capsys, tmp_path):
     folder = tmp_path / "photos"
     folder.mkdir()
     (folder / "dataset.json").write_text('{"mine": true}')
-    code, err = run(capsys, "make-dataset", folder, "--train", "0", "--valid", "0", "--test", "0")
+    code, err = run(capsys, "make-dataset", "-o", folder, "--train", "0", "--valid", "0", "--test", "0")
     assert code == 2 and "other than an rtd-edge dataset" in err
     assert sorted(p.name for p in folder.iterdir()) == ["dataset.json"]
     assert (folder / "dataset.json").read_text() == '{"mine": true}'

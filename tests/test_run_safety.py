@@ -379,7 +379,7 @@ def test_samples_beyond_the_counts_are_refused(sim, tmp_path):
 
 def test_a_negative_seed_is_refused_before_any_folder(sim, tmp_path, capsys):
     out = tmp_path / "ds"
-    code, err = run(capsys, "make-dataset", out, "--train", "1", "--valid", "0", "--test", "0", "--seed", "-1")
+    code, err = run(capsys, "make-dataset", "-o", out, "--train", "1", "--valid", "0", "--test", "0", "--seed", "-1")
     assert code == 2
     one_line(err, str(out), "--seed")
     assert not out.exists()

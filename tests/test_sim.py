@@ -166,7 +166,7 @@ def test_cli_without_pybullet_says_install_sim(monkeypatch, tmp_path):
 
     parser = argparse.ArgumentParser()
     cli.register(parser.add_subparsers())
-    args = parser.parse_args(["make-dataset", str(tmp_path / "o"), "--train", "1"])
+    args = parser.parse_args(["make-dataset", "-o", str(tmp_path / "o"), "--train", "1"])
     monkeypatch.setitem(sys.modules, "pybullet", None)
     with pytest.raises(InputError, match=r"\[sim\]"):
         args.func(args)

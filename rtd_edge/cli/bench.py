@@ -23,8 +23,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoint", type=Path, help="weights for the PyTorch eager row, when --model is .onnx")
     p.add_argument("images", nargs="*", type=Path, metavar="GOAL CUR",
                    help="images to time on, as in infer (default: the reference fixture pair, 256x256)")
-    p.add_argument("--pair", nargs=2, type=Path, metavar=("GOAL", "CUR"),
-                   help="the same as GOAL CUR (the older spelling)")
     add_threads_argument(p)
     p.add_argument("--runs", type=int, default=30, help="timed runs per configuration")
     p.add_argument("--warmup", type=int, default=3, help="untimed runs per configuration before the timed ones")
@@ -51,14 +49,13 @@ def run(args: argparse.Namespace) -> int:
     from rtd_edge.runtime.images import load_image, preprocess
 
     check_threads(args.threads)
-    if args.images and (len(args.images) != 2 or args.pair):
-        raise InputError("give the pair once, as GOAL CUR (or --pair GOAL CUR)")
-    args.pair = args.pair or args.images or None
+    if args.images and len(args.images) != 2:
+        raise InputError(f"give the pair as GOAL CUR (two images), got {len(args.images)}")
     if args.runs < 1 or args.warmup < 0:
         raise InputError("--runs must be at least 1, --warmup at least 0")
-    goal_path, current_path = args.pair or contract.reference_pair()
+    goal_path, current_path = args.images or contract.reference_pair()
     check_outputs([args.json] if args.json else [],
-                  inputs=[*files_read_by(args.model), args.checkpoint, *(args.pair or ())])
+                  inputs=[*files_read_by(args.model), args.checkpoint, *args.images])
     goal, current = load_image(goal_path, "goal image"), load_image(current_path, "current image")
 
     def log(message: str) -> None:

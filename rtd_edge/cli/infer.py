@@ -299,22 +299,22 @@ def saved_to(outputs: Outputs) -> str:
     return f"; saved to {printable(', '.join(paths))}" if paths else ""
 
 
-def _save(outputs: Outputs, current_image, result, **report_extra) -> None:
-    """Write the outputs of one pair, all or none."""
+def _save(paths: Outputs, current_image, result, **report_extra) -> None:
+    """Write the outputs of one pair to ``paths``, all or none."""
     from rtd_edge.fileio import OutputSet
-    from rtd_edge.runtime import outputs as save
+    from rtd_edge.runtime import outputs
 
     with OutputSet():
-        if outputs.mask and outputs.mask != STDIO:
-            save.save_mask(outputs.mask, result.mask)
-        if outputs.probs:
-            save.save_probability(outputs.probs, result.probability)
-        if outputs.overlay:
-            save.save_overlay(outputs.overlay, current_image, result)
-        if outputs.json:
-            save.save_report(outputs.json, result, **report_extra)
-    if outputs.mask == STDIO:   # after the files, which a failure would have stopped
-        sys.stdout.buffer.write(save.mask_png(result.mask, "stdout"))
+        if paths.mask and paths.mask != STDIO:
+            outputs.save_mask(paths.mask, result.mask)
+        if paths.probs:
+            outputs.save_probability(paths.probs, result.probability)
+        if paths.overlay:
+            outputs.save_overlay(paths.overlay, current_image, result)
+        if paths.json:
+            outputs.save_report(paths.json, result, **report_extra)
+    if paths.mask == STDIO:   # after the files, which a failure would have stopped
+        sys.stdout.buffer.write(outputs.mask_png(result.mask, "stdout"))
         sys.stdout.buffer.flush()
 
 

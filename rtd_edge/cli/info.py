@@ -24,11 +24,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from rtd_edge.errors import InputError
     from rtd_edge.model_files import ONNX, files_read_by, require_model
     from rtd_edge.fileio import check_outputs, write_text_atomic
 
-    if args.model is None and args.json not in (None, "-"):   # the older spelling, info --json MODEL
-        args.model, args.json = model_argument(args.json), "-"
+    if args.model is None and args.json not in (None, "-"):
+        raise InputError(f"--json {args.json}: give the MODEL first (rtd-edge info MODEL --json [FILE]); "
+                         f"without one, info --json prints every bundled model's description")
     if args.model is None:
         return describe_bundled(args.json)
     to_file = args.json not in (None, "-")

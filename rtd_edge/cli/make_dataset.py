@@ -17,8 +17,7 @@ def register(subparsers) -> None:
         description="Render rooms in their goal state, rearrange them, render again from a yaw "
                     "perturbed by +-2 degrees, and write the change masks. Re-running completes a "
                     "partial output; the same seed gives the same bytes.")
-    parser.add_argument("out", type=Path, nargs="?", help="output folder (or -o OUT)")
-    parser.add_argument("-o", "--out", type=Path, dest="out_option", metavar="OUT", help="output folder (or OUT)")
+    parser.add_argument("-o", "--out", type=Path, required=True, metavar="OUT", help="output folder")
     for split, n in DEFAULT_COUNTS.items():
         parser.add_argument(f"--{split}", type=int, default=n, metavar="N",
                             help=f"samples in the {split} split (0 skips it)")
@@ -35,9 +34,6 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("pybullet is not installed: install the simulator extra, pip install 'rtd-edge[sim]'") from None
     from rtd_edge.sim import make_dataset
 
-    if (args.out is None) == (args.out_option is None):
-        raise InputError("give the output folder once: make-dataset OUT or make-dataset -o OUT")
-    args.out = args.out or args.out_option
     counts = {split: getattr(args, split) for split in DEFAULT_COUNTS}
     stats = make_dataset(args.out, counts, seed=args.seed, workers=args.workers, preview=args.preview)
     print(f"{args.out}: {sum(counts.values())} samples; statistics in {args.out / 'dataset.json'}")

@@ -37,7 +37,7 @@ class Camera:
         return p.computeProjectionMatrixFOV(self.fov_deg, w / h, NEAR, FAR)
 
     def project(self, points) -> np.ndarray:
-        """Normalised image coordinates (u, v in [-1, 1] inside the image) and depth, per point."""
+        """Normalized image coordinates (u, v in [-1, 1] inside the image) and depth, per point."""
         f = self.forward()
         right = np.cross(f, [0, 0, 1.0])
         right /= np.linalg.norm(right)

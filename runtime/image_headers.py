@@ -1,0 +1,172 @@
+"""The size of an image, read from its file's header before any decoder sees the file.
+
+OpenCV picks its decoder from a file's content, not its name, and has no flag that caps what a
+decoder allocates: a small file can declare a picture of gigapixels. So ``rtd_edge.runtime.images``
+reads a file only in a format whose header gives its size (PNG, JPEG, WebP, BMP, TIFF and BigTIFF,
+PBM/PGM/PPM, Sun raster), and only after that size is checked against its pixel limit. Each parser
+here reads the size the way OpenCV's decoder for that format would; a file in another format, or
+one whose size cannot be read with certainty, raises ``UnreadableHeader`` and is refused undecoded.
+"""
+
+from __future__ import annotations
+
+import struct
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+# JPEG markers as libjpeg reads them before the frame: start-of-frame (C4, C8 and CC share the
+# range but are not frames), the other segments with a length, and those without one.
+_JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+_JPEG_SEGMENTS = _JPEG_SOF | {0xC4, 0xCC, 0xDB, 0xDC, 0xDD, 0xFE, *range(0xE0, 0xF0)}
+_JPEG_STANDALONE = frozenset({0x01, *range(0xD0, 0xD8)})
+_TIFF_WIDTH, _TIFF_HEIGHT = 256, 257
+_TIFF_INTEGERS = {3: "H", 4: "I", 16: "Q"}  # SHORT, LONG, LONG8 (BigTIFF)
+_SUN_RASTER_SIGNATURE = b"\x59\xa6\x6a\x95"
+
+
+class UnreadableHeader(Exception):
+    """The header does not give the image's size with certainty."""
+
+
+def header_size(data: bytes) -> tuple[int, int]:
+    """(width, height) from the header of any format this module reads, without decoding.
+
+    Raises ``UnreadableHeader`` for any other format, or where the header does not give the size
+    with certainty.
+    """
+    if data.startswith(_PNG_SIGNATURE):
+        return _png_size(data)
+    if data.startswith(b"\xff\xd8"):
+        return _jpeg_size(data)
+    if data[:4] == b"RIFF" and data[8:12] == b"WEBP":
+        return _webp_size(data)
+    if data.startswith(b"BM"):
+        return _bmp_size(data)
+    if data[:4] in (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+"):
+        return _tiff_size(data)
+    if data[:1] == b"P" and data[1:2] in (b"1", b"2", b"3", b"4", b"5", b"6"):
+        return _pnm_size(data)
+    if data.startswith(_SUN_RASTER_SIGNATURE):
+        return _positive(*_unpack(">II", data, 4))
+    raise UnreadableHeader
+
+
+def _unpack(fmt: str, data: bytes, offset: int) -> tuple:
+    try:
+        return struct.unpack_from(fmt, data, offset)
+    except struct.error:
+        raise UnreadableHeader from None  # the header ends early
+
+
+def _positive(width: int, height: int) -> tuple[int, int]:
+    if width <= 0 or height <= 0:
+        raise UnreadableHeader
+    return width, height
+
+
+def _png_size(data: bytes) -> tuple[int, int]:
+    if data[12:16] != b"IHDR":  # IHDR must come first
+        raise UnreadableHeader
+    return _positive(*_unpack(">II", data, 16))
+
+
+def _jpeg_size(data: bytes) -> tuple[int, int]:
+    """Walk the markers as libjpeg does up to the first frame header.
+
+    libjpeg skips junk between markers, so a parser that stopped there would leave the size
+    unread; here anything libjpeg would not read as a marker before the frame is refused.
+    """
+    pos = 2
+    while True:
+        if data[pos:pos + 1] != b"\xff":
+            raise UnreadableHeader  # junk, or the end of the file before any frame header
+        while data[pos:pos + 1] == b"\xff":  # fill bytes
+            pos += 1
+        code = data[pos] if pos < len(data) else None
+        pos += 1
+        if code in _JPEG_STANDALONE:
+            continue
+        if code not in _JPEG_SEGMENTS:
+            raise UnreadableHeader  # a second SOI, a scan or the end before any frame, or no marker at all
+        (length,) = _unpack(">H", data, pos)
+        if code in _JPEG_SOF:
+            # A height of 0 is defined later by a DNL marker, after the first scan.
+            _, height, width = _unpack(">BHH", data, pos + 2)
+            return _positive(width, height)
+        if length < 2:
+            raise UnreadableHeader
+        pos += length
+
+
+def _webp_size(data: bytes) -> tuple[int, int]:
+    chunk = data[12:16]
+    if chunk == b"VP8 ":  # lossy: 14-bit sizes after the key frame's start code
+        if data[23:26] != b"\x9d\x01\x2a":
+            raise UnreadableHeader
+        width, height = _unpack("<HH", data, 26)
+        return _positive(width & 0x3FFF, height & 0x3FFF)
+    if chunk == b"VP8L":  # lossless: 14-bit sizes minus one, after the signature byte
+        if data[20:21] != b"\x2f":
+            raise UnreadableHeader
+        (bits,) = _unpack("<I", data, 21)
+        return (bits & 0x3FFF) + 1, ((bits >> 14) & 0x3FFF) + 1
+    if chunk == b"VP8X":  # extended: the canvas, 24-bit sizes minus one
+        low_w, high_w, low_h, high_h = _unpack("<HBHB", data, 24)
+        return (low_w | high_w << 16) + 1, (low_h | high_h << 16) + 1
+    raise UnreadableHeader
+
+
+def _bmp_size(data: bytes) -> tuple[int, int]:
+    (header,) = _unpack("<I", data, 14)
+    if header == 12:  # OS/2 1.x: unsigned 16-bit sizes
+        return _positive(*_unpack("<HH", data, 18))
+    if header < 36:  # what OpenCV's reader rejects as well
+        raise UnreadableHeader
+    width, height = _unpack("<ii", data, 18)
+    return _positive(width, abs(height))  # a negative height stores the rows top-down
+
+
+def _tiff_size(data: bytes) -> tuple[int, int]:
+    """ImageWidth and ImageLength from the first IFD (the page OpenCV reads), either byte order."""
+    order = "<" if data[:2] == b"II" else ">"
+    if data[2:4] in (b"+\x00", b"\x00+"):  # BigTIFF: 8-byte offsets and counts
+        offset_size, zero, offset = _unpack(order + "HHQ", data, 4)
+        if (offset_size, zero) != (8, 0):
+            raise UnreadableHeader
+        count_format, entry_format = "Q", "HHQ8s"
+    else:
+        (offset,) = _unpack(order + "I", data, 4)
+        count_format, entry_format = "H", "HHI4s"
+    (count,) = _unpack(order + count_format, data, offset)
+    first, entry_size = offset + struct.calcsize(count_format), struct.calcsize(order + entry_format)
+    if first + count * entry_size > len(data):
+        raise UnreadableHeader
+    sizes: dict[int, int] = {}
+    for i in range(count):
+        tag, kind, values, value = _unpack(order + entry_format, data, first + i * entry_size)
+        if tag not in (_TIFF_WIDTH, _TIFF_HEIGHT):
+            continue
+        if tag in sizes or values != 1 or kind not in _TIFF_INTEGERS:
+            raise UnreadableHeader  # which of two sizes libtiff would take is not ours to guess
+        (sizes[tag],) = _unpack(order + _TIFF_INTEGERS[kind], value, 0)
+    if len(sizes) != 2:
+        raise UnreadableHeader
+    return _positive(sizes[_TIFF_WIDTH], sizes[_TIFF_HEIGHT])
+
+
+def _pnm_size(data: bytes) -> tuple[int, int]:
+    """Width and height: the first two decimal numbers after the magic, between blanks and # comments."""
+    numbers: list[int] = []
+    pos = 2
+    while len(numbers) < 2:
+        while pos < len(data) and (data[pos:pos + 1].isspace() or data[pos:pos + 1] == b"#"):
+            if data[pos:pos + 1] == b"#":
+                end = data.find(b"\n", pos)
+                pos = len(data) if end < 0 else end
+            pos += 1
+        start = pos
+        while data[pos:pos + 1].isdigit():
+            pos += 1
+        if not 0 < pos - start <= 9:  # no number, or one beyond any size the pixel limit allows
+            raise UnreadableHeader
+        numbers.append(int(data[start:pos]))
+    return _positive(*numbers)
