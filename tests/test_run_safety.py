@@ -169,7 +169,7 @@ def test_export_of_non_finite_weights_says_so(ours, tmp_path, capsys):
 @pytest.fixture(scope="module", autouse=True)
 def tiny_network():
     """Every run here trains test_model's tiny network, not the paper's: the same code, a fraction of the time."""
-    import rtd_edge.training
+    import rtd_edge.training.loop
 
     class TinyConfigs:
         @staticmethod
@@ -177,7 +177,7 @@ def tiny_network():
             return dataclasses.replace(tiny(variant), **overrides)
 
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(rtd_edge.training, "RTDConfig", TinyConfigs)
+        patch.setattr(rtd_edge.training.loop, "RTDConfig", TinyConfigs)   # where build_model reads it
         yield
 
 
@@ -256,10 +256,10 @@ def test_a_damaged_state_is_refused_on_resume(toy_dataset, stopped_run, tmp_path
 
 @pytest.fixture
 def nan_loss(monkeypatch):
-    import rtd_edge.training
+    import rtd_edge.training.loop
 
-    real = rtd_edge.training.rtd_loss
-    monkeypatch.setattr(rtd_edge.training, "rtd_loss", lambda logits, y: real(logits, y) * float("nan"))
+    real = rtd_edge.training.loop.rtd_loss
+    monkeypatch.setattr(rtd_edge.training.loop, "rtd_loss", lambda logits, y: real(logits, y) * float("nan"))
 
 
 def test_a_non_finite_loss_stops_a_new_run(toy_dataset, tmp_path, capsys, nan_loss):

@@ -84,12 +84,22 @@ def test_init_starts_from_another_runs_weights(toy_dataset, tmp_path):
     assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
 
 
-def test_init_adds_a_detail_path_to_a_network_without_one(tmp_path):
+def test_init_adds_a_detail_path_to_a_network_without_one(tmp_path, monkeypatch):
+    import dataclasses
+
+    import rtd_edge.training.loop
     from rtd_edge.model import RTDNet
     from rtd_edge.checkpoint import save_checkpoint
     from rtd_edge.training import TrainSettings, build_model
     from conftest import tiny
 
+    class TinyConfigs:
+        @staticmethod
+        def for_variant(variant, **overrides):
+            return dataclasses.replace(tiny(variant), **overrides)
+
+    # build_model's network at the tiny size of the one it grows from (where build_model reads RTDConfig).
+    monkeypatch.setattr(rtd_edge.training.loop, "RTDConfig", TinyConfigs)
     torch.manual_seed(0)
     start = RTDNet(tiny("small"))
     save_checkpoint(tmp_path / "small.pt", start)

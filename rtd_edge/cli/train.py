@@ -53,7 +53,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-# The files training.py writes into the run folder.
+# The files rtd_edge/training writes into the run folder.
 RUN_FILES = ("state.pt", "best.pt", "log.jsonl", "curves.png")
 
 POSITIVE = ("epochs", "batch_size", "val_batch_size", "patience", "max_train_samples", "max_val_samples",

@@ -1,0 +1,94 @@
+"""A run's batches: the training split in the DistributedSampler's order, resumable from inside an
+epoch, and the validation split."""
+
+from __future__ import annotations
+
+import os
+import signal
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch.utils.data import DataLoader, Sampler, Subset
+from torch.utils.data.distributed import DistributedSampler
+
+from rtd_edge.data import RTDDataset
+from rtd_edge.distill import open_soft_targets
+from rtd_edge.errors import InputError
+from rtd_edge.training.hardware import Distributed
+from rtd_edge.training.settings import TrainSettings
+
+
+def split_dataset(data: Path, split: str, limit: int | None, augment: bool, seed: int, size: int,
+                  teacher: str | None = None):
+    """The split as a Dataset (its first ``limit`` samples), and the whole split's; with ``teacher``,
+    each sample also carries the teacher's soft targets."""
+    folder = data / split
+    if not folder.is_dir():
+        raise InputError(f"{folder}: no '{split}' split in the dataset folder")
+    dataset = RTDDataset(folder, augment=augment, seed=seed, size=size)
+    if teacher is not None:
+        dataset.soft_targets = open_soft_targets(Path(teacher), data, split, dataset.names)
+    if limit is not None and limit < len(dataset):
+        return Subset(dataset, range(limit)), dataset
+    return dataset, dataset
+
+
+class ResumableSampler(Sampler):
+    """The DistributedSampler's order for an epoch, from its ``skip``-th index on (mid-epoch resume)."""
+
+    def __init__(self, base: DistributedSampler):
+        self.base = base
+        self.skip = 0
+
+    def set_position(self, epoch: int, skip: int) -> None:
+        self.base.set_epoch(epoch)
+        self.skip = skip
+
+    def __iter__(self):
+        return iter(list(self.base)[self.skip:])
+
+    def __len__(self) -> int:
+        return len(self.base) - self.skip
+
+
+def end_quietly_on_sigterm(worker_id: int) -> None:
+    """A data-loading worker that a kill of the whole process group (systemd's stop, ``kill -- -PGID``)
+    reaches ends quietly, so that the run stops through its main process (exit 143, state kept)
+    instead of with the loader's error about a worker killed by a signal. (torch's own handler ends a
+    worker quietly only for its parent's SIGTERM; the CLI's covers the moments before this runs.)"""
+    signal.signal(signal.SIGTERM, lambda *_: os._exit(0))
+
+
+@dataclass
+class Batches:
+    train_split: RTDDataset     # the whole training split, whose augmentation follows the epoch
+    sampler: ResumableSampler
+    loader: DataLoader          # this process's share of each global batch
+    val_loader: DataLoader
+    per_rank: int               # samples in this process's share
+    steps_per_epoch: int
+
+    def start_epoch(self, epoch: int, step_in_epoch: int) -> None:
+        """The loader's next pass: epoch ``epoch``'s order and augmentation, from step ``step_in_epoch`` on."""
+        self.train_split.set_epoch(epoch)
+        self.sampler.set_position(epoch, step_in_epoch * self.per_rank)
+
+
+def make_batches(s: TrainSettings, d: Distributed, data: Path) -> Batches:
+    train_set, train_split = split_dataset(data, "train", s.max_train_samples, augment=True, seed=s.seed,
+                                           size=s.size, teacher=s.teacher)
+    val_set, _ = split_dataset(data, "valid", s.max_val_samples, augment=False, seed=s.seed, size=s.size)
+    per_rank = s.batch_size // d.world
+    sampler = ResumableSampler(DistributedSampler(train_set, d.world, d.rank, shuffle=True, seed=s.seed,
+                                                  drop_last=True))
+    # The loader's own generator: worker seeds are drawn from it, not from the global RNG that
+    # dropout uses, so a run resumed mid-epoch draws the same dropout masks as one that was not.
+    loader = DataLoader(train_set, batch_size=per_rank, sampler=sampler, num_workers=s.workers, drop_last=True,
+                        generator=torch.Generator().manual_seed(s.seed), worker_init_fn=end_quietly_on_sigterm)
+    val_loader = DataLoader(val_set, batch_size=s.val_batch_size, num_workers=s.workers,
+                            worker_init_fn=end_quietly_on_sigterm)
+    steps_per_epoch = len(sampler.base) // per_rank
+    if steps_per_epoch == 0:
+        raise InputError(f"{data / 'train'}: fewer training samples than one batch of {s.batch_size}")
+    return Batches(train_split, sampler, loader, val_loader, per_rank, steps_per_epoch)

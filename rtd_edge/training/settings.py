@@ -1,0 +1,56 @@
+"""What one run is: its settings, and which of them a resumed run keeps from its state."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+from rtd_edge.errors import InputError
+from rtd_edge.recipes import RECIPES
+
+# Settings a resumed run keeps from its state (the rest, such as --epochs, may change).
+# --lr on resume is applied after this, as a new base rate.
+RUN_IDENTITY = ("variant", "recipe", "batch_size", "lr", "size", "drop_rate", "patience", "warmup_steps",
+                "schedule", "select", "betas", "seed", "max_train_samples", "init", "bf16", "teacher",
+                "distill_weight")
+# Identity settings added after the first states were written: a state without them had their default.
+LATER_IDENTITY = {"teacher": None, "distill_weight": 1.0}
+
+
+@dataclass
+class TrainSettings:
+    """One run. Fields left None take the recipe's value (rtd_edge/recipes.py)."""
+
+    data: str
+    out: str
+    variant: str = "paper"
+    recipe: str = "paper"
+    epochs: int = 100
+    batch_size: int = 16
+    val_batch_size: int = 16
+    lr: float | None = None
+    size: int | None = None
+    drop_rate: float | None = None
+    patience: int | None = None
+    warmup_steps: int | None = None
+    schedule: str | None = None
+    select: str | None = None
+    betas: tuple[float, float] | None = None
+    seed: int = 0
+    max_train_samples: int | None = None
+    max_val_samples: int | None = None
+    init: str | None = None               # weights to start from, e.g. a 128x128 run's best.pt
+    teacher: str | None = None            # soft-targets folder (rtd-edge distill-targets) to distill from
+    distill_weight: float = 1.0           # the distillation term's weight beside CE + Dice
+    bf16: bool = True
+    workers: int = 1
+    checkpoint_every_s: float = 600.0     # state.pt inside an epoch at least this often
+    stop_after_steps: int | None = None   # checkpoint and stop after this many steps (this call)
+
+    def __post_init__(self):
+        if self.recipe not in RECIPES:
+            raise InputError(f"unknown recipe {self.recipe!r}; choose from {', '.join(RECIPES)}")
+        recipe = asdict(RECIPES[self.recipe])
+        for name, value in recipe.items():
+            if getattr(self, name) is None:
+                setattr(self, name, value)
+        self.betas = tuple(self.betas)
