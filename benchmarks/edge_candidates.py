@@ -21,7 +21,7 @@ from pathlib import Path
 from rtd_edge.config import VARIANTS, RTDConfig
 from rtd_edge.errors import InputError
 
-# Fields that differ from the paper's RTDConfig; "small" is the shipped edge network (half width, depth 1,
+# Fields that differ from the paper's RTDConfig; "small" is the shipped edge network (half width, depth 1, a detail path,
 # radius 8, patch 8 at 256x256).
 CANDIDATES = {
     "paper-128": {"input_size": (128, 128)},
@@ -52,8 +52,8 @@ CANDIDATES = {
                              "decoder_dims": (160, 64, 32, 8), "mlp_ratios": (4, 4, 4, 4), "crpe_window": ((3, 8),),
                              "patch_size": 8, "serial_depths": (1, 1, 1, 1), "corr_max_displacement": 8,
                              "input_size": (256, 256)},
+    "small-without-detail": {**VARIANTS["small"], "detail_dim": 0},   # the edge network as first shipped
     "small": VARIANTS["small"],
-    "small+detail": VARIANTS["small+detail"],
 }
 
 

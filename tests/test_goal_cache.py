@@ -92,7 +92,7 @@ def test_a_detail_network_caches_its_detail_map_too(tmp_path, scene, backend):
     from rtd_edge.runtime import open_detector
 
     torch.manual_seed(0)
-    model = RTDNet(tiny("small+detail")).eval()
+    model = RTDNet(tiny("small")).eval()
     torch.nn.init.normal_(model.decoder.refine.out.weight, std=0.1)   # trained-like: the detail path counts
     save_checkpoint(tmp_path / "detail.pt", model)
     assert rtd_edge.cli.main(["export", str(tmp_path / "detail.pt"), "-o", str(tmp_path / "detail.onnx"),

@@ -59,7 +59,7 @@ def test_variants_differ_in_structure():
     assert not any("cross_attention" in k for k in names["no-ca"])
     assert any("self_attention" in k for k in names["ca-sa"])
     assert any("bn1" in k for k in names["resblock"]) and not any("bn1" in k for k in names["paper"])
-    assert any(".detail." in k for k in names["small+detail"]) and not any(".detail." in k for k in names["small"])
+    assert any(".detail." in k for k in names["small"]) and not any(".detail." in k for k in names["paper"])
 
 
 def test_a_detail_path_needs_a_patch_size_of_its_stride():

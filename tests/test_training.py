@@ -101,9 +101,9 @@ def test_init_adds_a_detail_path_to_a_network_without_one(tmp_path, monkeypatch)
     # build_model's network at the tiny size of the one it grows from (where build_model reads RTDConfig).
     monkeypatch.setattr(rtd_edge.training.loop, "RTDConfig", TinyConfigs)
     torch.manual_seed(0)
-    start = RTDNet(tiny("small"))
+    start = RTDNet(dataclasses.replace(tiny("small"), detail_dim=0))   # the edge network as first shipped
     save_checkpoint(tmp_path / "small.pt", start)
-    grown = build_model(TrainSettings(data="-", out="-", variant="small+detail", size=64, drop_rate=0.0,
+    grown = build_model(TrainSettings(data="-", out="-", variant="small", size=64, drop_rate=0.0,
                                       init=str(tmp_path / "small.pt")))
     ours, theirs = grown.state_dict(), start.state_dict()
     assert all(torch.equal(ours[k], v) for k, v in theirs.items())          # every weight it had
