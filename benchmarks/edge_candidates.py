@@ -54,6 +54,7 @@ CANDIDATES = {
                              "input_size": (256, 256)},
     "small-without-detail": {**VARIANTS["small"], "detail_dim": 0},   # the edge network as first shipped
     "small": VARIANTS["small"],
+    "small-detail32": VARIANTS["small-detail32"],
 }
 
 

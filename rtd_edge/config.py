@@ -42,6 +42,7 @@ VARIANTS = {
     "no-ca": {"fusion": "none"},                  # (ii) no cross-attention
     "ca-sa": {"fusion": "cross+self"},            # (iii) cross-attention then self-attention
     "small": SMALL,                               # the edge network
+    "small-detail32": {**SMALL, "detail_dim": 32, "detail_depth": 1},   # a candidate: a wider, deeper path
 }
 
 
@@ -80,6 +81,7 @@ class RTDConfig:
     # Detail path (not in the paper): a stride-4 conv stem per lane whose maps, and their difference,
     # refine the decoder's output where coarse patches blur small targets. 0: none (the paper).
     detail_dim: int = 0
+    detail_depth: int = 0                 # 3x3 convs at stride 4 after the stem's two: a wider view per cell
 
     # Regularisation: dropout after attention projections and in the MLPs (inactive in eval mode)
     drop_rate: float = 0.1
@@ -112,6 +114,7 @@ class RTDConfig:
         if _int("detail_dim", self.detail_dim, 0, MAX_WIDTH) and self.patch_size % DETAIL_STRIDE:
             raise ValueError(f"config detail_dim {self.detail_dim} needs a patch_size that is a multiple of "
                              f"{DETAIL_STRIDE} (the detail maps' stride), got {self.patch_size}")
+        _int("detail_depth", self.detail_depth, 0, MAX_DEPTH)
         _number("patch_norm_eps", self.patch_norm_eps, 0, 1, low_open=True)
         _number("block_norm_eps", self.block_norm_eps, 0, 1, low_open=True)
         _int("corr_stride", self.corr_stride, 1, MAX_RADIUS)

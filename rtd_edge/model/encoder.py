@@ -68,18 +68,21 @@ class ResidualStage(nn.Module):
 
 
 class DetailStem(nn.Module):
-    """Two 3x3 stride-2 convs, each with BatchNorm and ReLU: [B, 3, H, W] -> [B, D, H/4, W/4].
+    """Two 3x3 stride-2 convs, then ``depth`` 3x3 convs at stride 4, each with BatchNorm and ReLU:
+    [B, 3, H, W] -> [B, D, H/4, W/4].
 
     Cheap local features at a finer grid than the first patch embedding's (8x8 pixels in the
     small network), where an object a few pixels wide is still its own cell.
     """
 
-    def __init__(self, in_chans: int, dim: int):
+    def __init__(self, in_chans: int, dim: int, depth: int = 0):
         super().__init__()
         mid = (dim + 1) // 2
         self.layers = nn.Sequential(
             nn.Conv2d(in_chans, mid, 3, 2, 1, bias=False), nn.BatchNorm2d(mid), nn.ReLU(inplace=True),
             nn.Conv2d(mid, dim, 3, 2, 1, bias=False), nn.BatchNorm2d(dim), nn.ReLU(inplace=True),
+            *(layer for _ in range(depth)
+              for layer in (nn.Conv2d(dim, dim, 3, 1, 1, bias=False), nn.BatchNorm2d(dim), nn.ReLU(inplace=True))),
         )
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
@@ -103,7 +106,7 @@ class SerialEncoder(nn.Module):
             stage(i, d, p, depth, r, cfg)
             for i, d, p, depth, r in zip(in_dims, cfg.embed_dims, patches, cfg.serial_depths, cfg.mlp_ratios)
         )
-        self.detail = DetailStem(cfg.in_chans, cfg.detail_dim) if cfg.detail_dim else None
+        self.detail = DetailStem(cfg.in_chans, cfg.detail_dim, cfg.detail_depth) if cfg.detail_dim else None
 
     def forward(self, image: torch.Tensor) -> list[torch.Tensor]:
         maps = []

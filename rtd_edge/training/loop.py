@@ -42,7 +42,7 @@ def build_model(s: TrainSettings) -> RTDNet:
         start = load_model(s.init)
         ours, theirs = model.cfg.to_dict(), start.cfg.to_dict()
         differ = sorted(k for k in ours if k not in ("drop_rate", "input_size") and ours[k] != theirs[k])
-        if differ == ["detail_dim"] and theirs["detail_dim"] == 0:
+        if differ and set(differ) <= {"detail_dim", "detail_depth"} and theirs["detail_dim"] == 0:
             # The same network without the detail path: its weights, and the path from its init
             # (whose zero last conv leaves the outputs as they were).
             missing, unexpected = model.load_state_dict(start.state_dict(), strict=False)
