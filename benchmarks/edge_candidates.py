@@ -52,9 +52,9 @@ CANDIDATES = {
                              "decoder_dims": (160, 64, 32, 8), "mlp_ratios": (4, 4, 4, 4), "crpe_window": ((3, 8),),
                              "patch_size": 8, "serial_depths": (1, 1, 1, 1), "corr_max_displacement": 8,
                              "input_size": (256, 256)},
-    "small-without-detail": {**VARIANTS["small"], "detail_dim": 0},   # the edge network as first shipped
+    "small-without-detail": {**VARIANTS["small"], "detail_dim": 0, "detail_depth": 0},   # as first shipped
+    "small-detail24": {**VARIANTS["small"], "detail_dim": 24, "detail_depth": 0},        # a narrower path
     "small": VARIANTS["small"],
-    "small-detail32": VARIANTS["small-detail32"],
 }
 
 

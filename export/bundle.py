@@ -10,7 +10,7 @@ A float pair graph would not fit the budget beside them; chaining the two goal-c
 computes the same network. Float16 storage halves the float graphs' bytes; both backends cast
 the weights back to float32 once, when they load the graph, so inference runs in float32 as
 before. The weights the bundle is made from are float16 already (``save_checkpoint(half=True)``),
-so the storage loses only what the exact inference rewrites computed beyond float16. The
+and only weights that float16 holds exactly are stored so: the storage changes no logit. The
 exporter's per-node debug records (source stack traces, about 6 % of each file) are dropped.
 """
 
@@ -48,7 +48,9 @@ def compact(path: Path) -> None:
 
 def float16_storage(source: Path, target: Path) -> int:
     """Write ``source`` to ``target`` with its float32 weights stored as float16, each behind a Cast
-    back to float32, so that the graph computes in float32 as before. Returns the weights converted."""
+    back to float32, so that the graph computes in float32 as before. Only weights that float16 holds
+    exactly are converted (the checkpoint's, stored in float16 already); those the export computed
+    beyond it stay float32. Returns the weights converted."""
     model = onnx.load(str(source))
     graph = model.graph
     casts, kept = [], []
@@ -56,7 +58,12 @@ def float16_storage(source: Path, target: Path) -> int:
         if init.data_type != TensorProto.FLOAT or int(np.prod(init.dims)) < MIN_FLOAT16_ELEMENTS:
             kept.append(init)
             continue
-        stored = numpy_helper.from_array(numpy_helper.to_array(init).astype(np.float16), init.name + "_float16")
+        weights = numpy_helper.to_array(init)
+        half = weights.astype(np.float16)
+        if not np.array_equal(half.astype(np.float32), weights):   # e.g. a BatchNorm folded into its conv
+            kept.append(init)
+            continue
+        stored = numpy_helper.from_array(half, init.name + "_float16")
         kept.append(stored)
         casts.append(helper.make_node("Cast", [stored.name], [init.name], to=TensorProto.FLOAT,
                                       name=init.name + "_to_float32"))

@@ -32,7 +32,7 @@ SMALL = {
     "corr_max_displacement": 8,                   # 81 displacements: +-4 cells of the coarser maps
     "fusion_dims": (32, 64, 160), "bottleneck_dim": 256,
     "decoder_dims": (160, 64, 32, 16), "decoder_mlp_ratios": (4, 4, 4, 4),
-    "detail_dim": 24,                             # stride-4 maps per lane: the targets a few pixels wide
+    "detail_dim": 32, "detail_depth": 1,          # stride-4 maps per lane: the targets a few pixels wide
 }
 
 # Networks by name: the paper's model, the ablations of its Table 2, and the edge network.
@@ -42,7 +42,6 @@ VARIANTS = {
     "no-ca": {"fusion": "none"},                  # (ii) no cross-attention
     "ca-sa": {"fusion": "cross+self"},            # (iii) cross-attention then self-attention
     "small": SMALL,                               # the edge network
-    "small-detail32": {**SMALL, "detail_dim": 32, "detail_depth": 1},   # a candidate: a wider, deeper path
 }
 
 

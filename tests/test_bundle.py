@@ -175,3 +175,23 @@ def test_the_192_weights_export_at_their_own_size():
     goal, current = (torch.zeros(1, 3, 192, 192) for _ in range(2))
     with torch.no_grad():
         assert build_model(ckpt, str(path))(torch.cat([goal, current], 1)).shape == (1, 2, 192, 192)
+
+
+def test_float16_storage_converts_only_the_weights_it_holds_exactly(tmp_path):
+    import numpy as np
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    from rtd_edge.export.bundle import float16_storage
+
+    exact = np.full((4, 8), 0.5, np.float32)              # float16 holds it
+    folded = np.full((4, 8), 0.1, np.float32)             # float16 does not (e.g. BatchNorm folded into a conv)
+    graph = helper.make_graph(
+        [helper.make_node("Add", ["x", "exact"], ["y"]), helper.make_node("Add", ["y", "folded"], ["z"])], "g",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [4, 8])],
+        [helper.make_tensor_value_info("z", TensorProto.FLOAT, [4, 8])],
+        [numpy_helper.from_array(exact, "exact"), numpy_helper.from_array(folded, "folded")])
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), tmp_path / "m.onnx")
+    assert float16_storage(tmp_path / "m.onnx", tmp_path / "h.onnx") == 1
+    stored = {i.name: i.data_type for i in onnx.load(tmp_path / "h.onnx").graph.initializer}
+    assert stored == {"exact_float16": TensorProto.FLOAT16, "folded": TensorProto.FLOAT}
