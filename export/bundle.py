@@ -82,17 +82,13 @@ def check_goal_cache_pair(reference: tuple[Path, Path], candidate: tuple[Path, P
                           pairs: dict[str, tuple[np.ndarray, np.ndarray]], name: str) -> float:
     """Max |logit difference| of the candidate goal-caching graphs against the reference ones, over
     ``pairs``; RuntimeFailure above the export's tolerance."""
-    from rtd_edge.runtime.backends.onnxruntime import open_session
+    from rtd_edge.runtime.backends.onnxruntime import open_session, session_goal_cache
 
-    def sessions(graphs: tuple[Path, Path]) -> tuple:
-        return tuple(open_session(p) for p in graphs)
+    def sessions(graphs: tuple[Path, Path]):
+        return session_goal_cache(*(open_session(p) for p in graphs))
 
-    def logits(graphs: tuple, goal: np.ndarray, current: np.ndarray) -> np.ndarray:
-        goal_lane, detect = graphs
-        features = [o.name for o in goal_lane.get_outputs()]   # contract.goal_features, as exported
-        maps = goal_lane.run(features, {contract.INPUT_NAMES[0]: goal})
-        feeds = {**dict(zip(features, maps)), contract.INPUT_NAMES[1]: current}
-        return detect.run([contract.OUTPUT_NAME], feeds)[0]
+    def logits(cache, goal: np.ndarray, current: np.ndarray) -> np.ndarray:
+        return cache.detect(cache.goal_lane({contract.INPUT_NAMES[0]: goal}), contract.INPUT_NAMES[1], current)
 
     reference, candidate = sessions(reference), sessions(candidate)   # opened once, for every pair
     return within_tolerance(max(float(np.abs(logits(reference, g, c) - logits(candidate, g, c)).max())

@@ -94,7 +94,7 @@ def export_goal_cache(model, output: Path, opset: int, props: dict[str, str],
 
     Returns the max |logit difference| of goal lane + detect graph against PyTorch.
     """
-    from rtd_edge.runtime.backends.onnxruntime import open_session
+    from rtd_edge.runtime.backends.onnxruntime import open_session, session_goal_cache
 
     goal_path, detect_path = contract.goal_cache_paths(output)
     features = list(contract.goal_features(model.cfg.to_dict()))
@@ -108,10 +108,9 @@ def export_goal_cache(model, output: Path, opset: int, props: dict[str, str],
                     str(detect_path))
         write_metadata(goal_tmp, {**props, contract.PREFIX + "role": "goal_lane"})
         write_metadata(detect_tmp, {**props, contract.PREFIX + "role": "detect_from_goal"})
-        goal_session, detect_session = open_session(goal_tmp), open_session(detect_tmp)
-        goal_maps = goal_session.run(features, {contract.INPUT_NAMES[0]: fixture[0]})
-        feeds = {**dict(zip(features, goal_maps)), contract.INPUT_NAMES[1]: fixture[1]}
-        diff = float(np.abs(detect_session.run([contract.OUTPUT_NAME], feeds)[0] - expected).max())
+        cache = session_goal_cache(open_session(goal_tmp), open_session(detect_tmp))
+        goal_maps = cache.goal_lane({contract.INPUT_NAMES[0]: fixture[0]})
+        diff = float(np.abs(cache.detect(goal_maps, contract.INPUT_NAMES[1], fixture[1]) - expected).max())
         if diff > MAX_LOGIT_DIFF:
             raise RuntimeFailure(f"{output}: goal-cached graphs disagree with PyTorch by {diff:.2e}; nothing written")
     return diff

@@ -16,7 +16,7 @@ from onnxruntime.capi.onnxruntime_pybind11_state import InvalidArgument, Invalid
 from rtd_edge.errors import InputError, RuntimeFailure, first_line
 from rtd_edge.model_digest import verify_model
 from rtd_edge.model_files import ONNX, check_model_file, refuse_other_kind
-from rtd_edge.runtime.detector import Detector, check_threads, open_goal_cache
+from rtd_edge.runtime.detector import Detector, GoalCache, check_threads, open_goal_cache
 from rtd_edge.runtime.model_info import read_model_info
 
 
@@ -49,6 +49,15 @@ def open_model(path: Path, threads: int | None, precision: str = "float32") -> D
 
     goal_cache = open_goal_cache(path, metadata, info.output, read, compile_graph)
     return Detector(info, name, pair_logits, goal_cache, backend="onnxruntime")
+
+
+def session_goal_cache(goal_lane: ort.InferenceSession, detect: ort.InferenceSession) -> GoalCache:
+    """Two goal-caching graphs already in sessions (export's verification, the bundle's checks), run as
+    the runtime runs them: the goal lane's maps as its graph names them, into the detect graph."""
+    features = tuple(o.name for o in goal_lane.get_outputs())
+    return GoalCache(_runner(goal_lane, list(features), "the goal lane"),
+                     _runner(detect, [o.name for o in detect.get_outputs()], "the detect graph"),
+                     identity="", features=features)
 
 
 def _runner(session: ort.InferenceSession, outputs: list[str], name: str):
