@@ -38,7 +38,7 @@ class DetailRefine(nn.Module):
     and their difference: t + conv3x3(relu(bn(conv1x1(cat(t, d_goal, d_cur, |d_goal - d_cur|))))).
 
     Its last conv starts at zero (``init_weights``), so a network warm-started without it begins
-    with the outputs it had.
+    with nearly the outputs it had (only the upsampling, now by way of stride 4, differs).
     """
 
     def __init__(self, dim: int, detail_dim: int):

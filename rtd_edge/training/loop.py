@@ -44,7 +44,7 @@ def build_model(s: TrainSettings) -> RTDNet:
         differ = sorted(k for k in ours if k not in ("drop_rate", "input_size") and ours[k] != theirs[k])
         if differ and set(differ) <= {"detail_dim", "detail_depth"} and theirs["detail_dim"] == 0:
             # The same network without the detail path: its weights, and the path from its init
-            # (whose zero last conv leaves the outputs as they were).
+            # (whose zero last conv leaves the outputs nearly as they were).
             missing, unexpected = model.load_state_dict(start.state_dict(), strict=False)
             assert not unexpected and all(".detail." in k or k.startswith("decoder.refine.") for k in missing)
         elif differ:
