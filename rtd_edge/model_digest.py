@@ -19,7 +19,7 @@ from pathlib import Path
 from rtd_edge.contract import DIGEST_KEY
 from rtd_edge.errors import InputError
 from rtd_edge.inputs import open_regular_file
-from rtd_edge.model_files import _KEY, _METADATA_PROPS, _VALUE, protobuf_fields
+from rtd_edge.model_files import _KEY, _METADATA_PROPS, _VALUE, message_fields, protobuf_fields
 _LENGTH_DELIMITED = 2
 
 
@@ -63,7 +63,7 @@ def _digest_entries(data: bytes) -> list[tuple[int, int, bytes]]:
     found = []
     for field, payload, start in protobuf_fields(f, len(data), read=(_METADATA_PROPS,)):
         if field == _METADATA_PROPS and payload is not None:
-            entry = {k: v for k, v, _ in protobuf_fields(io.BytesIO(payload), len(payload), read=(_KEY, _VALUE))}
+            entry = message_fields(payload, (_KEY, _VALUE))
             if entry.get(_KEY) == DIGEST_KEY.encode("ascii"):
                 found.append((start, f.tell(), entry.get(_VALUE, b"")))   # f is at the field's end here
     return found

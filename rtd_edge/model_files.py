@@ -161,7 +161,7 @@ def onnx_opsets(path: str | os.PathLike) -> dict[str, int]:
     with open(path, "rb") as f:
         for field, payload, _ in protobuf_fields(f, os.fstat(f.fileno()).st_size, read=(_OPSET_IMPORT,)):
             if field == _OPSET_IMPORT:
-                entry = {k: v for k, v, _ in protobuf_fields(io.BytesIO(payload), len(payload), read=(_DOMAIN,))}
+                entry = message_fields(payload, (_DOMAIN,))
                 opsets[entry.get(_DOMAIN, b"").decode("utf-8", "replace")] = entry.get(_VERSION, 0)
     return opsets
 
@@ -183,7 +183,7 @@ def onnx_interface(path: str | os.PathLike) -> tuple[dict[str, str], list[GraphA
     with open(path, "rb") as f:
         for field, payload, start in protobuf_fields(f, os.fstat(f.fileno()).st_size, read=(_METADATA_PROPS,)):
             if field == _METADATA_PROPS:
-                entry = _message(payload, (_KEY, _VALUE))
+                entry = message_fields(payload, (_KEY, _VALUE))
                 metadata[entry.get(_KEY, b"").decode()] = entry.get(_VALUE, b"").decode()
             elif field == _GRAPH:
                 end = f.tell()
@@ -197,21 +197,21 @@ def onnx_interface(path: str | os.PathLike) -> tuple[dict[str, str], list[GraphA
     return metadata, inputs, outputs
 
 
-def _message(payload: bytes, read: tuple[int, ...]) -> dict[int, int | bytes | None]:
-    """The fields of one embedded message, the last of each number (as protobuf merges them)."""
+def message_fields(payload: bytes, read: tuple[int, ...] = ()) -> dict[int, int | bytes | None]:
+    """The fields of one embedded message (bytes of those in ``read``), the last of each number (as
+    protobuf merges them)."""
     return {k: v for k, v, _ in protobuf_fields(io.BytesIO(payload), len(payload), read=read)}
 
 
 def _graph_arg(payload: bytes) -> GraphArg:
     """A ValueInfoProto: name, and the element type and shape of a tensor type."""
-    fields = _message(payload, (_NAME, _TYPE))
-    tensor = _message(_message(fields.get(_TYPE) or b"", (_TENSOR_TYPE,)).get(_TENSOR_TYPE) or b"",
+    fields = message_fields(payload, (_NAME, _TYPE))
+    tensor = message_fields(message_fields(fields.get(_TYPE) or b"", (_TENSOR_TYPE,)).get(_TENSOR_TYPE) or b"",
                       (_SHAPE,))
-    shape = []
-    for field, dim, _ in protobuf_fields(io.BytesIO(tensor.get(_SHAPE) or b""), len(tensor.get(_SHAPE) or b""),
-                                         read=(_DIM,)):
+    shape, dims = [], tensor.get(_SHAPE) or b""
+    for field, dim, _ in protobuf_fields(io.BytesIO(dims), len(dims), read=(_DIM,)):
         if field == _DIM:
-            value = _message(dim, (_DIM_PARAM,))
+            value = message_fields(dim, (_DIM_PARAM,))
             shape.append(value[_DIM_VALUE] if _DIM_VALUE in value else
                          value[_DIM_PARAM].decode() if _DIM_PARAM in value else None)
     element = _ELEMENT_TYPES.get(tensor.get(_ELEM_TYPE), "unknown")

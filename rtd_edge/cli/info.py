@@ -102,14 +102,15 @@ def describe_checkpoint(path: Path) -> tuple[dict, list[str]]:
 def describe_onnx(path: Path) -> tuple[dict, list[str]]:
     from rtd_edge import contract
     from rtd_edge.model_files import onnx_interface, onnx_opsets
-    from rtd_edge.runtime import read_model_file
+    from rtd_edge.runtime import read_model_info
     from rtd_edge.runtime.backends import auto_choice, open_detector
 
-    info = read_model_file(path)   # its contract, checked against its graph
-    metadata, inputs, outputs = onnx_interface(path)
-    # Opening it as --backend auto does checks its goal-caching graphs' source too.
+    # Opening it as --backend auto does checks its content digest, its contract and its goal-caching
+    # graphs' source; the file's own contract (its precision, not the backend's) is then read once.
     choice = auto_choice(path, None)
     detector = open_detector(path, None, choice.backend, choice.precision)
+    metadata, inputs, outputs = onnx_interface(path)
+    info = read_model_info(str(path), metadata, inputs, outputs)
     siblings = [p for p in contract.goal_cache_paths(path) if p.is_file()]
     report = {
         "model": str(path),
