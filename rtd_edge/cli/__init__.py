@@ -71,6 +71,8 @@ class Terminated(BaseException):
 _command_pid: int | None = None   # the process that installed the handlers
 _command = ""                      # and the command it runs, for the watchdog's line
 _stopping: str | None = None       # "terminated" or "interrupted" once a stop signal came
+_stop_reported = False             # its line printed
+_report_lock = threading.Lock()
 STOP_CODES = {"interrupted": 130, "terminated": 143}
 
 
@@ -102,9 +104,19 @@ def _stop(how: str, exception: type[BaseException]):
     raise exception
 
 
+def _report_stop(how: str) -> None:
+    """The stop's one line, once: the command's unwinding and the watchdog can both reach it."""
+    global _stop_reported
+    with _report_lock:
+        if _stop_reported:
+            return
+        _stop_reported = True
+        with contextlib.suppress(OSError, ValueError):
+            print(f"rtd-edge {_command}: {how}", file=sys.stderr, flush=True)
+
+
 def _leave_now(how: str) -> None:
-    with contextlib.suppress(OSError, ValueError):
-        print(f"rtd-edge {_command}: {how}", file=sys.stderr, flush=True)
+    _report_stop(how)
     _exit_now(STOP_CODES[how])
 
 
@@ -129,10 +141,10 @@ def _raise_interrupted(signum, frame):
 def _stop_signals_raise(command: str):
     """Install the SIGTERM and SIGINT handlers; returns the ones they replaced (None off the main
     thread: no signals there)."""
-    global _command_pid, _command, _stopping
+    global _command_pid, _command, _stopping, _stop_reported
     if threading.current_thread() is not threading.main_thread():
         return None
-    _command_pid, _command, _stopping = os.getpid(), command, None
+    _command_pid, _command, _stopping, _stop_reported = os.getpid(), command, None, False
     return signal.signal(signal.SIGTERM, _raise_terminated), signal.signal(signal.SIGINT, _raise_interrupted)
 
 
@@ -181,16 +193,16 @@ def main(argv: list[str] | None = None) -> int:
     except RTDError as err:
         return fail(args, f"error: {err}", err.exit_code)
     except KeyboardInterrupt:
-        print(f"rtd-edge {args.command}: interrupted", file=sys.stderr)
+        _report_stop("interrupted")
         return 130
     except Terminated:
-        print(f"rtd-edge {args.command}: terminated", file=sys.stderr)
+        _report_stop("terminated")
         return 143
     except MemoryError:
         return fail(args, "error: out of memory", 1)
     except Exception as err:  # a bug of ours: still one line, with the way to see more
         if _stopping is not None:   # raised while stopping (a loader's error about its stopped workers)
-            print(f"rtd-edge {args.command}: {_stopping}", file=sys.stderr)
+            _report_stop(_stopping)
             return STOP_CODES[_stopping]
         more = "" if args.debug else " (rerun with --debug)"
         return fail(args, f"internal error: {type(err).__name__}: {first_line(err)}{more}", 1)
