@@ -129,6 +129,8 @@ def export_float(checkpoint: Path, scratch: Path, log=print) -> Path:
 
 
 def bundled_weights(onnx_model: Path) -> Path | None:
-    """The PyTorch weights shipped beside the bundled ONNX model, if any."""
-    weights = onnx_model.with_suffix(".pt")
+    """The weight map shipped beside the bundled ONNX model (its checkpoint, rebuilt from its graphs), if any."""
+    from rtd_edge.model_files import WEIGHTS_SUFFIX
+
+    weights = onnx_model.with_suffix(WEIGHTS_SUFFIX)
     return weights if weights.is_file() else None

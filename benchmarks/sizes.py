@@ -19,6 +19,7 @@ import json
 import sys
 from pathlib import Path
 
+from rtd_edge.cli import checkpoint_argument
 from rtd_edge.errors import InputError
 
 SIZES = (128, 160, 192, 224, 256)
@@ -109,7 +110,8 @@ def table(sizes: list[int], accuracy: dict[int, dict], latency: list) -> str:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m rtd_edge.benchmarks.sizes", description=__doc__.split("\n\n")[0])
-    p.add_argument("checkpoint", type=Path, help="the weights to export at each size")
+    p.add_argument("checkpoint", type=checkpoint_argument,
+                   help="the weights to export at each size: a checkpoint, or a bundled model by name")
     p.add_argument("data", type=Path, help="dataset folder: int8 calibration, and the test split for accuracy")
     p.add_argument("--work", type=Path, required=True, help="folder for the exports (kept and reused)")
     p.add_argument("--sizes", type=int, nargs="+", default=list(SIZES), help="square input sizes (multiples of 32)")

@@ -5,6 +5,8 @@
                       whose int8 graph is no faster on CPUs without VNNI)
     NAME.goal.onnx    float goal lane          } float graphs with float16 storage: goal caching on both
     NAME.detect.onnx  float detect-from-goal   } backends, and OpenVINO's pair path (the two chained)
+    NAME.weights.json the weight map: the checkpoint, rebuilt exactly from the two graphs' weights
+                      (rtd_edge/bundle_weights.py), so no .pt copy of them ships
 
 A float pair graph would not fit the budget beside them; chaining the two goal-caching graphs
 computes the same network. Float16 storage halves the float graphs' bytes; both backends cast
@@ -23,6 +25,7 @@ import onnx
 from onnx import TensorProto, helper, numpy_helper
 
 from rtd_edge import contract
+from rtd_edge.bundle_weights import weight_map_path
 from rtd_edge.errors import RuntimeFailure
 from rtd_edge.export.verify import MAX_LOGIT_DIFF
 from rtd_edge.model_digest import write_sealed
@@ -119,8 +122,9 @@ def within_tolerance(diff: float, name: str) -> float:
 def export_bundle(checkpoint: Path, output: Path, calib: Path | None, calib_samples: int, *,
                   opset: int, size: int | None = None, fuse: bool = True, pair: str = "int8", log=print):
     """Write the bundle layout at ``output``: verified float export, int8 calibration of the pair graph
-    (``pair="float"``: float16 storage of it instead), float16 storage of the goal-caching graphs, all
-    three files committed together or none.
+    (``pair="float"``: float16 storage of it instead), float16 storage of the goal-caching graphs and the
+    weight map that rebuilds the checkpoint from them (checked bit for bit), all four files committed
+    together or none.
 
     Calibration reads the float graph's contract through the runtime, so it preprocesses as the robot does.
     Returns (export report, int8 report or None, float16 storage's max logit difference).
@@ -154,5 +158,19 @@ def export_bundle(checkpoint: Path, output: Path, calib: Path | None, calib_samp
         for source, target in zip(float_cache, cache):
             with atomic_path(target) as tmp:
                 float16_storage(source, tmp)
-        diff = check_goal_cache_pair(float_cache, tuple(staged.staged(p) for p in cache), pairs, str(output))
+        stored = tuple(staged.staged(p) for p in cache)
+        diff = check_goal_cache_pair(float_cache, stored, pairs, str(output))
+        write_weight_map_of(checkpoint, stored, weight_map_path(output))
     return report, quant, max(diff, pair_diff)
+
+
+def write_weight_map_of(checkpoint: Path, graphs: tuple[Path, Path], target: Path) -> None:
+    """``target``: the weight map of ``checkpoint`` over its goal-caching ``graphs``, written only once the
+    checkpoint rebuilt from it is the same, bit for bit."""
+    from rtd_edge.bundle_weights import build_weight_map, rebuild, write_weight_map
+    from rtd_edge.checkpoint import build_model, load_checkpoint
+
+    ckpt = load_checkpoint(checkpoint)
+    weight_map = build_weight_map(build_model(ckpt, str(checkpoint)), ckpt.meta, *graphs)
+    rebuild(weight_map, *graphs, source=str(target))
+    write_weight_map(weight_map, target)

@@ -1,7 +1,7 @@
 """Loading and saving the network's weights: the authors' checkpoints and our own.
 
 Two formats are read, both with ``torch.load(..., weights_only=True)`` so that no pickled
-code can run:
+code can run (and a bundled model's weight map, rebuilt from its graphs: bundle_weights.py):
 
 * the authors' format: a raw ``state_dict`` of their ``Model`` (keys listed with shapes in
   ``authors_state_dict_keys.json``, aliases included, optionally under a ``module.`` prefix
@@ -29,7 +29,7 @@ from rtd_edge.config import RTDConfig
 from rtd_edge.errors import InputError, first_line
 from rtd_edge.fileio import atomic_path
 from rtd_edge.inputs import regular_file
-from rtd_edge.model_files import CHECKPOINT, refuse_other_kind
+from rtd_edge.model_files import CHECKPOINT, is_weight_map, refuse_other_kind
 from rtd_edge.model import RTDNet
 
 FORMAT = "rtd-edge-checkpoint/1"
@@ -150,6 +150,10 @@ def read_checkpoint(path: str | os.PathLike) -> Any:
     if path.stat().st_size == 0:
         raise InputError(f"{path}: empty file, not a checkpoint")
     refuse_other_kind(path, CHECKPOINT)
+    if is_weight_map(path):
+        from rtd_edge.bundle_weights import read_weight_map
+
+        return read_weight_map(path)
     check_archive_crcs(path)
     try:
         return torch.load(path, map_location="cpu", weights_only=True)

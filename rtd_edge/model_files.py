@@ -29,24 +29,31 @@ _METADATA_PROPS, _KEY, _VALUE = 14, 1, 2       # ModelProto.metadata_props: Stri
 _GRAPH_INPUT, _GRAPH_OUTPUT = 11, 12           # GraphProto.input, .output: ValueInfoProto
 _NAME, _TYPE, _TENSOR_TYPE, _ELEM_TYPE, _SHAPE = 1, 2, 1, 1, 2   # ValueInfoProto -> TypeProto -> Tensor
 _DIM, _DIM_VALUE, _DIM_PARAM = 1, 1, 2         # TensorShapeProto.dim: Dimension
+_GRAPH_INITIALIZER = 5                         # GraphProto.initializer: TensorProto
+_TENSOR_DIMS, _TENSOR_DATA_TYPE, _TENSOR_NAME, _TENSOR_RAW_DATA = 1, 2, 8, 9
 _ELEMENT_TYPES = {1: "float", 2: "uint8", 3: "int8", 6: "int32", 7: "int64", 9: "bool", 10: "float16",
                   11: "double", 16: "bfloat16"}   # TensorProto.DataType, as onnxruntime names them
 _PICKLE_PROTOCOL = b"\x80"          # pickle protocol 2 and up: the legacy torch.save format
 _ZIP = b"PK\x03\x04"                 # torch.save's zip format holds ARCHIVE/data.pkl
+# A bundle's weight map (rtd_edge/bundle_weights.py): JSON whose first entry names this format.
+WEIGHT_MAP_FORMAT = "rtd-edge-weight-map/1"
+_WEIGHT_MAP_HEAD = f'"format": "{WEIGHT_MAP_FORMAT}"'.encode()
+WEIGHTS_SUFFIX = ".weights.json"
 _VARINT, _FIXED64, _LENGTH_DELIMITED, _FIXED32 = 0, 1, 2, 5
 
 # The bundled models by name: each a file stem inside the rtd_edge package (STEM.onnx and its
-# goal-caching graphs; STEM.pt, its weights, in a checkout). Every --model and open_detector
-# takes these names; DEFAULT_MODEL_NAME is what runs without one (README: "Models").
+# goal-caching graphs; STEM.weights.json, the map that rebuilds its checkpoint from them). Every
+# --model and open_detector takes these names; DEFAULT_MODEL_NAME is what runs without one
+# (README: "Models").
 BUNDLED_MODELS = {"small": "models/small", "paper": "models/default"}
 DEFAULT_MODEL_NAME = "paper"
 
 
 def bundled_model_path(name: str, suffix: str = ".onnx") -> Path:
-    """The bundled model ``name``'s file (``suffix`` .onnx, or .pt for its weights)."""
+    """The bundled model ``name``'s file (``suffix`` .onnx, or WEIGHTS_SUFFIX for its checkpoint)."""
     resource = resources.files("rtd_edge").joinpath(*(BUNDLED_MODELS[name] + suffix).split("/"))
     if not resource.is_file():
-        what = "weights" if suffix == ".pt" else "model"
+        what = "weights" if suffix == WEIGHTS_SUFFIX else "model"
         raise InputError(f"the bundled {name} {what} ({BUNDLED_MODELS[name]}{suffix}) is not in this install; pass --model M")
     return Path(str(resource))
 
@@ -77,14 +84,14 @@ def model_path(value: str | os.PathLike, suffix: str = ".onnx") -> Path:
 
 
 def checkpoint_path(value: str | os.PathLike) -> Path:
-    """A checkpoint argument (export CKPT, train --init): a bundled model's weights by name, else a path."""
-    return model_path(value, ".pt")
+    """A checkpoint argument (export CKPT, train --init): a bundled model's weight map by name, else a path."""
+    return model_path(value, WEIGHTS_SUFFIX)
 
 
 def bundled_name(path: Path) -> str | None:
     """The name of the bundled model whose file ``path`` is, if it is one."""
     for name in BUNDLED_MODELS:
-        for suffix in (".onnx", ".pt"):
+        for suffix in (".onnx", WEIGHTS_SUFFIX):
             try:
                 if path.resolve() == bundled_model_path(name, suffix).resolve():
                     return name
@@ -115,6 +122,9 @@ def model_kind(path: str | os.PathLike) -> str | None:
             head = f.read(4)
             if head.startswith(_PICKLE_PROTOCOL):
                 return CHECKPOINT
+            if head.startswith(b"{"):
+                f.seek(0)
+                return CHECKPOINT if _WEIGHT_MAP_HEAD in f.read(64) else None
             if head == _ZIP:
                 return CHECKPOINT if _is_torch_zip(path) else None
             f.seek(0)
@@ -145,6 +155,13 @@ def require_model(path: str | os.PathLike) -> str:
         empty = "empty file, " if path.stat().st_size == 0 else "is "
         raise InputError(f"{path}: {empty}neither {ONNX} nor {CHECKPOINT}")
     return kind
+
+
+def is_weight_map(path: str | os.PathLike) -> bool:
+    """Whether ``path`` (a checkpoint by model_kind) is a bundle's weight map rather than a torch file."""
+    with open_regular_file(path, "checkpoint file") as f:
+        head = f.read(64)
+    return head.startswith(b"{") and _WEIGHT_MAP_HEAD in head
 
 
 def _is_torch_zip(path: str | os.PathLike) -> bool:
@@ -195,6 +212,59 @@ def onnx_interface(path: str | os.PathLike) -> tuple[dict[str, str], list[GraphA
                         (inputs if graph_field == _GRAPH_INPUT else outputs).append(_graph_arg(value))
                 f.seek(end)
     return metadata, inputs, outputs
+
+
+@dataclass(frozen=True)
+class Initializer:
+    """One of a graph's weights as the file stores it: raw little-endian bytes of ``dtype``."""
+
+    name: str
+    dtype: str                                 # as _ELEMENT_TYPES names it: "float16", "float", ...
+    shape: tuple[int, ...]
+    raw: bytes
+
+
+def onnx_initializers(path: str | os.PathLike) -> dict[str, Initializer]:
+    """The initializers of an ONNX model that stores them as raw_data (as rtd-edge's exports do), by name,
+    parsed from its protobuf without the onnx package; ValueError for one stored any other way."""
+    found = {}
+    with open(path, "rb") as f:
+        for field, _, start in protobuf_fields(f, os.fstat(f.fileno()).st_size):
+            if field != _GRAPH:
+                continue
+            end = f.tell()
+            f.seek(start)
+            _read_varint(f)                                  # the tag, then the graph's length
+            graph_end = _read_varint(f) + f.tell()
+            for graph_field, value, _ in protobuf_fields(f, graph_end, read=(_GRAPH_INITIALIZER,)):
+                if graph_field == _GRAPH_INITIALIZER:
+                    tensor = _initializer(value)
+                    found[tensor.name] = tensor
+            f.seek(end)
+    return found
+
+
+def _initializer(payload: bytes) -> Initializer:
+    """A TensorProto with raw_data; its dims as repeated varints or packed."""
+    dims, fields = [], {}
+    for field, value, _ in protobuf_fields(io.BytesIO(payload), len(payload),
+                                           read=(_TENSOR_DIMS, _TENSOR_NAME, _TENSOR_RAW_DATA)):
+        if field == _TENSOR_DIMS:
+            dims.extend([value] if isinstance(value, int) else _packed_varints(value))
+        else:
+            fields[field] = value
+    name = (fields.get(_TENSOR_NAME) or b"").decode()
+    if _TENSOR_RAW_DATA not in fields:
+        raise ValueError(f"initializer {name!r} is not stored as raw_data")
+    dtype = _ELEMENT_TYPES.get(fields.get(_TENSOR_DATA_TYPE), "unknown")
+    return Initializer(name, dtype, tuple(dims), fields[_TENSOR_RAW_DATA])
+
+
+def _packed_varints(payload: bytes) -> list[int]:
+    stream, values = io.BytesIO(payload), []
+    while stream.tell() < len(payload):
+        values.append(_read_varint(stream))
+    return values
 
 
 def message_fields(payload: bytes, read: tuple[int, ...] = ()) -> dict[int, int | bytes | None]:

@@ -39,7 +39,8 @@ def _bgr(scene):
 
 def test_bundle_writes_int8_pair_and_float16_goal_cache_graphs(bundle):
     out, _ = bundle
-    assert sorted(p.name for p in out.parent.iterdir()) == ["tiny.detect.onnx", "tiny.goal.onnx", "tiny.onnx"]
+    assert sorted(p.name for p in out.parent.iterdir()) == ["tiny.detect.onnx", "tiny.goal.onnx", "tiny.onnx",
+                                                           "tiny.weights.json"]
     assert open_detector(out, backend="onnxruntime").info.precision == "int8"
     for sibling in contract.goal_cache_paths(out):
         model = onnx.load(str(sibling))
@@ -162,19 +163,58 @@ def test_size_table_exports_each_size_once_and_measures_both(bundle, toy_dataset
     assert exported.stat().st_mtime_ns == stamp
 
 
-def test_the_192_weights_export_at_their_own_size():
-    """models/fast192.pt (the 192x192 fine-tune): its config carries the size it was trained for."""
-    from pathlib import Path
+def test_the_weight_map_rebuilds_the_checkpoint_bit_for_bit(bundle):
+    """No .pt beside a bundle: its weight map and goal-caching graphs give back the exported weights."""
+    from rtd_edge.bundle_weights import state_sha256
+    from rtd_edge.checkpoint import load_checkpoint
 
-    from rtd_edge.checkpoint import build_model, load_checkpoint
+    out, _ = bundle
+    source = load_checkpoint(out.parent.parent / "tiny.pt")
+    rebuilt = load_checkpoint(out.with_suffix(".weights.json"))
+    assert model_files.model_kind(out.with_suffix(".weights.json")) == model_files.CHECKPOINT
+    assert sorted(rebuilt.state_dict) == sorted(source.state_dict)
+    assert all(torch.equal(rebuilt.state_dict[k].float(), v.float()) for k, v in source.state_dict.items())
+    assert state_sha256(rebuilt.state_dict) == state_sha256(source.state_dict)
+    assert rebuilt.config == source.config
 
-    path = Path(__file__).resolve().parents[1] / "models" / "fast192.pt"
-    ckpt = load_checkpoint(path)
-    assert ckpt.config.input_size == (192, 192)
-    assert all(t.dtype == torch.float16 for t in ckpt.state_dict.values() if t.is_floating_point())
-    goal, current = (torch.zeros(1, 3, 192, 192) for _ in range(2))
+
+def test_a_weight_map_refuses_graphs_it_was_not_made_with(bundle, tmp_path, capsys):
+    import shutil
+
+    out, reference = bundle
+    copy = tmp_path / "tiny.onnx"
+    for path in (out, *contract.goal_cache_paths(out), out.with_suffix(".weights.json")):
+        shutil.copy(path, tmp_path / path.name)
+    weight_map = copy.with_suffix(".weights.json")
+    shutil.copy(reference.with_suffix(".detect.onnx"), tmp_path / "tiny.detect.onnx")   # another export's graph
+    assert rtd_edge.cli.main(["info", str(weight_map)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "tiny.detect.onnx is not the graph this weight map was made with" in err, err
+    (tmp_path / "tiny.goal.onnx").unlink()
+    assert rtd_edge.cli.main(["export", str(weight_map), "-o", str(tmp_path / "m.onnx")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "its graph tiny.goal.onnx is missing" in err, err
+    weight_map.write_text(weight_map.read_text()[:200])
+    assert rtd_edge.cli.main(["info", str(weight_map)]) == 2
+    assert "unreadable weight map" in capsys.readouterr().err
+    assert not (tmp_path / "m.onnx").exists()
+
+
+@pytest.mark.parametrize("name", ["small", "paper"])
+def test_each_bundled_model_is_its_checkpoint(name):
+    """The bundled weight map rebuilds a network that computes what the bundle's float graphs compute."""
+    from rtd_edge.checkpoint import load_model
+    from rtd_edge.export.verify import MAX_LOGIT_DIFF, verification_pairs
+    from rtd_edge.runtime.backends.onnxruntime import open_session, session_goal_cache
+
+    model = load_model(model_files.checkpoint_path(name))
+    goal, current = verification_pairs(tuple(model.cfg.input_size), random_pairs=0)["fixture"]
     with torch.no_grad():
-        assert build_model(ckpt, str(path))(torch.cat([goal, current], 1)).shape == (1, 2, 192, 192)
+        expected = model(torch.from_numpy(np.concatenate([goal, current], 1))).numpy()
+    graphs = contract.goal_cache_paths(model_files.bundled_model_path(name))
+    cache = session_goal_cache(*(open_session(p) for p in graphs))
+    logits = cache.detect(cache.goal_lane({contract.INPUT_NAMES[0]: goal}), contract.INPUT_NAMES[1], current)
+    assert np.abs(logits - expected).max() <= MAX_LOGIT_DIFF
 
 
 def test_float16_storage_converts_only_the_weights_it_holds_exactly(tmp_path):

@@ -88,10 +88,11 @@ def test_sealing_again_replaces_the_digest(tmp_path):
 
 
 def test_a_flipped_byte_in_a_checkpoint_is_refused(tmp_path, capsys):
-    from rtd_edge.model_files import bundled_model_path
+    from rtd_edge.checkpoint import load_model, save_checkpoint
+    from rtd_edge.model_files import checkpoint_path
 
     copy = tmp_path / "copy.pt"
-    shutil.copy(bundled_model_path("small", ".pt"), copy)     # 7.8 MB, nearly all of it weights
+    save_checkpoint(copy, load_model(checkpoint_path("small")), half=True)     # 7.8 MB, nearly all of it weights
     flip_byte(copy, 0.5)
     for command in (["info", str(copy)], ["export", str(copy), "-o", str(tmp_path / "m.onnx")]):
         assert rtd_edge.cli.main(command) == 2

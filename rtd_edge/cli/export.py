@@ -31,7 +31,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--bundle", action="store_true",
                    help="write the bundled model's layout instead: OUTPUT the int8 pair graph (for ONNX Runtime), "
                         "OUTPUT.goal.onnx and OUTPUT.detect.onnx the float goal-caching graphs stored as float16 "
-                        "(goal caching on both backends, OpenVINO's pair path); needs --calib")
+                        "(goal caching on both backends, OpenVINO's pair path) and OUTPUT.weights.json, the map that "
+                        "rebuilds the checkpoint from their weights; needs --calib")
     p.add_argument("--bundle-pair", choices=("int8", "float"), default="int8",
                    help="the bundle's pair graph: int8 (needs --calib), or float in float16 storage (the small "
                         "model's: no faster in int8 on CPUs without VNNI)")
@@ -103,13 +104,15 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run_bundle(args: argparse.Namespace, output: Path) -> int:
+    from rtd_edge.bundle_weights import weight_map_path
     from rtd_edge.cli import progress
     from rtd_edge.contract import goal_cache_paths
     from rtd_edge.export.bundle import export_bundle
     from rtd_edge.fileio import check_outputs
 
     goal_path, detect_path = goal_cache_paths(output)
-    check_outputs([output, goal_path, detect_path], inputs=[args.checkpoint],
+    weight_map = weight_map_path(output)
+    check_outputs([output, goal_path, detect_path, weight_map], inputs=[args.checkpoint],
                   input_dirs=[args.calib] if args.calib else [])
     pair = (f"the pair graph calibrated to int8 on {args.calib}" if args.bundle_pair == "int8"
             else "the pair graph stored as float16")
@@ -128,6 +131,7 @@ def _run_bundle(args: argparse.Namespace, output: Path) -> int:
               f"(max |dp| {q.max_prob_diff:.3f})")
     print(f"wrote {goal_path} and {detect_path}: float graphs in float16 storage, logits within {diff:.2e} of "
           "the float32 export (itself verified against PyTorch)")
+    print(f"wrote {weight_map}: the checkpoint, rebuilt from those graphs' weights bit for bit")
     return 0
 
 

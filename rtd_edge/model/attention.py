@@ -68,7 +68,9 @@ class ConvRelPosEnc(nn.Module):
     def __init__(self, head_dim: int, windows: tuple[tuple[int, int], ...], num_prefix_tokens: int = 1):
         super().__init__()
         self.num_prefix_tokens = num_prefix_tokens
-        self.splits = [heads * head_dim for _, heads in windows]
+        self.kernels = [kernel for kernel, _ in windows]
+        self.window_splits = [heads * head_dim for _, heads in windows]
+        self.splits = list(self.window_splits)
         self.conv_list = nn.ModuleList(
             DepthwiseConv2d(ch, ch, kernel, 1, kernel // 2, groups=ch)
             for (kernel, _), ch in zip(windows, self.splits)
@@ -107,6 +109,22 @@ class ConvRelPosEnc(nn.Module):
             start += n
         self.conv_list = nn.ModuleList([merged])
         self.splits = [channels]
+
+    @torch.no_grad()
+    def split_windows(self) -> None:
+        """Undo ``merge_windows``: the per-window convs, cut back out of the merged kernel (copies, so exact)."""
+        merged = self.conv_list[0]
+        kernel = merged.kernel_size[0]
+        convs, start = nn.ModuleList(), 0
+        for k, n in zip(self.kernels, self.window_splits):
+            conv = DepthwiseConv2d(n, n, k, 1, k // 2, groups=n).to(merged.weight)
+            o = (kernel - k) // 2
+            conv.weight.copy_(merged.weight[start:start + n, :, o:o + k, o:o + k])
+            conv.bias.copy_(merged.bias[start:start + n])
+            convs.append(conv)
+            start += n
+        self.conv_list = convs
+        self.splits = list(self.window_splits)
 
 
 def block_diagonal(size: int, block: int, device=None, dtype=None) -> torch.Tensor:
@@ -165,6 +183,15 @@ class FactorAttnConvRelPosEnc(nn.Module):
             linear.bias.copy_(self.qkv.bias[i * C:(i + 1) * C])
             self.qkv_split.append(linear)
         del self.qkv
+
+    @torch.no_grad()
+    def join_qkv(self) -> None:
+        """Undo ``split_qkv``: the one qkv Linear of the three (its rows concatenated, so exact)."""
+        C = self.proj.in_features
+        self.qkv = nn.Linear(C, 3 * C).to(self.proj.weight)
+        self.qkv.weight.copy_(torch.cat([linear.weight for linear in self.qkv_split]))
+        self.qkv.bias.copy_(torch.cat([linear.bias for linear in self.qkv_split]))
+        self.qkv_split = None
 
     def merge_heads(self) -> None:
         """Compute all heads with [C, C] products and a block-diagonal mask (for inference).

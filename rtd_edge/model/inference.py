@@ -1,4 +1,6 @@
-"""``fuse``: exact rewrites of a trained network for inference, the same outputs from a cheaper graph.
+"""``fuse``: exact rewrites of a trained network for inference, the same outputs from a cheaper graph;
+``unfuse``: their inverse, the network as trained from its fused copy (a bundle's weights are the
+fused network's: rtd_edge/bundle_weights.py).
 
 Each pass is checked end to end by the export's verification against the untouched network.
 """
@@ -31,3 +33,15 @@ def fuse(model: RTDNet) -> RTDNet:
             if module.proj.in_features <= MERGE_HEADS_MAX_DIM:
                 module.merge_heads()
     return fused
+
+
+def unfuse(fused: RTDNet) -> RTDNet:
+    """The network as trained, from ``fused``: each rewrite of ``fuse`` undone, the weights copied exactly."""
+    plain = copy.deepcopy(fused).eval()
+    for module in list(plain.modules()):
+        if isinstance(module, ConvRelPosEnc) and len(module.splits) < len(module.window_splits):
+            module.split_windows()
+        if isinstance(module, FactorAttnConvRelPosEnc) and module.qkv_split is not None:
+            module.join_qkv()
+            module.heads_merged = False
+    return plain
