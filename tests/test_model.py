@@ -131,3 +131,21 @@ def test_inference_rewrites_are_exact(monkeypatch):
     with torch.no_grad():
         assert torch.allclose(fused(x), model(x), atol=1e-5)
     assert len(model.encoder_goal.stages[0].blocks[0].attn.crpe.conv_list) == 3   # the original is untouched
+
+
+@pytest.mark.parametrize("variant", ["paper", "small"])
+def test_unfuse_gives_back_the_network_as_trained(variant, monkeypatch):
+    """A bundle's weights are the fused network's: unfuse must undo every rewrite exactly."""
+    from rtd_edge.model import inference
+
+    monkeypatch.setattr(inference, "MERGE_HEADS_MAX_DIM", 32)     # both attention paths rewritten
+    torch.manual_seed(1)
+    model = RTDNet(tiny(variant)).eval()
+    plain = inference.unfuse(inference.fuse(model))
+    before, after = model.state_dict(), plain.state_dict()
+    assert sorted(after) == sorted(before)
+    assert all(torch.equal(after[key], value) for key, value in before.items())
+    assert not any(getattr(m, "heads_merged", False) for m in plain.modules())
+    x = torch.randn(1, 6, 64, 64)
+    with torch.no_grad():
+        assert torch.equal(plain(x), model(x))
