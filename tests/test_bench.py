@@ -8,9 +8,10 @@ from rtd_edge.runtime import BACKENDS
 FIELDS = {"name", "backend", "precision", "threads", "p50_ms", "p90_ms", "p99_ms", "mean_ms", "pairs_per_s"}
 
 
-def test_bench_of_a_checkpoint_runs_onnxruntime_and_eager(authors_checkpoint, tmp_path, capsys):
+def test_bench_of_a_checkpoint_runs_onnxruntime_and_eager(tiny_checkpoint, tmp_path, capsys):
+    # The tiny network: the rows and fields are what is tested; .ci/run benches the paper-size fixture.
     out = tmp_path / "b.json"
-    code = rtd_edge.cli.main(["bench", "--model", str(authors_checkpoint), "--runs", "2", "--warmup", "1",
+    code = rtd_edge.cli.main(["bench", "--model", str(tiny_checkpoint), "--runs", "2", "--warmup", "1",
                               "--threads", "2", "--json", str(out)])
     assert code == 0
     report = json.loads(out.read_text())
@@ -28,7 +29,7 @@ def test_bench_of_a_checkpoint_runs_onnxruntime_and_eager(authors_checkpoint, tm
     assert [r["name"] for r in report["results"] if r["default"]] == [
         r["name"] for r in report["results"] if r["backend"] == "openvino" and r["precision"] == precisions[-1]]
     for r in report["results"]:
-        assert FIELDS <= set(r) and r["threads"] == 2 and r["input_size"] == [256, 256]
+        assert FIELDS <= set(r) and r["threads"] == 2 and r["input_size"] == [64, 64]
         assert 0 < r["inference"]["p50_ms"] and r["p50_ms"] <= r["p99_ms"]
     table = capsys.readouterr().out
     assert "/18ms" in table and "pytorch eager" in table
