@@ -111,19 +111,18 @@ def rebuild(weight_map: dict, goal: Path, detect: Path, source: str) -> dict:
     try:
         config = RTDConfig.from_dict(weight_map["config"])
         located, stored = dict(weight_map["located"]), dict(weight_map["stored"])
-        expected, graph_digests = weight_map["state_sha256"], weight_map["graphs_sha256"]
-    except (KeyError, TypeError, ValueError) as err:
+        expected, graph_digests = weight_map["state_sha256"], dict(weight_map["graphs_sha256"])
+        fused = fuse(RTDNet(config))
+    except (ArithmeticError, KeyError, TypeError, ValueError) as err:
         raise InputError(f"{source}: malformed weight map ({first_line(err)})") from None
-    initializers = {}
     for role, graph in zip(GRAPHS, (goal, detect)):
         if not graph.is_file():
             raise InputError(f"{source}: its graph {graph.name} is missing; reinstall the model")
         if verify_model(graph) != graph_digests.get(role):
             raise InputError(f"{source}: {graph.name} is not the graph this weight map was made with")
-        initializers[role] = onnx_initializers(graph)
-    fused = fuse(RTDNet(config))
     state = {}
     try:
+        initializers = {role: onnx_initializers(graph) for role, graph in zip(GRAPHS, (goal, detect))}
         for key, (role, name, transposed) in located.items():
             values = _float32_view(initializers[role][name])
             state[key] = torch.from_numpy(np.ascontiguousarray(values.T if transposed else values))
@@ -138,4 +137,5 @@ def rebuild(weight_map: dict, goal: Path, detect: Path, source: str) -> dict:
         raise InputError(f"{source}: the weights rebuilt from its graphs differ from the checkpoint it was made from")
     from rtd_edge.checkpoint import FORMAT
 
-    return {"format": FORMAT, "config": config.to_dict(), "state_dict": plain, "meta": dict(weight_map.get("meta", {}))}
+    # parse_checkpoint checks the payload's entries as it checks a torch file's
+    return {"format": FORMAT, "config": config.to_dict(), "state_dict": plain, "meta": weight_map.get("meta", {})}

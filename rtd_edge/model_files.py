@@ -203,15 +203,22 @@ def onnx_interface(path: str | os.PathLike) -> tuple[dict[str, str], list[GraphA
                 entry = message_fields(payload, (_KEY, _VALUE))
                 metadata[entry.get(_KEY, b"").decode()] = entry.get(_VALUE, b"").decode()
             elif field == _GRAPH:
-                end = f.tell()
-                f.seek(start)
-                _read_varint(f)                                  # the tag, then the graph's length
-                graph_end = _read_varint(f) + f.tell()
-                for graph_field, value, _ in protobuf_fields(f, graph_end, read=(_GRAPH_INPUT, _GRAPH_OUTPUT)):
+                for graph_field, value in _graph_fields(f, start, read=(_GRAPH_INPUT, _GRAPH_OUTPUT)):
                     if graph_field in (_GRAPH_INPUT, _GRAPH_OUTPUT):
                         (inputs if graph_field == _GRAPH_INPUT else outputs).append(_graph_arg(value))
-                f.seek(end)
     return metadata, inputs, outputs
+
+
+def _graph_fields(f, start: int, read: tuple[int, ...]):
+    """(field number, value) of the GraphProto whose tag is at ``start`` (the fields in ``read`` as bytes);
+    the file is left where it was, after the graph."""
+    end = f.tell()
+    f.seek(start)
+    _read_varint(f)                                  # the tag, then the graph's length
+    graph_end = _read_varint(f) + f.tell()
+    for field, value, _ in protobuf_fields(f, graph_end, read=read):
+        yield field, value
+    f.seek(end)
 
 
 @dataclass(frozen=True)
@@ -230,17 +237,11 @@ def onnx_initializers(path: str | os.PathLike) -> dict[str, Initializer]:
     found = {}
     with open(path, "rb") as f:
         for field, _, start in protobuf_fields(f, os.fstat(f.fileno()).st_size):
-            if field != _GRAPH:
-                continue
-            end = f.tell()
-            f.seek(start)
-            _read_varint(f)                                  # the tag, then the graph's length
-            graph_end = _read_varint(f) + f.tell()
-            for graph_field, value, _ in protobuf_fields(f, graph_end, read=(_GRAPH_INITIALIZER,)):
-                if graph_field == _GRAPH_INITIALIZER:
-                    tensor = _initializer(value)
-                    found[tensor.name] = tensor
-            f.seek(end)
+            if field == _GRAPH:
+                for graph_field, value in _graph_fields(f, start, read=(_GRAPH_INITIALIZER,)):
+                    if graph_field == _GRAPH_INITIALIZER:
+                        tensor = _initializer(value)
+                        found[tensor.name] = tensor
     return found
 
 
