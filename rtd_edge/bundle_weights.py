@@ -31,7 +31,7 @@ from rtd_edge.model.inference import fuse, unfuse
 from rtd_edge.model_digest import verify_model
 from rtd_edge.model_files import WEIGHT_MAP_FORMAT, WEIGHTS_SUFFIX, onnx_initializers
 
-_NUMPY = {"float16": np.float16, "float": np.float32, "double": np.float64, "int64": np.int64, "int32": np.int32}
+_FLOATS = {"float16": np.float16, "float": np.float32}   # the initializer types a weight is stored in
 GRAPHS = ("goal", "detect")
 
 
@@ -52,9 +52,10 @@ def state_sha256(state: dict[str, torch.Tensor]) -> str:
 
 
 def _float32_view(init) -> np.ndarray | None:
-    if init.dtype not in ("float16", "float"):
+    """A float initializer's values in float32 (None for the graph's integer constants)."""
+    if init.dtype not in _FLOATS:
         return None
-    return np.frombuffer(init.raw, dtype=_NUMPY[init.dtype]).reshape(init.shape).astype(np.float32)
+    return np.frombuffer(init.raw, dtype=_FLOATS[init.dtype]).reshape(init.shape).astype(np.float32)
 
 
 def build_weight_map(model: RTDNet, meta: dict, goal: Path, detect: Path) -> dict:
@@ -90,7 +91,7 @@ def build_weight_map(model: RTDNet, meta: dict, goal: Path, detect: Path) -> dic
 def write_weight_map(weight_map: dict, path: Path) -> None:
     from rtd_edge.fileio import write_text_atomic
 
-    write_text_atomic(path, json.dumps(weight_map, indent=0, sort_keys=False) + "\n")
+    write_text_atomic(path, json.dumps(weight_map, indent=0) + "\n")   # one entry a line: diffs stay readable
 
 
 def read_weight_map(path: str | Path) -> dict:
