@@ -2,14 +2,15 @@
 
     NAME.onnx         int8 pair graph: ONNX Runtime's fastest exact-enough path (or, with
                       ``pair="float"``, the float pair graph in float16 storage: the small model,
-                      whose int8 graph is no faster on CPUs without VNNI)
+                      whose int8 graph is no faster on CPUs without VNNI); it stores none of the
+                      weights the two graphs below hold, only how each of its own is made from one
+                      of theirs (rtd_edge/shared_weights.py)
     NAME.goal.onnx    float goal lane          } float graphs with float16 storage: goal caching on both
     NAME.detect.onnx  float detect-from-goal   } backends, and OpenVINO's pair path (the two chained)
     NAME.weights.json the weight map: the checkpoint, rebuilt exactly from the two graphs' weights
                       (rtd_edge/bundle_weights.py), so no .pt copy of them ships
 
-A float pair graph would not fit the budget beside them; chaining the two goal-caching graphs
-computes the same network. Float16 storage halves the float graphs' bytes; both backends cast
+Each weight is stored once, in the goal-caching graphs. Float16 storage halves the float graphs' bytes; both backends cast
 the weights back to float32 once, when they load the graph, so inference runs in float32 as
 before. The weights the bundle is made from are float16 already (``save_checkpoint(half=True)``),
 and only weights that float16 holds exactly are stored so: the storage changes no logit. The
@@ -18,6 +19,7 @@ exporter's per-node debug records (source stack traces, about 6 % of each file) 
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +30,9 @@ from rtd_edge import contract
 from rtd_edge.bundle_weights import weight_map_path
 from rtd_edge.errors import RuntimeFailure
 from rtd_edge.export.verify import MAX_LOGIT_DIFF
-from rtd_edge.model_digest import write_sealed
+from rtd_edge.model_digest import verify_model, write_sealed
+from rtd_edge.model_files import _ELEMENT_TYPES, Initializer, onnx_initializers
+from rtd_edge.shared_weights import COPY, FLOAT32, KINDS, QUANTIZE, ROLES, SHARED_KEY, complete_model, derive
 
 # Initializers smaller than this stay float32: scalars and shape-like constants are not worth a Cast node.
 MIN_FLOAT16_ELEMENTS = 16
@@ -79,6 +83,63 @@ def float16_storage(source: Path, target: Path) -> int:
     onnx.checker.check_model(model)
     write_sealed(model, target)
     return len(casts)
+
+
+def share_weights(pair: Path, goal_cache: tuple[Path, Path]) -> int:
+    """Rewrite the pair graph ``pair`` without the weights its goal-caching graphs hold: each one that one
+    of theirs makes (the same bytes, cast to float32, or quantized with the pair graph's own scale and zero
+    point: rtd_edge/shared_weights.py) is left out and named in the recipe entry. The rewritten graph is
+    completed as a backend completes it and checked bit for bit against the original. Returns the bytes
+    left out."""
+    model = onnx.load(str(pair))
+    graph = model.graph
+    # raw_data throughout, as the runtime's reader takes them (a zero point may come as int32_data)
+    own = {init.name: numpy_helper.from_array(numpy_helper.to_array(init), init.name) for init in graph.initializer}
+    readable = {name: Initializer(name, _ELEMENT_TYPES[t.data_type], tuple(t.dims), t.raw_data)
+                for name, t in own.items() if _ELEMENT_TYPES.get(t.data_type) in KINDS}
+    graphs = {role: onnx_initializers(path) for role, path in zip(ROLES, goal_cache)}
+    by_shape: dict[tuple, list] = {}
+    for role, tensors in graphs.items():
+        for tensor in (t for t in tensors.values() if t.dtype in KINDS):
+            by_shape.setdefault(tensor.shape, []).append((role, tensor.name))
+    dequantized = {node.input[0]: node for node in graph.node if node.op_type == "DequantizeLinear"}
+    quantization = {name for node in dequantized.values() for name in node.input[1:]}   # read when completing
+    kept, recipe, left_out = [], [], 0
+    for name, tensor in own.items():
+        wanted = readable.get(name)
+        small = wanted is None or np.prod(wanted.shape) < MIN_FLOAT16_ELEMENTS   # not worth an entry
+        for role, source in [] if small or name in quantization else by_shape.get(wanted.shape, []):
+            entry = _recipe_entry(wanted, role, source, dequantized.get(name))
+            if entry is not None and derive(entry, graphs, readable) == wanted:
+                recipe.append(entry)
+                left_out += len(wanted.raw)
+                break
+        else:
+            kept.append(tensor)
+    del graph.initializer[:]
+    graph.initializer.extend(kept)
+    digests = {role: verify_model(path) for role, path in zip(ROLES, goal_cache)}
+    helper.set_model_props(model, {**{p.key: p.value for p in model.metadata_props},
+                                   SHARED_KEY: json.dumps({**digests, "tensors": recipe}, separators=(",", ":"))})
+    write_sealed(model, pair)
+    def contents(tensors) -> dict:
+        return {t.name: (t.data_type, tuple(t.dims), numpy_helper.to_array(t).tobytes()) for t in tensors}
+
+    if contents(onnx.load_from_string(complete_model(pair, goal_cache)).graph.initializer) != contents(own.values()):
+        raise RuntimeFailure(f"{pair}: the pair graph completed from its goal-caching graphs is not the one exported; "
+                             "nothing written")
+    return left_out
+
+
+def _recipe_entry(wanted: Initializer, role: str, source: str, dequantize) -> list | None:
+    """The recipe entry that would make ``wanted`` from the ``role`` graph's ``source`` (None: none would):
+    an integer weight by its DequantizeLinear's scale and zero point, a float one as it is or cast."""
+    if wanted.dtype in ("int8", "uint8"):
+        if dequantize is None or len(dequantize.input) < 3:
+            return None
+        axis = next((a.i for a in dequantize.attribute if a.name == "axis"), 1)
+        return [wanted.name, role, source, QUANTIZE, wanted.dtype, dequantize.input[1], dequantize.input[2], axis]
+    return [wanted.name, role, source, FLOAT32 if wanted.dtype == "float" else COPY]
 
 
 def check_goal_cache_pair(reference: tuple[Path, Path], candidate: tuple[Path, Path],
@@ -161,6 +222,7 @@ def export_bundle(checkpoint: Path, output: Path, calib: Path | None, calib_samp
         stored = tuple(staged.staged(p) for p in cache)
         diff = check_goal_cache_pair(float_cache, stored, pairs, str(output))
         write_weight_map_of(checkpoint, stored, weight_map_path(output))
+        share_weights(staged.staged(output), stored)
     return report, quant, max(diff, pair_diff)
 
 

@@ -19,16 +19,15 @@ from pathlib import Path
 from rtd_edge.contract import DIGEST_KEY
 from rtd_edge.errors import InputError
 from rtd_edge.inputs import open_regular_file
-from rtd_edge.model_files import _KEY, _METADATA_PROPS, _VALUE, message_fields, protobuf_fields
-_LENGTH_DELIMITED = 2
+from rtd_edge.model_files import _KEY, _METADATA_PROPS, _VALUE, length_delimited, message_fields, protobuf_fields
 
 
 def seal(serialized: bytes) -> bytes:
     """A serialised ModelProto with its digest entry (any older one dropped) appended."""
     body = b"".join(_pieces_without(serialized, _digest_entries(serialized)))
     digest = hashlib.sha256(body).hexdigest().encode("ascii")
-    entry = _length_delimited(_KEY, DIGEST_KEY.encode("ascii")) + _length_delimited(_VALUE, digest)
-    return body + _length_delimited(_METADATA_PROPS, entry)
+    entry = length_delimited(_KEY, DIGEST_KEY.encode("ascii")) + length_delimited(_VALUE, digest)
+    return body + length_delimited(_METADATA_PROPS, entry)
 
 
 def write_sealed(model, path: str | os.PathLike) -> None:
@@ -57,6 +56,19 @@ def verify_model(path: str | os.PathLike) -> str:
     return digest.hexdigest()
 
 
+def refuse_damaged(path: str | os.PathLike) -> None:
+    """InputError where ``path`` carries a content digest that its bytes no longer match; a file carrying
+    none, or no ONNX file at all, passes (for the caller to say why it cannot load it)."""
+    with open_regular_file(path, "model file") as f:
+        data = f.read()
+    try:
+        sealed = bool(_digest_entries(data))
+    except ValueError:
+        return
+    if sealed:
+        verify_model(path)
+
+
 def _digest_entries(data: bytes) -> list[tuple[int, int, bytes]]:
     """(start, end, value) of each top-level metadata_props entry keyed DIGEST_KEY."""
     f = io.BytesIO(data)
@@ -76,16 +88,3 @@ def _pieces_without(data: bytes, spans: list[tuple[int, int, bytes]]) -> list[me
         at = end
     pieces.append(view[at:])
     return pieces
-
-
-def _length_delimited(field: int, payload: bytes) -> bytes:
-    return _varint(field << 3 | _LENGTH_DELIMITED) + _varint(len(payload)) + payload
-
-
-def _varint(value: int) -> bytes:
-    out = bytearray()
-    while True:
-        low, value = value & 0x7F, value >> 7
-        out.append(low | (0x80 if value else 0))
-        if not value:
-            return bytes(out)

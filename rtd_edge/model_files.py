@@ -338,3 +338,17 @@ def _read_varint(f) -> int:
         if byte[0] < 0x80:
             return value
     raise ValueError("varint longer than 64 bits")
+
+
+def length_delimited(field: int, payload: bytes) -> bytes:
+    """One length-delimited protobuf field (an embedded message, string or bytes), encoded."""
+    return varint(field << 3 | _LENGTH_DELIMITED) + varint(len(payload)) + payload
+
+
+def varint(value: int) -> bytes:
+    out = bytearray()
+    while True:
+        low, value = value & 0x7F, value >> 7
+        out.append(low | (0x80 if value else 0))
+        if not value:
+            return bytes(out)

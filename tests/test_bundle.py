@@ -74,13 +74,47 @@ def test_openvino_answers_pairs_through_the_float_graphs(bundle, scene):
 
 
 @pytest.mark.skipif(not backends.installed("openvino"), reason="needs the [openvino] extra")
-def test_openvino_bfloat16_refuses_a_lone_int8_graph(bundle, tmp_path):
+def test_openvino_bfloat16_refuses_a_lone_int8_graph(bundle, toy_dataset, tmp_path):
     out, _ = bundle
-    alone = tmp_path / "alone.onnx"
-    alone.write_bytes(out.read_bytes())
+    alone = tmp_path / "alone.int8.onnx"   # an int8 graph with no goal-caching graphs beside it
+    assert rtd_edge.cli.main(["export", str(out.parent.parent / "tiny.pt"), "-o", str(tmp_path / "alone.onnx"),
+                              "--int8", "--calib", str(toy_dataset), "--calib-samples", "2"]) == 0
     with pytest.raises(InputError, match="cannot run an int8 graph"):
         open_detector(alone, 1, "openvino", "bfloat16")
     assert open_detector(alone, 1, "openvino", "float32").runs_on == "openvino int8"
+
+
+def test_the_pair_graph_stores_only_what_its_goal_caching_graphs_do_not_hold(bundle):
+    from rtd_edge.shared_weights import SHARED_KEY, complete_model
+
+    out, _ = bundle
+    stored = sum(len(t.raw_data) for t in onnx.load(str(out)).graph.initializer)
+    completed = onnx.load_from_string(complete_model(out))
+    onnx.checker.check_model(completed)
+    made = sum(len(t.raw_data) for t in completed.graph.initializer)
+    assert stored < 0.2 * made, (stored, made)
+    recipe = json.loads({p.key: p.value for p in completed.metadata_props}[SHARED_KEY])
+    assert {entry[3] for entry in recipe["tensors"]} >= {"quantize"}   # the int8 weights from the float16 ones
+
+
+@pytest.mark.parametrize("backend", ["onnxruntime", *(["openvino"] if backends.installed("openvino") else [])])
+def test_a_pair_graph_apart_from_its_goal_caching_graphs_is_refused(bundle, tmp_path, capsys, backend):
+    import shutil
+
+    out, reference = bundle
+    pair = tmp_path / "tiny.onnx"
+    shutil.copy(out, pair)
+    args = ["infer", *map(str, contract.reference_pair()), "--model", str(pair), "--backend", backend,
+            "-o", str(tmp_path / "mask.png")]
+    assert rtd_edge.cli.main(args) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "takes its weights from tiny.goal.onnx beside it, which is missing" in err, err
+    for sibling in contract.goal_cache_paths(reference):   # another export's graphs, of the same network
+        shutil.copy(sibling, tmp_path / sibling.name.replace("float", "tiny"))
+    assert rtd_edge.cli.main(args) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "which is not the graph it was made with" in err, err
+    assert not (tmp_path / "mask.png").exists()
 
 
 def test_bundle_refuses_int8_and_goal_cache_flags_and_needs_calibration(bundle, capsys):

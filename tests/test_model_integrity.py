@@ -37,7 +37,9 @@ def test_every_bundled_file_carries_its_digest():
 @pytest.mark.parametrize("at", [0.3, 0.5, 0.9])
 def test_a_flipped_byte_in_a_copy_of_the_bundled_model_is_refused(tmp_path, capsys, backend, at):
     copy = tmp_path / "copy.onnx"
-    shutil.copy(bundled_models()["small"], copy)
+    model = bundled_models()["small"]
+    for source, target in zip((model, *contract.goal_cache_paths(model)), (copy, *contract.goal_cache_paths(copy))):
+        shutil.copy(source, target)
     flip_byte(copy, at)
     code = rtd_edge.cli.main(["infer", *map(str, contract.reference_pair()), "--model", str(copy),
                               "--backend", backend, "-o", str(tmp_path / "mask.png")])

@@ -408,6 +408,7 @@ def test_a_failed_write_leaves_the_existing_file_untouched(detector, scene, tmp_
 # The torch backend is a module name in the registry, imported on use; OpenVINO is its backend's alone.
 ALLOWED_IMPORTS = {"cv2", "numpy", "onnxruntime", "rtd_edge.errors", "rtd_edge.contract", "rtd_edge.fileio",
                    "rtd_edge.inputs", "rtd_edge.model_files", "rtd_edge.model_digest", "rtd_edge.runtime",
+                   "rtd_edge.shared_weights",
                    "__future__"}
 EXTRA_IMPORTS = {"backends/openvino.py": {"openvino"}, "ros_node.py": {"rclpy", "sensor_msgs", "std_msgs"}}
 STDLIB = set(sys.stdlib_module_names)

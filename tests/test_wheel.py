@@ -20,10 +20,11 @@ def test_base_install_from_the_wheel_runs_the_bundled_model(tmp_path):
         models = {Path(i.filename).name: i.file_size for i in archive.infolist() if "/models/" in i.filename}
     # both bundled models' graphs (paper: int8 pair graph and the float goal-caching graphs; small: its
     # float graphs) and their weight maps (each checkpoint rebuilt from its graphs, for a torch user),
-    # no torch weights, within 100 MB
+    # no torch weights, each weight once (the pair graphs make theirs from the goal-caching graphs'):
+    # the wheel within 60 MB
     assert sorted(models) == ["default.detect.onnx", "default.goal.onnx", "default.onnx", "default.weights.json",
                               "small.detect.onnx", "small.goal.onnx", "small.onnx", "small.weights.json"]
-    assert sum(models.values()) <= 100_000_000
+    assert wheel.stat().st_size <= 60_000_000, wheel.stat().st_size
     env_dir = tmp_path / "robot"
     venv.create(env_dir, with_pip=True)
     python = env_dir / "bin" / "python"

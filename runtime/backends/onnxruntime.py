@@ -14,10 +14,11 @@ import onnxruntime as ort
 from onnxruntime.capi.onnxruntime_pybind11_state import InvalidArgument, InvalidProtobuf
 
 from rtd_edge.errors import InputError, RuntimeFailure, first_line
-from rtd_edge.model_digest import verify_model
+from rtd_edge.model_digest import refuse_damaged, verify_model
 from rtd_edge.model_files import ONNX, check_model_file, refuse_other_kind
 from rtd_edge.runtime.detector import Detector, GoalCache, check_threads, open_goal_cache
 from rtd_edge.runtime.model_info import read_model_info
+from rtd_edge.shared_weights import complete_model
 
 
 def native_precisions() -> tuple[str, ...]:
@@ -88,12 +89,13 @@ def open_session(path: Path, threads: int | None = None, profile_prefix: str | N
         options.enable_profiling = True
         options.profile_file_prefix = profile_prefix
     try:
-        return ort.InferenceSession(str(path), sess_options=options, providers=["CPUExecutionProvider"])
+        return ort.InferenceSession(complete_model(path), sess_options=options, providers=["CPUExecutionProvider"])
     except (InvalidProtobuf, InvalidArgument) as err:
         raise InputError(f"{path}: not an ONNX model ({_ort_reason(err)})") from None
     except MemoryError:
         raise
     except Exception as err:  # a valid protobuf that onnxruntime cannot run (bad graph, unknown op)
+        refuse_damaged(path)   # or one of ours, damaged (a weight's name, the shared-weights entry)
         raise InputError(f"{path}: cannot load ONNX model ({_ort_reason(err)})") from None
 
 

@@ -21,10 +21,11 @@ from pathlib import Path
 import numpy as np
 
 from rtd_edge.errors import InputError, RuntimeFailure, first_line
-from rtd_edge.model_digest import verify_model
+from rtd_edge.model_digest import refuse_damaged, verify_model
 from rtd_edge.model_files import check_model_file
 from rtd_edge.runtime.detector import Detector, open_goal_cache
 from rtd_edge.runtime.model_info import read_model_info
+from rtd_edge.shared_weights import complete_model
 
 HINTS = {"float32": "f32", "bfloat16": "bf16"}   # OpenVINO's own words for INFERENCE_PRECISION_HINT
 
@@ -93,8 +94,9 @@ def _read(core, path: Path, verified: bool = True):
     checked before (else it is checked here, after OpenVINO has said whether it is ONNX at all and
     before the metadata, which damage may have made undecodable, is read)."""
     try:
-        model = core.read_model(str(path))
+        model = core.read_model(complete_model(path))
     except RuntimeError as err:
+        refuse_damaged(path)   # one of ours, damaged, is named so
         raise InputError(f"{path}: not an ONNX model OpenVINO can read ({_openvino_reason(err)})") from None
     if not verified:
         verify_model(path)

@@ -1,0 +1,107 @@
+"""A bundle's pair graph keeps no copy of the weights its goal-caching graphs hold.
+
+The pair graph (NAME.onnx) computes the same network as NAME.goal.onnx and NAME.detect.onnx chained,
+so each of its large weights is one of theirs: the same bytes, cast to float32, or quantized to int8
+with the pair graph's own scale and zero point. The bundle (export/bundle.py) leaves those out of the
+pair graph and records in one metadata entry (``SHARED_KEY``) where each lies and how it is made,
+beside the content digests of the two graphs it takes them from. ``complete_model`` gives a backend
+the graph's full bytes: the file's own, then one more GraphProto holding the made initializers
+(protobuf merges a second occurrence of a message field into the first, so appending them is the same
+as having stored them). Every made tensor was checked bit for bit against the one it replaces before
+the file was written (``derive`` is that check's code too). Torch-free.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from rtd_edge import contract
+from rtd_edge.errors import InputError
+from rtd_edge.model_digest import verify_model
+from rtd_edge.model_files import (_ELEMENT_TYPES, _GRAPH, _GRAPH_INITIALIZER, _TENSOR_DATA_TYPE, _TENSOR_DIMS, _TENSOR_NAME,
+                                  _TENSOR_RAW_DATA, Initializer, length_delimited, onnx_initializers,
+                                  onnx_interface, varint)
+
+SHARED_KEY = contract.PREFIX + "shared_weights"
+ROLES = ("goal", "detect")                     # the sources, in contract.goal_cache_paths' order
+# How a tensor is made from its source: the same bytes; cast to float32; quantized (DequantizeLinear's
+# inverse: round(x / scale) + zero_point, saturated, with the pair graph's scale and zero point).
+COPY, FLOAT32, QUANTIZE = "copy", "float32", "quantize"
+# The element types a shared weight may have, as model_files names them (index tables are int64 or bool).
+KINDS = {"float": np.float32, "float16": np.float16, "int8": np.int8, "uint8": np.uint8, "int32": np.int32,
+         "int64": np.int64, "bool": np.bool_}
+_ONNX_TYPE = {name: code for code, name in _ELEMENT_TYPES.items()}   # TensorProto.DataType
+_SATURATION = {"int8": (-127, 127), "uint8": (0, 255)}   # the quantizer's symmetric int8 range
+
+
+def complete_model(path: str | os.PathLike, sources: tuple[Path, Path] | None = None) -> str | bytes:
+    """What a backend loads for the ONNX file ``path``: its path where it holds all its weights, else its bytes
+    with the shared ones made from the goal-caching graphs beside it (``sources``: from these instead), once
+    the file and they are checked against their content digests; InputError where they are missing or not
+    the graphs it was made with."""
+    try:
+        metadata, _, _ = onnx_interface(path)
+    except (OSError, ValueError):   # no ONNX file: the backend says what it is
+        return str(path)
+    if SHARED_KEY not in metadata:
+        return str(path)
+    verify_model(path)   # before its recipe is read
+    try:
+        recipe = json.loads(metadata[SHARED_KEY])
+        digests = {role: recipe[role] for role in ROLES}
+        entries = recipe["tensors"]
+    except (ValueError, KeyError, TypeError):
+        raise InputError(f"{path}: its {SHARED_KEY} entry is not one rtd-edge wrote; re-export the bundle") from None
+    graphs = {}
+    for role, sibling in zip(ROLES, sources or contract.goal_cache_paths(path)):
+        if not sibling.is_file():
+            raise InputError(f"{path}: takes its weights from {sibling.name} beside it, which is missing; "
+                             f"keep the bundle's files together")
+        if verify_model(sibling) != digests[role]:
+            raise InputError(f"{path}: takes its weights from {sibling}, which is not the graph it was made with; "
+                             f"re-export the bundle")
+        graphs[role] = onnx_initializers(sibling)
+    own = onnx_initializers(path)
+    try:
+        made = b"".join(tensor_proto(derive(entry, graphs, own)) for entry in entries)
+    except (ValueError, KeyError, TypeError, IndexError):
+        raise InputError(f"{path}: its shared weights do not fit the graphs beside it; re-export the bundle") from None
+    return Path(path).read_bytes() + length_delimited(_GRAPH, made)
+
+
+def derive(entry: list, graphs: dict[str, dict[str, Initializer]], own: dict[str, Initializer]) -> Initializer:
+    """The initializer one recipe entry makes: [name, source role, source name, how, *how's arguments]
+    (QUANTIZE: the element type, the scale's and the zero point's names in the pair graph, the axis)."""
+    name, role, source_name, how, *args = entry
+    source = graphs[role][source_name]
+    if how == COPY:
+        return Initializer(name, source.dtype, source.shape, source.raw)
+    values = array_of(source).astype(np.float32)
+    if how == FLOAT32:
+        return Initializer(name, "float", source.shape, values.tobytes())
+    if how != QUANTIZE:
+        raise ValueError(f"unknown derivation {how!r}")
+    dtype, scale_name, zero_point_name, axis = args
+    scale, zero_point = array_of(own[scale_name]), array_of(own[zero_point_name])
+    per_axis = [1] * values.ndim
+    if scale.ndim:
+        per_axis[axis] = -1
+    low, high = _SATURATION[dtype]
+    quantized = np.round(values / scale.reshape(per_axis)) + zero_point.astype(np.float32).reshape(per_axis)
+    return Initializer(name, dtype, source.shape, np.clip(quantized, low, high).astype(KINDS[dtype]).tobytes())
+
+
+def array_of(tensor: Initializer) -> np.ndarray:
+    return np.frombuffer(tensor.raw, dtype=KINDS[tensor.dtype]).reshape(tensor.shape)
+
+
+def tensor_proto(tensor: Initializer) -> bytes:
+    """GraphProto.initializer's entry for ``tensor``: a TensorProto with its dims, type, name and raw data."""
+    dims = b"".join(varint(_TENSOR_DIMS << 3) + varint(d) for d in tensor.shape)   # unpacked, as proto2 writes
+    body = (dims + varint(_TENSOR_DATA_TYPE << 3) + varint(_ONNX_TYPE[tensor.dtype])
+            + length_delimited(_TENSOR_NAME, tensor.name.encode()) + length_delimited(_TENSOR_RAW_DATA, tensor.raw))
+    return length_delimited(_GRAPH_INITIALIZER, body)
