@@ -54,6 +54,7 @@ CANDIDATES = {
                              "input_size": (256, 256)},
     "small-without-detail": {**VARIANTS["small"], "detail_dim": 0, "detail_depth": 0},   # as first shipped
     "small-detail24": {**VARIANTS["small"], "detail_dim": 24, "detail_depth": 0},        # a narrower path
+    "small-head1": {**VARIANTS["small"], "head_stride": 1},   # as shipped 2026-12-21: the head at full size
     "small": VARIANTS["small"],
 }
 

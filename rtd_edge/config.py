@@ -33,6 +33,7 @@ SMALL = {
     "fusion_dims": (32, 64, 160), "bottleneck_dim": 256,
     "decoder_dims": (160, 64, 32, 16), "decoder_mlp_ratios": (4, 4, 4, 4),
     "detail_dim": 32, "detail_depth": 1,          # stride-4 maps per lane: the targets a few pixels wide
+    "head_stride": 4,                             # logits at the detail maps' scale, upsampled: 2 channels, not 16
 }
 
 # Networks by name: the paper's model, the ablations of its Table 2, and the edge network.
@@ -82,6 +83,10 @@ class RTDConfig:
     detail_dim: int = 0
     detail_depth: int = 0                 # 3x3 convs at stride 4 after the stem's two: a wider view per cell
 
+    # Where the segmentation head runs: at 1/head_stride of the input, its two-class logits then
+    # upsampled bilinearly (1: at full size, as the paper, on the decoder's upsampled channels).
+    head_stride: int = 1
+
     # Regularisation: dropout after attention projections and in the MLPs (inactive in eval mode)
     drop_rate: float = 0.1
 
@@ -114,6 +119,10 @@ class RTDConfig:
             raise ValueError(f"config detail_dim {self.detail_dim} needs a patch_size that is a multiple of "
                              f"{DETAIL_STRIDE} (the detail maps' stride), got {self.patch_size}")
         _int("detail_depth", self.detail_depth, 0, MAX_DEPTH)
+        last_upsample = DETAIL_STRIDE if self.detail_dim else self.patch_size   # the decoder's last step
+        if last_upsample % _int("head_stride", self.head_stride, 1, MAX_PATCH):
+            raise ValueError(f"config head_stride {self.head_stride} must divide {last_upsample}, the decoder's "
+                             f"last upsampling")
         _number("patch_norm_eps", self.patch_norm_eps, 0, 1, low_open=True)
         _number("block_norm_eps", self.block_norm_eps, 0, 1, low_open=True)
         _int("corr_stride", self.corr_stride, 1, MAX_RADIUS)

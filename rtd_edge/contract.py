@@ -56,8 +56,11 @@ def normalize_pixels(pixels, scale: float, offset: float):
     """
     import numpy as np  # here, not above: the CLI's parser imports this module and stays numpy-free
 
-    # float32 arithmetic throughout, so scale 1/128 and offset -1 equal the reference's x / 128 - 1 bit for bit.
-    return pixels.astype(np.float32) * np.float32(scale) + np.float32(offset)
+    # float32 arithmetic throughout, so scale 1/128 and offset -1 equal the reference's x / 128 - 1 bit for bit;
+    # one array written, not three (the cast, the product and the sum each made one).
+    out = np.multiply(pixels, np.float32(scale), dtype=np.float32)
+    out += np.float32(offset)
+    return out
 
 
 def reference_pair():

@@ -160,8 +160,8 @@ def preprocess(bgr: np.ndarray, info: ModelInfo) -> np.ndarray:
         bgr = cv2.resize(bgr, (width, height), interpolation=cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR)
     if info.color_order == "RGB":
         bgr = bgr[:, :, ::-1]
-    x = normalize_pixels(bgr, info.scale, info.offset)
-    return np.ascontiguousarray(x.transpose(2, 0, 1)[None])
+    # channels first while the pixels are bytes (a quarter of the float32 copy's), then normalized
+    return normalize_pixels(np.ascontiguousarray(bgr.transpose(2, 0, 1))[None], info.scale, info.offset)
 
 
 def resize_nearest(array: np.ndarray, shape: tuple[int, int]) -> np.ndarray:

@@ -271,6 +271,24 @@ def cached_model(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def other_cached_model(tmp_path_factory):
+    """Another checkpoint of the same tiny network (other.pt, another seed) exported like ``cached_model``
+    (other.onnx and its goal-caching graphs): the graphs that must not be taken for its."""
+    import torch
+
+    import rtd_edge.cli
+    from rtd_edge.checkpoint import save_checkpoint
+    from rtd_edge.model import RTDNet
+
+    torch.manual_seed(2)
+    folder = tmp_path_factory.mktemp("other_goal_cache")
+    save_checkpoint(folder / "other.pt", RTDNet(tiny("paper")))
+    assert rtd_edge.cli.main(["export", str(folder / "other.pt"), "-o", str(folder / "other.onnx"),
+                              "--goal-cache"]) == 0
+    return folder / "other.onnx"
+
+
+@pytest.fixture(scope="session")
 def authors_checkpoint(tmp_path_factory) -> Path:
     """The seeded checkpoint, saved as the authors save theirs: torch.save(state_dict)."""
     import torch

@@ -74,11 +74,17 @@ def test_openvino_answers_pairs_through_the_float_graphs(bundle, scene):
 
 
 @pytest.mark.skipif(not backends.installed("openvino"), reason="needs the [openvino] extra")
-def test_openvino_bfloat16_refuses_a_lone_int8_graph(bundle, toy_dataset, tmp_path):
+def test_openvino_bfloat16_refuses_a_lone_int8_graph(bundle, tmp_path):
     out, _ = bundle
-    alone = tmp_path / "alone.int8.onnx"   # an int8 graph with no goal-caching graphs beside it
-    assert rtd_edge.cli.main(["export", str(out.parent.parent / "tiny.pt"), "-o", str(tmp_path / "alone.onnx"),
-                              "--int8", "--calib", str(toy_dataset), "--calib-samples", "2"]) == 0
+    from rtd_edge.model_digest import write_sealed
+    from rtd_edge.shared_weights import SHARED_KEY, complete_model
+
+    alone = tmp_path / "alone.onnx"   # the bundle's int8 graph with all its weights, no goal-caching graphs
+    model = onnx.load_from_string(complete_model(out))
+    kept = [p for p in model.metadata_props if p.key != SHARED_KEY]
+    del model.metadata_props[:]
+    model.metadata_props.extend(kept)
+    write_sealed(model, alone)
     with pytest.raises(InputError, match="cannot run an int8 graph"):
         open_detector(alone, 1, "openvino", "bfloat16")
     assert open_detector(alone, 1, "openvino", "float32").runs_on == "openvino int8"
@@ -181,8 +187,9 @@ def test_size_table_exports_each_size_once_and_measures_both(bundle, toy_dataset
     from rtd_edge.benchmarks import sizes
 
     checkpoint = bundle[0].parent.parent / "tiny.pt"
+    # float graphs: the bundle layout's int8 calibration is the bundle fixture's to test
     args = [str(checkpoint), str(toy_dataset), "--work", str(tmp_path), "--sizes", "64", "96", "--runs", "2",
-            "--json", str(tmp_path / "sizes.json")]
+            "--layout", "float", "--json", str(tmp_path / "sizes.json")]
     assert sizes.main(args) == 0
     printed = capsys.readouterr().out
     assert "| 64x64 |" in printed and "| 96x96 |" in printed
@@ -190,10 +197,11 @@ def test_size_table_exports_each_size_once_and_measures_both(bundle, toy_dataset
     assert set(report["accuracy"]) == {"64", "96"}
     assert {tuple(r["input_size"]) for r in report["latency"]} == {(64, 64), (96, 96)}
     assert any(r["goal_cached"] for r in report["latency"])
-    exported = tmp_path / "bundle" / "96" / "model.onnx"
-    assert open_detector(exported, backend="onnxruntime").info.input_size == (96, 96) and open_detector(exported, backend="onnxruntime").info.precision == "int8"
+    exported = tmp_path / "float" / "96" / "model.onnx"
+    info = open_detector(exported, backend="onnxruntime").info
+    assert info.input_size == (96, 96) and info.precision == "float32"
     stamp = exported.stat().st_mtime_ns
-    assert sizes.main([*args[:7], "--measure", "accuracy"]) == 0        # the exports are reused
+    assert sizes.main([*args[:7], "--layout", "float", "--measure", "accuracy"]) == 0   # the exports are reused
     assert exported.stat().st_mtime_ns == stamp
 
 

@@ -37,22 +37,11 @@ def test_without_the_graphs_encoding_a_goal_is_refused(cached_model, tmp_path, s
         detector.encode_goal(scene[0])
 
 
-def test_graphs_of_another_checkpoint_are_refused(cached_model, tmp_path):
-    other = tmp_path / "other.pt"
-    save_checkpoint(other, RTDNet(tiny("paper")))
-    assert rtd_edge.cli.main(["export", str(other), "-o", str(tmp_path / "m.onnx"), "--goal-cache"]) == 0
+def test_graphs_of_another_checkpoint_are_refused(cached_model, other_cached_model, tmp_path):
+    copy_model(other_cached_model, tmp_path / "m.onnx")
     shutil.copy(cached_model, tmp_path / "m.onnx")      # the pair model of one checkpoint, lanes of another
     with pytest.raises(InputError, match="another checkpoint"):
         open_detector(tmp_path / "m.onnx", backend="onnxruntime")
-
-
-def export_other(folder):
-    """Another checkpoint's model with goal-caching graphs, in ``folder``."""
-    folder.mkdir()
-    save_checkpoint(folder / "other.pt", RTDNet(tiny("paper")))
-    assert rtd_edge.cli.main(["export", str(folder / "other.pt"), "-o", str(folder / "other.onnx"),
-                              "--goal-cache"]) == 0
-    return folder / "other.onnx"
 
 
 def copy_model(source, target):
@@ -60,12 +49,13 @@ def copy_model(source, target):
         shutil.copy(source.with_suffix(suffix), target.with_suffix(suffix))
 
 
-def test_features_are_matched_to_the_model_by_content_not_by_path(cached_model, tmp_path, scene, monkeypatch):
+def test_features_are_matched_to_the_model_by_content_not_by_path(cached_model, other_cached_model, tmp_path, scene,
+                                                                  monkeypatch):
     # Model A's features, then model B copied over A's files and opened under the same path: refused.
     a = tmp_path / "a.onnx"
     copy_model(cached_model, a)
     features = open_detector(a, backend="onnxruntime").encode_goal(scene[0])
-    copy_model(export_other(tmp_path / "b"), a)
+    copy_model(other_cached_model, a)
     with pytest.raises(InputError, match="do not fit"):
         open_detector(a, backend="onnxruntime").detect(features, scene[1])
     # The same model again, by a relative path from elsewhere: its own features fit.

@@ -1,6 +1,8 @@
 """The network's parts: the correlation against its definition, the ablations, one training step,
 the depthwise convs' precision under autocast."""
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -65,6 +67,30 @@ def test_variants_differ_in_structure():
 def test_a_detail_path_needs_a_patch_size_of_its_stride():
     with pytest.raises(ValueError, match="detail_dim 8 needs a patch_size that is a multiple of 4"):
         RTDConfig(detail_dim=8, patch_size=2)
+
+
+@pytest.mark.parametrize("shape, factor", [((1, 2, 64, 64), 4), ((2, 3, 5, 9), 2), ((1, 1, 7, 3), 8)])
+def test_upsampling_by_products_is_bilinear_upsampling(shape, factor):
+    from rtd_edge.model.decoder import upsample, upsample_by_products
+
+    x = torch.randn(shape)
+    assert torch.allclose(upsample_by_products(x, factor), upsample(x, factor), atol=1e-5)
+    assert upsample_by_products(x, 1) is x
+
+
+def test_the_head_stride_moves_the_head_not_its_weights():
+    """The same weights at head_stride 1 and 4: logits of the same shape, the mask nearly the same."""
+    full = RTDNet(dataclasses.replace(tiny("small"), head_stride=1)).eval()
+    strided = RTDNet(tiny("small")).eval()
+    assert strided.cfg.head_stride == 4
+    strided.load_state_dict(full.state_dict())
+    x = torch.randn(1, 6, 64, 64)
+    with torch.no_grad():
+        a, b = full(x), strided(x)
+    assert a.shape == b.shape == (1, 2, 64, 64)
+    assert not torch.equal(a, b)    # the head's nonlinearity now comes before the upsampling
+    with pytest.raises(ValueError, match="head_stride 3 must divide 4"):
+        dataclasses.replace(tiny("small"), head_stride=3)
 
 
 def test_unknown_variant_is_refused():

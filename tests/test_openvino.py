@@ -35,19 +35,12 @@ def test_goal_caching_matches_the_pair_graph_and_onnxruntime(cached_model, scene
     assert np.array_equal(ours.detect(reference.encode_goal(goal), current).mask, cached.mask)
 
 
-def test_goal_graphs_of_another_checkpoint_are_refused(cached_model, tmp_path):  # noqa: F811
+def test_goal_graphs_of_another_checkpoint_are_refused(cached_model, other_cached_model, tmp_path):
     import shutil
-
-    from rtd_edge.checkpoint import save_checkpoint
-    from rtd_edge.model import RTDNet
-    from test_model import tiny
 
     shutil.copy(cached_model, tmp_path / "m.onnx")
     shutil.copy(cached_model.with_suffix(".detect.onnx"), tmp_path / "m.detect.onnx")
-    save_checkpoint(tmp_path / "other.pt", RTDNet(tiny("paper")))
-    assert rtd_edge.cli.main(["export", str(tmp_path / "other.pt"), "-o", str(tmp_path / "o.onnx"),
-                              "--goal-cache"]) == 0
-    shutil.copy(tmp_path / "o.goal.onnx", tmp_path / "m.goal.onnx")
+    shutil.copy(other_cached_model.with_suffix(".goal.onnx"), tmp_path / "m.goal.onnx")
     with pytest.raises(InputError, match="another checkpoint"):
         open_detector(tmp_path / "m.onnx", 1, "openvino", "float32")
 

@@ -274,7 +274,7 @@ def test_export_checks_the_calibration_data_before_writing(capsys, tmp_path):
 
     from rtd_edge.checkpoint import save_checkpoint
     from rtd_edge.model import RTDNet
-    from test_model import tiny
+    from conftest import tiny
 
     torch.manual_seed(0)
     save_checkpoint(tmp_path / "tiny.pt", RTDNet(tiny("paper")))

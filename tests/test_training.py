@@ -13,8 +13,9 @@ from rtd_edge.checkpoint import load_checkpoint, load_model
 
 
 def train(data, out, *extra):
+    """``rtd-edge train`` at 64x64 unless ``extra`` says otherwise: what these tests prove holds at any size."""
     return rtd_edge.cli.main(["train", "--data", str(data), "--out", str(out), "--batch-size", "2",
-                              "--val-batch-size", "2", "--workers", "0", *map(str, extra)])
+                              "--val-batch-size", "2", "--workers", "0", "--size", "64", *map(str, extra)])
 
 
 def test_a_run_writes_state_best_log_and_curves(toy_dataset, tmp_path):

@@ -17,7 +17,32 @@ from rtd_edge.model.fusion import FusedMaps, fused_channels
 
 
 def upsample(x: torch.Tensor, factor: int) -> torch.Tensor:
+    if factor == 1:   # no Resize node in the graph
+        return x
     return F.interpolate(x, scale_factor=factor, mode="bilinear", align_corners=True)
+
+
+def interpolation_matrix(size: int, factor: int, device=None) -> torch.Tensor:
+    """[size * factor, size]: each output row's bilinear weights on the input rows (align_corners=True).
+
+    Built with tensor ops from aranges, as the correlation's index is: the graph carries no table.
+    """
+    out = size * factor
+    src = torch.arange(out, device=device, dtype=torch.float32) * ((size - 1) / (out - 1))
+    low = src.floor().clamp(max=size - 2)          # the last row lies on the last input row: all weight on low + 1
+    frac = src - low
+    rows = torch.arange(size, device=device, dtype=torch.float32)[None, :]
+    return (1 - frac)[:, None] * (rows == low[:, None]) + frac[:, None] * (rows == low[:, None] + 1)
+
+
+def upsample_by_products(x: torch.Tensor, factor: int) -> torch.Tensor:
+    """``upsample`` as two matrix products (rows, then columns): the same bilinear values within float
+    rounding. For a map of few channels (the logits) far cheaper in OpenVINO than its Interpolate,
+    whose cost follows the output's pixels, not its channels (benchmarks/results.md)."""
+    height, width = x.shape[-2:]
+    if factor == 1 or min(height, width) < 2:
+        return upsample(x, factor)
+    return interpolation_matrix(height, factor, x.device) @ x @ interpolation_matrix(width, factor, x.device).T
 
 
 class DecoderStage(nn.Module):
@@ -59,7 +84,8 @@ class Decoder(nn.Module):
         d, r, corr = cfg.decoder_dims, cfg.decoder_mlp_ratios, cfg.corr_channels
         self.refine = DetailRefine(d[3], cfg.detail_dim) if cfg.detail_dim else None
         self.detail_upsample = cfg.patch_size // DETAIL_STRIDE     # stage 1's scale -> the detail maps'
-        self.final_upsample = cfg.patch_size
+        # the last upsampling, to the head's scale: from stage 1's (no detail path) or the detail maps'
+        self.final_upsample = (DETAIL_STRIDE if cfg.detail_dim else cfg.patch_size) // cfg.head_stride
         self.stage4 = DecoderStage(cfg.bottleneck_dim + c4 + corr, d[0], r[0], cfg)   # 8x8
         self.stage3 = DecoderStage(d[0] + c3, d[1], r[1], cfg)                        # 16x16
         self.stage2 = DecoderStage(d[1] + c2 + corr, d[2], r[2], cfg)                 # 32x32
@@ -71,7 +97,6 @@ class Decoder(nn.Module):
         t = self.stage3(torch.cat([upsample(t, 2), fused.x3], dim=1))
         t = self.stage2(torch.cat([upsample(t, 2), fused.x2, corr2], dim=1))
         t = self.stage1(torch.cat([upsample(t, 2), fused.x1], dim=1))
-        if self.refine is None:
-            return upsample(t, self.final_upsample)      # [B, 32, 256, 256]
-        t = self.refine(upsample(t, self.detail_upsample), *detail)   # [B, 32, H/4, W/4]
-        return upsample(t, DETAIL_STRIDE)
+        if self.refine is not None:
+            t = self.refine(upsample(t, self.detail_upsample), *detail)   # [B, 32, H/4, W/4]
+        return upsample(t, self.final_upsample)          # [B, 32, H, W] (head_stride 1)

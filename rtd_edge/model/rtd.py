@@ -5,6 +5,7 @@
                                                        Decoder(z, x*, correlations) -> [B,32,H,W]
                                                        (+ DetailRefine at H/4 from both lanes' detail maps)
                                                        SegmentationHead -> logits [B,2,H,W]
+                                                       (or at H/head_stride, the logits upsampled)
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from torch import nn
 
 from rtd_edge.config import RTDConfig
 from rtd_edge.model.correlation import Correlation
-from rtd_edge.model.decoder import Decoder, DetailRefine
+from rtd_edge.model.decoder import Decoder, DetailRefine, upsample_by_products
 from rtd_edge.model.encoder import SerialEncoder
 from rtd_edge.model.fusion import CrossAttentionalEncoder
 
@@ -55,7 +56,7 @@ class RTDNet(nn.Module):
         corr2 = self.correlation(goal_maps[1], cur_maps[1])   # [B, 441, 32, 32]
         fused = self.fusion(goal_maps[:4], cur_maps[:4])
         detail = (goal_maps[4], cur_maps[4]) if self.cfg.detail_dim else None
-        return self.head(self.decoder(fused, corr4, corr2, detail))
+        return upsample_by_products(self.head(self.decoder(fused, corr4, corr2, detail)), self.cfg.head_stride)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x [B, 6, H, W]: goal channels first, then current (BGR, /128 - 1) -> logits [B, 2, H, W]."""

@@ -41,7 +41,9 @@ def build_model(s: TrainSettings) -> RTDNet:
     if s.init is not None:
         start = load_model(s.init)
         ours, theirs = model.cfg.to_dict(), start.cfg.to_dict()
-        differ = sorted(k for k in ours if k not in ("drop_rate", "input_size") and ours[k] != theirs[k])
+        # the head's scale moves the head, not its weights: the same state dict starts either
+        same_weights = ("drop_rate", "input_size", "head_stride")
+        differ = sorted(k for k in ours if k not in same_weights and ours[k] != theirs.get(k))
         if differ and set(differ) <= {"detail_dim", "detail_depth"} and theirs["detail_dim"] == 0:
             # The same network without the detail path: its weights, and the path from its init
             # (whose zero last conv leaves the outputs nearly as they were).
