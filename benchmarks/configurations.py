@@ -130,7 +130,7 @@ def export_float(checkpoint: Path, scratch: Path, log=print) -> Path:
 
 def bundled_weights(onnx_model: Path) -> Path | None:
     """The weight map shipped beside the bundled ONNX model (its checkpoint, rebuilt from its graphs), if any."""
-    from rtd_edge.model_files import WEIGHTS_SUFFIX
+    from rtd_edge.model_files import weight_map_path
 
-    weights = onnx_model.with_suffix(WEIGHTS_SUFFIX)
+    weights = weight_map_path(onnx_model)
     return weights if weights.is_file() else None

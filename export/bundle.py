@@ -27,12 +27,12 @@ import onnx
 from onnx import TensorProto, helper, numpy_helper
 
 from rtd_edge import contract
-from rtd_edge.bundle_weights import weight_map_path
+from rtd_edge.model_files import weight_map_path
 from rtd_edge.errors import RuntimeFailure
 from rtd_edge.export.verify import MAX_LOGIT_DIFF
 from rtd_edge.model_digest import verify_model, write_sealed
 from rtd_edge.model_files import _ELEMENT_TYPES, Initializer, onnx_initializers
-from rtd_edge.shared_weights import COPY, FLOAT32, KINDS, QUANTIZE, ROLES, SHARED_KEY, complete_model, derive
+from rtd_edge.shared_weights import COPY, FLOAT32, KINDS, QUANTIZE, SHARED_KEY, complete_model, derive
 
 # Initializers smaller than this stay float32: scalars and shape-like constants are not worth a Cast node.
 MIN_FLOAT16_ELEMENTS = 16
@@ -97,7 +97,7 @@ def share_weights(pair: Path, goal_cache: tuple[Path, Path]) -> int:
     own = {init.name: numpy_helper.from_array(numpy_helper.to_array(init), init.name) for init in graph.initializer}
     readable = {name: Initializer(name, _ELEMENT_TYPES[t.data_type], tuple(t.dims), t.raw_data)
                 for name, t in own.items() if _ELEMENT_TYPES.get(t.data_type) in KINDS}
-    graphs = {role: onnx_initializers(path) for role, path in zip(ROLES, goal_cache)}
+    graphs = {role: onnx_initializers(path) for role, path in zip(contract.GOAL_CACHE_ROLES, goal_cache)}
     by_shape: dict[tuple, list] = {}
     for role, tensors in graphs.items():
         for tensor in (t for t in tensors.values() if t.dtype in KINDS):
@@ -118,7 +118,7 @@ def share_weights(pair: Path, goal_cache: tuple[Path, Path]) -> int:
             kept.append(tensor)
     del graph.initializer[:]
     graph.initializer.extend(kept)
-    digests = {role: verify_model(path) for role, path in zip(ROLES, goal_cache)}
+    digests = {role: verify_model(path) for role, path in zip(contract.GOAL_CACHE_ROLES, goal_cache)}
     helper.set_model_props(model, {**{p.key: p.value for p in model.metadata_props},
                                    SHARED_KEY: json.dumps({**digests, "tensors": recipe}, separators=(",", ":"))})
     write_sealed(model, pair)

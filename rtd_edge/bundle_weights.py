@@ -24,20 +24,14 @@ import numpy as np
 import torch
 
 from rtd_edge.config import RTDConfig
-from rtd_edge.contract import goal_cache_paths
+from rtd_edge.contract import GOAL_CACHE_ROLES, goal_cache_paths
 from rtd_edge.errors import InputError, first_line
 from rtd_edge.model import RTDNet
 from rtd_edge.model.inference import fuse, unfuse
 from rtd_edge.model_digest import verify_model
-from rtd_edge.model_files import WEIGHT_MAP_FORMAT, WEIGHTS_SUFFIX, onnx_initializers
+from rtd_edge.model_files import WEIGHT_MAP_FORMAT, onnx_initializers, pair_graph_path
 
 _FLOATS = {"float16": np.float16, "float": np.float32}   # the initializer types a weight is stored in
-GRAPHS = ("goal", "detect")
-
-
-def weight_map_path(pair_graph: str | Path) -> Path:
-    """NAME.weights.json beside a bundle's pair graph NAME.onnx."""
-    return Path(pair_graph).with_suffix(WEIGHTS_SUFFIX)
 
 
 def state_sha256(state: dict[str, torch.Tensor]) -> str:
@@ -64,7 +58,7 @@ def build_weight_map(model: RTDNet, meta: dict, goal: Path, detect: Path) -> dic
     rest stored in the map."""
     index: dict[tuple, list] = {}
     digests = {}
-    for role, path in zip(GRAPHS, (goal, detect)):
+    for role, path in zip(GOAL_CACHE_ROLES, (goal, detect)):
         digests[role] = verify_model(path)
         for init in onnx_initializers(path).values():
             values = _float32_view(init)
@@ -98,7 +92,7 @@ def read_weight_map(path: str | Path) -> dict:
     """The checkpoint (our format's payload) that the weight map ``path`` and the graphs beside it hold
     (beside the file a link points to: a link to a bundled model's map works as the map)."""
     path = Path(path)
-    graphs = goal_cache_paths(path.resolve().with_name(path.resolve().name[: -len(WEIGHTS_SUFFIX)] + ".onnx"))
+    graphs = goal_cache_paths(pair_graph_path(path.resolve()))
     try:
         weight_map = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, ValueError) as err:
@@ -116,14 +110,14 @@ def rebuild(weight_map: dict, goal: Path, detect: Path, source: str) -> dict:
         fused = fuse(RTDNet(config))
     except (ArithmeticError, KeyError, TypeError, ValueError) as err:
         raise InputError(f"{source}: malformed weight map ({first_line(err)})") from None
-    for role, graph in zip(GRAPHS, (goal, detect)):
+    for role, graph in zip(GOAL_CACHE_ROLES, (goal, detect)):
         if not graph.is_file():
             raise InputError(f"{source}: its graph {graph.name} is missing; reinstall the model")
         if verify_model(graph) != graph_digests.get(role):
             raise InputError(f"{source}: {graph.name} is not the graph this weight map was made with")
     state = {}
     try:
-        initializers = {role: onnx_initializers(graph) for role, graph in zip(GRAPHS, (goal, detect))}
+        initializers = {role: onnx_initializers(graph) for role, graph in zip(GOAL_CACHE_ROLES, (goal, detect))}
         for key, (role, name, transposed) in located.items():
             values = _float32_view(initializers[role][name])
             state[key] = torch.from_numpy(np.ascontiguousarray(values.T if transposed else values))

@@ -83,6 +83,10 @@ def goal_features(config: dict) -> tuple[str, ...]:
     return GOAL_FEATURES + ((GOAL_DETAIL,) if config.get("detail_dim") else ())
 
 
+# The goal-caching graphs by role, in goal_cache_paths' order: how weight maps and shared weights name them.
+GOAL_CACHE_ROLES = ("goal", "detect")
+
+
 def goal_cache_paths(model_path):
     """(goal-lane graph, detect-from-goal graph) beside an exported pair model."""
     from pathlib import Path

@@ -88,6 +88,17 @@ def checkpoint_path(value: str | os.PathLike) -> Path:
     return model_path(value, WEIGHTS_SUFFIX)
 
 
+def weight_map_path(pair_graph: str | os.PathLike) -> Path:
+    """NAME.weights.json beside a bundle's pair graph NAME.onnx."""
+    return Path(pair_graph).with_suffix(WEIGHTS_SUFFIX)
+
+
+def pair_graph_path(weight_map: str | os.PathLike) -> Path:
+    """NAME.onnx beside a bundle's weight map NAME.weights.json: ``weight_map_path``'s inverse."""
+    weight_map = Path(weight_map)
+    return weight_map.with_name(weight_map.name.removesuffix(WEIGHTS_SUFFIX) + ".onnx")
+
+
 def bundled_name(path: Path) -> str | None:
     """The name of the bundled model whose file ``path`` is, if it is one."""
     for name in BUNDLED_MODELS:

@@ -27,7 +27,6 @@ from rtd_edge.model_files import (_ELEMENT_TYPES, _GRAPH, _GRAPH_INITIALIZER, _T
                                   onnx_interface, varint)
 
 SHARED_KEY = contract.PREFIX + "shared_weights"
-ROLES = ("goal", "detect")                     # the sources, in contract.goal_cache_paths' order
 # How a tensor is made from its source: the same bytes; cast to float32; quantized (DequantizeLinear's
 # inverse: round(x / scale) + zero_point, saturated, with the pair graph's scale and zero point).
 COPY, FLOAT32, QUANTIZE = "copy", "float32", "quantize"
@@ -52,12 +51,12 @@ def complete_model(path: str | os.PathLike, sources: tuple[Path, Path] | None = 
     verify_model(path)   # before its recipe is read
     try:
         recipe = json.loads(metadata[SHARED_KEY])
-        digests = {role: recipe[role] for role in ROLES}
+        digests = {role: recipe[role] for role in contract.GOAL_CACHE_ROLES}
         entries = recipe["tensors"]
     except (ValueError, KeyError, TypeError):
         raise InputError(f"{path}: its {SHARED_KEY} entry is not one rtd-edge wrote; re-export the bundle") from None
     graphs = {}
-    for role, sibling in zip(ROLES, sources or contract.goal_cache_paths(path)):
+    for role, sibling in zip(contract.GOAL_CACHE_ROLES, sources or contract.goal_cache_paths(path)):
         if not sibling.is_file():
             raise InputError(f"{path}: takes its weights from {sibling.name} beside it, which is missing; "
                              f"keep the bundle's files together")

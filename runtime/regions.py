@@ -35,11 +35,12 @@ def find_regions(mask: np.ndarray, probability: np.ndarray) -> list[Region]:
     nearest-neighbour mapping that produced the mask, so each pixel is averaged with the
     probability that decided it.
     """
-    count, labels, stats, centroids = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    count, labels, stats, centroids = cv2.connectedComponentsWithStats(_as_bytes(mask), connectivity=8)
     if count == 1:
         return []
     probability = resize_nearest(probability, mask.shape)
-    sums = np.bincount(labels.ravel(), weights=probability.ravel().astype(np.float64), minlength=count)
+    # the changed pixels only: each region's sum adds the same values in the same (raster) order
+    sums = np.bincount(labels[mask], weights=probability[mask], minlength=count)
     regions = [
         Region(
             bbox=(int(x), int(y), int(w), int(h)),
@@ -57,7 +58,12 @@ def drop_specks(mask: np.ndarray, min_area: int) -> np.ndarray:
     """``mask`` without its 8-connected regions of fewer than ``min_area`` pixels."""
     if min_area <= 1:
         return mask
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(_as_bytes(mask), connectivity=8)
     keep = stats[:, cv2.CC_STAT_AREA] >= min_area
     keep[0] = False  # the background
     return keep[labels]
+
+
+def _as_bytes(mask: np.ndarray) -> np.ndarray:
+    """A bool mask as the 0/1 bytes OpenCV reads, without a copy where it is contiguous."""
+    return np.ascontiguousarray(mask).view(np.uint8)

@@ -253,39 +253,33 @@ def tiny_checkpoint(tmp_path_factory):
     return path
 
 
-@pytest.fixture(scope="session")
-def cached_model(tmp_path_factory):
-    """A tiny paper-variant network's checkpoint (tiny.pt) exported with its goal-caching graphs (tiny.onnx)."""
+def export_goal_cached(folder: Path, name: str, seed: int) -> Path:
+    """A tiny paper-variant network (seed ``seed``) saved as NAME.pt and exported with its goal-caching
+    graphs as NAME.onnx in ``folder``."""
     import torch
 
     import rtd_edge.cli
     from rtd_edge.checkpoint import save_checkpoint
     from rtd_edge.model import RTDNet
 
-    torch.manual_seed(1)
-    folder = tmp_path_factory.mktemp("goal_cache")
-    save_checkpoint(folder / "tiny.pt", RTDNet(tiny("paper")))
-    assert rtd_edge.cli.main(["export", str(folder / "tiny.pt"), "-o", str(folder / "tiny.onnx"),
+    torch.manual_seed(seed)
+    save_checkpoint(folder / f"{name}.pt", RTDNet(tiny("paper")))
+    assert rtd_edge.cli.main(["export", str(folder / f"{name}.pt"), "-o", str(folder / f"{name}.onnx"),
                               "--goal-cache"]) == 0
-    return folder / "tiny.onnx"
+    return folder / f"{name}.onnx"
+
+
+@pytest.fixture(scope="session")
+def cached_model(tmp_path_factory):
+    """A tiny paper-variant network's checkpoint (tiny.pt) exported with its goal-caching graphs (tiny.onnx)."""
+    return export_goal_cached(tmp_path_factory.mktemp("goal_cache"), "tiny", seed=1)
 
 
 @pytest.fixture(scope="session")
 def other_cached_model(tmp_path_factory):
-    """Another checkpoint of the same tiny network (other.pt, another seed) exported like ``cached_model``
-    (other.onnx and its goal-caching graphs): the graphs that must not be taken for its."""
-    import torch
-
-    import rtd_edge.cli
-    from rtd_edge.checkpoint import save_checkpoint
-    from rtd_edge.model import RTDNet
-
-    torch.manual_seed(2)
-    folder = tmp_path_factory.mktemp("other_goal_cache")
-    save_checkpoint(folder / "other.pt", RTDNet(tiny("paper")))
-    assert rtd_edge.cli.main(["export", str(folder / "other.pt"), "-o", str(folder / "other.onnx"),
-                              "--goal-cache"]) == 0
-    return folder / "other.onnx"
+    """Another checkpoint of the same tiny network (other.pt, another seed) exported like ``cached_model``:
+    the graphs that must not be taken for its."""
+    return export_goal_cached(tmp_path_factory.mktemp("other_goal_cache"), "other", seed=2)
 
 
 @pytest.fixture(scope="session")

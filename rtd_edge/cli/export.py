@@ -104,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run_bundle(args: argparse.Namespace, output: Path) -> int:
-    from rtd_edge.bundle_weights import weight_map_path
+    from rtd_edge.model_files import weight_map_path
     from rtd_edge.cli import progress
     from rtd_edge.contract import goal_cache_paths
     from rtd_edge.export.bundle import export_bundle

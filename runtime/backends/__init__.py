@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from rtd_edge.errors import InputError
-from rtd_edge.model_files import CHECKPOINT, ONNX, WEIGHTS_SUFFIX, default_model_path, model_path, require_model
+from rtd_edge.model_files import CHECKPOINT, ONNX, default_model_path, model_path, require_model, weight_map_path
 
 
 @dataclass(frozen=True)
@@ -113,8 +113,8 @@ def open_detector(model: str | Path | None = None, threads: int | None = None, b
     check_threads(threads)
     path = model_path(model) if model is not None else default_model_path()
     kind = require_model(path) if model is not None else ONNX
-    if backend == "torch" and kind == ONNX and path.with_suffix(WEIGHTS_SUFFIX).is_file():
-        path, kind = path.with_suffix(WEIGHTS_SUFFIX), CHECKPOINT   # a bundle: the checkpoint its weight map rebuilds
+    if backend == "torch" and kind == ONNX and weight_map_path(path).is_file():
+        path, kind = weight_map_path(path), CHECKPOINT   # a bundle: the checkpoint its weight map rebuilds
     if backend == "auto" and precision == "auto" and kind == ONNX:
         choice = auto_choice(path, threads)
         backend, precision = choice.backend, choice.precision
