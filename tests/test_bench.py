@@ -2,8 +2,11 @@
 
 import json
 
+import pytest
+
 import rtd_edge.cli
 from rtd_edge.runtime import BACKENDS
+from rtd_edge.runtime.backends import installed
 
 FIELDS = {"name", "backend", "precision", "threads", "p50_ms", "p90_ms", "p99_ms", "mean_ms", "pairs_per_s"}
 
@@ -69,3 +72,15 @@ def test_the_table_names_each_rows_thread_count_and_aligns_long_names():
     assert len({len(line) for line in lines[:1] + lines[2:4]}) == 1        # header and rows align
     threads_column = [line.split()[-10] for line in lines[2:4]]    # nine numeric columns follow thr
     assert threads_column == [str(physical_cores() or "-"), "2"] and "all" not in lines[2]
+
+
+@pytest.mark.parametrize("backend", ["onnxruntime", *(["openvino"] if installed("openvino") else [])])
+def test_the_profile_says_where_the_time_goes(cached_model, backend):
+    from rtd_edge.benchmarks.profile import markdown, profile, profile_openvino
+
+    per_op, per_node = (profile_openvino if backend == "openvino" else profile)(str(cached_model), 1, 2)
+    assert per_op and per_node and all(ms > 0 for ms in per_op.values())
+    assert sum(per_op.values()) == pytest.approx(sum(per_node.values()))
+    assert list(per_op.values()) == sorted(per_op.values(), reverse=True)
+    assert any("Conv" in op for op in per_op), per_op
+    assert markdown(per_node, 3, "node").count("\n") == 5          # header, rule, three nodes, the total
