@@ -210,8 +210,11 @@ def decide(
         raise RuntimeFailure(f"{name}: produced non-finite logits")
     # Softmax over two classes is the logistic of their difference: one exp instead of two.
     margin = logits[changed_class] - logits[1 - changed_class]
+    probability = np.negative(margin)                     # 1 / (1 + exp(-margin)), in one float32 array
     with np.errstate(over="ignore"):                      # exp(+large) = inf gives probability 0, as it should
-        probability = (1.0 / (1.0 + np.exp(-margin))).astype(np.float32)
+        np.exp(probability, out=probability)
+    probability += 1
+    np.reciprocal(probability, out=probability)
     if threshold is None:
         # argmax: the changed class wins only with the larger logit, or on a tie as the lower index
         mask = margin > 0 if changed_class == 1 else margin >= 0

@@ -35,7 +35,7 @@ def find_regions(mask: np.ndarray, probability: np.ndarray) -> list[Region]:
     nearest-neighbour mapping that produced the mask, so each pixel is averaged with the
     probability that decided it.
     """
-    count, labels, stats, centroids = cv2.connectedComponentsWithStats(_as_bytes(mask), connectivity=8)
+    count, labels, stats, centroids = _components(mask)
     if count == 1:
         return []
     probability = resize_nearest(probability, mask.shape)
@@ -58,12 +58,15 @@ def drop_specks(mask: np.ndarray, min_area: int) -> np.ndarray:
     """``mask`` without its 8-connected regions of fewer than ``min_area`` pixels."""
     if min_area <= 1:
         return mask
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(_as_bytes(mask), connectivity=8)
+    count, labels, stats, _ = _components(mask)
     keep = stats[:, cv2.CC_STAT_AREA] >= min_area
     keep[0] = False  # the background
     return keep[labels]
 
 
-def _as_bytes(mask: np.ndarray) -> np.ndarray:
-    """A bool mask as the 0/1 bytes OpenCV reads, without a copy where it is contiguous."""
-    return np.ascontiguousarray(mask).view(np.uint8)
+def _components(mask: np.ndarray):
+    """(count, labels, stats, centroids) of the 8-connected components of a bool mask, labelled in raster
+    order as OpenCV's default does, by its Spaghetti algorithm (the fastest of its seven here:
+    benchmarks/results.md); the mask handed over as 0/1 bytes, without a copy where it is contiguous."""
+    return cv2.connectedComponentsWithStatsWithAlgorithm(np.ascontiguousarray(mask).view(np.uint8), 8, cv2.CV_32S,
+                                                         cv2.CCL_SPAGHETTI)

@@ -306,6 +306,31 @@ def test_regions_of_a_known_mask():
     assert find_regions(np.zeros((4, 4), bool), np.zeros((4, 4), np.float32)) == []
 
 
+@pytest.mark.parametrize("shape, blur", [((256, 256), 3), ((97, 131), 1), ((480, 640), 6)])
+def test_regions_are_labelled_as_opencvs_default_labels_them(shape, blur):
+    from rtd_edge.runtime.regions import _components
+
+    rng = np.random.default_rng(blur)
+    mask = cv2.GaussianBlur(rng.random(shape, np.float32), (0, 0), blur) > 0.52
+    count, labels, stats, centroids = _components(mask)
+    default = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    assert count == default[0] > 2
+    for ours, theirs in zip((labels, stats, centroids), default[1:]):
+        assert np.array_equal(ours, theirs)
+
+
+def test_the_change_probability_is_the_logistic_of_the_margin():
+    rng = np.random.default_rng(0)
+    logits = (rng.standard_normal((1, 2, 64, 64)) * 30).astype(np.float32)
+    logits[0, 0, 0, 0] = 200.0                              # exp overflows: probability 0
+    probability, _ = decide(logits, 1)
+    margin = logits[0, 1] - logits[0, 0]
+    with np.errstate(over="ignore"):
+        expected = (1.0 / (1.0 + np.exp(-margin))).astype(np.float32)
+    assert probability.dtype == np.float32 and np.array_equal(probability, expected)
+    assert probability[0, 0] == 0.0
+
+
 def test_argmax_ties_go_to_class_zero_and_threshold_is_strict():
     logits = np.array([[0.0, 0.0, 0.0, 0.0], [0.0, 1e-6, -1e-6, 3.0]], np.float32).reshape(1, 2, 1, 4)
     probability, mask = decide(logits, changed_class=1)

@@ -83,7 +83,9 @@ class _CompiledGraph:
     def __call__(self, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
         try:
             with self._lock:
-                result = self._request.infer(feeds)
+                # the arrays as they are, not copied into the request's own (0.4-0.6 ms of the small
+                # model's pair here: benchmarks/results.md); infer returns only when done with them
+                result = self._request.infer(feeds, share_inputs=True)
                 return [np.array(result[name]) for name in self._outputs]
         except RuntimeError as err:
             raise RuntimeFailure(f"{self.name}: OpenVINO inference failed ({_openvino_reason(err)})") from None
