@@ -423,7 +423,7 @@ def test_openvino_inference_failure_gives_its_reason(openvino):
     from rtd_edge.runtime.backends.openvino import _CompiledGraph
 
     class Request:
-        def infer(self, feeds):
+        def infer(self, feeds, share_inputs=False):
             raise RuntimeError("Exception from src/inference/src/cpp/infer_request.cpp:2:\nwrong input shape\n")
 
     class Compiled:
