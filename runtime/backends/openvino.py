@@ -83,8 +83,8 @@ class _CompiledGraph:
     def __call__(self, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
         try:
             with self._lock:
-                # the arrays as they are, not copied into the request's own (0.4-0.6 ms of the small
-                # model's pair here: benchmarks/results.md); infer returns only when done with them
+                # the arrays as they are, not copied into the request's own (what that saves a small
+                # model: benchmarks/results.md); infer returns only when done with them
                 result = self._request.infer(feeds, share_inputs=True)
                 return [np.array(result[name]) for name in self._outputs]
         except RuntimeError as err:
