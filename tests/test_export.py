@@ -70,7 +70,7 @@ def test_metadata_records_contract_and_provenance(exported, authors_checkpoint):
     assert meta["rtd_edge.source_sha256"] == sha256_of(authors_checkpoint)
 
 
-def test_failed_verification_writes_nothing(authors_checkpoint, tmp_path, monkeypatch):
+def test_failed_verification_writes_nothing(tiny_checkpoint, tmp_path, monkeypatch):
     out = tmp_path / "bad.onnx"
     out.write_bytes(b"the previous model")
     broken = onnx_export.compare
@@ -80,7 +80,7 @@ def test_failed_verification_writes_nothing(authors_checkpoint, tmp_path, monkey
 
     monkeypatch.setattr(onnx_export, "compare", disagreeing)
     with pytest.raises(RuntimeFailure, match="disagrees with PyTorch"):
-        onnx_export.export_onnx(authors_checkpoint, out, random_pairs=0)
+        onnx_export.export_onnx(tiny_checkpoint, out, random_pairs=0)
     assert out.read_bytes() == b"the previous model"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.onnx"]
 

@@ -66,11 +66,21 @@ def test_features_are_matched_to_the_model_by_content_not_by_path(cached_model, 
 
 
 def test_goal_graphs_of_another_input_size_are_refused(cached_model, tmp_path):
-    # The same checkpoint's goal-caching graphs at 32 x 32 beside its 64 x 64 pair model.
+    # The same checkpoint's goal-caching graphs, as exported at 32 x 32, beside its 64 x 64 pair model:
+    # their metadata says so (what the check reads), sealed again as an export seals it.
+    import onnx
+
+    from rtd_edge import contract
+    from rtd_edge.model_digest import write_sealed
+
     smaller = tmp_path / "m.onnx"
-    assert rtd_edge.cli.main(["export", str(cached_model.with_suffix(".pt")), "-o", str(smaller), "--goal-cache",
-                              "--size", "32"]) == 0
-    shutil.copy(cached_model, smaller)
+    copy_model(cached_model, smaller)
+    for graph in contract.goal_cache_paths(smaller):
+        model = onnx.load(str(graph))
+        props = {p.key: p.value for p in model.metadata_props}
+        assert props[contract.PREFIX + "input_size"] == "[64, 64]"
+        contract.set_metadata_props(model, {**props, contract.PREFIX + "input_size": "[32, 32]"})
+        write_sealed(model, graph)
     with pytest.raises(InputError, match="another input size"):
         open_detector(smaller, backend="onnxruntime")
 
