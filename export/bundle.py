@@ -10,9 +10,9 @@
     NAME.weights.json the weight map: the checkpoint, rebuilt exactly from the two graphs' weights
                       (rtd_edge/bundle_weights.py), so no .pt copy of them ships
 
-Each weight is stored once, in the goal-caching graphs. Float16 storage halves the float graphs' bytes; both backends cast
-the weights back to float32 once, when they load the graph, so inference runs in float32 as
-before. The weights the bundle is made from are float16 already (``save_checkpoint(half=True)``),
+Each weight is stored once, in the goal-caching graphs. Float16 storage halves the float graphs'
+bytes; both backends cast the weights back to float32 once, when they load the graph, so inference
+runs in float32 as before. The weights the bundle is made from are float16 already (``save_checkpoint(half=True)``),
 and only weights that float16 holds exactly are stored so: the storage changes no logit. The
 exporter's per-node debug records (source stack traces, about 6 % of each file) are dropped.
 """

@@ -22,8 +22,8 @@ import numpy as np
 from rtd_edge import contract
 from rtd_edge.errors import InputError
 from rtd_edge.model_digest import verify_model
-from rtd_edge.model_files import (_ELEMENT_TYPES, _GRAPH, _GRAPH_INITIALIZER, _TENSOR_DATA_TYPE, _TENSOR_DIMS, _TENSOR_NAME,
-                                  _TENSOR_RAW_DATA, Initializer, length_delimited, onnx_initializers,
+from rtd_edge.model_files import (_ELEMENT_TYPES, _GRAPH, _GRAPH_INITIALIZER, _TENSOR_DATA_TYPE, _TENSOR_DIMS,
+                                  _TENSOR_NAME, _TENSOR_RAW_DATA, Initializer, length_delimited, onnx_initializers,
                                   onnx_interface, varint)
 
 SHARED_KEY = contract.PREFIX + "shared_weights"
@@ -40,14 +40,31 @@ _SATURATION = {"int8": (-127, 127), "uint8": (0, 255)}   # the quantizer's symme
 def complete_model(path: str | os.PathLike, sources: tuple[Path, Path] | None = None) -> str | bytes:
     """What a backend loads for the ONNX file ``path``: its path where it holds all its weights, else its bytes
     with the shared ones made from the goal-caching graphs beside it (``sources``: from these instead), once
-    the file and they are checked against their content digests; InputError where they are missing or not
-    the graphs it was made with."""
+    ``check_sources`` has passed."""
     try:
         metadata, _, _ = onnx_interface(path)
     except (OSError, ValueError):   # no ONNX file: the backend says what it is
         return str(path)
     if SHARED_KEY not in metadata:
         return str(path)
+    sources = sources or contract.goal_cache_paths(path)
+    entries = check_sources(path, metadata, sources)
+    graphs = {role: onnx_initializers(sibling) for role, sibling in zip(contract.GOAL_CACHE_ROLES, sources)}
+    own = onnx_initializers(path)
+    try:
+        made = b"".join(tensor_proto(derive(entry, graphs, own)) for entry in entries)
+    except (ValueError, KeyError, TypeError, IndexError):
+        raise InputError(f"{path}: its shared weights do not fit the graphs beside it; re-export the bundle") from None
+    return Path(path).read_bytes() + length_delimited(_GRAPH, made)
+
+
+def check_sources(path: str | os.PathLike, metadata: dict[str, str], sources: tuple[Path, Path] | None = None) -> list:
+    """The recipe entries of the pair graph ``path`` (whose metadata is ``metadata``; [] where it holds all its
+    weights), once the file and the graphs it takes its weights from (its goal-caching graphs, or ``sources``)
+    are checked against their content digests; InputError where those are missing or not the graphs it was
+    made with."""
+    if SHARED_KEY not in metadata:
+        return []
     verify_model(path)   # before its recipe is read
     try:
         recipe = json.loads(metadata[SHARED_KEY])
@@ -55,7 +72,6 @@ def complete_model(path: str | os.PathLike, sources: tuple[Path, Path] | None = 
         entries = recipe["tensors"]
     except (ValueError, KeyError, TypeError):
         raise InputError(f"{path}: its {SHARED_KEY} entry is not one rtd-edge wrote; re-export the bundle") from None
-    graphs = {}
     for role, sibling in zip(contract.GOAL_CACHE_ROLES, sources or contract.goal_cache_paths(path)):
         if not sibling.is_file():
             raise InputError(f"{path}: takes its weights from {sibling.name} beside it, which is missing; "
@@ -63,13 +79,7 @@ def complete_model(path: str | os.PathLike, sources: tuple[Path, Path] | None = 
         if verify_model(sibling) != digests[role]:
             raise InputError(f"{path}: takes its weights from {sibling}, which is not the graph it was made with; "
                              f"re-export the bundle")
-        graphs[role] = onnx_initializers(sibling)
-    own = onnx_initializers(path)
-    try:
-        made = b"".join(tensor_proto(derive(entry, graphs, own)) for entry in entries)
-    except (ValueError, KeyError, TypeError, IndexError):
-        raise InputError(f"{path}: its shared weights do not fit the graphs beside it; re-export the bundle") from None
-    return Path(path).read_bytes() + length_delimited(_GRAPH, made)
+    return entries
 
 
 def derive(entry: list, graphs: dict[str, dict[str, Initializer]], own: dict[str, Initializer]) -> Initializer:

@@ -20,12 +20,13 @@ from pathlib import Path
 
 import numpy as np
 
+from rtd_edge import contract
 from rtd_edge.errors import InputError, RuntimeFailure, first_line
 from rtd_edge.model_digest import refuse_damaged, verify_model
-from rtd_edge.model_files import check_model_file
+from rtd_edge.model_files import check_model_file, onnx_interface
 from rtd_edge.runtime.detector import Detector, open_goal_cache
 from rtd_edge.runtime.model_info import read_model_info
-from rtd_edge.shared_weights import complete_model
+from rtd_edge.shared_weights import check_sources, complete_model
 
 HINTS = {"float32": "f32", "bfloat16": "bf16"}   # OpenVINO's own words for INFERENCE_PRECISION_HINT
 
@@ -106,13 +107,31 @@ def _read(core, path: Path, verified: bool = True):
     return model, {key: str(value.astype(str)) for key, value in framework.items()}
 
 
+def _chains_its_goal_cache(path: Path) -> bool:
+    """Whether ``path`` is an int8 pair graph with its goal-caching graphs beside it: OpenVINO then runs
+    those two, chained, in float (its bfloat16 mode cannot compile the int8 graph)."""
+    try:
+        metadata = onnx_interface(path)[0]
+    except (OSError, ValueError):   # no ONNX file: _read says what it is
+        return False
+    return (metadata.get(contract.PREFIX + "precision") == "int8"
+            and all(p.is_file() for p in contract.goal_cache_paths(path)))
+
+
 def open_model(path: Path, threads: int | None, precision: str = "float32") -> Detector:
     """The pair model on OpenVINO's CPU plugin, and its goal-caching graphs where they lie beside it
     (options as ``runtime.backends.choose`` checked them)."""
     path = check_model_file(path)
     core = shared_core()
-    model, metadata = _read(core, path, verified=False)
-    info = read_model_info(str(path), metadata, _ports(model.inputs), _ports(model.outputs))
+    chained = _chains_its_goal_cache(path)
+    if chained:   # only its contract is read: its weights (made at load from its siblings') would go unused
+        verify_model(path)
+        metadata, inputs, outputs = onnx_interface(path)
+        check_sources(path, metadata)   # the siblings it was made with, as if it were completed
+        info = read_model_info(str(path), metadata, inputs, outputs)
+    else:
+        model, metadata = _read(core, path, verified=False)
+        info = read_model_info(str(path), metadata, _ports(model.inputs), _ports(model.outputs))
     config = {"INFERENCE_PRECISION_HINT": HINTS[precision], "PERFORMANCE_HINT": "LATENCY"}
     if threads:
         config["INFERENCE_NUM_THREADS"] = threads
@@ -129,7 +148,7 @@ def open_model(path: Path, threads: int | None, precision: str = "float32") -> D
     goal_cache = open_goal_cache(path, metadata, info.output, lambda sibling: _read(core, sibling), compile_graph,
                                  precision)
     label = precision
-    if info.precision == "int8" and goal_cache is not None:   # the bundle: the float graphs, chained
+    if chained:   # the bundle: the float graphs, chained
         def pair_logits(goal, current):
             maps = goal_cache.goal_lane({goal_name: goal})
             return goal_cache.detect(maps, current_name, current)
