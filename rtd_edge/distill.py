@@ -28,7 +28,6 @@ def write_soft_targets(detector, data: Path, out: Path, splits: tuple[str, ...],
 
     from rtd_edge.data.layout import load_sample, sample_names
     from rtd_edge.fileio import atomic_path, make_output_folder, one_writer, write_text_atomic
-    from rtd_edge.runtime.images import preprocess
     from rtd_edge.runtime.detector import decide
     from rtd_edge.training import dataset_identity
 
@@ -45,7 +44,7 @@ def write_soft_targets(detector, data: Path, out: Path, splits: tuple[str, ...],
                 targets = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.uint8, shape=shape)
                 for i, name in enumerate(tqdm(names, desc=f"soft targets {split}", unit="pair", disable=None)):
                     goal, current, mask = load_sample(data / split, name)
-                    logits = detector.logits(preprocess(goal, detector.info), preprocess(current, detector.info))
+                    logits = detector.logits(detector.prepare(goal), detector.prepare(current))
                     probability = decide(logits, detector.info.changed_class, name=detector.name)[0]
                     targets[i] = to_levels(resize_probability(probability, (height, width)))
                 targets.flush()

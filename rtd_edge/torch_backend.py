@@ -11,6 +11,7 @@ from pathlib import Path
 
 from rtd_edge.errors import RuntimeFailure, first_line
 from rtd_edge.runtime.detector import Detector
+from rtd_edge.runtime.images import normalized
 from rtd_edge.runtime.model_info import REFERENCE
 
 
@@ -21,7 +22,10 @@ def native_precisions() -> tuple[str, ...]:
 def open_model(path: Path, threads: int | None, precision: str = "float32") -> Detector:
     logits = CheckpointLogits(path, threads)
     info = dataclasses.replace(REFERENCE, input_size=tuple(logits.model.cfg.input_size))
-    return Detector(info, str(path), logits, backend="torch")
+
+    def pair_logits(goal, current):   # the runtime's pixels, normalized as the contract says
+        return logits(normalized(goal, info), normalized(current, info))
+    return Detector(info, str(path), pair_logits, backend="torch")
 
 
 class CheckpointLogits:

@@ -16,7 +16,7 @@ import numpy as np
 from rtd_edge import contract
 from rtd_edge.errors import InputError, RuntimeFailure
 from rtd_edge.model_digest import verify_model
-from rtd_edge.runtime.images import ImageSource, load_image, preprocess, resize_nearest
+from rtd_edge.runtime.images import ImageSource, load_image, pixels, resize_nearest
 from rtd_edge.runtime.model_info import ModelInfo
 from rtd_edge.runtime.regions import Region, drop_specks, find_regions
 
@@ -26,7 +26,7 @@ class DetectionResult:
     mask: np.ndarray  # bool, H x W of the current image: True where something was moved
     probability: np.ndarray  # float32 change probability at the model's resolution (e.g. 256 x 256)
     regions: list[Region]  # connected regions of the mask, largest first
-    timings: dict[str, float] = field(default_factory=dict)  # milliseconds: preprocess, inference, postprocess
+    timings: dict[str, float] = field(default_factory=dict)  # milliseconds: preprocess (read, resize), inference, postprocess
     ran_on: str = ""  # the backend and the precision that computed it, e.g. "openvino bfloat16"
 
     @property
@@ -69,7 +69,7 @@ class GoalCache:
     precision: str = "float32"   # what the two compute in (the bundle's are float beside an int8 pair graph)
 
     def detect(self, maps: tuple[np.ndarray, ...], current_name: str, current: np.ndarray) -> np.ndarray:
-        """Logits from the goal lane's maps and the preprocessed current image."""
+        """Logits from the goal lane's maps and the current image's pixels (``Detector.prepare``)."""
         return self.detect_from_goal({**dict(zip(self.features, maps)), current_name: current})[0]
 
 
@@ -105,8 +105,9 @@ def open_goal_cache(path: Path, metadata: dict, output: str, read: Callable, com
 class Detector:
     """The pipeline every backend shares: read, preprocess, run the network, decide, find regions.
 
-    ``pair_logits`` is the backend: float32 [1, 3, h, w] goal and current tensors -> [1, 2, h', w']
-    logits; ``goal_cache`` its goal-caching graphs, if it has them. ``name`` is what error
+    ``pair_logits`` is the backend: goal and current pixels, uint8 [1, h, w, 3] (``prepare``), ->
+    [1, 2, h', w'] logits, normalized its own way (``images.normalized``, or inside OpenVINO's graphs);
+    ``goal_cache`` its goal-caching graphs, if it has them. ``name`` is what error
     messages call the model (its path); ``backend`` what runs it (onnxruntime, openvino, torch).
     A backend's ``open_model`` makes one; callers ask ``open_detector`` (runtime/backends).
     """
@@ -151,12 +152,15 @@ class Detector:
             raise InputError(f"{self.name}: this detector was closed")
         if self._goal_cache is None:
             raise InputError(f"{self.name}: no goal-lane graph beside it (export with --goal-cache)")
-        x = preprocess(load_image(goal, "goal image"), self.info)
-        maps = tuple(self._goal_cache.goal_lane({self.info.inputs[0]: x}))
+        maps = tuple(self._goal_cache.goal_lane({self.info.inputs[0]: self.prepare(goal, "goal image")}))
         return GoalFeatures(maps, self.name, self._goal_cache.identity)
 
+    def prepare(self, image: ImageSource, name: str = "image") -> np.ndarray:
+        """What the backend takes of an image (path or array): its pixels at the model's input size."""
+        return pixels(load_image(image, name), self.info)
+
     def logits(self, goal: np.ndarray | GoalFeatures, current: np.ndarray) -> np.ndarray:
-        """The backend alone on preprocessed inputs (e.g. for timing without pre- and postprocessing)."""
+        """The backend alone on prepared images (``prepare``), e.g. for timing without pre- and postprocessing."""
         if self.closed:
             raise InputError(f"{self.name}: this detector was closed")
         if not isinstance(goal, GoalFeatures):
@@ -179,8 +183,8 @@ class Detector:
         check_min_area(min_area)
         start = time.perf_counter()
         current_image = load_image(current, "current image")
-        goal_x = goal if isinstance(goal, GoalFeatures) else preprocess(load_image(goal, "goal image"), self.info)
-        current_x = preprocess(current_image, self.info)
+        goal_x = goal if isinstance(goal, GoalFeatures) else self.prepare(goal, "goal image")
+        current_x = pixels(current_image, self.info)
         preprocessed = time.perf_counter()
         logits = self.logits(goal_x, current_x)
         inferred = time.perf_counter()

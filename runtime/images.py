@@ -151,8 +151,9 @@ def check_pixels(width: int, height: int, name: str) -> None:
         )
 
 
-def preprocess(bgr: np.ndarray, info: ModelInfo) -> np.ndarray:
-    """BGR uint8 H x W x 3 -> float32 [1, 3, h, w] at the model's input size, normalized as it says."""
+def pixels(bgr: np.ndarray, info: ModelInfo) -> np.ndarray:
+    """BGR uint8 H x W x 3 -> uint8 [1, h, w, 3] at the model's input size, in its colour order: what the
+    runtime feeds a backend, which normalizes them as the contract says (OpenVINO inside its graphs)."""
     height, width = info.input_size
     if bgr.shape[:2] != (height, width):
         # Area averaging does not alias when shrinking; it is no better than linear when enlarging.
@@ -160,8 +161,18 @@ def preprocess(bgr: np.ndarray, info: ModelInfo) -> np.ndarray:
         bgr = cv2.resize(bgr, (width, height), interpolation=cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR)
     if info.color_order == "RGB":
         bgr = bgr[:, :, ::-1]
+    return np.ascontiguousarray(bgr)[None]
+
+
+def normalized(pixels: np.ndarray, info: ModelInfo) -> np.ndarray:
+    """uint8 [1, h, w, 3] pixels -> the ONNX contract's float32 [1, 3, h, w] input, normalized as it says."""
     # channels first while the pixels are bytes (a quarter of the float32 copy's), then normalized
-    return normalize_pixels(np.ascontiguousarray(bgr.transpose(2, 0, 1))[None], info.scale, info.offset)
+    return normalize_pixels(np.ascontiguousarray(pixels.transpose(0, 3, 1, 2)), info.scale, info.offset)
+
+
+def preprocess(bgr: np.ndarray, info: ModelInfo) -> np.ndarray:
+    """BGR uint8 H x W x 3 -> the ONNX contract's float32 [1, 3, h, w] input (for a graph run as exported)."""
+    return normalized(pixels(bgr, info), info)
 
 
 def resize_nearest(array: np.ndarray, shape: tuple[int, int]) -> np.ndarray:

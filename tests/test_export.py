@@ -148,8 +148,8 @@ def test_runtime_runs_the_sized_export_as_pytorch_does(exported_160, tiny_checkp
         assert g_x.shape == c_x.shape == (1, 3, 160, 160)
         with torch.no_grad():
             expected = model(torch.from_numpy(np.concatenate([g_x, c_x], 1))).numpy()
-        assert np.abs(detector.logits(g_x, c_x) - expected).max() <= MAX_LOGIT_DIFF
-        assert np.abs(detector.logits(detector.encode_goal(g), c_x) - expected).max() <= MAX_LOGIT_DIFF
+        assert np.abs(detector.logits(detector.prepare(g), detector.prepare(c)) - expected).max() <= MAX_LOGIT_DIFF
+        assert np.abs(detector.logits(detector.encode_goal(g), detector.prepare(c)) - expected).max() <= MAX_LOGIT_DIFF
         assert detector.detect(g, c).mask.shape == c.shape[:2]
 
 

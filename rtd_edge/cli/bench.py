@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     from rtd_edge.errors import InputError, RuntimeFailure
     from rtd_edge.fileio import check_outputs, write_text_atomic
     from rtd_edge.runtime.detector import check_threads
-    from rtd_edge.runtime.images import load_image, preprocess
+    from rtd_edge.runtime.images import load_image
 
     check_threads(args.threads)
     if args.images and len(args.images) != 2:
@@ -67,8 +67,8 @@ def run(args: argparse.Namespace) -> int:
             detector = config.detector
             # Goal cached: the goal's features are made once, before timing, as a robot would.
             goal_in = detector.encode_goal(goal) if config.goal_cached else goal
-            goal_x = goal_in if config.goal_cached else preprocess(goal, detector.info)
-            current_x = preprocess(current, detector.info)
+            goal_x = goal_in if config.goal_cached else detector.prepare(goal)
+            current_x = detector.prepare(current)
             calls += [lambda d=detector, g=goal_x, c=current_x: d.logits(g, c),
                       lambda d=detector, g=goal_in: d.detect(g, current)]
         log(f"timing {len(configs)} configuration{'s' if len(configs) != 1 else ''}, "

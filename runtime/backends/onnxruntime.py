@@ -17,7 +17,8 @@ from rtd_edge.errors import InputError, RuntimeFailure, first_line
 from rtd_edge.model_digest import refuse_damaged, verify_model
 from rtd_edge.model_files import ONNX, check_model_file, refuse_other_kind
 from rtd_edge.runtime.detector import Detector, GoalCache, check_threads, open_goal_cache
-from rtd_edge.runtime.model_info import read_model_info
+from rtd_edge.runtime.images import normalized
+from rtd_edge.runtime.model_info import ModelInfo, read_model_info
 from rtd_edge.shared_weights import complete_model
 
 
@@ -28,7 +29,8 @@ def native_precisions() -> tuple[str, ...]:
 def open_model(path: Path, threads: int | None, precision: str = "float32") -> Detector:
     """The pair model in one onnxruntime session on the CPU, and its goal-caching graphs where they
     lie beside it. ``threads``: what one inference may use (None: onnxruntime's choice, one per
-    physical core); the graph runs its nodes one after another, so it uses no more."""
+    physical core); the graph runs its nodes one after another, so it uses no more. The images' pixels
+    are normalized in numpy (in the graph they measured no faster here: benchmarks/results.md)."""
     check_threads(threads)
     session = open_session(path, threads)
     verify_model(path)   # before reading metadata that damage may have made undecodable
@@ -36,7 +38,7 @@ def open_model(path: Path, threads: int | None, precision: str = "float32") -> D
     metadata = session.get_modelmeta().custom_metadata_map
     info = read_model_info(name, metadata, session.get_inputs(), session.get_outputs())
     goal_name, current_name = info.inputs
-    run_pair = _runner(session, [info.output], name)
+    run_pair = _runner(session, [info.output], name, info)
 
     def pair_logits(goal: np.ndarray, current: np.ndarray) -> np.ndarray:
         return run_pair({goal_name: goal, current_name: current})[0]
@@ -46,7 +48,7 @@ def open_model(path: Path, threads: int | None, precision: str = "float32") -> D
         return sibling_session, sibling_session.get_modelmeta().custom_metadata_map
 
     def compile_graph(sibling_session, outputs: list[str], sibling: Path):
-        return _runner(sibling_session, outputs, name)
+        return _runner(sibling_session, outputs, name, info)
 
     goal_cache = open_goal_cache(path, metadata, info.output, read, compile_graph)
     return Detector(info, name, pair_logits, goal_cache, backend="onnxruntime")
@@ -61,9 +63,13 @@ def session_goal_cache(goal_lane: ort.InferenceSession, detect: ort.InferenceSes
                      identity="", features=features)
 
 
-def _runner(session: ort.InferenceSession, outputs: list[str], name: str):
-    """{input: array} -> the ``outputs``; a failure is one line naming the model ``name``."""
+def _runner(session: ort.InferenceSession, outputs: list[str], name: str, pixels: ModelInfo | None = None):
+    """{input: array} -> the ``outputs``; a failure is one line naming the model ``name``. ``pixels``: the
+    contract of the images fed as pixels (Detector.prepare), normalized here for the graph."""
+    images = set(pixels.inputs) if pixels else set()
+
     def run(feeds: dict) -> list[np.ndarray]:
+        feeds = {k: normalized(v, pixels) if k in images else v for k, v in feeds.items()}
         try:
             return session.run(outputs, feeds)
         except MemoryError:

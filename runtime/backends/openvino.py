@@ -7,7 +7,8 @@ benchmarks/results.md.
 An int8 pair graph beside float goal-caching graphs (the bundled model) answers pairs through
 those two float graphs, chained: OpenVINO's bfloat16 mode cannot compile an int8 graph, and
 the float graphs are faster here in float32 too. Goal caching works as with ONNX Runtime.
-The pipeline (reading, preprocessing, decision, regions) is the runtime's own.
+The pipeline (reading, preprocessing, decision, regions) is the runtime's own; the graphs take the images'
+pixels and normalize them themselves, by OpenVINO's preprocessing steps (``_taking_pixels``).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from rtd_edge.errors import InputError, RuntimeFailure, first_line
 from rtd_edge.model_digest import refuse_damaged, verify_model
 from rtd_edge.model_files import check_model_file, onnx_interface
 from rtd_edge.runtime.detector import Detector, open_goal_cache
-from rtd_edge.runtime.model_info import read_model_info
+from rtd_edge.runtime.model_info import ModelInfo, read_model_info
 from rtd_edge.shared_weights import check_sources, complete_model
 
 HINTS = {"float32": "f32", "bfloat16": "bf16"}   # OpenVINO's own words for INFERENCE_PRECISION_HINT
@@ -92,6 +93,27 @@ class _CompiledGraph:
             raise RuntimeFailure(f"{self.name}: OpenVINO inference failed ({_openvino_reason(err)})") from None
 
 
+def _taking_pixels(model, info: ModelInfo):
+    """``model`` with each of its image inputs taking uint8 [1, h, w, 3] pixels (Detector.prepare): OpenVINO's
+    preprocessing steps cast them to float32, times the contract's scale, plus its offset, and put the
+    channels first. It saves numpy's float32 copy of both images and OpenVINO's own layout change of that
+    copy (benchmarks/results.md). normalize_pixels does the same operations in the same order, but OpenVINO
+    fuses the multiply and the add into one rounding: the same values where the scale is a power of two, as
+    every rtd-edge export's is (1/128), else within one rounding of the product."""
+    from openvino import Layout, Type, opset13   # imported by shared_core already, its telemetry off
+    from openvino.preprocess import PrePostProcessor
+
+    steps = PrePostProcessor(model)
+    scale, offset = np.float32(info.scale), np.float32(info.offset)
+    for name in {port.get_any_name() for port in model.inputs} & set(info.inputs):
+        step = steps.input(name)
+        step.tensor().set_element_type(Type.u8).set_layout(Layout("NHWC"))
+        step.model().set_layout(Layout("NCHW"))
+        step.preprocess().convert_element_type(Type.f32).custom(
+            lambda x: opset13.add(opset13.multiply(x, scale), offset).output(0))
+    return steps.build()
+
+
 def _read(core, path: Path, verified: bool = True):
     """(OpenVINO model, the ONNX metadata_props) of an ONNX file; ``verified``: its content digest was
     checked before (else it is checked here, after OpenVINO has said whether it is ONNX at all and
@@ -139,7 +161,7 @@ def open_model(path: Path, threads: int | None, precision: str = "float32") -> D
 
     def compile_graph(model, outputs: list[str], graph_path: Path) -> _CompiledGraph:
         try:
-            compiled = core.compile_model(model, "CPU", config)
+            compiled = core.compile_model(_taking_pixels(model, info), "CPU", config)
         except RuntimeError as err:
             reason = _openvino_reason(err)
             raise RuntimeFailure(f"{graph_path}: OpenVINO could not compile the model ({reason})") from None
