@@ -44,6 +44,17 @@ def test_resume_continues_exactly(toy_dataset, tmp_path):
     assert [r["train_loss"] for r in a["progress"]["history"]] == [r["train_loss"] for r in b["progress"]["history"]]
 
 
+def test_a_state_from_before_a_config_field_was_added_resumes(toy_dataset, tmp_path):
+    """A field added since (head_stride) is the default for a state that lacks it."""
+    out = tmp_path / "run"
+    assert train(toy_dataset, out, "--epochs", "1") == 0
+    state = torch.load(out / "state.pt", weights_only=True)
+    del state["config"]["head_stride"]
+    torch.save(state, out / "state.pt")
+    assert train(toy_dataset, out, "--epochs", "2", "--resume") == 0
+    assert torch.load(out / "state.pt", weights_only=True)["epoch"] == 2
+
+
 def test_resume_from_a_mid_epoch_stop_continues_exactly(toy_dataset, tmp_path):
     # Dropout on, so that the global RNG's state at the stop matters too.
     straight, resumed = tmp_path / "straight", tmp_path / "resumed"

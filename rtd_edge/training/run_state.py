@@ -12,6 +12,7 @@ from pathlib import Path
 import torch
 
 from rtd_edge.checkpoint import read_checkpoint, save_torch_file
+from rtd_edge.config import RTDConfig
 from rtd_edge.errors import InputError, RuntimeFailure, first_line
 from rtd_edge.training.settings import LATER_IDENTITY, RUN_IDENTITY, TrainSettings
 
@@ -89,6 +90,11 @@ def restore_state(state: dict, state_path: Path, model, optimizer, scheduler) ->
 
 
 def _without_size(config: dict) -> dict:
+    """The config's fields but its input size, a field added since the state was written at its default."""
+    try:
+        config = RTDConfig.from_dict(config).to_dict()
+    except (ValueError, TypeError):   # unknown fields or values: compared as stored, so they differ
+        pass
     return {k: v for k, v in config.items() if k != "input_size"}
 
 
