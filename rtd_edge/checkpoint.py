@@ -30,7 +30,7 @@ from rtd_edge.errors import InputError, first_line
 from rtd_edge.fileio import atomic_path
 from rtd_edge.inputs import regular_file
 from rtd_edge.model_files import CHECKPOINT, is_weight_map, refuse_other_kind
-from rtd_edge.model import RTDNet
+from rtd_edge.model import Network, build_network
 
 FORMAT = "rtd-edge-checkpoint/1"
 
@@ -221,9 +221,9 @@ def parse_checkpoint(obj: Any, source: str) -> LoadedCheckpoint:
     raise InputError(f"{source}: neither an rtd-edge checkpoint nor an authors' state_dict")
 
 
-def build_model(ckpt: LoadedCheckpoint, source: str) -> RTDNet:
+def build_model(ckpt: LoadedCheckpoint, source: str) -> Network:
     try:
-        model = RTDNet(ckpt.config)
+        model = build_network(ckpt.config)
     except (ArithmeticError, TypeError, ValueError) as err:   # the config came from the file
         raise InputError(f"{source}: bad network config ({first_line(err)})") from None
     expected = model.state_dict()
@@ -248,12 +248,12 @@ def load_checkpoint(path: str | os.PathLike) -> LoadedCheckpoint:
     return parse_checkpoint(read_checkpoint(path), str(path))
 
 
-def load_model(path: str | os.PathLike) -> RTDNet:
+def load_model(path: str | os.PathLike) -> Network:
     """The network in eval mode from an authors' state_dict or an rtd-edge checkpoint."""
     return build_model(load_checkpoint(path), str(path))
 
 
-def save_checkpoint(path: str | os.PathLike, model: RTDNet, meta: dict | None = None,
+def save_checkpoint(path: str | os.PathLike, model: Network, meta: dict | None = None,
                     half: bool = False, **extra: Any) -> None:
     """Write our format atomically: weights, config and metadata (plus any ``extra`` entries).
 

@@ -43,11 +43,19 @@ VARIANTS = {
     "no-ca": {"fusion": "none"},                  # (ii) no cross-attention
     "ca-sa": {"fusion": "cross+self"},            # (iii) cross-attention then self-attention
     "small": SMALL,                               # the edge network
+    "cscdnet": {"architecture": "cscdnet"},       # the paper's comparison (rtd_edge/model/cscdnet.py)
 }
+# The networks the fields below can describe: the paper's architecture, and CSCDNet, whose widths are
+# ResNet-18's (of these fields it takes in_chans, input_size, num_classes and the correlation's).
+ARCHITECTURES = ("rtd", "cscdnet")
+CSCDNET_STRIDE = 64   # its deepest maps are 1/64 of the input's side
 
 
 @dataclass(frozen=True)
 class RTDConfig:
+    architecture: str = "rtd"             # ARCHITECTURES
+    cscdnet_width: int = 64               # cscdnet: its first width (ResNet-18's); the others 2, 4, 8, 16 times it
+
     # Input
     in_chans: int = 3                     # per image; the network sees goal and current (6 channels)
     input_size: tuple[int, int] = (256, 256)
@@ -95,6 +103,10 @@ class RTDConfig:
 
         Raises ValueError naming the field (a checkpoint reader words it as the file's problem).
         """
+        if self.architecture not in ARCHITECTURES:
+            raise ValueError(f"config architecture must be one of {', '.join(ARCHITECTURES)}, got "
+                             f"{_short(self.architecture)}")
+        _int("cscdnet_width", self.cscdnet_width, 1, MAX_WIDTH // 16)
         _int("in_chans", self.in_chans, 1, MAX_IN_CHANS)
         _int("num_classes", self.num_classes, 1, MAX_CLASSES)
         _name("encoder_block", self.encoder_block)
@@ -115,6 +127,9 @@ class RTDConfig:
         if any(side % stride for side in size):
             raise ValueError(f"config input_size {list(size)}: each side must be a multiple of {stride} "
                              f"(patch_size {self.patch_size} times {2 ** (STAGES - 1)})")
+        if self.architecture == "cscdnet" and any(side % CSCDNET_STRIDE for side in size):
+            raise ValueError(f"config input_size {list(size)}: each side must be a multiple of {CSCDNET_STRIDE} "
+                             f"for cscdnet")
         if _int("detail_dim", self.detail_dim, 0, MAX_WIDTH) and self.patch_size % DETAIL_STRIDE:
             raise ValueError(f"config detail_dim {self.detail_dim} needs a patch_size that is a multiple of "
                              f"{DETAIL_STRIDE} (the detail maps' stride), got {self.patch_size}")

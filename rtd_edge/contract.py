@@ -76,10 +76,13 @@ def reference_pair():
 # h1..h4, and the detail map where the network has a detail path.
 GOAL_FEATURES = ("goal_h1", "goal_h2", "goal_h3", "goal_h4")
 GOAL_DETAIL = "goal_detail"
+CSCDNET_GOAL_FEATURES = tuple(f"goal_f{i}" for i in range(1, 7))   # CSCDNet's lane: f1..f6
 
 
 def goal_features(config: dict) -> tuple[str, ...]:
     """The goal lane's maps, in order, for a network's config (the checkpoint's, or the metadata's)."""
+    if config.get("architecture") == "cscdnet":
+        return CSCDNET_GOAL_FEATURES
     return GOAL_FEATURES + ((GOAL_DETAIL,) if config.get("detail_dim") else ())
 
 

@@ -231,9 +231,12 @@ def toy_dataset(tmp_path_factory) -> Path:
 # --- shared by several test modules ------------------------------------------------------------
 
 def tiny(variant: str):
-    """A tiny configuration of ``variant``: the same code as the paper's network, a fraction of the time."""
+    """A tiny configuration of ``variant``: the same code as the paper's network (or CSCDNet), a fraction of
+    the time."""
     from rtd_edge.config import RTDConfig
 
+    if variant == "cscdnet":
+        return RTDConfig.for_variant(variant, input_size=(64, 64), cscdnet_width=8)
     return RTDConfig.for_variant(variant, input_size=(64, 64), embed_dims=(16, 32, 40, 64),
                                  serial_depths=(1, 1, 1, 1), fusion_dims=(16, 32, 40), bottleneck_dim=64,
                                  decoder_dims=(40, 32, 16, 16))
@@ -250,6 +253,32 @@ def tiny_checkpoint(tmp_path_factory):
     torch.manual_seed(0)
     path = tmp_path_factory.mktemp("tiny_checkpoint") / "tiny.pt"
     save_checkpoint(path, RTDNet(tiny("paper")))
+    return path
+
+
+@pytest.fixture(scope="session")
+def tiny_cscdnet_checkpoint(tmp_path_factory) -> Path:
+    """A narrow CSCDNet (width 8, 64 x 64) as a trained one stands: BatchNorm statistics of its inputs (the
+    running averages over a few random batches), so its logits are of a trained network's size (a few units;
+    at their random start thousands), which the export's verification tolerance is set for."""
+    import torch
+
+    from rtd_edge.checkpoint import save_checkpoint
+    from rtd_edge.model import build_network
+
+    torch.manual_seed(0)
+    model = build_network(tiny("cscdnet"))
+    norms = [m for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    for norm in norms:
+        norm.momentum = None   # a cumulative average
+    with torch.no_grad():
+        model.train()
+        for _ in range(3):
+            model(torch.rand(4, 6, 64, 64) * 2 - 1)
+    for norm in norms:
+        norm.momentum = 0.1
+    path = tmp_path_factory.mktemp("tiny_cscdnet") / "cscdnet.pt"
+    save_checkpoint(path, model.eval(), {"variant": "cscdnet"})
     return path
 
 

@@ -9,7 +9,7 @@ import torch
 from conftest import tiny
 from rtd_edge.config import VARIANTS, RTDConfig
 from rtd_edge.losses import rtd_loss, soft_dice_loss
-from rtd_edge.model import RTDNet
+from rtd_edge.model import RTDNet, build_network
 from rtd_edge.model.attention import DepthwiseConv2d
 from rtd_edge.model.correlation import Correlation
 
@@ -46,7 +46,7 @@ def test_correlation_of_paper_size_has_441_channels():
 @pytest.mark.parametrize("variant", list(VARIANTS))
 def test_variant_runs_forward_and_backward(variant):
     torch.manual_seed(0)
-    model = RTDNet(tiny(variant))
+    model = build_network(tiny(variant))
     x = torch.randn(2, 6, 64, 64)
     target = (torch.rand(2, 64, 64) > 0.8).long()
     logits = model(x)
@@ -57,7 +57,7 @@ def test_variant_runs_forward_and_backward(variant):
 
 
 def test_variants_differ_in_structure():
-    names = {v: set(RTDNet(tiny(v)).state_dict()) for v in VARIANTS}
+    names = {v: set(build_network(tiny(v)).state_dict()) for v in VARIANTS}
     assert not any("cross_attention" in k for k in names["no-ca"])
     assert any("self_attention" in k for k in names["ca-sa"])
     assert any("bn1" in k for k in names["resblock"]) and not any("bn1" in k for k in names["paper"])

@@ -6,7 +6,9 @@ for j, i in -R..R with R = max_displacement // stride and D = 2R + 1 (441 channe
 Computed as one matrix product of every goal position with every current position, then a
 fixed gather of the D*D displacements of each position (a zero column stands in for those
 that leave the map). No loop over displacements, no custom op: it exports to ONNX as
-MatMul + GatherElements.
+MatMul + GatherElements. That product grows with the square of the positions: maps of more than
+GRAM_MAX_POSITIONS (CSCDNet's f1, 128x128 at 256x256) take one displacement at a time instead
+(a product with the shifted map and a mean over channels, D*D times: the same sums in another order).
 """
 
 from __future__ import annotations
@@ -14,6 +16,10 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+# Maps of more positions than this correlate by shifts: the matrix product's [H*W, H*W] would pass
+# 64 MB a sample (64x64 maps).
+GRAM_MAX_POSITIONS = 64 * 64
 
 
 def displacement_index(height: int, width: int, radius: int, stride: int, device=None) -> torch.Tensor:
@@ -42,9 +48,19 @@ class Correlation(nn.Module):
 
     def forward(self, goal: torch.Tensor, current: torch.Tensor) -> torch.Tensor:
         B, C, H, W = goal.shape
+        if H * W > GRAM_MAX_POSITIONS:
+            return F.leaky_relu(self.by_shifts(goal, current), self.negative_slope)
         gram = goal.flatten(2).transpose(1, 2) @ current.flatten(2) / C   # [B, H*W, H*W]
         gram = F.pad(gram, (0, 1))                                        # [B, H*W, H*W + 1]
         index = displacement_index(H, W, self.radius, self.stride, gram.device)
         out = gram.gather(2, index.expand(B, -1, -1))                     # [B, H*W, D*D]
         out = out.transpose(1, 2).reshape(B, -1, H, W)                    # [B, D*D, H, W]
         return F.leaky_relu(out, self.negative_slope)
+
+    def by_shifts(self, goal: torch.Tensor, current: torch.Tensor) -> torch.Tensor:
+        """The correlation before its activation, one displacement at a time: [B, D*D, H, W]."""
+        _, _, H, W = goal.shape
+        reach = self.radius * self.stride
+        padded = F.pad(current, (reach, reach, reach, reach))             # b zero outside
+        steps = range(0, 2 * reach + 1, self.stride)                       # j, then i: -R..R
+        return torch.stack([(goal * padded[:, :, y:y + H, x:x + W]).mean(1) for y in steps for x in steps], 1)

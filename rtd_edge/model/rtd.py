@@ -36,6 +36,8 @@ class SegmentationHead(nn.Module):
 class RTDNet(nn.Module):
     def __init__(self, cfg: RTDConfig = RTDConfig()):
         super().__init__()
+        if cfg.architecture != "rtd":
+            raise ValueError(f"a {cfg.architecture} config is no RTDNet's (rtd_edge.model.build_network)")
         self.cfg = cfg
         self.encoder_goal = SerialEncoder(cfg)
         self.encoder_current = SerialEncoder(cfg)

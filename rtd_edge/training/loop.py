@@ -20,7 +20,7 @@ from rtd_edge.errors import InputError, first_line
 from rtd_edge.fileio import make_output_folder, one_writer
 from rtd_edge.losses import distillation_loss, rtd_loss
 from rtd_edge.metrics import Metrics
-from rtd_edge.model import RTDNet
+from rtd_edge.model import Network, build_network
 from rtd_edge.recipes import lr_factor
 from rtd_edge.training.batches import Batches, make_batches
 from rtd_edge.training.hardware import Distributed, autocast, device_for, use_bf16
@@ -30,14 +30,14 @@ from rtd_edge.training.run_state import (finite_weights, fresh_progress, not_fin
 from rtd_edge.training.settings import TrainSettings
 
 
-def build_model(s: TrainSettings) -> RTDNet:
+def build_model(s: TrainSettings) -> Network:
     """The network a run trains: the variant at the run's size, with the recipe's dropout, from
     ``s.init`` if given. The size goes into the config, so the checkpoint exports and runs at it."""
     try:
         cfg = RTDConfig.for_variant(s.variant, drop_rate=s.drop_rate, input_size=(s.size, s.size))
     except ValueError as err:
         raise InputError(f"--size {s.size}: {first_line(err)}") from None
-    model = RTDNet(cfg)
+    model = build_network(cfg)
     if s.init is not None:
         start = load_model(s.init)
         ours, theirs = model.cfg.to_dict(), start.cfg.to_dict()
@@ -111,7 +111,7 @@ class Run:
     bf16: bool
     data: Path
     out: Path
-    model: RTDNet
+    model: Network
     net: torch.nn.Module    # the model, or its DistributedDataParallel wrapper, which training steps go through
     optimizer: torch.optim.Optimizer
     scheduler: torch.optim.lr_scheduler.LambdaLR
