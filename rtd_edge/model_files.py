@@ -46,7 +46,7 @@ _VARINT, _FIXED64, _LENGTH_DELIMITED, _FIXED32 = 0, 1, 2, 5
 # --model and open_detector takes these names; DEFAULT_MODEL_NAME is what runs without one
 # (README: "Models").
 BUNDLED_MODELS = {"small": "models/small", "paper": "models/default"}
-DEFAULT_MODEL_NAME = "paper"
+DEFAULT_MODEL_NAME = "small"
 
 
 def bundled_model_path(name: str, suffix: str = ".onnx") -> Path:

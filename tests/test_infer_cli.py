@@ -128,7 +128,7 @@ def test_without_a_bundled_model_asks_for_one(cli, pair, monkeypatch):
 def test_the_bundled_model_is_used_without_model(cli, pair, tiny_model, tmp_path, monkeypatch):
     package = tmp_path / "package"
     (package / "models").mkdir(parents=True)
-    (package / "models" / "default.onnx").write_bytes(tiny_model.read_bytes())
+    (package / "models" / "small.onnx").write_bytes(tiny_model.read_bytes())   # the default
     monkeypatch.setattr(model_files.resources, "files", lambda name: package if name == "rtd_edge" else None)
     code, out, err = cli(*pair)
     assert code == 0, err

@@ -39,10 +39,10 @@ def test_base_install_from_the_wheel_runs_the_bundled_model(tmp_path):
     assert done.returncode == 0, done.stderr
     written = cv2.imread(str(mask), cv2.IMREAD_UNCHANGED)
     assert written.ndim == 2 and set(written.ravel().tolist()) <= {0, 255}
-    assert "on onnxruntime int8; saved to" in done.stdout   # no OpenVINO in the base install
-    small = subprocess.run([str(env_dir / "bin" / "rtd-edge"), "infer", str(examples[0][0]), str(examples[1][0]),
-                            "--model", "small"], capture_output=True, text=True, timeout=300, cwd=tmp_path)
-    assert small.returncode == 0 and "on onnxruntime float32" in small.stdout, small.stderr   # the edge model by name
+    assert "on onnxruntime float32; saved to" in done.stdout   # the default, small; no OpenVINO in the base install
+    paper = subprocess.run([str(env_dir / "bin" / "rtd-edge"), "infer", str(examples[0][0]), str(examples[1][0]),
+                            "--model", "paper"], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert paper.returncode == 0 and "on onnxruntime int8" in paper.stdout, paper.stderr   # the paper's, by name
     # goal caching on the bundled model, torch-free: the goal encoded once, then the current lane alone
     script = ("from rtd_edge.runtime import open_detector; import sys; d = open_detector(backend='onnxruntime'); "
               "f = d.encode_goal(sys.argv[1]); r = d.detect(f, sys.argv[2]); print(r.ran_on, r.mask.shape)")
