@@ -183,8 +183,10 @@ def test_infer_and_info_say_what_ran(bundle, scene, tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["auto_backend"] == runs_on
 
 
-def test_size_table_exports_each_size_once_and_measures_both(bundle, toy_dataset, tmp_path, capsys):
+def test_size_table_exports_each_size_once_and_measures_both(bundle, toy_dataset, tmp_path, capsys, monkeypatch):
     from rtd_edge.benchmarks import sizes
+
+    monkeypatch.setenv("RTD_EDGE_AUTO", "rule")   # auto's measurement is test_backends'; here it would time 4 graphs
 
     checkpoint = bundle[0].parent.parent / "tiny.pt"
     # float graphs: the bundle layout's int8 calibration is the bundle fixture's to test
@@ -201,7 +203,7 @@ def test_size_table_exports_each_size_once_and_measures_both(bundle, toy_dataset
     info = open_detector(exported, backend="onnxruntime").info
     assert info.input_size == (96, 96) and info.precision == "float32"
     stamp = exported.stat().st_mtime_ns
-    assert sizes.main([*args[:7], "--layout", "float", "--measure", "accuracy"]) == 0   # the exports are reused
+    assert sizes.main([*args[:5], "96", "--layout", "float", "--measure", "accuracy"]) == 0   # the export is reused
     assert exported.stat().st_mtime_ns == stamp
 
 

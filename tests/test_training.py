@@ -44,15 +44,27 @@ def test_resume_continues_exactly(toy_dataset, tmp_path):
     assert [r["train_loss"] for r in a["progress"]["history"]] == [r["train_loss"] for r in b["progress"]["history"]]
 
 
-def test_a_state_from_before_a_config_field_was_added_resumes(toy_dataset, tmp_path):
-    """A field added since (head_stride) is the default for a state that lacks it."""
-    out = tmp_path / "run"
-    assert train(toy_dataset, out, "--epochs", "1") == 0
-    state = torch.load(out / "state.pt", weights_only=True)
-    del state["config"]["head_stride"]
-    torch.save(state, out / "state.pt")
-    assert train(toy_dataset, out, "--epochs", "2", "--resume") == 0
-    assert torch.load(out / "state.pt", weights_only=True)["epoch"] == 2
+def test_a_state_from_before_a_config_field_was_added_resumes(tmp_path):
+    """A field added since (head_stride) is read as its default from a state that lacks it; another value is not."""
+    import dataclasses
+
+    from conftest import tiny
+    from rtd_edge.errors import InputError
+    from rtd_edge.model import RTDNet
+    from rtd_edge.training.run_state import fresh_progress, read_state, restore_state, save_state
+    from rtd_edge.training.settings import TrainSettings
+
+    model = RTDNet(tiny("paper"))
+    optimizer = torch.optim.Adam(model.parameters())
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: 1.0)
+    path = tmp_path / "state.pt"
+    save_state(path, model, optimizer, scheduler, 1, fresh_progress(), TrainSettings(data="d", out="o"))
+    state = read_state(path)
+    del state["config"]["head_stride"]   # as written before the field existed
+    assert restore_state(state, path, model, optimizer, scheduler)[0] == 1
+    other = RTDNet(dataclasses.replace(tiny("paper"), head_stride=4))
+    with pytest.raises(InputError, match="another variant or config"):
+        restore_state(state, path, other, optimizer, scheduler)
 
 
 def test_resume_from_a_mid_epoch_stop_continues_exactly(toy_dataset, tmp_path):
