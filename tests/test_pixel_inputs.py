@@ -33,8 +33,8 @@ def as_exported(backend: str, path):
     return lambda feeds: {port.get_any_name(): value for port, value in request.infer(feeds).items()}
 
 
-@pytest.mark.parametrize("backend", ["onnxruntime", "openvino"])
-@pytest.mark.parametrize("name", ["small", "paper"])
+# ONNX Runtime normalizes in numpy for every model alike: one model shows it; OpenVINO's graphs differ by model
+@pytest.mark.parametrize("name, backend", [("small", "onnxruntime"), ("small", "openvino"), ("paper", "openvino")])
 def test_bundled_logits_are_those_of_the_graphs_as_exported(name, backend):
     path = bundled_models()[name]
     goal_path, detect_path = contract.goal_cache_paths(path)
