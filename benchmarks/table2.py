@@ -1,15 +1,16 @@
 """The paper's Table 2 on our data: CSCDNet and the paper's network with its three ablations, trained alike.
 
     python -m rtd_edge.benchmarks.table2 run   --data DATA --work DIR [--networks ...] [--seeds 1 2] [--jobs 2]
-    python -m rtd_edge.benchmarks.table2 table --data DATA --work DIR [-o benchmarks/table2.md]
+    python -m rtd_edge.benchmarks.table2 table --data DATA --work DIR [--latency] [-o benchmarks/table2.md]
 
 ``run`` trains every network x seed that is not done yet under one recipe and budget (``RECIPE``: the
 cpu recipe at 128x128, the same first train samples, the same schedule, samples seen and selection by
 validation mIoU), resuming a run that was stopped, then evaluates its best checkpoint on the test split
 (``rtd-edge eval``: masks at the split's 256x256, the network at the size it was trained at). ``--jobs``
 runs go side by side, one thread each. ``table`` writes the markdown table: mean +- std over seeds of
-test F1 and mIoU, the paper's figures beside them, parameters, multiply-adds, the runtime's latency
-(exported to ONNX, ``--backend auto``, 2 threads) and the compute each run took. Every run's folder
+test F1 and mIoU, the paper's figures beside them, parameters, multiply-adds, with ``--latency`` the
+runtime's latency (exported to ONNX, ``--backend auto``, 2 threads: run it on quiet cores) and the compute
+each run took. Every run's folder
 holds its log and its ``test.json``; the commands are printed as they start.
 """
 
@@ -31,9 +32,10 @@ PAPER = {"pixel difference": (34.1, None, 1.8, None), "cscdnet": (76.8, 2.5, 42.
          "paper": (80.3, 0.2, 48.6, 0.5)}
 ROWS = {"cscdnet": "CSCDNet", "resblock": "(i) Res blocks, CA", "no-ca": "(ii) serial blocks, no CA",
         "ca-sa": "(iii) serial blocks, CA + SA", "paper": "(iv) serial blocks, CA (the paper's network)"}
-# One recipe and budget for all: 2 epochs over the first 2,000 train samples (4,000 seen), batch 16.
-RECIPE = ["--recipe", "cpu", "--size", "128", "--max-train-samples", "2000", "--epochs", "2",
-          "--warmup-steps", "25", "--max-val-samples", "300", "--no-bf16", "--workers", "0",
+# One recipe and budget for all: 2 epochs over the first 6,000 train samples (12,000 seen), batch 16. Half
+# of it (4,000 seen) left (i) below pixel difference (test mIoU 9.3 against 13.6, one seed): too few to rank.
+RECIPE = ["--recipe", "cpu", "--size", "128", "--max-train-samples", "6000", "--epochs", "2",
+          "--warmup-steps", "50", "--max-val-samples", "300", "--no-bf16", "--workers", "0",
           "--checkpoint-minutes", "5"]
 
 
@@ -96,7 +98,7 @@ def _paper(figures: tuple) -> str:
     return " / ".join(f"{v:.1f}" + (f" +- {s:.1f}" if s is not None else "") for v, s in ((f1, f1_std), (miou, miou_std)))
 
 
-def table(data: Path, work: Path, networks: tuple[str, ...], seeds: list[int]) -> str:
+def table(work: Path, networks: tuple[str, ...], seeds: list[int], latency: bool) -> str:
     import torch
 
     from rtd_edge.checkpoint import load_model
@@ -118,7 +120,8 @@ def table(data: Path, work: Path, networks: tuple[str, ...], seeds: list[int]) -
         hours = [json.loads((r / "log.jsonl").read_text().splitlines()[-1])["cpu_s"] / 3600 for r in runs]
         rows.append(f"| {ROWS[network]} | {_mean_std([x['model']['f1'] for x in reports])} | "
                     f"{_mean_std([x['model']['miou'] for x in reports])} | {len(runs)} | {_paper(PAPER[network])} | "
-                    f"{count_parameters(model) / 1e6:.1f} M | {macs:.2f} G | {latency_ms(runs[0], work):.1f} ms | "
+                    f"{count_parameters(model) / 1e6:.1f} M | {macs:.2f} G | "
+                    f"{f'{latency_ms(runs[0], work):.1f} ms' if latency else '-'} | "
                     f"{statistics.mean(hours):.2f} |")
     if pixel:
         rows.insert(0, f"| pixel difference (threshold {pixel['threshold']}, from the valid split) | "
@@ -134,6 +137,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--networks", nargs="+", choices=NETWORKS, default=list(NETWORKS))
     parser.add_argument("--seeds", nargs="+", type=int, default=[1, 2])
     parser.add_argument("--jobs", type=int, default=2, help="runs side by side, one thread each")
+    parser.add_argument("--latency", action="store_true", help="table: export and time each network (quiet cores)")
     parser.add_argument("-o", "--output", type=Path, help="write the table here (default: print it)")
     args = parser.parse_args(argv)
     args.work.mkdir(parents=True, exist_ok=True)
@@ -143,7 +147,7 @@ def main(argv: list[str] | None = None) -> None:
             for done in [pool.submit(train_and_evaluate, args.data, args.work, n, s, 1) for n, s in todo]:
                 done.result()
         return
-    text = table(args.data, args.work, tuple(args.networks), args.seeds)
+    text = table(args.work, tuple(args.networks), args.seeds, args.latency)
     if args.output:
         args.output.write_text(text + "\n")
     print(text)
