@@ -25,8 +25,11 @@ from pathlib import Path
 import numpy as np
 
 FORMAT = "rtd-edge-auto/1"
-RUNS = 7          # timed runs per candidate and path, after WARMUP
-WARMUP = 2
+# 7 runs in blocks of 2-3 chose ONNX Runtime for the small model where OpenVINO was 1.28x faster in the
+# same bench run (benchmarks/results.md): the first call of a block paid for the other backend's. More
+# runs, in blocks that start with an untimed call, cost the paper model a few seconds once per CPU and model.
+RUNS = 15         # timed runs per candidate and path, after WARMUP
+WARMUP = 3
 ROUNDS = 3        # the runs in blocks taken in turn (runtime/timing.py), as rtd-edge bench does
 
 

@@ -37,9 +37,11 @@ def time_interleaved(fns: list[Callable[[], object]], runs: int, warmup: int = 3
 
     On a shared machine a burst of load then slows one block of each configuration at most,
     not all of one configuration's runs, so medians measured side by side stay comparable.
-    Each block is consecutive calls of one configuration: backends that keep their threads
-    spinning after a call (OpenMP, onnxruntime) disturb only the first call of the next block.
-    ``after_call`` runs after each call, outside the timed span (a progress bar's update).
+    Each block is consecutive calls of one configuration, after one untimed call: the previous
+    block's backend may keep its threads spinning after its calls (OpenMP, onnxruntime) and has
+    pushed this one's weights out of the caches, which a robot running one model never pays.
+    ``after_call`` runs after each timed call and warm-up, outside the timed span (a progress bar's
+    update).
     """
     for fn in fns:
         for _ in range(warmup):
@@ -50,6 +52,7 @@ def time_interleaved(fns: list[Callable[[], object]], runs: int, warmup: int = 3
     times: list[list[float]] = [[] for _ in fns]
     for size in blocks:
         for fn, samples in zip(fns, times):
+            fn()   # the block's untimed first call (see above)
             for _ in range(size):
                 start = time.perf_counter()
                 fn()

@@ -54,8 +54,8 @@ def test_configurations_are_timed_in_turns():
 
     calls = []
     stats = time_interleaved([lambda: calls.append("a"), lambda: calls.append("b")], runs=5, warmup=1, rounds=2)
-    # warm-up once each, then blocks of 3 and 2 runs, each configuration in turn
-    assert "".join(calls) == "ab" + "aaabbb" + "aabb"
+    # warm-up once each, then blocks of 3 and 2 timed runs after one untimed call, each configuration in turn
+    assert "".join(calls) == "ab" + "aaaabbbb" + "aaabbb"
     assert [s.runs for s in stats] == [5, 5] and all(s.p50_ms <= s.p99_ms for s in stats)
 
 
