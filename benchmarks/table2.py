@@ -1,7 +1,7 @@
 """The paper's Table 2 on our data: CSCDNet and the paper's network with its three ablations, trained alike.
 
     python -m rtd_edge.benchmarks.table2 run   --data DATA --work DIR [--networks ...] [--seeds 1 2] [--jobs 2]
-    python -m rtd_edge.benchmarks.table2 table --data DATA --work DIR [--latency] [-o benchmarks/table2.md]
+    python -m rtd_edge.benchmarks.table2 table --work DIR [--latency] [-o benchmarks/table2.md]
 
 ``run`` trains every network x seed that is not done yet under one recipe and budget (``RECIPE``: the
 cpu recipe at 128x128, the same first train samples, the same schedule, samples seen and selection by
@@ -132,7 +132,7 @@ def table(work: Path, networks: tuple[str, ...], seeds: list[int], latency: bool
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("step", choices=("run", "table"))
-    parser.add_argument("--data", type=Path, required=True)
+    parser.add_argument("--data", type=Path, help="run: the dataset folder")
     parser.add_argument("--work", type=Path, required=True, help="the run folders (outside the work tree)")
     parser.add_argument("--networks", nargs="+", choices=NETWORKS, default=list(NETWORKS))
     parser.add_argument("--seeds", nargs="+", type=int, default=[1, 2])
@@ -142,6 +142,8 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     args.work.mkdir(parents=True, exist_ok=True)
     if args.step == "run":
+        if args.data is None:
+            parser.error("run needs --data")
         todo = [(n, s) for s in args.seeds for n in args.networks]   # every network's first seed first
         with ThreadPoolExecutor(args.jobs) as pool:
             for done in [pool.submit(train_and_evaluate, args.data, args.work, n, s, 1) for n, s in todo]:
