@@ -36,18 +36,18 @@ class ResidualBlock(nn.Module):
     """The authors' ResBL: conv3x3-BN-ReLU, conv3x3(-upsample)-BN, plus a shortcut, then ReLU.
 
     ``skip_in`` channels join the input of the first conv, ``skip_mid`` those of the second (both
-    lanes' maps of the scale); ``upscale`` 2 doubles the output's side, the shortcut's too.
+    lanes' maps of the scale); ``upsample`` doubles the output's side, the shortcut's too.
     """
 
-    def __init__(self, cin: int, mid: int, cout: int, stride: int = 1, upscale: int = 1,
+    def __init__(self, cin: int, mid: int, cout: int, stride: int = 1, upsample: bool = False,
                  skip_in: int = 0, skip_mid: int = 0):
         super().__init__()
         self.conv1, self.bn1 = conv_bn(cin + skip_in, mid, 3, stride)
         self.conv2, self.bn2 = conv_bn(mid + skip_mid, cout, 3)
-        self.upscale = upscale
+        self.upsample = upsample
         # a 1x1 conv (-upsample)-BN shortcut where the block changes the channels or the side
         self.shortcut_conv = self.shortcut_norm = None
-        if cin != cout or stride > 1 or upscale > 1:
+        if cin != cout or stride > 1 or upsample:
             self.shortcut_conv = nn.Conv2d(cin, cout, 1, stride, bias=False)
             self.shortcut_norm = nn.BatchNorm2d(cout)
 
@@ -55,11 +55,11 @@ class ResidualBlock(nn.Module):
                 skip_mid: torch.Tensor | None = None) -> torch.Tensor:
         y = F.relu(self.bn1(self.conv1(x if skip_in is None else torch.cat([x, skip_in], 1))))
         y = self.conv2(y if skip_mid is None else torch.cat([y, skip_mid], 1))
-        y = self.bn2(upsample2(y) if self.upscale > 1 else y)
+        y = self.bn2(upsample2(y) if self.upsample else y)
         identity = x
         if self.shortcut_conv is not None:
             identity = self.shortcut_conv(x)
-            identity = self.shortcut_norm(upsample2(identity) if self.upscale > 1 else identity)
+            identity = self.shortcut_norm(upsample2(identity) if self.upsample else identity)
         return F.relu(y + identity)
 
 
@@ -97,11 +97,11 @@ class Decoder(nn.Module):
                                  nn.Conv2d(16 * w, 8 * w, 3, 1, 1))
         self.top_norm = nn.BatchNorm2d(8 * w)                                      # after the upsampling
         self.res5 = ResidualBlock(8 * w, 8 * w, 8 * w, skip_mid=16 * w)             # H/32, skip: f5
-        self.res5_up = ResidualBlock(8 * w, 8 * w, 4 * w, upscale=2)
+        self.res5_up = ResidualBlock(8 * w, 8 * w, 4 * w, upsample=True)
         self.res4 = ResidualBlock(4 * w, 4 * w, 4 * w, skip_mid=8 * w)              # H/16, skip: f4
-        self.res4_up = ResidualBlock(4 * w, 4 * w, 2 * w, upscale=2)
+        self.res4_up = ResidualBlock(4 * w, 4 * w, 2 * w, upsample=True)
         self.res3 = ResidualBlock(2 * w, 2 * w, 2 * w, skip_in=4 * w + corr)        # H/8, skip: f3 + corr
-        self.res3_up = ResidualBlock(2 * w, 2 * w, w, upscale=2)
+        self.res3_up = ResidualBlock(2 * w, 2 * w, w, upsample=True)
         self.res2 = ResidualBlock(w, w, w, skip_mid=2 * w)                          # H/4, skip: f2
         self.res2_out = ResidualBlock(w, w, w)
         self.fuse1 = nn.Conv2d(3 * w + corr, w, 7, 1, 3, bias=False)                # H/2: f1 + corr
