@@ -57,7 +57,8 @@ def main(argv: list[str] | None = None) -> None:
             raise SystemExit(f"{name}: the two pipelines disagree")
         calls += [lambda d=baseline: numpy_normalized_detect(d, goal, current), lambda d=ours: d.detect(goal, current)]
         labels.append(name)
-    print("| model (OpenVINO) | numpy normalizes, p50 | its graphs take the pixels, p50 | ratio |\n|---|---:|---:|---:|")
+    print("| model (OpenVINO) | numpy normalizes, p50 | its graphs take the pixels, p50 | ratio |")
+    print("|---|---:|---:|---:|")
     for _ in range(args.repeats):
         stats = time_interleaved(calls, args.runs, warmup=5, rounds=20)
         for label, before, after in zip(labels, stats[::2], stats[1::2]):

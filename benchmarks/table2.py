@@ -95,7 +95,8 @@ def _mean_std(values: list[float]) -> str:
 
 def _paper(figures: tuple) -> str:
     f1, f1_std, miou, miou_std = figures
-    return " / ".join(f"{v:.1f}" + (f" +- {s:.1f}" if s is not None else "") for v, s in ((f1, f1_std), (miou, miou_std)))
+    return " / ".join(f"{v:.1f}" + (f" +- {s:.1f}" if s is not None else "")
+                      for v, s in ((f1, f1_std), (miou, miou_std)))
 
 
 def table(work: Path, networks: tuple[str, ...], seeds: list[int], latency: bool) -> str:
@@ -105,7 +106,8 @@ def table(work: Path, networks: tuple[str, ...], seeds: list[int], latency: bool
     from rtd_edge.complexity import count_macs, count_parameters
 
     head = ("| network | test F1 | test mIoU | seeds | the paper's F1 / mIoU | parameters | multiply-adds "
-            "(128x128) | latency (auto, 2 threads) | compute per run (CPU hours) |\n|---|---:|---:|---:|---|---:|---:|---:|---:|")
+            "(128x128) | latency (auto, 2 threads) | compute per run (CPU hours) |\n"
+            "|---|---:|---:|---:|---|---:|---:|---:|---:|")
     rows, pixel = [], None
     for network in networks:
         runs = [r for r in (run_folder(work, network, s) for s in seeds) if (r / "test.json").is_file()]
@@ -125,7 +127,8 @@ def table(work: Path, networks: tuple[str, ...], seeds: list[int], latency: bool
                     f"{statistics.mean(hours):.2f} |")
     if pixel:
         rows.insert(0, f"| pixel difference (threshold {pixel['threshold']}, from the valid split) | "
-                       f"{pixel['f1']:.1f} | {pixel['miou']:.1f} | - | {_paper(PAPER['pixel difference'])} | - | - | - | - |")
+                       f"{pixel['f1']:.1f} | {pixel['miou']:.1f} | - | {_paper(PAPER['pixel difference'])} | "
+                       "- | - | - | - |")
     return "\n".join([head, *rows])
 
 

@@ -26,7 +26,7 @@ class DetectionResult:
     mask: np.ndarray  # bool, H x W of the current image: True where something was moved
     probability: np.ndarray  # float32 change probability at the model's resolution (e.g. 256 x 256)
     regions: list[Region]  # connected regions of the mask, largest first
-    timings: dict[str, float] = field(default_factory=dict)  # milliseconds: preprocess (read, resize), inference, postprocess
+    timings: dict[str, float] = field(default_factory=dict)  # ms: preprocess (read, resize), inference, postprocess
     ran_on: str = ""  # the backend and the precision that computed it, e.g. "openvino bfloat16"
 
     @property
