@@ -21,6 +21,7 @@ from torch import nn
 
 from rtd_edge.config import RTDConfig
 from rtd_edge.model.correlation import Correlation
+from rtd_edge.model.decoder import upsample   # bilinear, align_corners=True, as the authors' nn.Upsample
 from rtd_edge.model.rtd import init_weights
 
 
@@ -28,26 +29,22 @@ def conv_bn(cin: int, cout: int, kernel: int, stride: int = 1, bias: bool = Fals
     return [nn.Conv2d(cin, cout, kernel, stride, kernel // 2, bias=bias), nn.BatchNorm2d(cout)]
 
 
-def upsample2(x: torch.Tensor) -> torch.Tensor:
-    return F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=True)
-
-
 class ResidualBlock(nn.Module):
     """The authors' ResBL: conv3x3-BN-ReLU, conv3x3(-upsample)-BN, plus a shortcut, then ReLU.
 
     ``skip_in`` channels join the input of the first conv, ``skip_mid`` those of the second (both
-    lanes' maps of the scale); ``upsample`` doubles the output's side, the shortcut's too.
+    lanes' maps of the scale); ``doubles``: the output's side twice the input's, the shortcut's too.
     """
 
-    def __init__(self, cin: int, mid: int, cout: int, stride: int = 1, upsample: bool = False,
+    def __init__(self, cin: int, mid: int, cout: int, stride: int = 1, doubles: bool = False,
                  skip_in: int = 0, skip_mid: int = 0):
         super().__init__()
         self.conv1, self.bn1 = conv_bn(cin + skip_in, mid, 3, stride)
         self.conv2, self.bn2 = conv_bn(mid + skip_mid, cout, 3)
-        self.upsample = upsample
+        self.factor = 2 if doubles else 1   # of the side, after the second conv and the shortcut's
         # a 1x1 conv (-upsample)-BN shortcut where the block changes the channels or the side
         self.shortcut_conv = self.shortcut_norm = None
-        if cin != cout or stride > 1 or upsample:
+        if cin != cout or stride > 1 or doubles:
             self.shortcut_conv = nn.Conv2d(cin, cout, 1, stride, bias=False)
             self.shortcut_norm = nn.BatchNorm2d(cout)
 
@@ -55,11 +52,11 @@ class ResidualBlock(nn.Module):
                 skip_mid: torch.Tensor | None = None) -> torch.Tensor:
         y = F.relu(self.bn1(self.conv1(x if skip_in is None else torch.cat([x, skip_in], 1))))
         y = self.conv2(y if skip_mid is None else torch.cat([y, skip_mid], 1))
-        y = self.bn2(upsample2(y) if self.upsample else y)
+        y = self.bn2(upsample(y, self.factor))
         identity = x
         if self.shortcut_conv is not None:
             identity = self.shortcut_conv(x)
-            identity = self.shortcut_norm(upsample2(identity) if self.upsample else identity)
+            identity = self.shortcut_norm(upsample(identity, self.factor))
         return F.relu(y + identity)
 
 
@@ -97,11 +94,11 @@ class Decoder(nn.Module):
                                  nn.Conv2d(16 * w, 8 * w, 3, 1, 1))
         self.top_norm = nn.BatchNorm2d(8 * w)                                      # after the upsampling
         self.res5 = ResidualBlock(8 * w, 8 * w, 8 * w, skip_mid=16 * w)             # H/32, skip: f5
-        self.res5_up = ResidualBlock(8 * w, 8 * w, 4 * w, upsample=True)
+        self.res5_up = ResidualBlock(8 * w, 8 * w, 4 * w, doubles=True)
         self.res4 = ResidualBlock(4 * w, 4 * w, 4 * w, skip_mid=8 * w)              # H/16, skip: f4
-        self.res4_up = ResidualBlock(4 * w, 4 * w, 2 * w, upsample=True)
+        self.res4_up = ResidualBlock(4 * w, 4 * w, 2 * w, doubles=True)
         self.res3 = ResidualBlock(2 * w, 2 * w, 2 * w, skip_in=4 * w + corr)        # H/8, skip: f3 + corr
-        self.res3_up = ResidualBlock(2 * w, 2 * w, w, upsample=True)
+        self.res3_up = ResidualBlock(2 * w, 2 * w, w, doubles=True)
         self.res2 = ResidualBlock(w, w, w, skip_mid=2 * w)                          # H/4, skip: f2
         self.res2_out = ResidualBlock(w, w, w)
         self.fuse1 = nn.Conv2d(3 * w + corr, w, 7, 1, 3, bias=False)                # H/2: f1 + corr
@@ -110,15 +107,15 @@ class Decoder(nn.Module):
 
     def forward(self, goal: list[torch.Tensor], current: list[torch.Tensor]) -> torch.Tensor:
         both = [torch.cat([g, c], 1) for g, c in zip(goal, current)]
-        x = F.relu(self.top_norm(upsample2(self.top(both[5]))))                  # [B, 8w, H/32]
+        x = F.relu(self.top_norm(upsample(self.top(both[5]), 2)))                  # [B, 8w, H/32]
         x = self.res5_up(self.res5(x, skip_mid=both[4]))                          # [B, 4w, H/16]
         x = self.res4_up(self.res4(x, skip_mid=both[3]))                          # [B, 2w, H/8]
         corr3 = self.correlation(goal[2], current[2])                             # [B, 441, H/8]
         x = self.res3_up(self.res3(x, skip_in=torch.cat([both[2], corr3], 1)))    # [B, w, H/4]
-        x = upsample2(self.res2_out(self.res2(x, skip_mid=both[1])))              # [B, w, H/2]
+        x = upsample(self.res2_out(self.res2(x, skip_mid=both[1])), 2)              # [B, w, H/2]
         corr1 = self.correlation(goal[0], current[0])                             # [B, 441, H/2]
         x = self.fuse1(torch.cat([x, both[0], corr1], 1))
-        return self.classifier(F.relu(self.fuse1_norm(upsample2(x))))            # [B, 2, H, W]
+        return self.classifier(F.relu(self.fuse1_norm(upsample(x, 2))))            # [B, 2, H, W]
 
 
 class CSCDNet(nn.Module):

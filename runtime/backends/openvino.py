@@ -129,15 +129,17 @@ def _read(core, path: Path, verified: bool = True):
     return model, {key: str(value.astype(str)) for key, value in framework.items()}
 
 
-def _chains_its_goal_cache(path: Path) -> bool:
-    """Whether ``path`` is an int8 pair graph with its goal-caching graphs beside it: OpenVINO then runs
-    those two, chained, in float (its bfloat16 mode cannot compile the int8 graph)."""
+def _chained_interface(path: Path):
+    """(metadata, inputs, outputs) of ``path`` where it is an int8 pair graph with its goal-caching graphs
+    beside it: OpenVINO then runs those two, chained, in float (its bfloat16 mode cannot compile the int8
+    graph). None for any other file."""
     try:
-        metadata = onnx_interface(path)[0]
+        interface = onnx_interface(path)
     except (OSError, ValueError):   # no ONNX file: _read says what it is
-        return False
-    return (metadata.get(contract.PREFIX + "precision") == "int8"
-            and all(p.is_file() for p in contract.goal_cache_paths(path)))
+        return None
+    chained = (interface[0].get(contract.PREFIX + "precision") == "int8"
+               and all(p.is_file() for p in contract.goal_cache_paths(path)))
+    return interface if chained else None
 
 
 def open_model(path: Path, threads: int | None, precision: str = "float32") -> Detector:
@@ -145,10 +147,11 @@ def open_model(path: Path, threads: int | None, precision: str = "float32") -> D
     (options as ``runtime.backends.choose`` checked them)."""
     path = check_model_file(path)
     core = shared_core()
-    chained = _chains_its_goal_cache(path)
+    interface = _chained_interface(path)
+    chained = interface is not None
     if chained:   # only its contract is read: its weights (made at load from its siblings') would go unused
-        verify_model(path)
-        metadata, inputs, outputs = onnx_interface(path)
+        verify_model(path)   # before its metadata is trusted
+        metadata, inputs, outputs = interface
         check_sources(path, metadata)   # the siblings it was made with, as if it were completed
         info = read_model_info(str(path), metadata, inputs, outputs)
     else:
