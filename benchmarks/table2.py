@@ -1,17 +1,19 @@
 """The paper's Table 2 on our data: CSCDNet and the paper's network with its three ablations, trained alike.
 
     python -m rtd_edge.benchmarks.table2 run   --data DATA --work DIR [--networks ...] [--seeds 1 2] [--jobs 2]
-    python -m rtd_edge.benchmarks.table2 table --work DIR [--latency] [-o benchmarks/table2.md]
+    python -m rtd_edge.benchmarks.table2 table [--latency] [-o benchmarks/table2.md]
 
-``run`` trains every network x seed that is not done yet under one recipe and budget (``RECIPE``: the
+``run`` trains every network x seed that has no record yet under one recipe and budget (``RECIPE``: the
 cpu recipe at 128x128, the same first train samples, the same schedule, samples seen and selection by
 validation mIoU), resuming a run that was stopped, then evaluates its best checkpoint on the test split
-(``rtd-edge eval``: masks at the split's 256x256, the network at the size it was trained at). ``--jobs``
-runs go side by side, one thread each. ``table`` writes the markdown table: mean +- std over seeds of
-test F1 and mIoU, the paper's figures beside them, parameters, multiply-adds, with ``--latency`` the
-runtime's latency (exported to ONNX, ``--backend auto``, 2 threads: run it on quiet cores) and the compute
-each run took. Every run's folder
-holds its log and its ``test.json``; the commands are printed as they start.
+(``rtd-edge eval``: masks at the split's 256x256, the network at the size it was trained at) and writes the
+run's record (``RECORDS``: test and validation figures, compute, CPU, data identity, the commands). The
+records are committed: a finished run outlives the machine it ran on, its run folder (log, checkpoints)
+does not have to. ``--jobs`` runs go side by side, one thread each. ``table`` writes the markdown table
+from the records: mean +- std over seeds of test F1 and mIoU, the paper's figures beside them, parameters
+and multiply-adds of each network, with ``--latency`` the runtime's latency (each network exported to
+ONNX, ``--backend auto``, 2 threads: run it on quiet cores; the weights do not change it, so a freshly
+initialised network is timed) and the compute each run took.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import statistics
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
+from datetime import date
 from pathlib import Path
 
 NETWORKS = ("cscdnet", "resblock", "no-ca", "ca-sa", "paper")   # the paper's row order
@@ -34,9 +37,11 @@ ROWS = {"cscdnet": "CSCDNet", "resblock": "(i) Res blocks, CA", "no-ca": "(ii) s
         "ca-sa": "(iii) serial blocks, CA + SA", "paper": "(iv) serial blocks, CA (the paper's network)"}
 # One recipe and budget for all: 2 epochs over the first 6,000 train samples (12,000 seen), batch 16. Half
 # of it (4,000 seen) left (i) below pixel difference (test mIoU 9.3 against 13.6, one seed): too few to rank.
-RECIPE = ["--recipe", "cpu", "--size", "128", "--max-train-samples", "6000", "--epochs", "2",
+SIZE = 128
+RECIPE = ["--recipe", "cpu", "--size", str(SIZE), "--max-train-samples", "6000", "--epochs", "2",
           "--warmup-steps", "50", "--max-val-samples", "300", "--no-bf16", "--workers", "0",
           "--checkpoint-minutes", "5"]
+RECORDS = Path(__file__).resolve().parent / "table2_runs"   # one JSON per finished run, committed
 
 
 def rtd_edge(*args: str) -> list[str]:
@@ -47,17 +52,49 @@ def run_folder(work: Path, network: str, seed: int) -> Path:
     return work / f"{network}-s{seed}"
 
 
-def train_and_evaluate(data: Path, work: Path, network: str, seed: int, threads: int) -> None:
+def record_path(records: Path, network: str, seed: int) -> Path:
+    return records / f"{network}-s{seed}.json"
+
+
+def train_and_evaluate(data: Path, work: Path, records: Path, network: str, seed: int, threads: int) -> None:
+    if record_path(records, network, seed).is_file():
+        return
     out = run_folder(work, network, seed)
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
     if not (out / "test.json").is_file():
         if not _trained(out):
-            command = rtd_edge("train", "--data", str(data), "--variant", network, "--seed", str(seed),
-                               *RECIPE, "--out", str(out), *(["--resume"] if (out / "state.pt").is_file() else []))
-            _run(command, out.with_suffix(".log"), env)
-        _run(rtd_edge("eval", "--model", str(out / "best.pt"), "--data", str(data), "--split", "test",
-                      "--backend", "torch", "--threads", str(threads), "--json", str(out / "test.json")),
-             out.with_suffix(".log"), env)
+            resume = ["--resume"] if (out / "state.pt").is_file() else []
+            _run(rtd_edge(*train_args(data, out, network, seed), *resume), out.with_suffix(".log"), env)
+        _run(rtd_edge(*eval_args(data, out, threads)), out.with_suffix(".log"), env)
+    write_record(record_path(records, network, seed), data, out, network, seed)
+
+
+def train_args(data, out, network: str, seed: int) -> list[str]:
+    return ["train", "--data", str(data), "--variant", network, "--seed", str(seed), *RECIPE, "--out", str(out)]
+
+
+def eval_args(data, out, threads) -> list[str]:
+    return ["eval", "--model", f"{out}/best.pt", "--data", str(data), "--split", "test", "--backend", "torch",
+            "--threads", str(threads), "--json", f"{out}/test.json"]
+
+
+def write_record(path: Path, data: Path, out: Path, network: str, seed: int) -> None:
+    """The run's figures and how to make them again, without this machine's paths (DATA, RUN stand for them)."""
+    from rtd_edge.fileio import write_bytes_atomic
+    from rtd_edge.runtime.cpu import cpu_features, cpu_model
+    from rtd_edge.training.reporting import dataset_identity
+
+    test = json.loads((out / "test.json").read_text())
+    history = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    record = {"network": network, "seed": seed, "date": date.today().isoformat(),
+              "test": {k: test["model"][k] for k in ("f1", "miou")}, "pixel_difference": test["pixel_difference"],
+              "valid_miou_best": max(row["val_miou"] for row in history),
+              "samples_seen": history[-1]["samples_seen"], "cpu_s": history[-1]["cpu_s"],
+              "cpu": cpu_model(), "cpu_features": cpu_features(), "data": dataset_identity(data),
+              "commands": [" ".join(["rtd-edge", *train_args("DATA", "RUN", network, seed)]),
+                           " ".join(["rtd-edge", *eval_args("DATA", "RUN", 1)])]}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_bytes_atomic(path, (json.dumps(record, indent=1) + "\n").encode())
 
 
 def _trained(out: Path) -> bool:
@@ -71,20 +108,24 @@ def _run(command: list[str], log: Path, env: dict) -> None:
         subprocess.run(command, stdout=f, stderr=subprocess.STDOUT, env=env, check=True)
 
 
-def latency_ms(run: Path, work: Path) -> float:
-    """End-to-end p50 of the run's network exported to ONNX, on --backend auto, 2 threads (cached in the run)."""
-    cached = run / "latency.json"
-    if not cached.is_file():
-        onnx = work / f"{run.name}.onnx"
-        if not onnx.is_file():
-            subprocess.run(rtd_edge("export", str(run / "best.pt"), "-o", str(onnx)), check=True)
-        report = work / f"{run.name}.bench.json"
-        subprocess.run(rtd_edge("bench", "--model", str(onnx), "--threads", "2", "--runs", "30", "--json",
-                                str(report)), check=True, stdout=subprocess.DEVNULL)
-        rows = json.loads(report.read_text())["results"]
-        auto = next(r for r in rows if r["default"] and not r["goal_cached"])
-        cached.write_text(json.dumps({"p50_ms": auto["p50_ms"], "ran_on": auto["name"]}))
-    return json.loads(cached.read_text())["p50_ms"]
+def network(name: str):
+    from rtd_edge.config import RTDConfig
+    from rtd_edge.model import build_network
+
+    return build_network(RTDConfig.for_variant(name, input_size=(SIZE, SIZE))).eval()
+
+
+def latency_ms(name: str, scratch: Path) -> float:
+    """End-to-end p50 of the network exported to ONNX, on --backend auto, 2 threads."""
+    from rtd_edge.checkpoint import save_checkpoint
+
+    save_checkpoint(scratch / f"{name}.pt", network(name))
+    subprocess.run(rtd_edge("export", str(scratch / f"{name}.pt"), "-o", str(scratch / f"{name}.onnx")), check=True,
+                   stdout=subprocess.DEVNULL)
+    subprocess.run(rtd_edge("bench", "--model", str(scratch / f"{name}.onnx"), "--threads", "2", "--runs", "30",
+                            "--json", str(scratch / f"{name}.json")), check=True, stdout=subprocess.DEVNULL)
+    rows = json.loads((scratch / f"{name}.json").read_text())["results"]
+    return next(r for r in rows if r["default"] and not r["goal_cached"])["p50_ms"]
 
 
 def _mean_std(values: list[float]) -> str:
@@ -99,32 +140,32 @@ def _paper(figures: tuple) -> str:
                       for v, s in ((f1, f1_std), (miou, miou_std)))
 
 
-def table(work: Path, networks: tuple[str, ...], seeds: list[int], latency: bool) -> str:
+def table(records: Path, networks: tuple[str, ...], seeds: list[int], latency: bool) -> str:
+    import tempfile
+
     import torch
 
-    from rtd_edge.checkpoint import load_model
     from rtd_edge.complexity import count_macs, count_parameters
 
-    head = ("| network | test F1 | test mIoU | seeds | the paper's F1 / mIoU | parameters | multiply-adds "
-            "(128x128) | latency (auto, 2 threads) | compute per run (CPU hours) |\n"
+    head = (f"| network | test F1 | test mIoU | seeds | the paper's F1 / mIoU | parameters | multiply-adds "
+            f"({SIZE}x{SIZE}) | latency (auto, 2 threads) | compute per run (CPU hours) |\n"
             "|---|---:|---:|---:|---|---:|---:|---:|---:|")
     rows, pixel = [], None
-    for network in networks:
-        runs = [r for r in (run_folder(work, network, s) for s in seeds) if (r / "test.json").is_file()]
-        if not runs:
-            rows.append(f"| {ROWS[network]} | not run yet | | 0 | {_paper(PAPER[network])} | | | | |")
-            continue
-        reports = [json.loads((r / "test.json").read_text()) for r in runs]
-        pixel = pixel or reports[0]["pixel_difference"]
-        model = load_model(runs[0] / "best.pt").eval()
-        with torch.no_grad():
-            macs = count_macs(model, (128, 128))["total"] / 1e9
-        hours = [json.loads((r / "log.jsonl").read_text().splitlines()[-1])["cpu_s"] / 3600 for r in runs]
-        rows.append(f"| {ROWS[network]} | {_mean_std([x['model']['f1'] for x in reports])} | "
-                    f"{_mean_std([x['model']['miou'] for x in reports])} | {len(runs)} | {_paper(PAPER[network])} | "
-                    f"{count_parameters(model) / 1e6:.1f} M | {macs:.2f} G | "
-                    f"{f'{latency_ms(runs[0], work):.1f} ms' if latency else '-'} | "
-                    f"{statistics.mean(hours):.2f} |")
+    with tempfile.TemporaryDirectory() as scratch:
+        for name in networks:
+            runs = [json.loads(p.read_text()) for p in (record_path(records, name, s) for s in seeds) if p.is_file()]
+            if not runs:
+                rows.append(f"| {ROWS[name]} | not run yet | | 0 | {_paper(PAPER[name])} | | | | |")
+                continue
+            pixel = pixel or runs[0]["pixel_difference"]
+            model = network(name)
+            with torch.no_grad():
+                macs = count_macs(model, (SIZE, SIZE))["total"] / 1e9
+            rows.append(f"| {ROWS[name]} | {_mean_std([r['test']['f1'] for r in runs])} | "
+                        f"{_mean_std([r['test']['miou'] for r in runs])} | {len(runs)} | {_paper(PAPER[name])} | "
+                        f"{count_parameters(model) / 1e6:.1f} M | {macs:.2f} G | "
+                        f"{f'{latency_ms(name, Path(scratch)):.1f} ms' if latency else '-'} | "
+                        f"{statistics.mean(r['cpu_s'] for r in runs) / 3600:.2f} |")
     if pixel:
         rows.insert(0, f"| pixel difference (threshold {pixel['threshold']}, from the valid split) | "
                        f"{pixel['f1']:.1f} | {pixel['miou']:.1f} | - | {_paper(PAPER['pixel difference'])} | "
@@ -136,23 +177,24 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("step", choices=("run", "table"))
     parser.add_argument("--data", type=Path, help="run: the dataset folder")
-    parser.add_argument("--work", type=Path, required=True, help="the run folders (outside the work tree)")
+    parser.add_argument("--work", type=Path, help="run: the run folders (outside the work tree)")
+    parser.add_argument("--records", type=Path, default=RECORDS, help="the runs' records (default: %(default)s)")
     parser.add_argument("--networks", nargs="+", choices=NETWORKS, default=list(NETWORKS))
     parser.add_argument("--seeds", nargs="+", type=int, default=[1, 2])
     parser.add_argument("--jobs", type=int, default=2, help="runs side by side, one thread each")
     parser.add_argument("--latency", action="store_true", help="table: export and time each network (quiet cores)")
     parser.add_argument("-o", "--output", type=Path, help="write the table here (default: print it)")
     args = parser.parse_args(argv)
-    args.work.mkdir(parents=True, exist_ok=True)
     if args.step == "run":
-        if args.data is None:
-            parser.error("run needs --data")
+        if args.data is None or args.work is None:
+            parser.error("run needs --data and --work")
+        args.work.mkdir(parents=True, exist_ok=True)
         todo = [(n, s) for s in args.seeds for n in args.networks]   # every network's first seed first
         with ThreadPoolExecutor(args.jobs) as pool:
-            for done in [pool.submit(train_and_evaluate, args.data, args.work, n, s, 1) for n, s in todo]:
+            for done in [pool.submit(train_and_evaluate, args.data, args.work, args.records, n, s, 1) for n, s in todo]:
                 done.result()
         return
-    text = table(args.work, tuple(args.networks), args.seeds, args.latency)
+    text = table(args.records, tuple(args.networks), args.seeds, args.latency)
     if args.output:
         args.output.write_text(text + "\n")
     print(text)

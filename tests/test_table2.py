@@ -1,30 +1,45 @@
-"""benchmarks/table2.py: the table from the runs' folders (mean +- std over seeds, the paper's figures beside)."""
+"""benchmarks/table2.py: each finished run's record, and the table from the records (mean +- std over seeds)."""
 
 import json
-import shutil
 
 from rtd_edge.benchmarks import table2
 
 
-def fake_run(work, network, seed, checkpoint, f1, miou):
-    run = table2.run_folder(work, network, seed)
-    run.mkdir(parents=True)
-    shutil.copy(checkpoint, run / "best.pt")
-    (run / "log.jsonl").write_text(json.dumps({"epoch": 2, "cpu_s": 3600.0 * seed}) + "\n")
-    (run / "test.json").write_text(json.dumps({
-        "model": {"f1": f1, "miou": miou},
+def fake_record(records, network, seed, f1, miou):
+    records.mkdir(exist_ok=True)
+    table2.record_path(records, network, seed).write_text(json.dumps({
+        "network": network, "seed": seed, "test": {"f1": f1, "miou": miou}, "cpu_s": 3600.0 * seed,
         "pixel_difference": {"f1": 55.5, "miou": 13.6, "threshold": 15, "threshold_from": "valid split"}}))
 
 
-def test_the_table_gives_mean_and_std_over_seeds_beside_the_papers(tiny_checkpoint, tmp_path):
+def test_the_table_gives_mean_and_std_over_seeds_beside_the_papers(tmp_path):
     for seed, (f1, miou) in ((1, (70.0, 30.0)), (2, (72.0, 34.0))):
-        fake_run(tmp_path, "paper", seed, tiny_checkpoint, f1, miou)
-    fake_run(tmp_path, "no-ca", 1, tiny_checkpoint, 60.0, 20.0)
+        fake_record(tmp_path, "paper", seed, f1, miou)
+    fake_record(tmp_path, "no-ca", 1, 60.0, 20.0)
     rows = {line.split(" | ")[0].lstrip("| "): line.split(" | ")
             for line in table2.table(tmp_path, table2.NETWORKS, [1, 2], latency=False).splitlines()[2:]}
     paper = rows["(iv) serial blocks, CA (the paper's network)"]
     assert paper[1:5] == ["71.0 +- 1.4", "32.0 +- 2.8", "2", "80.3 +- 0.2 / 48.6 +- 0.5"]
+    assert paper[5:7] == ["25.2 M", "1.52 G"]                         # the paper's network at 128x128
     assert paper[-1].rstrip(" |") == "1.50"                           # CPU hours, the mean over its runs
     assert rows["(ii) serial blocks, no CA"][1:4] == ["60.0 (1 seed)", "20.0 (1 seed)", "1"]
     assert rows["CSCDNet"][1] == "not run yet"
     assert rows["pixel difference (threshold 15, from the valid split)"][1:3] == ["55.5", "13.6"]
+
+
+def test_a_finished_run_leaves_a_record_without_this_machines_paths(tmp_path):
+    data, run = tmp_path / "my-data", tmp_path / "runs" / "paper-s3"
+    data.mkdir()
+    (data / "dataset.json").write_text(json.dumps({"generator_version": "1.1.0", "seed": 0, "counts": {"test": 9}}))
+    run.mkdir(parents=True)
+    (run / "log.jsonl").write_text("".join(json.dumps({"epoch": e, "val_miou": v, "samples_seen": 800 * e,
+                                                       "cpu_s": 100.0 * e}) + "\n" for e, v in ((1, 20.5), (2, 19.0))))
+    (run / "test.json").write_text(json.dumps({"model": {"f1": 66.0, "miou": 25.0, "precision": 1.0},
+                                               "pixel_difference": {"f1": 55.5, "miou": 13.6}}))
+    table2.write_record(tmp_path / "records" / "paper-s3.json", data, run, "paper", 3)
+    record = json.loads((tmp_path / "records" / "paper-s3.json").read_text())
+    assert record["test"] == {"f1": 66.0, "miou": 25.0}
+    assert (record["valid_miou_best"], record["samples_seen"], record["cpu_s"]) == (20.5, 1600, 200.0)
+    assert record["data"] == {"folder": "my-data", "generator_version": "1.1.0", "seed": 0, "counts": {"test": 9}}
+    assert record["commands"][0].startswith("rtd-edge train --data DATA --variant paper --seed 3 --recipe cpu")
+    assert str(tmp_path) not in json.dumps(record)
