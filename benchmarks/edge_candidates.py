@@ -72,7 +72,7 @@ def export_candidate(name: str, work: Path, log) -> tuple[Path, dict]:
     from rtd_edge.checkpoint import save_checkpoint
     from rtd_edge.complexity import count_macs, count_parameters
     from rtd_edge.export.onnx_export import export_onnx
-    from rtd_edge.model import RTDNet
+    from rtd_edge.network import RTDNet
 
     torch.manual_seed(0)
     cfg = candidate_config(name)

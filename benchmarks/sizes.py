@@ -35,10 +35,10 @@ def export_at(checkpoint: Path, data: Path, work: Path, size: int, layout: str, 
     it times ONNX Runtime in float32, not int8; OpenVINO and the accuracy on it are the same.
     """
     from rtd_edge import contract
-    from rtd_edge.inputs import sha256_of
+    from rtd_edge.input_files import sha256_of
     from rtd_edge.export.bundle import export_bundle
     from rtd_edge.export.onnx_export import export_onnx
-    from rtd_edge.model_files import onnx_interface
+    from rtd_edge.onnx_protobuf import onnx_interface
 
     path = work / layout / str(size) / "model.onnx"
     if all(p.is_file() for p in (path, *contract.goal_cache_paths(path))):
@@ -126,7 +126,7 @@ def main(argv=None) -> int:
         print(f"sizes: {message}", file=sys.stderr)
 
     from rtd_edge.errors import RTDError
-    from rtd_edge.fileio import write_text_atomic
+    from rtd_edge.output_files import write_text_atomic
 
     try:
         if not (args.data / "test").is_dir():

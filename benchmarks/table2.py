@@ -80,7 +80,7 @@ def eval_args(data, out, threads) -> list[str]:
 
 def write_record(path: Path, data: Path, out: Path, network: str, seed: int) -> None:
     """The run's figures and how to make them again, without this machine's paths (DATA, RUN stand for them)."""
-    from rtd_edge.fileio import write_bytes_atomic
+    from rtd_edge.output_files import write_bytes_atomic
     from rtd_edge.runtime.cpu import cpu_features, cpu_model
     from rtd_edge.training.reporting import dataset_identity
 
@@ -110,7 +110,7 @@ def _run(command: list[str], log: Path, env: dict) -> None:
 
 def network(name: str):
     from rtd_edge.config import RTDConfig
-    from rtd_edge.model import build_network
+    from rtd_edge.network import build_network
 
     return build_network(RTDConfig.for_variant(name, input_size=(SIZE, SIZE))).eval()
 

@@ -14,7 +14,7 @@ Each weight is stored once, in the goal-caching graphs. Float16 storage halves t
 bytes; both backends cast the weights back to float32 once, when they load the graph, so inference
 runs in float32 as before. The weights the bundle is made from are float16 already (``save_checkpoint(half=True)``),
 and only weights that float16 holds exactly are stored so: the storage changes no logit. The
-exporter's per-node debug records (source stack traces, about 6 % of each file) are dropped.
+exporter's per-node debug records (source stack traces) are dropped: the runtime never reads them.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from rtd_edge.model_files import weight_map_path
 from rtd_edge.errors import RuntimeFailure
 from rtd_edge.export.verify import MAX_LOGIT_DIFF
 from rtd_edge.model_digest import verify_model, write_sealed
-from rtd_edge.model_files import _ELEMENT_TYPES, Initializer, onnx_initializers
+from rtd_edge.onnx_protobuf import ELEMENT_TYPES, Initializer, onnx_initializers
 from rtd_edge.shared_weights import COPY, FLOAT32, KINDS, QUANTIZE, SHARED_KEY, complete_model, derive
 
 # Initializers smaller than this stay float32: scalars and shape-like constants are not worth a Cast node.
@@ -95,8 +95,8 @@ def share_weights(pair: Path, goal_cache: tuple[Path, Path]) -> int:
     graph = model.graph
     # raw_data throughout, as the runtime's reader takes them (a zero point may come as int32_data)
     own = {init.name: numpy_helper.from_array(numpy_helper.to_array(init), init.name) for init in graph.initializer}
-    readable = {name: Initializer(name, _ELEMENT_TYPES[t.data_type], tuple(t.dims), t.raw_data)
-                for name, t in own.items() if _ELEMENT_TYPES.get(t.data_type) in KINDS}
+    readable = {name: Initializer(name, ELEMENT_TYPES[t.data_type], tuple(t.dims), t.raw_data)
+                for name, t in own.items() if ELEMENT_TYPES.get(t.data_type) in KINDS}
     graphs = {role: onnx_initializers(path) for role, path in zip(contract.GOAL_CACHE_ROLES, goal_cache)}
     by_shape: dict[tuple, list] = {}
     for role, tensors in graphs.items():
@@ -195,7 +195,7 @@ def export_bundle(checkpoint: Path, output: Path, calib: Path | None, calib_samp
     from rtd_edge.export.onnx_export import export_onnx
     from rtd_edge.export.quantize import quantize_int8
     from rtd_edge.export.verify import verification_pairs
-    from rtd_edge.fileio import OutputSet, atomic_path
+    from rtd_edge.output_files import OutputSet, atomic_path
     from rtd_edge.runtime import read_model_file
 
     # One set for all: the scratch float graphs too, so that a caller's open set cannot hold them back.

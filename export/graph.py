@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from rtd_edge.model import RTDNet
+from rtd_edge.network import RTDNet
 
 
 class PairGraph(nn.Module):

@@ -21,11 +21,11 @@ import torch
 from rtd_edge import contract
 from rtd_edge.contract import DEFAULT_OPSET, MIN_OPSET
 from rtd_edge.checkpoint import build_model, load_checkpoint
-from rtd_edge.inputs import sha256_of
+from rtd_edge.input_files import sha256_of
 from rtd_edge.config import RTDConfig
 from rtd_edge.errors import InputError, RuntimeFailure, first_line
-from rtd_edge.fileio import OutputSet, atomic_path, check_outputs
-from rtd_edge.model import inference
+from rtd_edge.output_files import OutputSet, atomic_path, check_outputs
+from rtd_edge.network import inference
 from rtd_edge.model_digest import write_sealed
 from rtd_edge.export.graph import DetectFromGoalGraph, GoalLaneGraph, PairGraph
 from rtd_edge.export.verify import (

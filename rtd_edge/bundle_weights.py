@@ -2,7 +2,7 @@
 
 A bundle (export/bundle.py) stores every float weight once, in ``NAME.goal.onnx`` and
 ``NAME.detect.onnx``; a ``.pt`` copy beside them would ship the same bytes twice. ``NAME.weights.json``,
-the weight map, says where each tensor of the *fused* network (model/inference.py) lies among those
+the weight map, says where each tensor of the *fused* network (network/inference.py) lies among those
 graphs' initializers (the exporter stores Linear weights transposed, so some are), and holds the few
 tensors no graph holds as they are: BatchNorms that the exporter folded into their convs,
 num_batches_tracked. Rebuilding loads the fused network from them, undoes the inference rewrites
@@ -26,10 +26,11 @@ import torch
 from rtd_edge.config import RTDConfig
 from rtd_edge.contract import GOAL_CACHE_ROLES, goal_cache_paths
 from rtd_edge.errors import InputError, first_line
-from rtd_edge.model import RTDNet
-from rtd_edge.model.inference import fuse, unfuse
+from rtd_edge.network import RTDNet
+from rtd_edge.network.inference import fuse, unfuse
 from rtd_edge.model_digest import verify_model
-from rtd_edge.model_files import WEIGHT_MAP_FORMAT, onnx_initializers, pair_graph_path
+from rtd_edge.model_files import WEIGHT_MAP_FORMAT, pair_graph_path
+from rtd_edge.onnx_protobuf import onnx_initializers
 
 _FLOATS = {"float16": np.float16, "float": np.float32}   # the initializer types a weight is stored in
 
@@ -83,7 +84,7 @@ def build_weight_map(model: RTDNet, meta: dict, goal: Path, detect: Path) -> dic
 
 
 def write_weight_map(weight_map: dict, path: Path) -> None:
-    from rtd_edge.fileio import write_text_atomic
+    from rtd_edge.output_files import write_text_atomic
 
     write_text_atomic(path, json.dumps(weight_map, indent=0) + "\n")   # one entry a line: diffs stay readable
 

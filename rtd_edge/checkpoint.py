@@ -27,10 +27,10 @@ import torch
 
 from rtd_edge.config import RTDConfig
 from rtd_edge.errors import InputError, first_line
-from rtd_edge.fileio import atomic_path
-from rtd_edge.inputs import regular_file
+from rtd_edge.output_files import atomic_path
+from rtd_edge.input_files import regular_file
 from rtd_edge.model_files import CHECKPOINT, is_weight_map, refuse_other_kind
-from rtd_edge.model import Network, build_network
+from rtd_edge.network import Network, build_network
 
 FORMAT = "rtd-edge-checkpoint/1"
 

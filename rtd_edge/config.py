@@ -43,7 +43,7 @@ VARIANTS = {
     "no-ca": {"fusion": "none"},                  # (ii) no cross-attention
     "ca-sa": {"fusion": "cross+self"},            # (iii) cross-attention then self-attention
     "small": SMALL,                               # the edge network
-    "cscdnet": {"architecture": "cscdnet"},       # the paper's comparison (rtd_edge/model/cscdnet.py)
+    "cscdnet": {"architecture": "cscdnet"},       # the paper's comparison (rtd_edge/network/cscdnet.py)
 }
 # The networks the fields below can describe: the paper's architecture, and CSCDNet, whose widths are
 # ResNet-18's (of these fields it takes in_chans, input_size, num_classes and the correlation's).

@@ -26,7 +26,7 @@ import numpy as np
 
 from rtd_edge.data.layout import load_meta, load_sample, sample_names
 from rtd_edge.errors import InputError
-from rtd_edge.fileio import make_output_folder, save_image, write_text_atomic
+from rtd_edge.output_files import make_output_folder, save_image, write_text_atomic
 from rtd_edge.metrics import Metrics, sample_iou
 from rtd_edge.runtime.images import read_image
 

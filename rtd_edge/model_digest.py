@@ -18,16 +18,16 @@ from pathlib import Path
 
 from rtd_edge.contract import DIGEST_KEY
 from rtd_edge.errors import InputError
-from rtd_edge.inputs import open_regular_file
-from rtd_edge.model_files import _KEY, _METADATA_PROPS, _VALUE, length_delimited, message_fields, protobuf_fields
+from rtd_edge.input_files import open_regular_file
+from rtd_edge.onnx_protobuf import KEY, METADATA_PROPS, VALUE, length_delimited, message_fields, protobuf_fields
 
 
 def seal(serialized: bytes) -> bytes:
     """A serialised ModelProto with its digest entry (any older one dropped) appended."""
     body = b"".join(_pieces_without(serialized, _digest_entries(serialized)))
     digest = hashlib.sha256(body).hexdigest().encode("ascii")
-    entry = length_delimited(_KEY, DIGEST_KEY.encode("ascii")) + length_delimited(_VALUE, digest)
-    return body + length_delimited(_METADATA_PROPS, entry)
+    entry = length_delimited(KEY, DIGEST_KEY.encode("ascii")) + length_delimited(VALUE, digest)
+    return body + length_delimited(METADATA_PROPS, entry)
 
 
 def write_sealed(model, path: str | os.PathLike) -> None:
@@ -73,11 +73,11 @@ def _digest_entries(data: bytes) -> list[tuple[int, int, bytes]]:
     """(start, end, value) of each top-level metadata_props entry keyed DIGEST_KEY."""
     f = io.BytesIO(data)
     found = []
-    for field, payload, start in protobuf_fields(f, len(data), read=(_METADATA_PROPS,)):
-        if field == _METADATA_PROPS and payload is not None:
-            entry = message_fields(payload, (_KEY, _VALUE))
-            if entry.get(_KEY) == DIGEST_KEY.encode("ascii"):
-                found.append((start, f.tell(), entry.get(_VALUE, b"")))   # f is at the field's end here
+    for field, payload, start in protobuf_fields(f, len(data), read=(METADATA_PROPS,)):
+        if field == METADATA_PROPS and payload is not None:
+            entry = message_fields(payload, (KEY, VALUE))
+            if entry.get(KEY) == DIGEST_KEY.encode("ascii"):
+                found.append((start, f.tell(), entry.get(VALUE, b"")))   # f is at the field's end here
     return found
 
 

@@ -3,49 +3,36 @@
 A user may pass an ONNX model where a checkpoint is expected (or the other way round), or a
 file of neither kind under either suffix. Each loader asks ``model_kind`` first, so the one
 line it prints calls the file by what it is instead of by the way its own parser failed.
-Torch-free: reads a few bytes, and for ONNX walks the top level of the protobuf.
+Also the bundled models by name and the files beside a model. Torch-free: reads a few bytes, and for
+ONNX walks the top level of the protobuf (rtd_edge/onnx_protobuf.py).
 """
 
 from __future__ import annotations
 
-import io
 import os
 import zipfile
-from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
 from rtd_edge.errors import InputError
-from rtd_edge.inputs import open_regular_file, regular_file
+from rtd_edge.input_files import open_regular_file, regular_file
+from rtd_edge.onnx_protobuf import is_onnx
 
 ONNX = "an ONNX model"
 CHECKPOINT = "a PyTorch checkpoint"
 
-# ModelProto's field numbers (onnx.proto): ir_version and graph are in every model; and
-# OperatorSetIdProto's, an opset_import entry's.
-_IR_VERSION, _GRAPH, _OPSET_IMPORT = 1, 7, 8
-_DOMAIN, _VERSION = 1, 2
-_METADATA_PROPS, _KEY, _VALUE = 14, 1, 2       # ModelProto.metadata_props: StringStringEntryProto
-_GRAPH_INPUT, _GRAPH_OUTPUT = 11, 12           # GraphProto.input, .output: ValueInfoProto
-_NAME, _TYPE, _TENSOR_TYPE, _ELEM_TYPE, _SHAPE = 1, 2, 1, 1, 2   # ValueInfoProto -> TypeProto -> Tensor
-_DIM, _DIM_VALUE, _DIM_PARAM = 1, 1, 2         # TensorShapeProto.dim: Dimension
-_GRAPH_INITIALIZER = 5                         # GraphProto.initializer: TensorProto
-_TENSOR_DIMS, _TENSOR_DATA_TYPE, _TENSOR_NAME, _TENSOR_RAW_DATA = 1, 2, 8, 9
-_ELEMENT_TYPES = {1: "float", 2: "uint8", 3: "int8", 6: "int32", 7: "int64", 9: "bool", 10: "float16",
-                  11: "double", 16: "bfloat16"}   # TensorProto.DataType, as onnxruntime names them
 _PICKLE_PROTOCOL = b"\x80"          # pickle protocol 2 and up: the legacy torch.save format
 _ZIP = b"PK\x03\x04"                 # torch.save's zip format holds ARCHIVE/data.pkl
 # A bundle's weight map (rtd_edge/bundle_weights.py): JSON whose first entry names this format.
 WEIGHT_MAP_FORMAT = "rtd-edge-weight-map/1"
 _WEIGHT_MAP_HEAD = f'"format": "{WEIGHT_MAP_FORMAT}"'.encode()
 WEIGHTS_SUFFIX = ".weights.json"
-_VARINT, _FIXED64, _LENGTH_DELIMITED, _FIXED32 = 0, 1, 2, 5
 
 # The bundled models by name: each a file stem inside the rtd_edge package (STEM.onnx and its
 # goal-caching graphs; STEM.weights.json, the map that rebuilds its checkpoint from them). Every
 # --model and open_detector takes these names; DEFAULT_MODEL_NAME is what runs without one
 # (README: "Models").
-BUNDLED_MODELS = {"small": "models/small", "paper": "models/default"}
+BUNDLED_MODELS = {"small": "bundled/small", "paper": "bundled/default"}
 DEFAULT_MODEL_NAME = "small"
 
 
@@ -139,7 +126,7 @@ def model_kind(path: str | os.PathLike) -> str | None:
             if head == _ZIP:
                 return CHECKPOINT if _is_torch_zip(path) else None
             f.seek(0)
-            return ONNX if _is_onnx(f, os.fstat(f.fileno()).st_size) else None
+            return ONNX if is_onnx(f, os.fstat(f.fileno()).st_size) else None
     except (OSError, InputError):   # missing, unreadable or not a regular file: no kind
         return None
 
@@ -181,185 +168,3 @@ def _is_torch_zip(path: str | os.PathLike) -> bool:
             return any(name.endswith("/data.pkl") or name == "data.pkl" for name in archive.namelist())
     except (zipfile.BadZipFile, OSError):
         return False
-
-
-def onnx_opsets(path: str | os.PathLike) -> dict[str, int]:
-    """The operator sets an ONNX model imports, domain ("" for the default one) -> version."""
-    opsets = {}
-    with open(path, "rb") as f:
-        for field, payload, _ in protobuf_fields(f, os.fstat(f.fileno()).st_size, read=(_OPSET_IMPORT,)):
-            if field == _OPSET_IMPORT:
-                entry = message_fields(payload, (_DOMAIN,))
-                opsets[entry.get(_DOMAIN, b"").decode("utf-8", "replace")] = entry.get(_VERSION, 0)
-    return opsets
-
-
-@dataclass(frozen=True)
-class GraphArg:
-    """A graph input or output as the ONNX file declares it (the fields of onnxruntime's NodeArg)."""
-
-    name: str
-    type: str                                  # "tensor(float)", ...
-    shape: tuple[int | str | None, ...]        # a symbolic dimension by its name, an unnamed one None
-
-
-def onnx_interface(path: str | os.PathLike) -> tuple[dict[str, str], list[GraphArg], list[GraphArg]]:
-    """(metadata_props, graph inputs, graph outputs) of an ONNX model, parsed from its protobuf without
-    a session: the graph's nodes and weights are skipped unread. ValueError where the bytes are not an
-    ONNX model's."""
-    metadata, inputs, outputs = {}, [], []
-    with open(path, "rb") as f:
-        for field, payload, start in protobuf_fields(f, os.fstat(f.fileno()).st_size, read=(_METADATA_PROPS,)):
-            if field == _METADATA_PROPS:
-                entry = message_fields(payload, (_KEY, _VALUE))
-                metadata[entry.get(_KEY, b"").decode()] = entry.get(_VALUE, b"").decode()
-            elif field == _GRAPH:
-                for graph_field, value in _graph_fields(f, start, read=(_GRAPH_INPUT, _GRAPH_OUTPUT)):
-                    if graph_field in (_GRAPH_INPUT, _GRAPH_OUTPUT):
-                        (inputs if graph_field == _GRAPH_INPUT else outputs).append(_graph_arg(value))
-    return metadata, inputs, outputs
-
-
-def _graph_fields(f, start: int, read: tuple[int, ...]):
-    """(field number, value) of the GraphProto whose tag is at ``start`` (the fields in ``read`` as bytes);
-    the file is left where it was, after the graph."""
-    end = f.tell()
-    f.seek(start)
-    _read_varint(f)                                  # the tag, then the graph's length
-    graph_end = _read_varint(f) + f.tell()
-    for field, value, _ in protobuf_fields(f, graph_end, read=read):
-        yield field, value
-    f.seek(end)
-
-
-@dataclass(frozen=True)
-class Initializer:
-    """One of a graph's weights as the file stores it: raw little-endian bytes of ``dtype``."""
-
-    name: str
-    dtype: str                                 # as _ELEMENT_TYPES names it: "float16", "float", ...
-    shape: tuple[int, ...]
-    raw: bytes
-
-
-def onnx_initializers(path: str | os.PathLike) -> dict[str, Initializer]:
-    """The initializers of an ONNX model that stores them as raw_data (as rtd-edge's exports do), by name,
-    parsed from its protobuf without the onnx package; ValueError for one stored any other way."""
-    found = {}
-    with open(path, "rb") as f:
-        for field, _, start in protobuf_fields(f, os.fstat(f.fileno()).st_size):
-            if field == _GRAPH:
-                for graph_field, value in _graph_fields(f, start, read=(_GRAPH_INITIALIZER,)):
-                    if graph_field == _GRAPH_INITIALIZER:
-                        tensor = _initializer(value)
-                        found[tensor.name] = tensor
-    return found
-
-
-def _initializer(payload: bytes) -> Initializer:
-    """A TensorProto with raw_data; its dims as repeated varints or packed."""
-    dims, fields = [], {}
-    for field, value, _ in protobuf_fields(io.BytesIO(payload), len(payload),
-                                           read=(_TENSOR_DIMS, _TENSOR_NAME, _TENSOR_RAW_DATA)):
-        if field == _TENSOR_DIMS:
-            dims.extend([value] if isinstance(value, int) else _packed_varints(value))
-        else:
-            fields[field] = value
-    name = (fields.get(_TENSOR_NAME) or b"").decode()
-    if _TENSOR_RAW_DATA not in fields:
-        raise ValueError(f"initializer {name!r} is not stored as raw_data")
-    dtype = _ELEMENT_TYPES.get(fields.get(_TENSOR_DATA_TYPE), "unknown")
-    return Initializer(name, dtype, tuple(dims), fields[_TENSOR_RAW_DATA])
-
-
-def _packed_varints(payload: bytes) -> list[int]:
-    stream, values = io.BytesIO(payload), []
-    while stream.tell() < len(payload):
-        values.append(_read_varint(stream))
-    return values
-
-
-def message_fields(payload: bytes, read: tuple[int, ...] = ()) -> dict[int, int | bytes | None]:
-    """The fields of one embedded message (bytes of those in ``read``), the last of each number (as
-    protobuf merges them)."""
-    return {k: v for k, v, _ in protobuf_fields(io.BytesIO(payload), len(payload), read=read)}
-
-
-def _graph_arg(payload: bytes) -> GraphArg:
-    """A ValueInfoProto: name, and the element type and shape of a tensor type."""
-    fields = message_fields(payload, (_NAME, _TYPE))
-    tensor = message_fields(message_fields(fields.get(_TYPE) or b"", (_TENSOR_TYPE,)).get(_TENSOR_TYPE) or b"",
-                      (_SHAPE,))
-    shape, dims = [], tensor.get(_SHAPE) or b""
-    for field, dim, _ in protobuf_fields(io.BytesIO(dims), len(dims), read=(_DIM,)):
-        if field == _DIM:
-            value = message_fields(dim, (_DIM_PARAM,))
-            shape.append(value[_DIM_VALUE] if _DIM_VALUE in value else
-                         value[_DIM_PARAM].decode() if _DIM_PARAM in value else None)
-    element = _ELEMENT_TYPES.get(tensor.get(_ELEM_TYPE), "unknown")
-    return GraphArg((fields.get(_NAME) or b"").decode(), f"tensor({element})", tuple(shape))
-
-
-def _is_onnx(f, size: int) -> bool:
-    """Whether the file parses, at its top level, as protobuf fields ending exactly at EOF, ir_version and graph among them."""
-    try:
-        seen = {field for field, _, _ in protobuf_fields(f, size)}
-    except ValueError:
-        return False
-    return {_IR_VERSION, _GRAPH} <= seen
-
-
-def protobuf_fields(f, size: int, read: tuple[int, ...] = ()):
-    """(field number, value, offset of its tag) of each top-level protobuf field: varints as int, the bytes
-    of length-delimited fields listed in ``read``, None for others (skipped unread). ValueError where the
-    bytes are not protobuf."""
-    while f.tell() < size:
-        start = f.tell()
-        tag = _read_varint(f)
-        field, wire_type = tag >> 3, tag & 7
-        if field == 0:
-            raise ValueError("field number 0")
-        if wire_type == _VARINT:
-            yield field, _read_varint(f), start
-        elif wire_type == _LENGTH_DELIMITED:
-            length = _read_varint(f)
-            if f.tell() + length > size:
-                raise ValueError("field runs past the end")
-            if field in read:
-                yield field, f.read(length), start
-            else:
-                f.seek(length, os.SEEK_CUR)
-                yield field, None, start
-        elif wire_type in (_FIXED64, _FIXED32):
-            f.seek(8 if wire_type == _FIXED64 else 4, os.SEEK_CUR)
-            yield field, None, start
-        else:
-            raise ValueError(f"wire type {wire_type}")
-    if f.tell() != size:
-        raise ValueError("fields run past the end")
-
-
-def _read_varint(f) -> int:
-    value = 0
-    for shift in range(0, 64, 7):
-        byte = f.read(1)
-        if not byte:
-            raise ValueError("truncated varint")
-        value |= (byte[0] & 0x7F) << shift
-        if byte[0] < 0x80:
-            return value
-    raise ValueError("varint longer than 64 bits")
-
-
-def length_delimited(field: int, payload: bytes) -> bytes:
-    """One length-delimited protobuf field (an embedded message, string or bytes), encoded."""
-    return varint(field << 3 | _LENGTH_DELIMITED) + varint(len(payload)) + payload
-
-
-def varint(value: int) -> bytes:
-    out = bytearray()
-    while True:
-        low, value = value & 0x7F, value >> 7
-        out.append(low | (0x80 if value else 0))
-        if not value:
-            return bytes(out)

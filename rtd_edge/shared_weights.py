@@ -22,18 +22,18 @@ import numpy as np
 from rtd_edge import contract
 from rtd_edge.errors import InputError
 from rtd_edge.model_digest import verify_model
-from rtd_edge.model_files import (_ELEMENT_TYPES, _GRAPH, _GRAPH_INITIALIZER, _TENSOR_DATA_TYPE, _TENSOR_DIMS,
-                                  _TENSOR_NAME, _TENSOR_RAW_DATA, Initializer, length_delimited, onnx_initializers,
-                                  onnx_interface, varint)
+from rtd_edge.onnx_protobuf import (ELEMENT_TYPES, GRAPH, GRAPH_INITIALIZER, TENSOR_DATA_TYPE, TENSOR_DIMS,
+                                    TENSOR_NAME, TENSOR_RAW_DATA, Initializer, length_delimited, onnx_initializers,
+                                    onnx_interface, varint)
 
 SHARED_KEY = contract.PREFIX + "shared_weights"
 # How a tensor is made from its source: the same bytes; cast to float32; quantized (DequantizeLinear's
 # inverse: round(x / scale) + zero_point, saturated, with the pair graph's scale and zero point).
 COPY, FLOAT32, QUANTIZE = "copy", "float32", "quantize"
-# The element types a shared weight may have, as model_files names them (index tables are int64 or bool).
+# The element types a shared weight may have, as onnx_protobuf names them (index tables are int64 or bool).
 KINDS = {"float": np.float32, "float16": np.float16, "int8": np.int8, "uint8": np.uint8, "int32": np.int32,
          "int64": np.int64, "bool": np.bool_}
-_ONNX_TYPE = {name: code for code, name in _ELEMENT_TYPES.items()}   # TensorProto.DataType
+_ONNX_TYPE = {name: code for code, name in ELEMENT_TYPES.items()}   # TensorProto.DataType
 _SATURATION = {"int8": (-127, 127), "uint8": (0, 255)}   # the quantizer's symmetric int8 range
 
 
@@ -55,7 +55,7 @@ def complete_model(path: str | os.PathLike, sources: tuple[Path, Path] | None = 
         made = b"".join(tensor_proto(derive(entry, graphs, own)) for entry in entries)
     except (ValueError, KeyError, TypeError, IndexError):
         raise InputError(f"{path}: its shared weights do not fit the graphs beside it; re-export the bundle") from None
-    return Path(path).read_bytes() + length_delimited(_GRAPH, made)
+    return Path(path).read_bytes() + length_delimited(GRAPH, made)
 
 
 def check_sources(path: str | os.PathLike, metadata: dict[str, str], sources: tuple[Path, Path] | None = None) -> list:
@@ -110,7 +110,7 @@ def array_of(tensor: Initializer) -> np.ndarray:
 
 def tensor_proto(tensor: Initializer) -> bytes:
     """GraphProto.initializer's entry for ``tensor``: a TensorProto with its dims, type, name and raw data."""
-    dims = b"".join(varint(_TENSOR_DIMS << 3) + varint(d) for d in tensor.shape)   # unpacked, as proto2 writes
-    body = (dims + varint(_TENSOR_DATA_TYPE << 3) + varint(_ONNX_TYPE[tensor.dtype])
-            + length_delimited(_TENSOR_NAME, tensor.name.encode()) + length_delimited(_TENSOR_RAW_DATA, tensor.raw))
-    return length_delimited(_GRAPH_INITIALIZER, body)
+    dims = b"".join(varint(TENSOR_DIMS << 3) + varint(d) for d in tensor.shape)   # unpacked, as proto2 writes
+    body = (dims + varint(TENSOR_DATA_TYPE << 3) + varint(_ONNX_TYPE[tensor.dtype])
+            + length_delimited(TENSOR_NAME, tensor.name.encode()) + length_delimited(TENSOR_RAW_DATA, tensor.raw))
+    return length_delimited(GRAPH_INITIALIZER, body)

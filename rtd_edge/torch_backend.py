@@ -12,7 +12,7 @@ from pathlib import Path
 from rtd_edge.errors import RuntimeFailure, first_line
 from rtd_edge.runtime.detector import Detector
 from rtd_edge.runtime.images import normalized
-from rtd_edge.runtime.model_info import REFERENCE
+from rtd_edge.contract import REFERENCE
 
 
 def native_precisions() -> tuple[str, ...]:

@@ -25,9 +25,8 @@ from pathlib import Path
 import numpy as np
 
 FORMAT = "rtd-edge-auto/1"
-# 7 runs in blocks of 2-3 chose ONNX Runtime for the small model where OpenVINO was 1.28x faster in the
-# same bench run (benchmarks/results.md): the first call of a block paid for the other backend's. More
-# runs, in blocks that start with an untimed call, cost the paper model a few seconds once per CPU and model.
+# Enough runs, in blocks that each start with an untimed call, that the first call of a block does not pay
+# for the previous backend's threads and caches (benchmarks/results.md: what fewer runs chose).
 RUNS = 15         # timed runs per candidate and path, after WARMUP
 WARMUP = 3
 ROUNDS = 3        # the runs in blocks taken in turn (runtime/timing.py), as rtd-edge bench does
@@ -76,16 +75,18 @@ def cache_key(path: Path, threads: int | None) -> str:
     """What the measurement depends on: the CPU, the threads, the model's bytes, the backends' versions."""
     from importlib import metadata
 
-    from rtd_edge.runtime.cpu import cpu_features, cpu_model, physical_cores
     from rtd_edge.contract import goal_cache_paths
-    from rtd_edge.inputs import sha256_of
+    from rtd_edge.input_files import sha256_of
+    from rtd_edge.model_files import ONNX
+    from rtd_edge.runtime.backends import BACKENDS
+    from rtd_edge.runtime.cpu import cpu_features, cpu_model, physical_cores
 
     digest = hashlib.sha256()
     for file in (path, *goal_cache_paths(path)):
         if file.is_file():
             digest.update(sha256_of(file).encode())
     versions = {}
-    for package in ("onnxruntime", "openvino"):
+    for package in (b.library for b in BACKENDS.values() if b.reads == ONNX):
         try:
             versions[package] = metadata.version(package)
         except metadata.PackageNotFoundError:

@@ -17,7 +17,7 @@ from rtd_edge import contract
 from rtd_edge.errors import InputError, RuntimeFailure
 from rtd_edge.model_digest import verify_model
 from rtd_edge.runtime.images import ImageSource, load_image, pixels, resize_nearest
-from rtd_edge.runtime.model_info import ModelInfo
+from rtd_edge.contract import ModelInfo
 from rtd_edge.runtime.regions import Region, drop_specks, find_regions
 
 

@@ -25,9 +25,9 @@ import numpy as np
 
 from rtd_edge.contract import normalize_pixels
 from rtd_edge.errors import InputError, first_line
-from rtd_edge.inputs import NotARegularFile, open_regular_file
+from rtd_edge.input_files import NotARegularFile, open_regular_file
 from rtd_edge.runtime.image_headers import UnreadableHeader, header_size
-from rtd_edge.runtime.model_info import ModelInfo
+from rtd_edge.contract import ModelInfo
 
 # Larger images are refused before decoding, so a malicious or mistaken file cannot exhaust the
 # robot's memory. 100 MP is a 12k x 8k photo.

@@ -1,6 +1,6 @@
 """Saving a detection: mask, overlay, probabilities, report.
 
-Every file is encoded in memory first and then written with ``rtd_edge.fileio``, so a
+Every file is encoded in memory first and then written with ``rtd_edge.output_files``, so a
 failure leaves any existing file at that path as it was and never half a file.
 """
 
@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from rtd_edge.fileio import encode_png, save_image, write_output
+from rtd_edge.output_files import encode_png, save_image, write_output
 from rtd_edge.runtime.detector import DetectionResult
 
 TINT_BGR = (0, 0, 255)  # red over what was moved

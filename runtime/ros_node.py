@@ -73,7 +73,7 @@ def image_from_msg(msg: Image, name: str) -> np.ndarray:
         image = np.ascontiguousarray(rows).view(wire).astype(dtype).reshape(height, width, channels)
     if channels == 1:
         return image[:, :, 0]
-    if reversed_order:   # RGB(A) to OpenCV's BGR(A); cvtColor is several times faster than a reversed copy
+    if reversed_order:   # RGB(A) to OpenCV's BGR(A): cvtColor, not a reversed (strided) copy
         return cv2.cvtColor(image, cv2.COLOR_RGB2BGR if channels == 3 else cv2.COLOR_RGBA2BGRA)
     return image
 
@@ -96,6 +96,7 @@ class Settings:
 
     model: str = ""            # "" : the default bundled model
     backend: str = "auto"
+    precision: str = "auto"
     threads: int = 0           # 0: the backend's choice
     threshold: float = -1.0    # below 0: argmax
     min_area: int = 0
@@ -139,7 +140,7 @@ class RTDNode(Node):
         self.settings = Settings(**{name: self.declare_parameter(name, value).value
                                     for name, value in vars(settings).items()})
         s = self.settings
-        self.detector = open_detector(s.model or None, s.threads or None, s.backend)
+        self.detector = open_detector(s.model or None, s.threads or None, s.backend, s.precision)
         self.goal = None              # the goal's features (or its image, for a model without goal caching)
         self._warned_no_goal = False
         self._slot = LatestOnly()

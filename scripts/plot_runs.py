@@ -1,6 +1,6 @@
 """Validation mIoU of training runs against samples seen and against wall time, one line per run.
 
-    .venv/bin/python scripts/plot_runs.py -o models/training_curves.png \
+    .venv/bin/python scripts/plot_runs.py -o model_card/training_curves.png \
         "128x128 (cpu recipe)=runs/cpu128" "256x256 fine-tune=runs/cpu256"
     .venv/bin/python scripts/plot_runs.py --separate --minutes -o budget.png \
         "128x128=runs/a" "128x128, then 256x256=runs/b128,runs/b256"
@@ -48,7 +48,7 @@ def main() -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from rtd_edge.fileio import atomic_path
+    from rtd_edge.output_files import atomic_path
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("runs", nargs="+", help="LABEL=RUN_FOLDER[,CONTINUATION_FOLDER...], in training order")

@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
-# How a bundled model is made from a training run (models/README.md):
+# How a bundled model is made from a training run (model_card/README.md):
 #   bash scripts/ship_model.sh paper RUN/best.pt DATA    # int8 pair graph, calibrated on DATA
 #   bash scripts/ship_model.sh small RUN/best.pt DATA    # float pair graph: int8 is no faster for it on
 #                                                        # CPUs without VNNI, and float is exact
 # 1. the run's best checkpoint with its weights stored in float16 (runs/ship-NAME/NAME.pt, scratch)
 # 2. exported from those weights as a bundle: the pair graph, the float goal-caching graphs in float16
 #    storage and the weight map that rebuilds the checkpoint from them, bit for bit (no .pt ships)
-#    -> rtd_edge/models/STEM.onnx, STEM.goal.onnx, STEM.detect.onnx, STEM.weights.json
+#    -> rtd_edge/bundled/STEM.onnx, STEM.goal.onnx, STEM.detect.onnx, STEM.weights.json
 # 3. evaluated on the test split on each backend -> runs/ship-NAME/
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -28,8 +28,8 @@ ckpt = load_checkpoint(sys.argv[1])
 save_checkpoint(sys.argv[2], build_model(ckpt, sys.argv[1]), meta=ckpt.meta, half=True)
 PY
 .venv/bin/rtd-edge export "$out/$name.pt" -o "$out/bundle/$stem.onnx" --bundle "${pair[@]}"
-cp "$out"/bundle/"$stem".{onnx,goal.onnx,detect.onnx,weights.json} rtd_edge/models/
-du -b rtd_edge/models/"$stem".*
+cp "$out"/bundle/"$stem".{onnx,goal.onnx,detect.onnx,weights.json} rtd_edge/bundled/
+du -b rtd_edge/bundled/"$stem".*
 # ONNX Runtime runs the pair graph as shipped (paper's in int8), OpenVINO the float graphs in float32
 .venv/bin/rtd-edge eval --model "$name" --backend onnxruntime --data "$data" --split test \
     --json "$out/eval_onnxruntime.json" -o "$out/report_onnxruntime"

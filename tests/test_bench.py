@@ -6,7 +6,6 @@ import pytest
 
 import rtd_edge.cli
 from rtd_edge.runtime import BACKENDS
-from rtd_edge.runtime.backends import installed
 
 FIELDS = {"name", "backend", "precision", "threads", "p50_ms", "p90_ms", "p99_ms", "mean_ms", "pairs_per_s"}
 
@@ -74,7 +73,7 @@ def test_the_table_names_each_rows_thread_count_and_aligns_long_names():
     assert threads_column == [str(physical_cores() or "-"), "2"] and "all" not in lines[2]
 
 
-@pytest.mark.parametrize("backend", ["onnxruntime", *(["openvino"] if installed("openvino") else [])])
+@pytest.mark.parametrize("backend", ["onnxruntime", "openvino"])
 def test_the_profile_says_where_the_time_goes(cached_model, backend):
     from rtd_edge.benchmarks.profile import markdown, profile, profile_openvino
 

@@ -12,8 +12,8 @@ from rtd_edge import contract, model_files
 from rtd_edge.runtime import backends, open_detector
 from rtd_edge.checkpoint import save_checkpoint
 from rtd_edge.errors import InputError
-from rtd_edge.model import RTDNet
-from conftest import tiny
+from rtd_edge.network import RTDNet
+from helpers import tiny
 
 
 @pytest.fixture(scope="module")
@@ -61,7 +61,6 @@ def test_bundle_goal_cache_matches_the_float_export(bundle, scene):
     assert a.ran_on == "onnxruntime float32" and bundled.detect(goal, current).ran_on == "onnxruntime int8"
 
 
-@pytest.mark.skipif(not backends.installed("openvino"), reason="needs the [openvino] extra")
 def test_openvino_answers_pairs_through_the_float_graphs(bundle, scene):
     out, reference = bundle
     goal, current = _bgr(scene)
@@ -73,7 +72,6 @@ def test_openvino_answers_pairs_through_the_float_graphs(bundle, scene):
     assert np.abs(cached - expected).max() < 1e-3
 
 
-@pytest.mark.skipif(not backends.installed("openvino"), reason="needs the [openvino] extra")
 def test_openvino_bfloat16_refuses_a_lone_int8_graph(bundle, tmp_path):
     out, _ = bundle
     from rtd_edge.model_digest import write_sealed
@@ -103,7 +101,7 @@ def test_the_pair_graph_stores_only_what_its_goal_caching_graphs_do_not_hold(bun
     assert {entry[3] for entry in recipe["tensors"]} >= {"quantize"}   # the int8 weights from the float16 ones
 
 
-@pytest.mark.parametrize("backend", ["onnxruntime", *(["openvino"] if backends.installed("openvino") else [])])
+@pytest.mark.parametrize("backend", ["onnxruntime", "openvino"])
 def test_a_pair_graph_apart_from_its_goal_caching_graphs_is_refused(bundle, tmp_path, capsys, backend):
     import shutil
 

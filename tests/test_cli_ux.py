@@ -18,11 +18,12 @@ import pytest
 import torch
 
 import rtd_edge.cli
-from conftest import build_goal_cache
+from helpers import build_goal_cache
 from rtd_edge import model_files
 from rtd_edge.runtime import backends
 from rtd_edge.errors import InputError
-from rtd_edge.model_files import CHECKPOINT, ONNX, default_model_path, model_kind, onnx_opsets
+from rtd_edge.model_files import CHECKPOINT, ONNX, default_model_path, model_kind
+from rtd_edge.onnx_protobuf import onnx_opsets
 from rtd_edge.runtime import open_detector, render_overlay
 from rtd_edge.runtime.outputs import MIN_FONT_SCALE, LabelStyle, region_label
 
@@ -399,8 +400,6 @@ def test_each_option_parses_as_its_help_says(argv, dest, value):
     (["info", "--json", "m.onnx"], "--json m.onnx: give the MODEL first"),
 ])
 def test_an_output_or_pair_given_wrongly_is_one_error_line(argv, problem, capsys):
-    if argv[0] == "make-dataset":
-        pytest.importorskip("pybullet")
     try:
         code = rtd_edge.cli.main(argv)
     except SystemExit as stop:   # argparse's own refusals: its usage line, then the one error line

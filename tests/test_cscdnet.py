@@ -1,4 +1,4 @@
-"""CSCDNet, the paper's comparison (rtd_edge/model/cscdnet.py): the authors' layers, its correlation on large
+"""CSCDNet, the paper's comparison (rtd_edge/network/cscdnet.py): the authors' layers, its correlation on large
 maps, and a network like the others: it trains, evaluates, exports and runs on every backend."""
 
 import json
@@ -11,9 +11,9 @@ import torch
 import rtd_edge.cli
 from rtd_edge import contract
 from rtd_edge.config import VARIANTS, RTDConfig
-from rtd_edge.model import CSCDNet, RTDNet, build_network
-from rtd_edge.model import correlation as correlation_module
-from rtd_edge.model.correlation import Correlation
+from rtd_edge.network import CSCDNet, RTDNet, build_network
+from rtd_edge.network import correlation as correlation_module
+from rtd_edge.network.correlation import Correlation
 from rtd_edge.runtime import open_detector
 
 

@@ -82,7 +82,8 @@ def test_missing_folders_and_sizes(tmp_path):
 
 
 def test_dataset_tensors(tmp_path):
-    torch = pytest.importorskip("torch")
+    import torch
+
     from rtd_edge.data import RTDDataset
 
     split = write_split(tmp_path / "s")
@@ -98,7 +99,6 @@ def test_dataset_tensors(tmp_path):
 
 
 def test_augmentation_moves_images_and_mask_together(tmp_path):
-    pytest.importorskip("torch")
     from rtd_edge.data import RTDDataset
 
     # The changed square is white in both images and everything else black: after any

@@ -17,7 +17,7 @@ import rtd_edge.cli
 from reference_fixture import CURRENT, EXPECTED_LOGITS, GOAL
 from rtd_edge import contract
 from rtd_edge.checkpoint import load_model
-from rtd_edge.inputs import sha256_of
+from rtd_edge.input_files import sha256_of
 from rtd_edge.errors import InputError, RuntimeFailure
 from rtd_edge.export import onnx_export
 from rtd_edge.export.verify import MAX_LOGIT_DIFF
@@ -91,7 +91,7 @@ def test_old_opset_is_refused(authors_checkpoint, tmp_path):
 
 
 def test_runtime_without_torch_reproduces_the_reference(exported, tmp_path, torch_blocked_env):
-    """The issue's acceptance: torch-free `rtd-edge infer --probs` on the fixture pair = reference softmax."""
+    """Torch-free `rtd-edge infer --probs` on the fixture pair = reference softmax."""
     path, _ = exported
     probs, mask = tmp_path / "p.npy", tmp_path / "mask.png"
     # On ONNX Runtime: auto may run OpenVINO in bfloat16 on an AMX CPU, which is not exact by design.

@@ -8,9 +8,9 @@ import pytest
 import rtd_edge.cli
 from rtd_edge.checkpoint import save_checkpoint
 from rtd_edge.errors import InputError
-from rtd_edge.model import RTDNet
+from rtd_edge.network import RTDNet
 from rtd_edge.runtime import open_detector
-from conftest import tiny
+from helpers import tiny
 
 
 def test_export_writes_both_graphs(cached_model):

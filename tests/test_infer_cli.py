@@ -18,7 +18,7 @@ import pytest
 from rtd_edge import model_files
 from rtd_edge.runtime.detector import Detector, GoalFeatures
 
-from conftest import build_goal_cache
+from helpers import build_goal_cache
 
 
 def assert_one_line_error(err: str, *fragments: str) -> None:
@@ -119,16 +119,16 @@ def test_a_failing_network_exits_1(cli, pair, make_model):
 
 
 def test_without_a_bundled_model_asks_for_one(cli, pair, monkeypatch):
-    monkeypatch.setitem(model_files.BUNDLED_MODELS, model_files.DEFAULT_MODEL_NAME, "models/not-shipped")
+    monkeypatch.setitem(model_files.BUNDLED_MODELS, model_files.DEFAULT_MODEL_NAME, "bundled/not-shipped")
     code, _, err = cli(*pair)
     assert code == 2
-    assert_one_line_error(err, "models/not-shipped.onnx) is not in this install", "--model")
+    assert_one_line_error(err, "bundled/not-shipped.onnx) is not in this install", "--model")
 
 
 def test_the_bundled_model_is_used_without_model(cli, pair, tiny_model, tmp_path, monkeypatch):
     package = tmp_path / "package"
-    (package / "models").mkdir(parents=True)
-    (package / "models" / "small.onnx").write_bytes(tiny_model.read_bytes())   # the default
+    (package / "bundled").mkdir(parents=True)
+    (package / "bundled" / "small.onnx").write_bytes(tiny_model.read_bytes())   # the default
     monkeypatch.setattr(model_files.resources, "files", lambda name: package if name == "rtd_edge" else None)
     code, out, err = cli(*pair)
     assert code == 0, err

@@ -25,7 +25,7 @@ from rtd_edge.data.layout import load_meta, sample_names
 from rtd_edge.errors import InputError
 from rtd_edge.runtime import load_image, open_detector
 from rtd_edge.runtime.detector import available_cpus, check_threads
-from rtd_edge.runtime.model_info import read_model_info
+from rtd_edge.contract import read_model_info
 from rtd_edge.training import dataset_identity
 
 

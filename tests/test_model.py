@@ -6,12 +6,12 @@ import dataclasses
 import pytest
 import torch
 
-from conftest import tiny
+from helpers import tiny
 from rtd_edge.config import VARIANTS, RTDConfig
 from rtd_edge.losses import rtd_loss, soft_dice_loss
-from rtd_edge.model import RTDNet, build_network
-from rtd_edge.model.attention import DepthwiseConv2d
-from rtd_edge.model.correlation import Correlation
+from rtd_edge.network import RTDNet, build_network
+from rtd_edge.network.attention import DepthwiseConv2d
+from rtd_edge.network.correlation import Correlation
 
 
 def correlation_by_definition(a, b, radius, stride):
@@ -71,7 +71,7 @@ def test_a_detail_path_needs_a_patch_size_of_its_stride():
 
 @pytest.mark.parametrize("shape, factor", [((1, 2, 64, 64), 4), ((2, 3, 5, 9), 2), ((1, 1, 7, 3), 8)])
 def test_upsampling_by_products_is_bilinear_upsampling(shape, factor):
-    from rtd_edge.model.decoder import upsample, upsample_by_products
+    from rtd_edge.network.decoder import upsample, upsample_by_products
 
     x = torch.randn(shape)
     assert torch.allclose(upsample_by_products(x, factor), upsample(x, factor), atol=1e-5)
@@ -140,7 +140,7 @@ def test_config_json_round_trip():
 
 
 def test_inference_rewrites_are_exact(monkeypatch):
-    from rtd_edge.model import inference
+    from rtd_edge.network import inference
 
     # Merge the heads of the stages up to 32 channels only, so both attention paths run.
     monkeypatch.setattr(inference, "MERGE_HEADS_MAX_DIM", 32)
@@ -162,7 +162,7 @@ def test_inference_rewrites_are_exact(monkeypatch):
 @pytest.mark.parametrize("variant", ["paper", "small"])
 def test_unfuse_gives_back_the_network_as_trained(variant, monkeypatch):
     """A bundle's weights are the fused network's: unfuse must undo every rewrite exactly."""
-    from rtd_edge.model import inference
+    from rtd_edge.network import inference
 
     monkeypatch.setattr(inference, "MERGE_HEADS_MAX_DIM", 32)     # both attention paths rewritten
     torch.manual_seed(1)

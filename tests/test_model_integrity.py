@@ -13,7 +13,7 @@ from rtd_edge.model_digest import seal, verify_model
 from rtd_edge.model_files import bundled_models
 from rtd_edge.runtime import open_detector
 from rtd_edge.runtime.backends import installed
-from conftest import build_goal_cache, build_model
+from helpers import build_goal_cache, build_model
 
 BACKENDS = ["onnxruntime", *(["openvino"] if installed("openvino") else [])]
 
@@ -94,7 +94,7 @@ def test_a_flipped_byte_in_a_checkpoint_is_refused(tmp_path, capsys):
     from rtd_edge.model_files import checkpoint_path
 
     copy = tmp_path / "copy.pt"
-    save_checkpoint(copy, load_model(checkpoint_path("small")), half=True)     # 7.8 MB, nearly all of it weights
+    save_checkpoint(copy, load_model(checkpoint_path("small")), half=True)     # nearly all of its bytes are weights
     flip_byte(copy, 0.5)
     for command in (["info", str(copy)], ["export", str(copy), "-o", str(tmp_path / "m.onnx")]):
         assert rtd_edge.cli.main(command) == 2

@@ -18,19 +18,19 @@ from rtd_edge import model_files
 from rtd_edge.runtime import auto, backends
 from rtd_edge.runtime.cpu import SPEED_FEATURES, cpu_features, physical_cores
 
-from conftest import build_goal_cache, build_model
+from helpers import build_goal_cache, build_model
 
 
 @pytest.fixture
-def bundle(tmp_path, monkeypatch):
-    """A package folder holding tiny 'paper' and 'small' models (with goal caches) in the bundle layout."""
+def bundled_package(tmp_path, monkeypatch):
+    """A package folder holding tiny 'paper' and 'small' models (with goal caches) in the bundled layout."""
     package = tmp_path / "package"
-    (package / "models").mkdir(parents=True)
+    (package / "bundled").mkdir(parents=True)
     for stem in ("default", "small"):
-        path = build_model(package / "models" / f"{stem}.onnx")
+        path = build_model(package / "bundled" / f"{stem}.onnx")
         build_goal_cache(path)
     monkeypatch.setattr(model_files.resources, "files", lambda name: package if name == "rtd_edge" else None)
-    return package / "models"
+    return package / "bundled"
 
 
 def run(capsys, *args):
@@ -39,9 +39,9 @@ def run(capsys, *args):
     return code, out, err
 
 
-def test_a_name_opens_the_bundled_model_and_a_path_opens_a_file(bundle, tmp_path, monkeypatch):
-    assert backends.open_detector("small", 1).name == str(bundle / "small.onnx")
-    assert backends.open_detector("paper", 1).name == str(bundle / "default.onnx")
+def test_a_name_opens_the_bundled_model_and_a_path_opens_a_file(bundled_package, tmp_path, monkeypatch):
+    assert backends.open_detector("small", 1).name == str(bundled_package / "small.onnx")
+    assert backends.open_detector("paper", 1).name == str(bundled_package / "default.onnx")
     assert backends.open_detector(None, 1).name == str(model_files.default_model_path())
     # A file called like a bundled model is reached by its path.
     monkeypatch.chdir(tmp_path)
@@ -49,7 +49,7 @@ def test_a_name_opens_the_bundled_model_and_a_path_opens_a_file(bundle, tmp_path
     assert model_files.model_path("./small") == Path("small") and model_files.model_path("small") != Path("small")
 
 
-def test_infer_and_eval_take_a_name(bundle, tmp_path, capsys, toy_dataset):
+def test_infer_and_eval_take_a_name(bundled_package, tmp_path, capsys, toy_dataset):
     goal, current = tmp_path / "g.png", tmp_path / "c.png"
     image = np.full((64, 64, 3), 90, np.uint8)
     cv2.imwrite(str(goal), image)
@@ -60,16 +60,16 @@ def test_infer_and_eval_take_a_name(bundle, tmp_path, capsys, toy_dataset):
     assert code == 0, err
 
 
-def test_a_name_this_install_lacks_is_a_usage_error(bundle, capsys):
-    (bundle / "small.onnx").unlink()
+def test_a_name_this_install_lacks_is_a_usage_error(bundled_package, capsys):
+    (bundled_package / "small.onnx").unlink()
     with pytest.raises(SystemExit) as exit_info:
         rtd_edge.cli.main(["info", "small"])
     assert exit_info.value.code == 2
     last = capsys.readouterr().err.strip().splitlines()[-1]
-    assert "the bundled small model (models/small.onnx) is not in this install" in last
+    assert "the bundled small model (bundled/small.onnx) is not in this install" in last
 
 
-def test_info_without_a_model_describes_each_bundled_one(bundle, capsys):
+def test_info_without_a_model_describes_each_bundled_one(bundled_package, capsys):
     code, out, err = run(capsys, "info")
     assert code == 0, err
     assert out.count("bundled model   ") == 2 and f"{model_files.DEFAULT_MODEL_NAME} (the default)" in out
@@ -77,7 +77,7 @@ def test_info_without_a_model_describes_each_bundled_one(bundle, capsys):
     assert set(json.loads(out)) == {"small", "paper"}
 
 
-def test_bench_times_every_bundled_model_and_names_it(bundle, tmp_path, capsys):
+def test_bench_times_every_bundled_model_and_names_it(bundled_package, tmp_path, capsys):
     out, goal = tmp_path / "b.json", tmp_path / "g.png"
     cv2.imwrite(str(goal), np.full((64, 64, 3), 90, np.uint8))
     code, table, err = run(capsys, "bench", goal, goal, "--runs", 1, "--warmup", 0, "--threads", 1, "--json", out)
@@ -180,7 +180,7 @@ def test_a_checkpoint_runs_at_the_size_it_was_trained_at(tmp_path):
 
     from rtd_edge.checkpoint import save_checkpoint
     from rtd_edge.config import RTDConfig
-    from rtd_edge.model import RTDNet
+    from rtd_edge.network import RTDNet
 
     torch.manual_seed(0)
     path = tmp_path / "c.pt"
@@ -196,7 +196,7 @@ def test_export_without_o_never_replaces_a_file(tmp_path, capsys):
 
     from rtd_edge.checkpoint import save_checkpoint
     from rtd_edge.config import RTDConfig
-    from rtd_edge.model import RTDNet
+    from rtd_edge.network import RTDNet
 
     torch.manual_seed(0)
     ckpt = tmp_path / "c.pt"

@@ -1,6 +1,6 @@
 """One writer per folder: a second train, make-dataset or distill-targets on a folder another rtd-edge
 process is writing is refused at once, a killed writer leaves nothing stuck, and make-dataset's pool
-workers die with it (rtd_edge.fileio.one_writer): two writers would mix their files in one folder."""
+workers die with it (rtd_edge.output_files.one_writer): two writers would mix their files in one folder."""
 
 import os
 import signal
@@ -14,11 +14,11 @@ import pytest
 
 import rtd_edge.cli
 from rtd_edge.errors import InputError
-from rtd_edge.fileio import one_writer
+from rtd_edge.output_files import one_writer
 
 HOLD = textwrap.dedent("""
     import sys, time
-    from rtd_edge.fileio import one_writer
+    from rtd_edge.output_files import one_writer
 
     with one_writer(sys.argv[1], "folder"):
         print("held", flush=True)
@@ -54,7 +54,6 @@ def test_a_second_train_on_a_run_folder_is_refused(capsys, held, toy_dataset):
 
 
 def test_a_second_make_dataset_into_a_folder_is_refused(capsys, held):
-    pytest.importorskip("pybullet")
     folder, _ = held
     refused(capsys, "make-dataset", "-o", folder, "--train", "2", "--workers", "1")
     assert list(folder.iterdir()) == []
@@ -78,7 +77,6 @@ def test_a_killed_writer_leaves_the_folder_free(held):
 
 
 def test_two_real_make_datasets_into_one_folder(tmp_path, capsys):
-    pytest.importorskip("pybullet")
     out = tmp_path / "data"
     first = subprocess.Popen([sys.executable, "-m", "rtd_edge", "make-dataset", "-o", str(out), "--train", "200",
                               "--workers", "1", "--seed", "0"], stderr=subprocess.PIPE, text=True)
@@ -116,7 +114,6 @@ def alive(pid: int) -> bool:
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
 def test_make_dataset_workers_die_with_a_killed_parent(tmp_path):
-    pytest.importorskip("pybullet")
     out = tmp_path / "data"
     parent = subprocess.Popen([sys.executable, "-m", "rtd_edge", "make-dataset", "-o", str(out), "--train", "400",
                                "--workers", "2"], stderr=subprocess.DEVNULL)

@@ -1,5 +1,5 @@
 """Outputs never replace special files or inputs, a failing command changes no output, and killed
-writes leave no temporary files behind (rtd_edge/fileio.py and every command's output checks)."""
+writes leave no temporary files behind (rtd_edge/output_files.py and every command's output checks)."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ import pytest
 
 import rtd_edge.cli
 from rtd_edge.errors import InputError, RuntimeFailure
-from rtd_edge.fileio import OutputSet, write_bytes_atomic, write_text_atomic
+from rtd_edge.output_files import OutputSet, write_bytes_atomic, write_text_atomic
 
 
 def run(capsys, *args):
@@ -188,7 +188,7 @@ def test_make_dataset_refuses_an_unrelated_folder(capsys, tmp_path):
 
 
 def test_make_dataset_continues_its_own_folders(tmp_path):
-    from rtd_edge.fileio import temp_file_pattern
+    from rtd_edge.output_files import temp_file_pattern
     from rtd_edge.sim import make_dataset
 
     interrupted = tmp_path / "interrupted"   # killed before its first dataset.json
@@ -273,8 +273,8 @@ def test_export_checks_the_calibration_data_before_writing(capsys, tmp_path):
     import torch
 
     from rtd_edge.checkpoint import save_checkpoint
-    from rtd_edge.model import RTDNet
-    from conftest import tiny
+    from rtd_edge.network import RTDNet
+    from helpers import tiny
 
     torch.manual_seed(0)
     save_checkpoint(tmp_path / "tiny.pt", RTDNet(tiny("paper")))
@@ -310,7 +310,7 @@ def test_sigterm_during_a_write_removes_its_temporary_file_and_exits_143(tmp_pat
         import os, signal, sys, time
         import rtd_edge.cli
         import rtd_edge.cli.infer as infer
-        from rtd_edge.fileio import atomic_path
+        from rtd_edge.output_files import atomic_path
 
         def slow_write(args):
             with atomic_path(args.json) as tmp:
@@ -329,7 +329,7 @@ def test_sigterm_during_a_write_removes_its_temporary_file_and_exits_143(tmp_pat
 
 
 def test_temporary_files_carry_the_pid_of_their_writer(tmp_path):
-    from rtd_edge.fileio import atomic_path
+    from rtd_edge.output_files import atomic_path
 
     with atomic_path(tmp_path / "r.json") as tmp:
         assert tmp.name.startswith(f".r.json.{os.getpid()}.") and tmp.name.endswith(".tmp.json")
@@ -337,7 +337,7 @@ def test_temporary_files_carry_the_pid_of_their_writer(tmp_path):
 
 def test_an_output_name_too_long_for_its_temporary_file_is_refused_before_the_work(tmp_path, capsys):
     import rtd_edge.cli
-    from rtd_edge.fileio import NAME_MAX, TEMP_NAME_OVERHEAD
+    from rtd_edge.output_files import NAME_MAX, TEMP_NAME_OVERHEAD
 
     longest = NAME_MAX - TEMP_NAME_OVERHEAD - len(".png")
     goal = tmp_path / "g.png"
@@ -361,8 +361,8 @@ def test_a_kill_between_the_renames_of_one_infer_never_mixes_two_runs(pair, tiny
     cv2.imwrite(str(tmp_path / "other.png"), np.full((64, 64, 3), 200, np.uint8))
     script = textwrap.dedent("""
         import os, signal, sys
-        import rtd_edge.cli, rtd_edge.fileio as fileio
-        renames, rename = [], fileio._rename_into_place
+        import rtd_edge.cli, rtd_edge.output_files as output_files
+        renames, rename = [], output_files._rename_into_place
 
         def killed_at_the_second(tmp, path):
             renames.append(path)
@@ -370,7 +370,7 @@ def test_a_kill_between_the_renames_of_one_infer_never_mixes_two_runs(pair, tiny
                 os.kill(os.getpid(), signal.SIGKILL)
             rename(tmp, path)
 
-        fileio._rename_into_place = killed_at_the_second
+        output_files._rename_into_place = killed_at_the_second
         sys.exit(rtd_edge.cli.main(sys.argv[1:]))
     """)
     result = subprocess.run([sys.executable, "-c", script, "infer", str(goal), str(tmp_path / "other.png"),

@@ -8,13 +8,13 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import contract_metadata
+from helpers import contract_metadata
 from rtd_edge import contract
 from rtd_edge.model_files import bundled_models
 from rtd_edge.runtime import open_detector
 from rtd_edge.runtime.backends.onnxruntime import open_session
 from rtd_edge.runtime.images import pixels, preprocess
-from rtd_edge.runtime.model_info import REFERENCE
+from rtd_edge.contract import REFERENCE
 
 GOAL, CURRENT = (cv2.imread(str(p), cv2.IMREAD_COLOR) for p in contract.reference_pair())
 

@@ -11,9 +11,9 @@ import rtd_edge.cli
 from rtd_edge.checkpoint import save_checkpoint
 from rtd_edge.errors import RuntimeFailure
 from rtd_edge.export import quantize
-from rtd_edge.model import RTDNet
-from rtd_edge.runtime.model_info import REFERENCE
-from conftest import tiny
+from rtd_edge.network import RTDNet
+from rtd_edge.contract import REFERENCE
+from helpers import tiny
 
 
 @pytest.fixture(scope="module")

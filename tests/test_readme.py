@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import build_goal_cache, build_model
+from helpers import build_goal_cache, build_model
 from rtd_edge.model_files import checkpoint_path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -35,6 +35,24 @@ def test_the_readme_has_python_blocks():
     assert len(BLOCKS) >= 4
 
 
+def claims(block: str) -> list[str]:
+    """What a block's comments say it prints (``# "..."``), as patterns: after "e.g." any number may differ."""
+    found = []
+    for example, text in re.findall(r'#\s*(e\.g\. )?"([^"]+)"', block):
+        pattern = re.escape(text)
+        found.append(re.sub(r"\d+", r"\\d+", pattern) if example else pattern)
+    return found
+
+
 @pytest.mark.parametrize("block", BLOCKS, ids=[f"block{i}" for i in range(1, len(BLOCKS) + 1)])
-def test_readme_python_block_runs(block, repository_root):
+def test_readme_python_block_runs_and_prints_what_it_says(block, repository_root, capsys):
     exec(compile(block, "README.md", "exec"), {"__name__": "readme"})
+    printed = capsys.readouterr().out
+    for claim in claims(block):
+        assert re.search(claim, printed), (claim, printed)
+    for written in re.findall(r'save_mask\("([^"]+)"', block):
+        assert (repository_root / written).stat().st_size > 0
+
+
+def test_the_blocks_claim_what_they_print():
+    assert sum(len(claims(block)) for block in BLOCKS) >= 3

@@ -18,7 +18,7 @@ import rtd_edge.cli
 from rtd_edge.contract import reference_pair
 
 SCENARIO = Path(__file__).with_name("ros_scenario.py")
-# A fresh network namespace with loopback alone (multicast on: discovery in milliseconds), a private
+# A fresh network namespace with loopback alone (multicast on, which DDS discovery uses), a private
 # /dev/shm, and a check that lo is the only interface before anything starts.
 NAMESPACE = ('ip link set lo up && ip link set lo multicast on && mount -t tmpfs tmpfs /dev/shm && '
              'test "$(ip -o link | wc -l)" = 1 && ip -o link | grep -q " lo:" && exec "$@"')
@@ -51,7 +51,6 @@ def test_the_namespace_has_loopback_only():
 @pytest.fixture(scope="module")
 def scenario(tmp_path_factory):
     """The scenario's report, and infer's mask and JSON for the same pair and model."""
-    pytest.importorskip("rclpy")
     folder = tmp_path_factory.mktemp("ros")
     goal, current = (str(p) for p in reference_pair())
     assert rtd_edge.cli.main(["infer", goal, current, "--model", "small", "--backend", "onnxruntime",
@@ -111,7 +110,6 @@ def test_ctrl_c_stops_the_node_cleanly(scenario):
 
 @pytest.fixture(scope="module")
 def ros_node():
-    pytest.importorskip("rclpy")
     from rtd_edge.runtime import ros_node
 
     return ros_node

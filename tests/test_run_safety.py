@@ -13,12 +13,12 @@ import pytest
 import torch
 
 import rtd_edge.cli
-from conftest import write_toy_split
+from helpers import write_toy_split
 from reference_fixture import build_authors_state_dict
 from rtd_edge.checkpoint import load_model, save_checkpoint
 from rtd_edge.errors import InputError, RuntimeFailure, first_line
-from rtd_edge.model import RTDNet
-from conftest import tiny
+from rtd_edge.network import RTDNet
+from helpers import tiny
 
 
 def run(capsys, *args):
@@ -332,7 +332,6 @@ def test_report_onto_a_file_is_refused_before_the_work(tiny_model, one_sample, t
 
 @pytest.fixture
 def sim():
-    pytest.importorskip("pybullet")
     from rtd_edge.sim import GENERATOR_VERSION, make_dataset
 
     return GENERATOR_VERSION, make_dataset
@@ -389,7 +388,9 @@ def test_a_negative_seed_is_refused_before_any_folder(sim, tmp_path, capsys):
 
 @pytest.fixture
 def openvino():
-    return pytest.importorskip("openvino")
+    import openvino
+
+    return openvino
 
 
 def test_openvino_read_failure_gives_its_reason(openvino, tmp_path):

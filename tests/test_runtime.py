@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import DIFF_MARGIN
+from helpers import DIFF_MARGIN
 from rtd_edge.contract import reference_pair
 from rtd_edge.errors import InputError, RuntimeFailure, WriteFailure
 from rtd_edge.runtime import (
@@ -431,9 +431,9 @@ def test_a_failed_write_leaves_the_existing_file_untouched(detector, scene, tmp_
 # --- torch-free ----------------------------------------------------------------------------------
 
 # The torch backend is a module name in the registry, imported on use; OpenVINO is its backend's alone.
-ALLOWED_IMPORTS = {"cv2", "numpy", "onnxruntime", "rtd_edge.errors", "rtd_edge.contract", "rtd_edge.fileio",
-                   "rtd_edge.inputs", "rtd_edge.model_files", "rtd_edge.model_digest", "rtd_edge.runtime",
-                   "rtd_edge.shared_weights",
+ALLOWED_IMPORTS = {"cv2", "numpy", "onnxruntime", "rtd_edge.errors", "rtd_edge.contract", "rtd_edge.output_files",
+                   "rtd_edge.input_files", "rtd_edge.model_files", "rtd_edge.model_digest", "rtd_edge.runtime",
+                   "rtd_edge.onnx_protobuf", "rtd_edge.shared_weights",
                    "__future__"}
 EXTRA_IMPORTS = {"backends/openvino.py": {"openvino"}, "ros_node.py": {"rclpy", "sensor_msgs", "std_msgs"}}
 STDLIB = set(sys.stdlib_module_names)
@@ -544,7 +544,7 @@ def test_the_contract_is_read_without_a_session_as_onnxruntime_reads_it(cached_m
     import onnxruntime as ort
 
     from rtd_edge import contract
-    from rtd_edge.model_files import onnx_interface
+    from rtd_edge.onnx_protobuf import onnx_interface
     from rtd_edge.runtime import read_model_file
 
     for path in (cached_model, *contract.goal_cache_paths(cached_model)):

@@ -11,11 +11,9 @@ import cv2
 import numpy as np
 import pytest
 
-pytest.importorskip("pybullet")
-
-from rtd_edge.errors import InputError  # noqa: E402
-from rtd_edge.sim import make_dataset  # noqa: E402
-from rtd_edge.sim.rearrange import MIN_VISIBLE_PX  # noqa: E402
+from rtd_edge.errors import InputError
+from rtd_edge.sim import make_dataset
+from rtd_edge.sim.rearrange import MIN_VISIBLE_PX
 
 COUNTS = {"train": 6, "valid": 2, "test": 2}
 SEED = 11

@@ -9,7 +9,7 @@ import torch
 
 from rtd_edge.benchmarks import train_speed
 from rtd_edge.complexity import count_macs
-from rtd_edge.model.attention import DepthwiseConv2d
+from rtd_edge.network.attention import DepthwiseConv2d
 
 
 def test_the_benchmark_writes_one_row_per_size_and_configuration(tmp_path):

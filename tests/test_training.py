@@ -48,9 +48,9 @@ def test_a_state_from_before_a_config_field_was_added_resumes(tmp_path):
     """A field added since (head_stride) is read as its default from a state that lacks it; another value is not."""
     import dataclasses
 
-    from conftest import tiny
+    from helpers import tiny
     from rtd_edge.errors import InputError
-    from rtd_edge.model import RTDNet
+    from rtd_edge.network import RTDNet
     from rtd_edge.training.run_state import fresh_progress, read_state, restore_state, save_state
     from rtd_edge.training.settings import TrainSettings
 
@@ -112,10 +112,10 @@ def test_init_adds_a_detail_path_to_a_network_without_one(tmp_path, monkeypatch)
     import dataclasses
 
     import rtd_edge.training.loop
-    from rtd_edge.model import RTDNet
+    from rtd_edge.network import RTDNet
     from rtd_edge.checkpoint import save_checkpoint
     from rtd_edge.training import TrainSettings, build_model
-    from conftest import tiny
+    from helpers import tiny
 
     class TinyConfigs:
         @staticmethod

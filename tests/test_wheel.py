@@ -17,7 +17,7 @@ def test_base_install_from_the_wheel_runs_the_bundled_model(tmp_path):
                     str(wheels), str(ROOT)], check=True, timeout=600)
     wheel = next(wheels.glob("rtd_edge-*.whl"))
     with zipfile.ZipFile(wheel) as archive:
-        models = {Path(i.filename).name: i.file_size for i in archive.infolist() if "/models/" in i.filename}
+        models = {Path(i.filename).name: i.file_size for i in archive.infolist() if "/bundled/" in i.filename}
     # both bundled models' graphs (paper: int8 pair graph and the float goal-caching graphs; small: its
     # float graphs) and their weight maps (each checkpoint rebuilt from its graphs, for a torch user),
     # no torch weights, each weight once (the pair graphs make theirs from the goal-caching graphs'):

@@ -41,10 +41,10 @@ def run(args: argparse.Namespace) -> int:
     from rtd_edge.benchmarks.latency import PAPER_GPU_MS, Result, machine, table
     from rtd_edge.runtime.timing import time_interleaved
     from rtd_edge.cli import progress
-    from rtd_edge.model_files import ONNX, files_read_by
+    from rtd_edge.model_files import CHECKPOINT, ONNX, files_read_by
     from rtd_edge.runtime.backends import BACKENDS
     from rtd_edge.errors import InputError, RuntimeFailure
-    from rtd_edge.fileio import check_outputs, write_text_atomic
+    from rtd_edge.output_files import check_outputs, write_text_atomic
     from rtd_edge.runtime.detector import check_threads
     from rtd_edge.runtime.images import load_image
 
@@ -90,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
                    "paper_gpu_ms": PAPER_GPU_MS, "results": [r.to_dict() for r in results]}
         write_text_atomic(args.json, json.dumps(payload, indent=2) + "\n")
     if args.require_faster_than_eager:
-        eager = {r.model: r.end_to_end.p50_ms for r in results if r.backend == "torch"}
+        eager = {r.model: r.end_to_end.p50_ms for r in results if BACKENDS[r.backend].reads == CHECKPOINT}
         if not eager:
             raise InputError("--require-faster-than-eager needs a PyTorch eager row (torch and a checkpoint)")
         exported = [r for r in results if BACKENDS[r.backend].reads == ONNX and r.model in eager]

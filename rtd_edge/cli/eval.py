@@ -32,7 +32,7 @@ def run(args: argparse.Namespace) -> int:
     from rtd_edge.runtime.backends import open_detector
     from rtd_edge.errors import InputError
     from rtd_edge.evaluation import evaluate, markdown, write_report
-    from rtd_edge.fileio import OutputSet, check_outputs, write_text_atomic
+    from rtd_edge.output_files import OutputSet, check_outputs, write_text_atomic
 
     if not args.data.is_dir():
         raise InputError(f"{args.data}: no such dataset folder")

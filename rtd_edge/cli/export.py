@@ -63,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     from rtd_edge.contract import goal_cache_paths
     from rtd_edge.errors import InputError
     from rtd_edge.export.onnx_export import export_onnx
-    from rtd_edge.fileio import OutputSet, check_outputs
+    from rtd_edge.output_files import OutputSet, check_outputs
 
     output = Path(args.output) if args.output else default_output(Path(args.checkpoint), args.bundle or args.goal_cache)
     int8_path = output.with_suffix(".int8.onnx")
@@ -108,7 +108,7 @@ def _run_bundle(args: argparse.Namespace, output: Path) -> int:
     from rtd_edge.cli import progress
     from rtd_edge.contract import goal_cache_paths
     from rtd_edge.export.bundle import export_bundle
-    from rtd_edge.fileio import check_outputs
+    from rtd_edge.output_files import check_outputs
 
     goal_path, detect_path = goal_cache_paths(output)
     weight_map = weight_map_path(output)

@@ -223,7 +223,7 @@ def _detect_each(args: argparse.Namespace, detector, outputs: Outputs, current_d
     """
     from tqdm import tqdm
 
-    from rtd_edge.fileio import make_output_folder
+    from rtd_edge.output_files import make_output_folder
     from rtd_edge.runtime.images import load_image
 
     for folder in outputs.given().values():
@@ -301,7 +301,7 @@ def saved_to(outputs: Outputs) -> str:
 
 def _save(paths: Outputs, current_image, result, **report_extra) -> None:
     """Write the outputs of one pair to ``paths``, all or none."""
-    from rtd_edge.fileio import OutputSet
+    from rtd_edge.output_files import OutputSet
     from rtd_edge.runtime import outputs
 
     with OutputSet():
@@ -320,7 +320,7 @@ def _save(paths: Outputs, current_image, result, **report_extra) -> None:
 
 def _check_output_files(outputs: Outputs, inputs: list[Path]) -> None:
     """Before any work: every output is writable, a PNG where it must be, and clobbers no input."""
-    from rtd_edge.fileio import check_outputs
+    from rtd_edge.output_files import check_outputs
 
     seen: dict[Path, str] = {}
     files = {kind: path for kind, path in outputs.given().items() if path != STDIO}
@@ -337,7 +337,7 @@ def _check_output_files(outputs: Outputs, inputs: list[Path]) -> None:
 def _check_output_folders(outputs: Outputs, input_dirs: tuple[Path, ...], names: list[str],
                           inputs: list[Path]) -> None:
     """Before any work: output folders are folders (or can be made), apart from the inputs, and names do not clash."""
-    from rtd_edge.fileio import check_outputs
+    from rtd_edge.output_files import check_outputs
     from rtd_edge.runtime.images import IMAGE_SUFFIXES
 
     for kind, folder in outputs.given().items():

@@ -26,7 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from rtd_edge.errors import InputError
     from rtd_edge.model_files import ONNX, files_read_by, require_model
-    from rtd_edge.fileio import check_outputs, write_text_atomic
+    from rtd_edge.output_files import check_outputs, write_text_atomic
 
     if args.model is None and args.json not in (None, "-"):
         raise InputError(f"--json {args.json}: give the MODEL first (rtd-edge info MODEL --json [FILE]); "
@@ -101,7 +101,7 @@ def describe_checkpoint(path: Path) -> tuple[dict, list[str]]:
 
 def describe_onnx(path: Path) -> tuple[dict, list[str]]:
     from rtd_edge import contract
-    from rtd_edge.model_files import onnx_interface, onnx_opsets
+    from rtd_edge.onnx_protobuf import onnx_interface, onnx_opsets
     from rtd_edge.runtime import read_model_info
     from rtd_edge.runtime.backends import auto_choice, open_detector
 

@@ -1,4 +1,4 @@
-"""``rtd-edge make-dataset OUT``: generate the simulated rearrangement dataset (needs ``[sim]``)."""
+"""``rtd-edge make-dataset -o OUT``: generate the simulated rearrangement dataset (needs ``[sim]``)."""
 
 from __future__ import annotations
 

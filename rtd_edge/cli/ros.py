@@ -8,7 +8,7 @@ from rtd_edge.cli import model_argument
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from rtd_edge.runtime.backends import CHOICES, add_threads_argument
+    from rtd_edge.runtime.backends import add_arguments
 
     p = sub.add_parser("ros", help="run as a ROS 2 node: goal_image + current_image in, change_mask out",
                        description="A ROS 2 node named rtd_edge (the [ros] extra): subscribes goal_image "
@@ -19,8 +19,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "(-r current_image:=/camera/image). Stops on Ctrl-C or SIGTERM.")
     p.add_argument("--model", type=model_argument, help="a bundled model (small, paper) or an .onnx model "
                                                         "(default: the bundled model)")
-    p.add_argument("--backend", choices=CHOICES, default="auto", help="what runs the model (as in infer)")
-    add_threads_argument(p)
+    add_arguments(p)
     p.add_argument("--threshold", type=float, help="changed where the probability exceeds T (default: argmax)")
     p.add_argument("--min-area", type=int, default=0, help="drop regions of fewer pixels (of the current image)")
     p.add_argument("--overlay", action="store_true", help="also publish change_overlay")
@@ -42,7 +41,8 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("rtd-edge ros needs ROS 2's Python packages: pip install 'rtd-edge[ros]'") from None
     from rtd_edge.runtime.backends import open_detector
 
-    settings = Settings(model=str(args.model or ""), backend=args.backend, threads=args.threads or 0,
+    settings = Settings(model=str(args.model or ""), backend=args.backend, precision=args.precision,
+                        threads=args.threads or 0,
                         threshold=-1.0 if args.threshold is None else args.threshold, min_area=args.min_area,
                         overlay=args.overlay)
     run_node(settings, args.ros_args, open_detector)

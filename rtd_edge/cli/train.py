@@ -112,7 +112,7 @@ def check_run_folder(args: argparse.Namespace) -> None:
     from pathlib import Path
 
     from rtd_edge.errors import InputError
-    from rtd_edge.fileio import check_outputs
+    from rtd_edge.output_files import check_outputs
 
     out = Path(args.out)
     check_outputs([out / name for name in RUN_FILES], folders=[out], inputs=[args.init],

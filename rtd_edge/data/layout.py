@@ -15,7 +15,7 @@ import numpy as np
 
 from rtd_edge.contract import INPUT_SIZE
 from rtd_edge.errors import InputError
-from rtd_edge.inputs import open_regular_file, regular_file
+from rtd_edge.input_files import open_regular_file, regular_file
 from rtd_edge.runtime.images import read_image
 
 FOLDERS = ("goal", "current", "mask")

@@ -17,10 +17,10 @@ from rtd_edge.checkpoint import load_model, save_checkpoint
 from rtd_edge.config import RTDConfig
 from rtd_edge.distill import teacher_identity
 from rtd_edge.errors import InputError, first_line
-from rtd_edge.fileio import make_output_folder, one_writer
+from rtd_edge.output_files import make_output_folder, one_writer
 from rtd_edge.losses import distillation_loss, rtd_loss
 from rtd_edge.metrics import Metrics
-from rtd_edge.model import Network, build_network
+from rtd_edge.network import Network, build_network
 from rtd_edge.recipes import lr_factor
 from rtd_edge.training.batches import Batches, make_batches
 from rtd_edge.training.hardware import Distributed, autocast, device_for, use_bf16
@@ -304,7 +304,7 @@ def _best_meta(run: Run, epoch: int, row: dict, progress: dict) -> dict:
     return {
         "variant": s.variant, "recipe": s.recipe, "epoch": epoch + 1, "data": dataset_identity(run.data),
         "metrics": {k: row[k] for k in ("val_loss", "val_miou", "val_f1")}, "select": s.select,
-        "size": s.size, "init": s.init and file_identity(Path(s.init)),
+        "init": s.init and file_identity(Path(s.init)),
         "teacher": s.teacher and teacher_identity(Path(s.teacher)),
         "distill_weight": s.distill_weight if s.teacher else None, "samples_seen": progress["samples_seen"],
         "train_wall_s": round(progress["wall_s"], 1), "train_cpu_s": round(progress["cpu_s"], 1),

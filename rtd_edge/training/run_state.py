@@ -76,8 +76,7 @@ def resumed_settings(s: TrainSettings, state: dict, state_path: Path) -> TrainSe
 def restore_state(state: dict, state_path: Path, model, optimizer, scheduler) -> tuple[int, dict]:
     """Weights, optimizer, schedule and RNG from a checked state, into the network it was trained
     as; returns the epochs completed and the progress record. One line if they do not fit."""
-    # input_size aside: states written before the config carried the training size have 256 there.
-    if _without_size(state["config"]) != _without_size(model.cfg.to_dict()):
+    if _as_read(state["config"]) != model.cfg.to_dict():
         raise InputError(f"{state_path}: was trained with another variant or config")
     try:
         model.load_state_dict(state["model"])
@@ -89,13 +88,12 @@ def restore_state(state: dict, state_path: Path, model, optimizer, scheduler) ->
     return state["epoch"], state["progress"]
 
 
-def _without_size(config: dict) -> dict:
-    """The config's fields but its input size, a field added since the state was written at its default."""
+def _as_read(config: dict) -> dict:
+    """The stored config as the config reads it (a field it lacks at its default)."""
     try:
-        config = RTDConfig.from_dict(config).to_dict()
+        return RTDConfig.from_dict(config).to_dict()
     except (ValueError, TypeError):   # unknown fields or values: compared as stored, so they differ
-        pass
-    return {k: v for k, v in config.items() if k != "input_size"}
+        return config
 
 
 def finite_weights(model: torch.nn.Module) -> bool:

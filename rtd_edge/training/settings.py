@@ -12,7 +12,7 @@ from rtd_edge.recipes import RECIPES
 RUN_IDENTITY = ("variant", "recipe", "batch_size", "lr", "size", "drop_rate", "patience", "warmup_steps",
                 "schedule", "select", "betas", "seed", "max_train_samples", "init", "bf16", "teacher",
                 "distill_weight")
-# Identity settings added after the first states were written: a state without them had their default.
+# Identity settings with a default: a state that lacks one was trained at that default.
 LATER_IDENTITY = {"teacher": None, "distill_weight": 1.0}
 
 

@@ -113,7 +113,8 @@ def open_detector(model: str | Path | None = None, threads: int | None = None, b
     check_threads(threads)
     path = model_path(model) if model is not None else default_model_path()
     kind = require_model(path) if model is not None else ONNX
-    if backend == "torch" and kind == ONNX and weight_map_path(path).is_file():
+    reads_checkpoints = backend in BACKENDS and BACKENDS[backend].reads == CHECKPOINT
+    if reads_checkpoints and kind == ONNX and weight_map_path(path).is_file():
         path, kind = weight_map_path(path), CHECKPOINT   # a bundle: the checkpoint its weight map rebuilds
     if backend == "auto" and precision == "auto" and kind == ONNX:
         choice = auto_choice(path, threads)

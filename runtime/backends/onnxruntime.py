@@ -18,7 +18,7 @@ from rtd_edge.model_digest import refuse_damaged, verify_model
 from rtd_edge.model_files import ONNX, check_model_file, refuse_other_kind
 from rtd_edge.runtime.detector import Detector, GoalCache, check_threads, open_goal_cache
 from rtd_edge.runtime.images import normalized
-from rtd_edge.runtime.model_info import ModelInfo, read_model_info
+from rtd_edge.contract import ModelInfo, read_model_info
 from rtd_edge.shared_weights import complete_model
 
 

@@ -24,9 +24,10 @@ import numpy as np
 from rtd_edge import contract
 from rtd_edge.errors import InputError, RuntimeFailure, first_line
 from rtd_edge.model_digest import refuse_damaged, verify_model
-from rtd_edge.model_files import check_model_file, onnx_interface
+from rtd_edge.model_files import check_model_file
+from rtd_edge.onnx_protobuf import onnx_interface
 from rtd_edge.runtime.detector import Detector, open_goal_cache
-from rtd_edge.runtime.model_info import ModelInfo, read_model_info
+from rtd_edge.contract import ModelInfo, read_model_info
 from rtd_edge.shared_weights import check_sources, complete_model
 
 HINTS = {"float32": "f32", "bfloat16": "bf16"}   # OpenVINO's own words for INFERENCE_PRECISION_HINT
@@ -188,5 +189,5 @@ def open_model(path: Path, threads: int | None, precision: str = "float32") -> D
         def pair_logits(goal, current):
             return pair({goal_name: goal, current_name: current})[0]
     return Detector(dataclasses.replace(info, precision=label), str(path), pair_logits, goal_cache,
-                        backend="openvino")
+                    backend="openvino")
 

@@ -15,7 +15,7 @@ import torch
 from torch import nn
 
 from rtd_edge.config import RTDConfig
-from rtd_edge.model.attention import map_to_tokens, tokens_to_map
+from rtd_edge.network.attention import map_to_tokens, tokens_to_map
 
 FUSIONS = ("cross", "none", "cross+self")
 

@@ -20,9 +20,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from rtd_edge.config import RTDConfig
-from rtd_edge.model.correlation import Correlation
-from rtd_edge.model.decoder import upsample   # bilinear, align_corners=True, as the authors' nn.Upsample
-from rtd_edge.model.rtd import init_weights
+from rtd_edge.network.correlation import Correlation
+from rtd_edge.network.decoder import upsample   # bilinear, align_corners=True, as the authors' nn.Upsample
+from rtd_edge.network.rtd import init_weights
 
 
 def conv_bn(cin: int, cout: int, kernel: int, stride: int = 1, bias: bool = False) -> list[nn.Module]:
@@ -124,7 +124,7 @@ class CSCDNet(nn.Module):
     def __init__(self, cfg: RTDConfig):
         super().__init__()
         if cfg.architecture != "cscdnet":
-            raise ValueError(f"a {cfg.architecture} config is no CSCDNet's (rtd_edge.model.build_network)")
+            raise ValueError(f"a {cfg.architecture} config is no CSCDNet's (rtd_edge.network.build_network)")
         self.cfg = cfg
         self.encoder_goal = Lane(cfg.in_chans, cfg.cscdnet_width)
         self.encoder_current = Lane(cfg.in_chans, cfg.cscdnet_width)

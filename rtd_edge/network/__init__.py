@@ -2,8 +2,8 @@
 network), and CSCDNet (its comparison). ``build_network`` makes the one a config describes."""
 
 from rtd_edge.config import RTDConfig
-from rtd_edge.model.cscdnet import CSCDNet
-from rtd_edge.model.rtd import RTDNet
+from rtd_edge.network.cscdnet import CSCDNet
+from rtd_edge.network.rtd import RTDNet
 
 __all__ = ["CSCDNet", "Network", "RTDNet", "build_network"]
 

@@ -11,7 +11,7 @@ import torch
 from torch import nn
 
 from rtd_edge.config import RTDConfig
-from rtd_edge.model.attention import (
+from rtd_edge.network.attention import (
     ConvAttentionBlock, ConvPosEnc, ConvRelPosEnc, PatchEmbed, tokens_to_map,
 )
 

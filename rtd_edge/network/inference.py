@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import copy
 
-from rtd_edge.model.attention import ConvRelPosEnc, FactorAttnConvRelPosEnc
-from rtd_edge.model.rtd import RTDNet
+from rtd_edge.network.attention import ConvRelPosEnc, FactorAttnConvRelPosEnc
+from rtd_edge.network.rtd import RTDNet
 
 
 # Attention of at most this many channels computes its heads in one product (merge_heads): in

@@ -14,10 +14,10 @@ import torch
 from torch import nn
 
 from rtd_edge.config import RTDConfig
-from rtd_edge.model.correlation import Correlation
-from rtd_edge.model.decoder import Decoder, DetailRefine, upsample_by_products
-from rtd_edge.model.encoder import SerialEncoder
-from rtd_edge.model.fusion import CrossAttentionalEncoder
+from rtd_edge.network.correlation import Correlation
+from rtd_edge.network.decoder import Decoder, DetailRefine, upsample_by_products
+from rtd_edge.network.encoder import SerialEncoder
+from rtd_edge.network.fusion import CrossAttentionalEncoder
 
 
 class SegmentationHead(nn.Module):
@@ -37,7 +37,7 @@ class RTDNet(nn.Module):
     def __init__(self, cfg: RTDConfig = RTDConfig()):
         super().__init__()
         if cfg.architecture != "rtd":
-            raise ValueError(f"a {cfg.architecture} config is no RTDNet's (rtd_edge.model.build_network)")
+            raise ValueError(f"a {cfg.architecture} config is no RTDNet's (rtd_edge.network.build_network)")
         self.cfg = cfg
         self.encoder_goal = SerialEncoder(cfg)
         self.encoder_current = SerialEncoder(cfg)

@@ -12,8 +12,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from rtd_edge.config import DETAIL_STRIDE, RTDConfig
-from rtd_edge.model.attention import ConvAttentionBlock, ConvPosEnc, ConvRelPosEnc, PatchEmbed, tokens_to_map
-from rtd_edge.model.fusion import FusedMaps, fused_channels
+from rtd_edge.network.attention import ConvAttentionBlock, ConvPosEnc, ConvRelPosEnc, PatchEmbed, tokens_to_map
+from rtd_edge.network.fusion import FusedMaps, fused_channels
 
 
 def upsample(x: torch.Tensor, factor: int) -> torch.Tensor:
@@ -38,7 +38,7 @@ def interpolation_matrix(size: int, factor: int, device=None) -> torch.Tensor:
 def upsample_by_products(x: torch.Tensor, factor: int) -> torch.Tensor:
     """``upsample`` as two matrix products (rows, then columns): the same bilinear values within float
     rounding. For a map of few channels (the logits) far cheaper in OpenVINO than its Interpolate,
-    whose cost follows the output's pixels, not its channels (models/README.md: the head at the detail scale)."""
+    whose cost follows the output's pixels, not its channels (model_card/README.md: the head at the detail scale)."""
     height, width = x.shape[-2:]
     if factor == 1 or min(height, width) < 2:
         return upsample(x, factor)

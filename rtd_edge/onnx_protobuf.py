@@ -1,0 +1,208 @@
+"""ONNX files read (and a few fields written) at the protobuf level, without the onnx package or a session.
+
+The runtime must describe a model (its contract, its interface, its weights) before, or instead of,
+opening it, and it ships without onnx: these walk the file's fields, skipping what they do not need
+unread. The field numbers are onnx.proto's.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from dataclasses import dataclass
+
+# ModelProto's field numbers (onnx.proto): ir_version and graph are in every model; and
+# OperatorSetIdProto's, an opset_import entry's.
+IR_VERSION, GRAPH, OPSET_IMPORT = 1, 7, 8
+DOMAIN, VERSION = 1, 2
+METADATA_PROPS, KEY, VALUE = 14, 1, 2          # ModelProto.metadata_props: StringStringEntryProto
+GRAPH_INPUT, GRAPH_OUTPUT = 11, 12             # GraphProto.input, .output: ValueInfoProto
+NAME, TYPE, TENSOR_TYPE, ELEM_TYPE, SHAPE = 1, 2, 1, 1, 2   # ValueInfoProto -> TypeProto -> Tensor
+DIM, DIM_VALUE, DIM_PARAM = 1, 1, 2            # TensorShapeProto.dim: Dimension
+GRAPH_INITIALIZER = 5                          # GraphProto.initializer: TensorProto
+TENSOR_DIMS, TENSOR_DATA_TYPE, TENSOR_NAME, TENSOR_RAW_DATA = 1, 2, 8, 9
+ELEMENT_TYPES = {1: "float", 2: "uint8", 3: "int8", 6: "int32", 7: "int64", 9: "bool", 10: "float16",
+                 11: "double", 16: "bfloat16"}   # TensorProto.DataType, as onnxruntime names them
+VARINT, FIXED64, LENGTH_DELIMITED, FIXED32 = 0, 1, 2, 5   # wire types
+
+
+def onnx_opsets(path: str | os.PathLike) -> dict[str, int]:
+    """The operator sets an ONNX model imports, domain ("" for the default one) -> version."""
+    opsets = {}
+    with open(path, "rb") as f:
+        for field, payload, _ in protobuf_fields(f, os.fstat(f.fileno()).st_size, read=(OPSET_IMPORT,)):
+            if field == OPSET_IMPORT:
+                entry = message_fields(payload, (DOMAIN,))
+                opsets[entry.get(DOMAIN, b"").decode("utf-8", "replace")] = entry.get(VERSION, 0)
+    return opsets
+
+
+@dataclass(frozen=True)
+class GraphArg:
+    """A graph input or output as the ONNX file declares it (the fields of onnxruntime's NodeArg)."""
+
+    name: str
+    type: str                                  # "tensor(float)", ...
+    shape: tuple[int | str | None, ...]        # a symbolic dimension by its name, an unnamed one None
+
+
+def onnx_interface(path: str | os.PathLike) -> tuple[dict[str, str], list[GraphArg], list[GraphArg]]:
+    """(metadata_props, graph inputs, graph outputs) of an ONNX model, parsed from its protobuf without
+    a session: the graph's nodes and weights are skipped unread. ValueError where the bytes are not an
+    ONNX model's."""
+    metadata, inputs, outputs = {}, [], []
+    with open(path, "rb") as f:
+        for field, payload, start in protobuf_fields(f, os.fstat(f.fileno()).st_size, read=(METADATA_PROPS,)):
+            if field == METADATA_PROPS:
+                entry = message_fields(payload, (KEY, VALUE))
+                metadata[entry.get(KEY, b"").decode()] = entry.get(VALUE, b"").decode()
+            elif field == GRAPH:
+                for graph_field, value in _graph_fields(f, start, read=(GRAPH_INPUT, GRAPH_OUTPUT)):
+                    if graph_field in (GRAPH_INPUT, GRAPH_OUTPUT):
+                        (inputs if graph_field == GRAPH_INPUT else outputs).append(_graph_arg(value))
+    return metadata, inputs, outputs
+
+
+def _graph_fields(f, start: int, read: tuple[int, ...]):
+    """(field number, value) of the GraphProto whose tag is at ``start`` (the fields in ``read`` as bytes);
+    the file is left where it was, after the graph."""
+    end = f.tell()
+    f.seek(start)
+    _read_varint(f)                                  # the tag, then the graph's length
+    graph_end = _read_varint(f) + f.tell()
+    for field, value, _ in protobuf_fields(f, graph_end, read=read):
+        yield field, value
+    f.seek(end)
+
+
+@dataclass(frozen=True)
+class Initializer:
+    """One of a graph's weights as the file stores it: raw little-endian bytes of ``dtype``."""
+
+    name: str
+    dtype: str                                 # as ELEMENT_TYPES names it: "float16", "float", ...
+    shape: tuple[int, ...]
+    raw: bytes
+
+
+def onnx_initializers(path: str | os.PathLike) -> dict[str, Initializer]:
+    """The initializers of an ONNX model that stores them as raw_data (as rtd-edge's exports do), by name,
+    parsed from its protobuf without the onnx package; ValueError for one stored any other way."""
+    found = {}
+    with open(path, "rb") as f:
+        for field, _, start in protobuf_fields(f, os.fstat(f.fileno()).st_size):
+            if field == GRAPH:
+                for graph_field, value in _graph_fields(f, start, read=(GRAPH_INITIALIZER,)):
+                    if graph_field == GRAPH_INITIALIZER:
+                        tensor = _initializer(value)
+                        found[tensor.name] = tensor
+    return found
+
+
+def _initializer(payload: bytes) -> Initializer:
+    """A TensorProto with raw_data; its dims as repeated varints or packed."""
+    dims, fields = [], {}
+    for field, value, _ in protobuf_fields(io.BytesIO(payload), len(payload),
+                                           read=(TENSOR_DIMS, TENSOR_NAME, TENSOR_RAW_DATA)):
+        if field == TENSOR_DIMS:
+            dims.extend([value] if isinstance(value, int) else _packed_varints(value))
+        else:
+            fields[field] = value
+    name = (fields.get(TENSOR_NAME) or b"").decode()
+    if TENSOR_RAW_DATA not in fields:
+        raise ValueError(f"initializer {name!r} is not stored as raw_data")
+    dtype = ELEMENT_TYPES.get(fields.get(TENSOR_DATA_TYPE), "unknown")
+    return Initializer(name, dtype, tuple(dims), fields[TENSOR_RAW_DATA])
+
+
+def _packed_varints(payload: bytes) -> list[int]:
+    stream, values = io.BytesIO(payload), []
+    while stream.tell() < len(payload):
+        values.append(_read_varint(stream))
+    return values
+
+
+def message_fields(payload: bytes, read: tuple[int, ...] = ()) -> dict[int, int | bytes | None]:
+    """The fields of one embedded message (bytes of those in ``read``), the last of each number (as
+    protobuf merges them)."""
+    return {k: v for k, v, _ in protobuf_fields(io.BytesIO(payload), len(payload), read=read)}
+
+
+def _graph_arg(payload: bytes) -> GraphArg:
+    """A ValueInfoProto: name, and the element type and shape of a tensor type."""
+    fields = message_fields(payload, (NAME, TYPE))
+    tensor = message_fields(message_fields(fields.get(TYPE) or b"", (TENSOR_TYPE,)).get(TENSOR_TYPE) or b"",
+                      (SHAPE,))
+    shape, dims = [], tensor.get(SHAPE) or b""
+    for field, dim, _ in protobuf_fields(io.BytesIO(dims), len(dims), read=(DIM,)):
+        if field == DIM:
+            value = message_fields(dim, (DIM_PARAM,))
+            shape.append(value[DIM_VALUE] if DIM_VALUE in value else
+                         value[DIM_PARAM].decode() if DIM_PARAM in value else None)
+    element = ELEMENT_TYPES.get(tensor.get(ELEM_TYPE), "unknown")
+    return GraphArg((fields.get(NAME) or b"").decode(), f"tensor({element})", tuple(shape))
+
+
+def is_onnx(f, size: int) -> bool:
+    """Whether the file parses, at its top level, as protobuf fields ending exactly at EOF, ir_version and graph among them."""
+    try:
+        seen = {field for field, _, _ in protobuf_fields(f, size)}
+    except ValueError:
+        return False
+    return {IR_VERSION, GRAPH} <= seen
+
+
+def protobuf_fields(f, size: int, read: tuple[int, ...] = ()):
+    """(field number, value, offset of its tag) of each top-level protobuf field: varints as int, the bytes
+    of length-delimited fields listed in ``read``, None for others (skipped unread). ValueError where the
+    bytes are not protobuf."""
+    while f.tell() < size:
+        start = f.tell()
+        tag = _read_varint(f)
+        field, wire_type = tag >> 3, tag & 7
+        if field == 0:
+            raise ValueError("field number 0")
+        if wire_type == VARINT:
+            yield field, _read_varint(f), start
+        elif wire_type == LENGTH_DELIMITED:
+            length = _read_varint(f)
+            if f.tell() + length > size:
+                raise ValueError("field runs past the end")
+            if field in read:
+                yield field, f.read(length), start
+            else:
+                f.seek(length, os.SEEK_CUR)
+                yield field, None, start
+        elif wire_type in (FIXED64, FIXED32):
+            f.seek(8 if wire_type == FIXED64 else 4, os.SEEK_CUR)
+            yield field, None, start
+        else:
+            raise ValueError(f"wire type {wire_type}")
+    if f.tell() != size:
+        raise ValueError("fields run past the end")
+
+
+def _read_varint(f) -> int:
+    value = 0
+    for shift in range(0, 64, 7):
+        byte = f.read(1)
+        if not byte:
+            raise ValueError("truncated varint")
+        value |= (byte[0] & 0x7F) << shift
+        if byte[0] < 0x80:
+            return value
+    raise ValueError("varint longer than 64 bits")
+
+
+def length_delimited(field: int, payload: bytes) -> bytes:
+    """One length-delimited protobuf field (an embedded message, string or bytes), encoded."""
+    return varint(field << 3 | LENGTH_DELIMITED) + varint(len(payload)) + payload
+
+
+def varint(value: int) -> bytes:
+    out = bytearray()
+    while True:
+        low, value = value & 0x7F, value >> 7
+        out.append(low | (0x80 if value else 0))
+        if not value:
+            return bytes(out)
