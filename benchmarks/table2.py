@@ -183,7 +183,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=[1, 2])
     parser.add_argument("--jobs", type=int, default=2, help="runs side by side, one thread each")
     parser.add_argument("--latency", action="store_true", help="table: export and time each network (quiet cores)")
-    parser.add_argument("-o", "--output", type=Path, help="write the table here (default: print it)")
+    parser.add_argument("-o", "--out", type=Path, help="write the table here (default: print it)")
     args = parser.parse_args(argv)
     if args.step == "run":
         if args.data is None or args.work is None:
@@ -195,8 +195,8 @@ def main(argv: list[str] | None = None) -> None:
                 done.result()
         return
     text = table(args.records, tuple(args.networks), args.seeds, args.latency)
-    if args.output:
-        args.output.write_text(text + "\n")
+    if args.out:
+        args.out.write_text(text + "\n")
     print(text)
 
 

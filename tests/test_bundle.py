@@ -177,7 +177,7 @@ def test_infer_and_info_say_what_ran(bundle, scene, tmp_path, capsys):
     assert runs_on.startswith(backend.name)
     assert rtd_edge.cli.main(["infer", str(tmp_path / "g.png"), str(tmp_path / "c.png"), "--model", str(out)]) == 0
     assert capsys.readouterr().out.rstrip().endswith(f"on {runs_on}")
-    assert rtd_edge.cli.main(["info", str(out), "--json"]) == 0
+    assert rtd_edge.cli.main(["info", str(out), "--json", "-"]) == 0
     assert json.loads(capsys.readouterr().out)["auto_backend"] == runs_on
 
 

@@ -169,7 +169,7 @@ def test_info_describes_an_onnx_model(capsys, tmp_path, tiny_model):
 def test_info_lists_the_goal_cache_graphs_as_json(capsys, tmp_path, tiny_model):
     model = shutil.copy(tiny_model, tmp_path / "model.onnx")
     goal_lane, detect = build_goal_cache(model)
-    code, out, err = run_cli(capsys, "info", model, "--json")
+    code, out, err = run_cli(capsys, "info", model, "--json", "-")
     assert code == 0, err
     report = json.loads(out)
     assert report["goal_cache"] == [str(goal_lane), str(detect)]
@@ -381,11 +381,11 @@ def test_folder_mode_refuses_stdout(tmp_path, tiny_model):
     (["train", "--data", "d", "-o", "r"], "out", "r"),
     (["train", "--data", "d", "--out", "r"], "out", "r"),
     (["eval", "--data", "d", "-o", "rep"], "report", Path("rep")),
-    (["eval", "--data", "d", "--report", "rep"], "report", Path("rep")),
+    (["eval", "--data", "d", "--out", "rep"], "report", Path("rep")),
     (["make-dataset", "-o", "ds"], "out", Path("ds")),
     (["make-dataset", "--out", "ds"], "out", Path("ds")),
     (["bench", "g.png", "c.png"], "images", [Path("g.png"), Path("c.png")]),
-    (["info", "m.onnx", "--json"], "json", "-"),
+    (["info", "m.onnx", "--json", "-"], "json", "-"),
     (["info", "m.onnx", "--json", "r.json"], "json", "r.json"),
 ])
 def test_each_option_parses_as_its_help_says(argv, dest, value):
@@ -397,7 +397,8 @@ def test_each_option_parses_as_its_help_says(argv, dest, value):
     (["make-dataset", "-o", "ds", "more"], "unrecognized arguments: more"),
     (["bench", "g.png"], "give the pair as GOAL CUR (two images), got 1"),
     (["bench", "g.png", "c.png", "--pair", "g.png", "c.png"], "unrecognized arguments: --pair"),
-    (["info", "--json", "m.onnx"], "--json m.onnx: give the MODEL first"),
+    (["info", "--json", "m.onnx"], "--json m.onnx: names a model file as the JSON to write"),
+    (["info", "m.onnx", "--json"], "argument --json: expected one argument"),
 ])
 def test_an_output_or_pair_given_wrongly_is_one_error_line(argv, problem, capsys):
     try:
@@ -410,7 +411,7 @@ def test_an_output_or_pair_given_wrongly_is_one_error_line(argv, problem, capsys
 
 
 def test_info_json_prints_or_writes_a_file(tiny_model, tmp_path, capsys):
-    assert rtd_edge.cli.main(["info", str(tiny_model), "--json"]) == 0
+    assert rtd_edge.cli.main(["info", str(tiny_model), "--json", "-"]) == 0
     printed = json.loads(capsys.readouterr().out)
     report = tmp_path / "info.json"
     assert rtd_edge.cli.main(["info", str(tiny_model), "--json", str(report)]) == 0

@@ -66,7 +66,7 @@ def test_without_valid_split_the_default_threshold_is_used(toy_dataset, tiny_mod
 def test_report_has_table_grid_and_per_sample_rows(toy_dataset, tiny_model, tmp_path):
     report = tmp_path / "report"
     assert rtd_edge.cli.main(["eval", "--model", str(tiny_model), "--data", str(toy_dataset),
-                              "--report", str(report)]) == 0
+                              "--out", str(report)]) == 0
     assert "| method | mIoU |" in (report / "report.md").read_text()
     grid = cv2.imread(str(report / "samples.png"))
     assert grid.shape == (3 * 256, 4 * 256, 3)                 # 3 samples, goal | current | truth | prediction

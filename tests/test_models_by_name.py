@@ -69,12 +69,14 @@ def test_a_name_this_install_lacks_is_a_usage_error(bundled_package, capsys):
     assert "the bundled small model (bundled/small.onnx) is not in this install" in last
 
 
-def test_info_without_a_model_describes_each_bundled_one(bundled_package, capsys):
+def test_info_without_a_model_describes_each_bundled_one(bundled_package, tmp_path, capsys):
     code, out, err = run(capsys, "info")
     assert code == 0, err
     assert out.count("bundled model   ") == 2 and f"{model_files.DEFAULT_MODEL_NAME} (the default)" in out
-    code, out, _ = run(capsys, "info", "--json")
+    code, out, _ = run(capsys, "info", "--json", "-")
     assert set(json.loads(out)) == {"small", "paper"}
+    assert run(capsys, "info", "--json", tmp_path / "all.json")[0] == 0
+    assert json.loads((tmp_path / "all.json").read_text()) == json.loads(out)
 
 
 def test_bench_times_every_bundled_model_and_names_it(bundled_package, tmp_path, capsys):

@@ -100,7 +100,7 @@ def test_every_command_refuses_a_fifo_output(capsys, tiny_model, fifo, tmp_path,
 
 
 def test_writers_refuse_special_files_whatever_calls_them(fifo, char_device):
-    # train, make-dataset and eval --report write through these, after their own checks.
+    # train, make-dataset and eval -o write through these, after their own checks.
     for path in (fifo, char_device):
         with pytest.raises(InputError, match="outputs are written only to regular files"):
             write_text_atomic(path, "x")
@@ -151,8 +151,8 @@ def dataset(tmp_path):
 @pytest.mark.parametrize("option, target, fragment", [
     ("--json", "test/mask/000000.png", "is inside an input folder"),
     ("--json", "test/../test/mask/000000.png", "is inside an input folder"),
-    ("--report", "test/mask", "is inside an input folder"),
-    ("--report", ".", "is an input folder"),
+    ("--out", "test/mask", "is inside an input folder"),
+    ("--out", ".", "is an input folder"),
 ])
 def test_eval_never_writes_into_its_dataset(capsys, tiny_model, dataset, option, target, fragment):
     code, err = run(capsys, "eval", "--model", tiny_model, "--data", dataset, option, dataset / target)

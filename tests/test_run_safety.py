@@ -291,7 +291,7 @@ def test_a_non_finite_loss_keeps_the_state_from_before(toy_dataset, stopped_run,
     assert not (out / "best.pt").exists()
 
 
-# --- eval: meta records, --report ------------------------------------------------------------
+# --- eval: meta records, its report (-o) ------------------------------------------------------------
 
 @pytest.fixture
 def one_sample(tmp_path) -> Path:
@@ -322,7 +322,7 @@ def test_malformed_meta_is_an_input_error(tiny_model, one_sample, capsys, text, 
 def test_report_onto_a_file_is_refused_before_the_work(tiny_model, one_sample, tmp_path, capsys):
     report = tmp_path / "report.md"
     report.write_text("mine\n")
-    code, err = run(capsys, "eval", "--model", tiny_model, "--data", one_sample, "--report", report)
+    code, err = run(capsys, "eval", "--model", tiny_model, "--data", one_sample, "--out", report)
     assert code == 2
     one_line(err, str(report), "not a folder")
     assert report.read_text() == "mine\n"

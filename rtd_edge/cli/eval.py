@@ -15,13 +15,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="mIoU and F1 on a dataset split, beside the pixel-difference baseline",
                        description="Run a model over a dataset split and print the paper's metrics (mIoU, "
                                    "precision, recall, F1) beside the pixel-difference baseline, whose threshold "
-                                   "is tuned on the valid split; --report adds an error analysis.")
+                                   "is tuned on the valid split; -o adds an error analysis.")
     p.add_argument("--model", type=model_argument, help="a bundled model (small, paper), an .onnx model (no torch needed) or checkpoint "
                                               "(default: the bundled model)")
     p.add_argument("--data", type=Path, required=True, help="dataset folder (SPLIT/{goal,current,mask}/)")
     p.add_argument("--split", default="test", help="split to evaluate")
     p.add_argument("--json", type=Path, help="write the figures as JSON")
-    p.add_argument("-o", "--report", type=Path, help="folder for report.md, samples.png and per_sample.csv")
+    p.add_argument("-o", "--out", dest="report", type=Path, help="folder for report.md, samples.png and per_sample.csv")
     p.add_argument("--threshold", type=float, help="changed where the probability exceeds T (default: argmax)")
     add_arguments(p)
     p.set_defaults(func=run)

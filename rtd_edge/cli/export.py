@@ -16,7 +16,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "before keeping it. Optionally also the goal-caching graphs and an int8 model.")
     p.add_argument("checkpoint", type=checkpoint_argument,
                    help="authors' state_dict or rtd-edge checkpoint, or a bundled model's weights by name (small, paper)")
-    p.add_argument("-o", "--output", help="ONNX file to write (default: CKPT with .onnx)")
+    p.add_argument("-o", "--out", help="ONNX file to write (default: CKPT with .onnx)")
     p.add_argument("--opset", type=int, default=DEFAULT_OPSET, help=f"ONNX opset, {MIN_OPSET} or newer")
     p.add_argument("--size", type=int, metavar="N",
                    help="export at N x N pixels instead of the checkpoint's input size (a multiple of the "
@@ -65,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
     from rtd_edge.export.onnx_export import export_onnx
     from rtd_edge.output_files import OutputSet, check_outputs
 
-    output = Path(args.output) if args.output else default_output(Path(args.checkpoint), args.bundle or args.goal_cache)
+    output = Path(args.out) if args.out else default_output(Path(args.checkpoint), args.bundle or args.goal_cache)
     int8_path = output.with_suffix(".int8.onnx")
     quantizing = args.int8 or (args.bundle and args.bundle_pair == "int8")
     if args.bundle and (args.int8 or args.goal_cache):

@@ -56,7 +56,7 @@ def register(subparsers) -> None:
     parser.add_argument("--model", "-m", metavar="M", type=model_argument,
                         help="an .onnx model (default: the bundled one) or a .pt/.pth checkpoint "
                              "(needs the [train] extra)")
-    parser.add_argument("-o", "--output", metavar="MASK.png", type=Path,
+    parser.add_argument("-o", "--out", metavar="MASK.png", type=Path,
                         help="write the mask: one-channel PNG, 255 where something was moved, at CUR's size "
                              "(- writes it to stdout)")
     parser.add_argument("--probs", metavar="P.npy", type=Path,
@@ -99,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
     check_threshold(args.threshold)
     check_threads(args.threads)
     check_min_area(args.min_area)
-    outputs = Outputs(mask=args.output, probs=args.probs, overlay=args.overlay, json=args.json)
+    outputs = Outputs(mask=args.out, probs=args.probs, overlay=args.overlay, json=args.json)
     _check_stdio(args, outputs)
     if args.goal.is_dir():
         return _run_folders(args, outputs)

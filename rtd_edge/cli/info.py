@@ -8,6 +8,9 @@ from pathlib import Path
 
 from rtd_edge.cli import model_argument
 
+# What a model file is called: JSON is never written under such a name (info --json MODEL, the MODEL misplaced).
+MODEL_SUFFIXES = (".onnx", ".pt", ".pth")
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("info", help="describe a checkpoint or an ONNX model",
@@ -18,8 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "graphs (torch-free).")
     p.add_argument("model", metavar="MODEL", type=model_argument, nargs="?",
                    help="authors' state_dict (.pth), rtd-edge checkpoint (.pt) or rtd-edge ONNX model (.onnx)")
-    p.add_argument("--json", nargs="?", const="-", metavar="FILE",
-                   help="JSON instead of text: printed, or written to FILE as --json FILE does in other commands")
+    p.add_argument("--json", metavar="FILE", help="write the description as JSON to FILE (- prints it)")
     p.set_defaults(func=run)
 
 
@@ -28,14 +30,14 @@ def run(args: argparse.Namespace) -> int:
     from rtd_edge.model_files import ONNX, files_read_by, require_model
     from rtd_edge.output_files import check_outputs, write_text_atomic
 
-    if args.model is None and args.json not in (None, "-"):
-        raise InputError(f"--json {args.json}: give the MODEL first (rtd-edge info MODEL --json [FILE]); "
-                         f"without one, info --json prints every bundled model's description")
-    if args.model is None:
-        return describe_bundled(args.json)
     to_file = args.json not in (None, "-")
+    if args.model is None and to_file and Path(args.json).suffix in MODEL_SUFFIXES:
+        raise InputError(f"--json {args.json}: names a model file as the JSON to write; give the MODEL first "
+                         f"(rtd-edge info MODEL --json FILE, or --json - to print)")
     if to_file:
         check_outputs([args.json], inputs=files_read_by(args.model))
+    if args.model is None:
+        return describe_bundled(args.json)
     describe = describe_onnx if require_model(args.model) == ONNX else describe_checkpoint
     report, lines = describe(args.model)
     if args.json is None:
@@ -52,6 +54,7 @@ def describe_bundled(json_flag: str | None) -> int:
     """Every bundled model, as ``info NAME`` describes each (the default first)."""
     from rtd_edge.errors import InputError
     from rtd_edge.model_files import DEFAULT_MODEL_NAME, bundled_models
+    from rtd_edge.output_files import write_text_atomic
 
     models = bundled_models()
     if not models:
@@ -61,7 +64,13 @@ def describe_bundled(json_flag: str | None) -> int:
         reports[name], lines = describe_onnx(path)
         default = " (the default)" if name == DEFAULT_MODEL_NAME else ""
         blocks.append("\n".join([f"bundled model   {name}{default}", *lines]))
-    print(json.dumps(reports, indent=2, default=str) if json_flag == "-" else "\n\n".join(blocks))
+    if json_flag is None:
+        print("\n\n".join(blocks))
+    elif json_flag == "-":
+        print(json.dumps(reports, indent=2, default=str))
+    else:
+        write_text_atomic(json_flag, json.dumps(reports, indent=2, default=str) + "\n")
+        print(f"the bundled models: described in {json_flag}")
     return 0
 
 
