@@ -154,23 +154,27 @@ def table(records: Path, networks: tuple[str, ...], seeds: list[int], latency: b
     with tempfile.TemporaryDirectory() as scratch:
         for name in networks:
             runs = [json.loads(p.read_text()) for p in (record_path(records, name, s) for s in seeds) if p.is_file()]
-            if not runs:
-                rows.append(f"| {ROWS[name]} | not run yet | | 0 | {_paper(PAPER[name])} | | | | |")
-                continue
-            pixel = pixel or runs[0]["pixel_difference"]
+            pixel = pixel or (runs[0]["pixel_difference"] if runs else None)
             model = network(name)
             with torch.no_grad():
                 macs = count_macs(model, (SIZE, SIZE))["total"] / 1e9
-            rows.append(f"| {ROWS[name]} | {_mean_std([r['test']['f1'] for r in runs])} | "
-                        f"{_mean_std([r['test']['miou'] for r in runs])} | {len(runs)} | {_paper(PAPER[name])} | "
+            figures = ([_mean_std([r["test"]["f1"] for r in runs]), _mean_std([r["test"]["miou"] for r in runs])]
+                       if runs else ["not run yet", ""])
+            hours = f"{statistics.mean(r['cpu_s'] for r in runs) / 3600:.2f}" if runs else ""
+            rows.append(f"| {ROWS[name]} | {' | '.join(figures)} | {len(runs)} | {_paper(PAPER[name])} | "
                         f"{count_parameters(model) / 1e6:.1f} M | {macs:.2f} G | "
-                        f"{f'{latency_ms(name, Path(scratch)):.1f} ms' if latency else '-'} | "
-                        f"{statistics.mean(r['cpu_s'] for r in runs) / 3600:.2f} |")
+                        f"{f'{latency_ms(name, Path(scratch)):.1f} ms' if latency else '-'} | {hours} |")
     if pixel:
         rows.insert(0, f"| pixel difference (threshold {pixel['threshold']}, from the valid split) | "
                        f"{pixel['f1']:.1f} | {pixel['miou']:.1f} | - | {_paper(PAPER['pixel difference'])} | "
                        "- | - | - | - |")
-    return "\n".join([head, *rows])
+    notes = []
+    if latency:
+        from rtd_edge.runtime.cpu import cpu_features, cpu_model
+
+        notes.append(f"\nLatency measured on {cpu_model()} ({' '.join(cpu_features()) or 'no listed features'}), "
+                     f"2 threads, each network at {SIZE}x{SIZE}.")
+    return "\n".join([head, *rows, *notes])
 
 
 def main(argv: list[str] | None = None) -> None:

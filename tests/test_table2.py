@@ -23,7 +23,7 @@ def test_the_table_gives_mean_and_std_over_seeds_beside_the_papers(tmp_path):
     assert paper[5:7] == ["25.2 M", "1.52 G"]                         # the paper's network at 128x128
     assert paper[-1].rstrip(" |") == "1.50"                           # CPU hours, the mean over its runs
     assert rows["(ii) serial blocks, no CA"][1:4] == ["60.0 (1 seed)", "20.0 (1 seed)", "1"]
-    assert rows["CSCDNet"][1] == "not run yet"
+    assert rows["CSCDNet"][1:6] == ["not run yet", "", "0", "76.8 +- 2.5 / 42.0 +- 4.4", "94.2 M"]
     assert rows["pixel difference (threshold 15, from the valid split)"][1:3] == ["55.5", "13.6"]
 
 
