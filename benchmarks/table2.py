@@ -128,6 +128,13 @@ def latency_ms(name: str, scratch: Path) -> float:
     return next(r for r in rows if r["default"] and not r["goal_cached"])["p50_ms"]
 
 
+def _run_row(record: dict) -> str:
+    cpu = f"{record['cpu']} ({' '.join(record['cpu_features'])})"
+    return (f"| {record['network']} seed {record['seed']} | {cpu} | {record['samples_seen']:,} | "
+            f"{record['valid_miou_best']:.1f} | {record['test']['f1']:.1f} / {record['test']['miou']:.1f} | "
+            f"{record['cpu_s'] / 3600:.2f} | {record['date']} |")
+
+
 def _mean_std(values: list[float]) -> str:
     if len(values) < 2:
         return f"{values[0]:.1f} (1 seed)" if values else "-"
@@ -150,11 +157,12 @@ def table(records: Path, networks: tuple[str, ...], seeds: list[int], latency: b
     head = (f"| network | test F1 | test mIoU | seeds | the paper's F1 / mIoU | parameters | multiply-adds "
             f"({SIZE}x{SIZE}) | latency (auto, 2 threads) | compute per run (CPU hours) |\n"
             "|---|---:|---:|---:|---|---:|---:|---:|---:|")
-    rows, pixel = [], None
+    rows, pixel, each = [], None, []
     with tempfile.TemporaryDirectory() as scratch:
         for name in networks:
             runs = [json.loads(p.read_text()) for p in (record_path(records, name, s) for s in seeds) if p.is_file()]
             pixel = pixel or (runs[0]["pixel_difference"] if runs else None)
+            each += [_run_row(r) for r in runs]
             model = network(name)
             with torch.no_grad():
                 macs = count_macs(model, (SIZE, SIZE))["total"] / 1e9
@@ -168,7 +176,9 @@ def table(records: Path, networks: tuple[str, ...], seeds: list[int], latency: b
         rows.insert(0, f"| pixel difference (threshold {pixel['threshold']}, from the valid split) | "
                        f"{pixel['f1']:.1f} | {pixel['miou']:.1f} | - | {_paper(PAPER['pixel difference'])} | "
                        "- | - | - | - |")
-    notes = []
+    notes = ["\nEach run (`commands` in its record, benchmarks/table2_runs/NETWORK-sSEED.json):\n",
+             "| run | trained on | samples seen | best valid mIoU | test F1 / mIoU | CPU hours | date |",
+             "|---|---|---:|---:|---:|---:|---|", *each] if each else []
     if latency:
         from rtd_edge.runtime.cpu import cpu_features, cpu_model
 

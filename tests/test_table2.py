@@ -9,6 +9,7 @@ def fake_record(records, network, seed, f1, miou):
     records.mkdir(exist_ok=True)
     table2.record_path(records, network, seed).write_text(json.dumps({
         "network": network, "seed": seed, "test": {"f1": f1, "miou": miou}, "cpu_s": 3600.0 * seed,
+        "cpu": "AMD EPYC", "cpu_features": ["avx2"], "samples_seen": 12000, "valid_miou_best": miou + 1, "date": "2026-12-23",
         "pixel_difference": {"f1": 55.5, "miou": 13.6, "threshold": 15, "threshold_from": "valid split"}}))
 
 
@@ -16,8 +17,8 @@ def test_the_table_gives_mean_and_std_over_seeds_beside_the_papers(tmp_path):
     for seed, (f1, miou) in ((1, (70.0, 30.0)), (2, (72.0, 34.0))):
         fake_record(tmp_path, "paper", seed, f1, miou)
     fake_record(tmp_path, "no-ca", 1, 60.0, 20.0)
-    rows = {line.split(" | ")[0].lstrip("| "): line.split(" | ")
-            for line in table2.table(tmp_path, table2.NETWORKS, [1, 2], latency=False).splitlines()[2:]}
+    text = table2.table(tmp_path, table2.NETWORKS, [1, 2], latency=False)
+    rows = {line.split(" | ")[0].lstrip("| "): line.split(" | ") for line in text.split("\n\n")[0].splitlines()[2:]}
     paper = rows["(iv) serial blocks, CA (the paper's network)"]
     assert paper[1:5] == ["71.0 +- 1.4", "32.0 +- 2.8", "2", "80.3 +- 0.2 / 48.6 +- 0.5"]
     assert paper[5:7] == ["25.2 M", "1.52 G"]                         # the paper's network at 128x128
@@ -25,6 +26,7 @@ def test_the_table_gives_mean_and_std_over_seeds_beside_the_papers(tmp_path):
     assert rows["(ii) serial blocks, no CA"][1:4] == ["60.0 (1 seed)", "20.0 (1 seed)", "1"]
     assert rows["CSCDNet"][1:6] == ["not run yet", "", "0", "76.8 +- 2.5 / 42.0 +- 4.4", "94.2 M"]
     assert rows["pixel difference (threshold 15, from the valid split)"][1:3] == ["55.5", "13.6"]
+    assert "| paper seed 2 | AMD EPYC (avx2) | 12,000 | 35.0 | 72.0 / 34.0 | 2.00 | 2026-12-23 |" in text
 
 
 def test_a_finished_run_leaves_a_record_without_this_machines_paths(tmp_path):
