@@ -1,7 +1,7 @@
 """The paper's Table 2 on our data: CSCDNet and the paper's network with its three ablations, trained alike.
 
     python -m rtd_edge.benchmarks.table2 run   --data DATA --work DIR [--networks ...] [--seeds 1 2] [--jobs 2]
-    python -m rtd_edge.benchmarks.table2 table [--latency] [-o benchmarks/table2.md]
+    python -m rtd_edge.benchmarks.table2 table [--latency] [-o table.md]
 
 ``run`` trains every network x seed that has no record yet under one recipe and budget (``RECIPE``: the
 cpu recipe at 128x128, the same first train samples, the same schedule, samples seen and selection by
@@ -11,9 +11,10 @@ run's record (``RECORDS``: test and validation figures, compute, CPU, data ident
 records are committed: a finished run outlives the machine it ran on, its run folder (log, checkpoints)
 does not have to. ``--jobs`` runs go side by side, one thread each. ``table`` writes the markdown table
 from the records: mean +- std over seeds of test F1 and mIoU, the paper's figures beside them, parameters
-and multiply-adds of each network, with ``--latency`` the runtime's latency (each network exported to
-ONNX, ``--backend auto``, 2 threads: run it on quiet cores; the weights do not change it, so a freshly
-initialised network is timed) and the compute each run took.
+and multiply-adds of each network, the runtime's latency from ``RECORDS/latency.json`` (``--latency``
+measures it first: each network exported to ONNX, ``--backend auto``, 2 threads; run it on quiet cores; the
+weights do not change it, so a freshly initialised network is timed), the compute each run took, and a row
+per run beneath.
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ RECIPE = ["--recipe", "cpu", "--size", str(SIZE), "--max-train-samples", "6000",
           "--warmup-steps", "50", "--max-val-samples", "300", "--no-bf16", "--workers", "0",
           "--checkpoint-minutes", "5"]
 RECORDS = Path(__file__).resolve().parent / "table2_runs"   # one JSON per finished run, committed
+LATENCY = "latency.json"                                     # in RECORDS: each network's latency, measured once
 
 
 def rtd_edge(*args: str) -> list[str]:
@@ -115,17 +117,34 @@ def network(name: str):
     return build_network(RTDConfig.for_variant(name, input_size=(SIZE, SIZE))).eval()
 
 
-def latency_ms(name: str, scratch: Path) -> float:
-    """End-to-end p50 of the network exported to ONNX, on --backend auto, 2 threads."""
-    from rtd_edge.checkpoint import save_checkpoint
+def measure_latency(networks: tuple[str, ...], path: Path) -> None:
+    """End-to-end p50 of each network exported to ONNX, on --backend auto, 2 threads, written to ``path`` with
+    the CPU it was measured on (the table reads it from there: a measurement, kept like the runs' records)."""
+    import tempfile
 
-    save_checkpoint(scratch / f"{name}.pt", network(name))
-    subprocess.run(rtd_edge("export", str(scratch / f"{name}.pt"), "-o", str(scratch / f"{name}.onnx")), check=True,
-                   stdout=subprocess.DEVNULL)
-    subprocess.run(rtd_edge("bench", "--model", str(scratch / f"{name}.onnx"), "--threads", "2", "--runs", "30",
-                            "--json", str(scratch / f"{name}.json")), check=True, stdout=subprocess.DEVNULL)
-    rows = json.loads((scratch / f"{name}.json").read_text())["results"]
-    return next(r for r in rows if r["default"] and not r["goal_cached"])["p50_ms"]
+    from rtd_edge.checkpoint import save_checkpoint
+    from rtd_edge.output_files import write_bytes_atomic
+    from rtd_edge.runtime.cpu import cpu_features, cpu_model
+
+    measured = {"cpu": cpu_model(), "cpu_features": cpu_features(), "date": date.today().isoformat(),
+                "size": SIZE, "p50_ms": {}, "ran_on": {}}
+    with tempfile.TemporaryDirectory() as scratch:
+        for name in networks:
+            model, onnx, report = (Path(scratch) / f"{name}{suffix}" for suffix in (".pt", ".onnx", ".json"))
+            save_checkpoint(model, network(name))
+            subprocess.run(rtd_edge("export", str(model), "-o", str(onnx)), check=True, stdout=subprocess.DEVNULL)
+            subprocess.run(rtd_edge("bench", "--model", str(onnx), "--threads", "2", "--runs", "30", "--json",
+                                    str(report)), check=True, stdout=subprocess.DEVNULL)
+            auto = next(r for r in json.loads(report.read_text())["results"] if r["default"] and not r["goal_cached"])
+            measured["p50_ms"][name], measured["ran_on"][name] = auto["p50_ms"], auto["name"]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_bytes_atomic(path, (json.dumps(measured, indent=1) + "\n").encode())
+
+
+def _latency(latency: dict | None, name: str) -> str:
+    if latency is None or name not in latency["p50_ms"]:
+        return "-"
+    return f"{latency['p50_ms'][name]:.1f} ms ({latency['ran_on'][name].split(' ', 1)[0]})"
 
 
 def _run_row(record: dict) -> str:
@@ -147,9 +166,7 @@ def _paper(figures: tuple) -> str:
                       for v, s in ((f1, f1_std), (miou, miou_std)))
 
 
-def table(records: Path, networks: tuple[str, ...], seeds: list[int], latency: bool) -> str:
-    import tempfile
-
+def table(records: Path, networks: tuple[str, ...], seeds: list[int]) -> str:
     import torch
 
     from rtd_edge.complexity import count_macs, count_parameters
@@ -158,20 +175,20 @@ def table(records: Path, networks: tuple[str, ...], seeds: list[int], latency: b
             f"({SIZE}x{SIZE}) | latency (auto, 2 threads) | compute per run (CPU hours) |\n"
             "|---|---:|---:|---:|---|---:|---:|---:|---:|")
     rows, pixel, each = [], None, []
-    with tempfile.TemporaryDirectory() as scratch:
-        for name in networks:
-            runs = [json.loads(p.read_text()) for p in (record_path(records, name, s) for s in seeds) if p.is_file()]
-            pixel = pixel or (runs[0]["pixel_difference"] if runs else None)
-            each += [_run_row(r) for r in runs]
-            model = network(name)
-            with torch.no_grad():
-                macs = count_macs(model, (SIZE, SIZE))["total"] / 1e9
-            figures = ([_mean_std([r["test"]["f1"] for r in runs]), _mean_std([r["test"]["miou"] for r in runs])]
-                       if runs else ["not run yet", ""])
-            hours = f"{statistics.mean(r['cpu_s'] for r in runs) / 3600:.2f}" if runs else ""
-            rows.append(f"| {ROWS[name]} | {' | '.join(figures)} | {len(runs)} | {_paper(PAPER[name])} | "
-                        f"{count_parameters(model) / 1e6:.1f} M | {macs:.2f} G | "
-                        f"{f'{latency_ms(name, Path(scratch)):.1f} ms' if latency else '-'} | {hours} |")
+    latency = json.loads((records / LATENCY).read_text()) if (records / LATENCY).is_file() else None
+    for name in networks:
+        runs = [json.loads(p.read_text()) for p in (record_path(records, name, s) for s in seeds) if p.is_file()]
+        pixel = pixel or (runs[0]["pixel_difference"] if runs else None)
+        each += [_run_row(r) for r in runs]
+        model = network(name)
+        with torch.no_grad():
+            macs = count_macs(model, (SIZE, SIZE))["total"] / 1e9
+        figures = ([_mean_std([r["test"]["f1"] for r in runs]), _mean_std([r["test"]["miou"] for r in runs])]
+                   if runs else ["not run yet", ""])
+        hours = f"{statistics.mean(r['cpu_s'] for r in runs) / 3600:.2f}" if runs else ""
+        rows.append(f"| {ROWS[name]} | {' | '.join(figures)} | {len(runs)} | {_paper(PAPER[name])} | "
+                    f"{count_parameters(model) / 1e6:.1f} M | {macs:.2f} G | "
+                    f"{_latency(latency, name)} | {hours} |")
     if pixel:
         rows.insert(0, f"| pixel difference (threshold {pixel['threshold']}, from the valid split) | "
                        f"{pixel['f1']:.1f} | {pixel['miou']:.1f} | - | {_paper(PAPER['pixel difference'])} | "
@@ -180,10 +197,9 @@ def table(records: Path, networks: tuple[str, ...], seeds: list[int], latency: b
              "| run | trained on | samples seen | best valid mIoU | test F1 / mIoU | CPU hours | date |",
              "|---|---|---:|---:|---:|---:|---|", *each] if each else []
     if latency:
-        from rtd_edge.runtime.cpu import cpu_features, cpu_model
-
-        notes.append(f"\nLatency measured on {cpu_model()} ({' '.join(cpu_features()) or 'no listed features'}), "
-                     f"2 threads, each network at {SIZE}x{SIZE}.")
+        notes.append(f"\nLatency ({LATENCY}): measured on {latency['cpu']} ({' '.join(latency['cpu_features'])}), "
+                     f"{latency['date']}, 2 threads, each network at {latency['size']}x{latency['size']}, exported "
+                     f"as initialised (the weights do not change its speed).")
     return "\n".join([head, *rows, *notes])
 
 
@@ -196,7 +212,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--networks", nargs="+", choices=NETWORKS, default=list(NETWORKS))
     parser.add_argument("--seeds", nargs="+", type=int, default=[1, 2])
     parser.add_argument("--jobs", type=int, default=2, help="runs side by side, one thread each")
-    parser.add_argument("--latency", action="store_true", help="table: export and time each network (quiet cores)")
+    parser.add_argument("--latency", action="store_true",
+                        help="table: first export and time each network (quiet cores), into RECORDS/latency.json")
     parser.add_argument("-o", "--out", type=Path, help="write the table here (default: print it)")
     args = parser.parse_args(argv)
     if args.step == "run":
@@ -208,7 +225,9 @@ def main(argv: list[str] | None = None) -> None:
             for done in [pool.submit(train_and_evaluate, args.data, args.work, args.records, n, s, 1) for n, s in todo]:
                 done.result()
         return
-    text = table(args.records, tuple(args.networks), args.seeds, args.latency)
+    if args.latency:
+        measure_latency(tuple(args.networks), args.records / LATENCY)
+    text = table(args.records, tuple(args.networks), args.seeds)
     if args.out:
         args.out.write_text(text + "\n")
     print(text)

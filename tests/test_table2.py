@@ -17,11 +17,16 @@ def test_the_table_gives_mean_and_std_over_seeds_beside_the_papers(tmp_path):
     for seed, (f1, miou) in ((1, (70.0, 30.0)), (2, (72.0, 34.0))):
         fake_record(tmp_path, "paper", seed, f1, miou)
     fake_record(tmp_path, "no-ca", 1, 60.0, 20.0)
-    text = table2.table(tmp_path, table2.NETWORKS, [1, 2], latency=False)
+    (tmp_path / table2.LATENCY).write_text(json.dumps({"cpu": "AMD EPYC", "cpu_features": ["avx2"], "date": "2026-12-23",
+                                                       "size": 128, "p50_ms": {"paper": 40.04},
+                                                       "ran_on": {"paper": "openvino float32"}}))
+    text = table2.table(tmp_path, table2.NETWORKS, [1, 2])
     rows = {line.split(" | ")[0].lstrip("| "): line.split(" | ") for line in text.split("\n\n")[0].splitlines()[2:]}
     paper = rows["(iv) serial blocks, CA (the paper's network)"]
     assert paper[1:5] == ["71.0 +- 1.4", "32.0 +- 2.8", "2", "80.3 +- 0.2 / 48.6 +- 0.5"]
-    assert paper[5:7] == ["25.2 M", "1.52 G"]                         # the paper's network at 128x128
+    assert paper[5:8] == ["25.2 M", "1.52 G", "40.0 ms (openvino)"]   # the paper's network at 128x128
+    assert rows["CSCDNet"][7] == "-"                                  # no latency measured for it
+    assert "measured on AMD EPYC (avx2), 2026-12-23, 2 threads" in text
     assert paper[-1].rstrip(" |") == "1.50"                           # CPU hours, the mean over its runs
     assert rows["(ii) serial blocks, no CA"][1:4] == ["60.0 (1 seed)", "20.0 (1 seed)", "1"]
     assert rows["CSCDNet"][1:6] == ["not run yet", "", "0", "76.8 +- 2.5 / 42.0 +- 4.4", "94.2 M"]
