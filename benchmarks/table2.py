@@ -123,6 +123,7 @@ def measure_latency(networks: tuple[str, ...], path: Path) -> None:
     import tempfile
 
     from rtd_edge.checkpoint import save_checkpoint
+    from rtd_edge.network import settle_batch_norms
     from rtd_edge.output_files import write_bytes_atomic
     from rtd_edge.runtime.cpu import cpu_features, cpu_model
 
@@ -131,12 +132,12 @@ def measure_latency(networks: tuple[str, ...], path: Path) -> None:
     with tempfile.TemporaryDirectory() as scratch:
         for name in networks:
             model, onnx, report = (Path(scratch) / f"{name}{suffix}" for suffix in (".pt", ".onnx", ".json"))
-            save_checkpoint(model, network(name))
+            save_checkpoint(model, settle_batch_norms(network(name)))   # else CSCDNet's logits fail verification
             subprocess.run(rtd_edge("export", str(model), "-o", str(onnx)), check=True, stdout=subprocess.DEVNULL)
             subprocess.run(rtd_edge("bench", "--model", str(onnx), "--threads", "2", "--runs", "30", "--json",
                                     str(report)), check=True, stdout=subprocess.DEVNULL)
             auto = next(r for r in json.loads(report.read_text())["results"] if r["default"] and not r["goal_cached"])
-            measured["p50_ms"][name], measured["ran_on"][name] = auto["p50_ms"], auto["name"]
+            measured["p50_ms"][name], measured["ran_on"][name] = auto["p50_ms"], f"{auto['backend']} {auto['precision']}"
     path.parent.mkdir(parents=True, exist_ok=True)
     write_bytes_atomic(path, (json.dumps(measured, indent=1) + "\n").encode())
 
@@ -144,7 +145,7 @@ def measure_latency(networks: tuple[str, ...], path: Path) -> None:
 def _latency(latency: dict | None, name: str) -> str:
     if latency is None or name not in latency["p50_ms"]:
         return "-"
-    return f"{latency['p50_ms'][name]:.1f} ms ({latency['ran_on'][name].split(' ', 1)[0]})"
+    return f"{latency['p50_ms'][name]:.1f} ms ({latency['ran_on'][name]})"
 
 
 def _run_row(record: dict) -> str:

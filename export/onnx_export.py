@@ -29,7 +29,7 @@ from rtd_edge.network import inference
 from rtd_edge.model_digest import write_sealed
 from rtd_edge.export.graph import DetectFromGoalGraph, GoalLaneGraph, PairGraph
 from rtd_edge.export.verify import (
-    MAX_LOGIT_DIFF, PairCheck, check_finite_weights, check_onnx_file, compare, run_onnxruntime, verification_pairs,
+    PairCheck, check_finite_weights, check_onnx_file, compare, logit_tolerance, run_onnxruntime, verification_pairs,
 )
 
 
@@ -111,7 +111,7 @@ def export_goal_cache(model, output: Path, opset: int, props: dict[str, str],
         cache = session_goal_cache(open_session(goal_tmp), open_session(detect_tmp))
         goal_maps = cache.goal_lane({contract.INPUT_NAMES[0]: fixture[0]})
         diff = float(np.abs(cache.detect(goal_maps, contract.INPUT_NAMES[1], fixture[1]) - expected).max())
-        if diff > MAX_LOGIT_DIFF:
+        if diff > logit_tolerance(model):
             raise RuntimeFailure(f"{output}: goal-cached graphs disagree with PyTorch by {diff:.2e}; nothing written")
     return diff
 
@@ -169,7 +169,7 @@ def export_onnx(checkpoint: str | Path, output: str | Path, opset: int = DEFAULT
         except Exception as err:
             raise RuntimeFailure(f"{output}: onnx.checker rejected the export ({err})") from None
         got = run_onnxruntime(tmp, pairs)
-        report.checks = [compare(name, expected[name], got[name]) for name in pairs]
+        report.checks = [compare(name, expected[name], got[name], logit_tolerance(model)) for name in pairs]
         if not report.passed:
             raise RuntimeFailure(f"{output}: ONNX Runtime disagrees with PyTorch; nothing written\n{report.table()}")
         if goal_cache:

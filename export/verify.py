@@ -11,8 +11,13 @@ import numpy as np
 from rtd_edge import contract
 from rtd_edge.errors import InputError
 
-MAX_LOGIT_DIFF = 1e-4
+MAX_LOGIT_DIFF = 1e-4        # a network's own export_tolerance, where it declares one, replaces it
 MIN_MASK_AGREEMENT = 0.9999
+
+
+def logit_tolerance(model) -> float:
+    """The largest |logit difference| an export of ``model`` may show against PyTorch."""
+    return getattr(model, "export_tolerance", MAX_LOGIT_DIFF)
 
 
 @dataclass
@@ -20,10 +25,11 @@ class PairCheck:
     name: str
     max_abs_diff: float
     mask_agreement: float
+    tolerance: float = MAX_LOGIT_DIFF
 
     @property
     def passed(self) -> bool:
-        return self.max_abs_diff <= MAX_LOGIT_DIFF and self.mask_agreement >= MIN_MASK_AGREEMENT
+        return self.max_abs_diff <= self.tolerance and self.mask_agreement >= MIN_MASK_AGREEMENT
 
 
 def normalize(bgr: np.ndarray) -> np.ndarray:
@@ -57,9 +63,9 @@ def check_finite_weights(state_dict: dict, source: str) -> None:
                          f"first {bad[0]!r}); nothing to export")
 
 
-def compare(name: str, reference: np.ndarray, candidate: np.ndarray) -> PairCheck:
+def compare(name: str, reference: np.ndarray, candidate: np.ndarray, tolerance: float = MAX_LOGIT_DIFF) -> PairCheck:
     agreement = float((reference.argmax(1) == candidate.argmax(1)).mean())
-    return PairCheck(name, float(np.abs(reference - candidate).max()), agreement)
+    return PairCheck(name, float(np.abs(reference - candidate).max()), agreement, tolerance)
 
 
 def check_onnx_file(path: Path) -> None:

@@ -95,27 +95,16 @@ def tiny_checkpoint(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def tiny_cscdnet_checkpoint(tmp_path_factory) -> Path:
-    """A narrow CSCDNet (width 8, 64 x 64) as a trained one stands: BatchNorm statistics of its inputs (the
-    running averages over a few random batches), so its logits are of a trained network's size (a few units;
-    at their random start thousands), which the export's verification tolerance is set for."""
+    """A narrow CSCDNet (width 8, 64 x 64) as a trained one stands (settle_batch_norms)."""
     import torch
 
     from rtd_edge.checkpoint import save_checkpoint
-    from rtd_edge.network import build_network
+    from rtd_edge.network import build_network, settle_batch_norms
 
     torch.manual_seed(0)
-    model = build_network(tiny("cscdnet"))
-    norms = [m for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d)]
-    for norm in norms:
-        norm.momentum = None   # a cumulative average
-    with torch.no_grad():
-        model.train()
-        for _ in range(3):
-            model(torch.rand(4, 6, 64, 64) * 2 - 1)
-    for norm in norms:
-        norm.momentum = 0.1
+    model = settle_batch_norms(build_network(tiny("cscdnet")))
     path = tmp_path_factory.mktemp("tiny_cscdnet") / "cscdnet.pt"
-    save_checkpoint(path, model.eval(), {"variant": "cscdnet"})
+    save_checkpoint(path, model, {"variant": "cscdnet"})
     return path
 
 

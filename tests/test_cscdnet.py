@@ -86,3 +86,19 @@ def test_it_exports_and_runs_on_every_backend(tiny_cscdnet_checkpoint, tmp_path)
         for logits in (pair, cached):
             assert np.abs(logits - expected.numpy()).max() <= 1e-4, backend
         assert detector.detect(goal, current).mask.shape == current.shape[:2]
+
+
+def test_its_export_is_held_to_its_own_tolerance():
+    """Its wide convolutions round differently in another summation order: 2e-4 passes for it, not for RTDNet."""
+    import numpy as np
+
+    from helpers import tiny
+    from rtd_edge.export.verify import MAX_LOGIT_DIFF, compare, logit_tolerance
+    from rtd_edge.network import CSCDNet, RTDNet
+
+    reference = np.zeros((1, 2, 4, 4), np.float32)
+    reference[:, 1] = 1.0
+    candidate = reference + 2e-4
+    assert compare("x", reference, candidate, logit_tolerance(CSCDNet(tiny("cscdnet")))).passed
+    assert not compare("x", reference, candidate, logit_tolerance(RTDNet(tiny("paper")))).passed
+    assert logit_tolerance(RTDNet(tiny("paper"))) == MAX_LOGIT_DIFF

@@ -75,8 +75,8 @@ def test_failed_verification_writes_nothing(tiny_checkpoint, tmp_path, monkeypat
     out.write_bytes(b"the previous model")
     broken = onnx_export.compare
 
-    def disagreeing(name, reference, candidate):
-        return broken(name, reference, candidate + 1e-3)   # a graph 1e-3 off must be refused
+    def disagreeing(name, reference, candidate, tolerance):
+        return broken(name, reference, candidate + 1e-3, tolerance)   # a graph 1e-3 off must be refused
 
     monkeypatch.setattr(onnx_export, "compare", disagreeing)
     with pytest.raises(RuntimeFailure, match="disagrees with PyTorch"):

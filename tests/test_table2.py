@@ -24,7 +24,7 @@ def test_the_table_gives_mean_and_std_over_seeds_beside_the_papers(tmp_path):
     rows = {line.split(" | ")[0].lstrip("| "): line.split(" | ") for line in text.split("\n\n")[0].splitlines()[2:]}
     paper = rows["(iv) serial blocks, CA (the paper's network)"]
     assert paper[1:5] == ["71.0 +- 1.4", "32.0 +- 2.8", "2", "80.3 +- 0.2 / 48.6 +- 0.5"]
-    assert paper[5:8] == ["25.2 M", "1.52 G", "40.0 ms (openvino)"]   # the paper's network at 128x128
+    assert paper[5:8] == ["25.2 M", "1.52 G", "40.0 ms (openvino float32)"]   # the paper's network at 128x128
     assert rows["CSCDNet"][7] == "-"                                  # no latency measured for it
     assert "measured on AMD EPYC (avx2), 2026-12-23, 2 threads" in text
     assert paper[-1].rstrip(" |") == "1.50"                           # CPU hours, the mean over its runs

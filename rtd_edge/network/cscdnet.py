@@ -121,6 +121,10 @@ class Decoder(nn.Module):
 class CSCDNet(nn.Module):
     """The two lanes and the decoder, with RTDNet's interface: encode_goal, detect, forward."""
 
+    # Its 1024-channel 3x3 convolutions sum 9,216 products per output: summed in another order (ONNX Runtime's,
+    # OpenVINO's), float32's rounding moves its logits by up to about 2e-4, past the paper network's 1e-4.
+    export_tolerance = 5e-4
+
     def __init__(self, cfg: RTDConfig):
         super().__init__()
         if cfg.architecture != "cscdnet":
