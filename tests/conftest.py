@@ -115,10 +115,25 @@ def cached_model(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
-def other_cached_model(tmp_path_factory):
-    """Another checkpoint of the same tiny network (other.pt, another seed) exported like ``cached_model``:
-    the graphs that must not be taken for its."""
-    return export_goal_cached(tmp_path_factory.mktemp("other_goal_cache"), "other", seed=2)
+def other_cached_model(cached_model, tmp_path_factory):
+    """``cached_model``'s three graphs as another checkpoint's export (other.onnx): their metadata names another
+    source checkpoint (what the checks read), sealed again as an export seals it. The graphs that must not be
+    taken for its; a second export would give the same, at half a minute."""
+    import hashlib
+
+    import onnx
+
+    from rtd_edge import contract
+    from rtd_edge.model_digest import write_sealed
+
+    folder = tmp_path_factory.mktemp("other_goal_cache")
+    for suffix in (".onnx", ".goal.onnx", ".detect.onnx"):
+        model = onnx.load(str(cached_model.with_suffix(suffix)))
+        for prop in model.metadata_props:
+            if prop.key == contract.PREFIX + "source_sha256":
+                prop.value = hashlib.sha256(b"another checkpoint").hexdigest()
+        write_sealed(model, folder / f"other{suffix}")
+    return folder / "other.onnx"
 
 
 @pytest.fixture(scope="session")
