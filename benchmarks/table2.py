@@ -82,7 +82,7 @@ def eval_args(data, out, threads) -> list[str]:
 
 def write_record(path: Path, data: Path, out: Path, network: str, seed: int) -> None:
     """The run's figures and how to make them again, without this machine's paths (DATA, RUN stand for them)."""
-    from rtd_edge.output_files import write_bytes_atomic
+    from rtd_edge.output_files import write_text_atomic
     from rtd_edge.runtime.cpu import cpu_features, cpu_model
     from rtd_edge.training.reporting import dataset_identity
 
@@ -96,7 +96,7 @@ def write_record(path: Path, data: Path, out: Path, network: str, seed: int) -> 
               "commands": [" ".join(["rtd-edge", *train_args("DATA", "RUN", network, seed)]),
                            " ".join(["rtd-edge", *eval_args("DATA", "RUN", 1)])]}
     path.parent.mkdir(parents=True, exist_ok=True)
-    write_bytes_atomic(path, (json.dumps(record, indent=1) + "\n").encode())
+    write_text_atomic(path, json.dumps(record, indent=1) + "\n")
 
 
 def _trained(out: Path) -> bool:
@@ -124,7 +124,7 @@ def measure_latency(networks: tuple[str, ...], path: Path) -> None:
 
     from rtd_edge.checkpoint import save_checkpoint
     from rtd_edge.network import settle_batch_norms
-    from rtd_edge.output_files import write_bytes_atomic
+    from rtd_edge.output_files import write_text_atomic
     from rtd_edge.runtime.cpu import cpu_features, cpu_model
 
     measured = {"cpu": cpu_model(), "cpu_features": cpu_features(), "date": date.today().isoformat(),
@@ -137,9 +137,10 @@ def measure_latency(networks: tuple[str, ...], path: Path) -> None:
             subprocess.run(rtd_edge("bench", "--model", str(onnx), "--threads", "2", "--runs", "30", "--json",
                                     str(report)), check=True, stdout=subprocess.DEVNULL)
             auto = next(r for r in json.loads(report.read_text())["results"] if r["default"] and not r["goal_cached"])
-            measured["p50_ms"][name], measured["ran_on"][name] = auto["p50_ms"], f"{auto['backend']} {auto['precision']}"
+            measured["p50_ms"][name] = auto["p50_ms"]
+            measured["ran_on"][name] = f"{auto['backend']} {auto['precision']}"
     path.parent.mkdir(parents=True, exist_ok=True)
-    write_bytes_atomic(path, (json.dumps(measured, indent=1) + "\n").encode())
+    write_text_atomic(path, json.dumps(measured, indent=1) + "\n")
 
 
 def _latency(latency: dict | None, name: str) -> str:

@@ -144,7 +144,8 @@ def _graph_arg(payload: bytes) -> GraphArg:
 
 
 def is_onnx(f, size: int) -> bool:
-    """Whether the file parses, at its top level, as protobuf fields ending exactly at EOF, ir_version and graph among them."""
+    """Whether the file parses, at its top level, as protobuf fields ending exactly at EOF, ir_version and graph
+    among them."""
     try:
         seen = {field for field, _, _ in protobuf_fields(f, size)}
     except ValueError:
