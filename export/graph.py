@@ -1,4 +1,4 @@
-"""The graph that is exported: two image inputs (goal lane first) and the logits."""
+"""The graph that is traced: two image inputs (goal lane first), the logits and the goal lane's maps."""
 
 from __future__ import annotations
 
@@ -8,38 +8,19 @@ from torch import nn
 from rtd_edge.network import RTDNet
 
 
-class PairGraph(nn.Module):
-    """goal [1, 3, H, W], current [1, 3, H, W] (normalized) -> logits [1, 2, H, W].
+class PairAndGoalMapsGraph(nn.Module):
+    """goal [1, 3, H, W], current [1, 3, H, W] (normalized) -> (logits [1, 2, H, W], *the goal lane's maps).
 
-    Two inputs instead of one 6-channel tensor, so the goal lane can be run on its own later.
+    Two inputs instead of one 6-channel tensor, and the goal lane's maps as outputs, so that one trace
+    holds all three exported graphs: the pair graph (inputs -> logits), the goal lane (goal -> maps,
+    what a robot computes once per viewpoint) and detect-from-goal (maps, current -> logits) are cut
+    from it (onnx_export.TracedGraphs): the same nodes as tracing each on its own, in one trace instead of three.
     """
 
     def __init__(self, model: RTDNet):
         super().__init__()
-        self.model = model
+        self.model = model   # initializers are named model.*, whichever graph is cut
 
-    def forward(self, goal: torch.Tensor, current: torch.Tensor) -> torch.Tensor:
-        return self.model.detect(self.model.encode_goal(goal), current)
-
-
-class GoalLaneGraph(nn.Module):
-    """goal [1, 3, H, W] -> the goal lane's maps: what a robot can compute once per viewpoint."""
-
-    def __init__(self, model: RTDNet):
-        super().__init__()
-        self.model = model
-
-    def forward(self, goal: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        return tuple(self.model.encode_goal(goal))
-
-
-class DetectFromGoalGraph(nn.Module):
-    """(the goal lane's maps, current [1, 3, H, W]) -> logits: the current lane and the fusion only."""
-
-    def __init__(self, model: RTDNet):
-        super().__init__()
-        self.model = model
-
-    def forward(self, *maps_then_current: torch.Tensor) -> torch.Tensor:
-        *goal_maps, current = maps_then_current
-        return self.model.detect(goal_maps, current)
+    def forward(self, goal: torch.Tensor, current: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        goal_maps = self.model.encode_goal(goal)
+        return (self.model.detect(goal_maps, current), *goal_maps)

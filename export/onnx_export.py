@@ -27,7 +27,7 @@ from rtd_edge.errors import InputError, RuntimeFailure, first_line
 from rtd_edge.output_files import OutputSet, atomic_path, check_outputs
 from rtd_edge.network import inference
 from rtd_edge.model_digest import write_sealed
-from rtd_edge.export.graph import DetectFromGoalGraph, GoalLaneGraph, PairGraph
+from rtd_edge.export.graph import PairAndGoalMapsGraph
 from rtd_edge.export.verify import (
     PairCheck, check_finite_weights, check_onnx_file, compare, logit_tolerance, run_onnxruntime, verification_pairs,
 )
@@ -67,28 +67,55 @@ def quiet_exporter():
         logger.setLevel(level)
 
 
-def trace_graph(graph, example: tuple, inputs: list[str], outputs: list[str], path: Path, opset: int,
-                name: str) -> None:
-    """torch.onnx (dynamo exporter) at the example's static shapes."""
+def trace_graph(model, opset: int, name: str) -> TracedGraphs:
+    """torch.onnx (dynamo exporter) of the pair with the goal lane's maps, at the model's static input size."""
+    features = list(contract.goal_features(model.cfg.to_dict()))
+    example = (image_example(model), image_example(model))   # two tensors: one passed twice is traced as one input
     try:
         with quiet_exporter(), torch.no_grad():
-            program = torch.onnx.export(graph.eval(), example, dynamo=True, opset_version=opset,
-                                        input_names=inputs, output_names=outputs, optimize=True)
+            program = torch.onnx.export(PairAndGoalMapsGraph(model).eval(), example, dynamo=True,
+                                        opset_version=opset, input_names=list(contract.INPUT_NAMES),
+                                        output_names=[contract.OUTPUT_NAME, *features], optimize=True)
     except Exception as err:
         raise RuntimeFailure(f"{name}: the ONNX exporter failed ({type(err).__name__}: {err})") from None
-    program.save(str(path))
+    return TracedGraphs(program.model_proto, features)
 
 
 def image_example(model) -> torch.Tensor:
     return torch.zeros(1, model.cfg.in_chans, *model.cfg.input_size)
 
 
-def trace_to_onnx(model, path: Path, opset: int, name: str) -> None:
-    trace_graph(PairGraph(model), (image_example(model), image_example(model)), list(contract.INPUT_NAMES),
-                [contract.OUTPUT_NAME], path, opset, name)
+class TracedGraphs:
+    """One trace, and the exported graphs cut from it: each keeps the nodes that lead from its inputs
+    to its outputs, as the traced graph holds them."""
+
+    def __init__(self, traced, features: list[str]):
+        from onnx.utils import Extractor
+
+        self.traced = traced
+        self.features = features                 # the goal lane's maps, in order
+        self.extractor = Extractor(traced)       # its shape inference once, for every cut
+
+    def cut(self, inputs: list[str], outputs: list[str]):
+        graph = self.extractor.extract_model(inputs, outputs)
+        graph.producer_name, graph.producer_version = self.traced.producer_name, self.traced.producer_version
+        graph.graph.name = self.traced.graph.name   # the exporter's, not "Extracted from ..."
+        return graph
+
+    def pair(self):
+        """goal, current -> logits."""
+        return self.cut(list(contract.INPUT_NAMES), [contract.OUTPUT_NAME])
+
+    def goal_lane(self):
+        """goal -> the goal lane's maps."""
+        return self.cut([contract.INPUT_NAMES[0]], self.features)
+
+    def detect_from_goal(self):
+        """the goal lane's maps, current -> logits."""
+        return self.cut([*self.features, contract.INPUT_NAMES[1]], [contract.OUTPUT_NAME])
 
 
-def export_goal_cache(model, output: Path, opset: int, props: dict[str, str],
+def export_goal_cache(model, traced: TracedGraphs, output: Path, props: dict[str, str],
                       fixture: tuple[np.ndarray, np.ndarray], expected: np.ndarray) -> float:
     """Write the two graphs of goal caching beside ``output``, verified on the fixture pair.
 
@@ -97,17 +124,9 @@ def export_goal_cache(model, output: Path, opset: int, props: dict[str, str],
     from rtd_edge.runtime.backends.onnxruntime import open_session, session_goal_cache
 
     goal_path, detect_path = contract.goal_cache_paths(output)
-    features = list(contract.goal_features(model.cfg.to_dict()))
-    with torch.no_grad():
-        maps = tuple(model.encode_goal(image_example(model)))
     with atomic_path(goal_path) as goal_tmp, atomic_path(detect_path) as detect_tmp:
-        trace_graph(GoalLaneGraph(model), (image_example(model),), [contract.INPUT_NAMES[0]],
-                    features, goal_tmp, opset, str(goal_path))
-        trace_graph(DetectFromGoalGraph(model), (*maps, image_example(model)),
-                    [*features, contract.INPUT_NAMES[1]], [contract.OUTPUT_NAME], detect_tmp, opset,
-                    str(detect_path))
-        write_metadata(goal_tmp, {**props, contract.PREFIX + "role": "goal_lane"})
-        write_metadata(detect_tmp, {**props, contract.PREFIX + "role": "detect_from_goal"})
+        write_graph(traced.goal_lane(), goal_tmp, {**props, contract.PREFIX + "role": "goal_lane"})
+        write_graph(traced.detect_from_goal(), detect_tmp, {**props, contract.PREFIX + "role": "detect_from_goal"})
         cache = session_goal_cache(open_session(goal_tmp), open_session(detect_tmp))
         goal_maps = cache.goal_lane({contract.INPUT_NAMES[0]: fixture[0]})
         diff = float(np.abs(cache.detect(goal_maps, contract.INPUT_NAMES[1], fixture[1]) - expected).max())
@@ -116,10 +135,7 @@ def export_goal_cache(model, output: Path, opset: int, props: dict[str, str],
     return diff
 
 
-def write_metadata(path: Path, props: dict[str, str]) -> None:
-    import onnx
-
-    model = onnx.load(str(path))
+def write_graph(model, path: Path, props: dict[str, str]) -> None:
     contract.set_metadata_props(model, props)
     write_sealed(model, path)
 
@@ -162,8 +178,8 @@ def export_onnx(checkpoint: str | Path, output: str | Path, opset: int = DEFAULT
     graph_model = inference.fuse(model) if fuse else model   # qualified: the argument fuse is the flag
     props = contract.metadata_props(model.cfg.input_size, model.cfg.to_json(), sha256_of(checkpoint))
     with OutputSet(), atomic_path(output) as tmp:   # the model and its goal-caching graphs together
-        trace_to_onnx(graph_model, tmp, opset, str(output))
-        write_metadata(tmp, props)
+        traced = trace_graph(graph_model, opset, str(output))
+        write_graph(traced.pair(), tmp, props)
         try:
             check_onnx_file(tmp)
         except Exception as err:
@@ -173,6 +189,6 @@ def export_onnx(checkpoint: str | Path, output: str | Path, opset: int = DEFAULT
         if not report.passed:
             raise RuntimeFailure(f"{output}: ONNX Runtime disagrees with PyTorch; nothing written\n{report.table()}")
         if goal_cache:
-            report.goal_cache_diff = export_goal_cache(graph_model, output, opset, props, pairs["fixture"],
+            report.goal_cache_diff = export_goal_cache(graph_model, traced, output, props, pairs["fixture"],
                                                        expected["fixture"])
     return report
