@@ -18,7 +18,7 @@ from helpers import tiny
 
 @pytest.fixture(scope="module")
 def bundle(tmp_path_factory, toy_dataset):
-    """`rtd-edge export tiny.pt --bundle --calib DATA`: (int8 pair graph, the float pair export of the same weights)."""
+    """`rtd-edge export tiny.pt --bundle --calib DATA`: (its int8 pair graph, tiny.pt)."""
     torch.manual_seed(2)
     folder = tmp_path_factory.mktemp("bundle")
     checkpoint = folder / "tiny.pt"
@@ -27,9 +27,7 @@ def bundle(tmp_path_factory, toy_dataset):
     out.parent.mkdir()
     assert rtd_edge.cli.main(["export", str(checkpoint), "-o", str(out), "--bundle", "--calib", str(toy_dataset),
                               "--calib-samples", "4"]) == 0
-    reference = folder / "float.onnx"
-    assert rtd_edge.cli.main(["export", str(checkpoint), "-o", str(reference), "--goal-cache"]) == 0
-    return out, reference
+    return out, checkpoint
 
 
 def _bgr(scene):
@@ -51,22 +49,22 @@ def test_bundle_writes_int8_pair_and_float16_goal_cache_graphs(bundle):
         assert meta["rtd_edge.precision"] == "float32"     # stored as float16, computed in float32
 
 
-def test_bundle_goal_cache_matches_the_float_export(bundle, scene):
-    out, reference = bundle
+def test_bundle_goal_cache_matches_its_checkpoint(bundle, scene):
+    out, checkpoint = bundle
     goal, current = _bgr(scene)
-    bundled, exported = open_detector(out, backend="onnxruntime"), open_detector(reference, backend="onnxruntime")
+    bundled = open_detector(out, backend="onnxruntime")
     a = bundled.detect(bundled.encode_goal(goal), current)
-    b = exported.detect(exported.encode_goal(goal), current)
+    b = open_detector(checkpoint, backend="torch").detect(goal, current)   # float16 weights, as stored
     assert np.abs(a.probability - b.probability).max() < 1e-4
     assert a.ran_on == "onnxruntime float32" and bundled.detect(goal, current).ran_on == "onnxruntime int8"
 
 
 def test_openvino_answers_pairs_through_the_float_graphs(bundle, scene):
-    out, reference = bundle
+    out, checkpoint = bundle
     goal, current = _bgr(scene)
     chained = open_detector(out, 1, "openvino", "float32")
     assert chained.runs_on == "openvino float32" and chained.caches_goals
-    expected = open_detector(reference, backend="onnxruntime").detect(goal, current).probability
+    expected = open_detector(checkpoint, backend="torch").detect(goal, current).probability
     assert np.abs(chained.detect(goal, current).probability - expected).max() < 1e-3
     cached = chained.detect(chained.encode_goal(goal), current).probability
     assert np.abs(cached - expected).max() < 1e-3
@@ -102,10 +100,11 @@ def test_the_pair_graph_stores_only_what_its_goal_caching_graphs_do_not_hold(bun
 
 
 @pytest.mark.parametrize("backend", ["onnxruntime", "openvino"])
-def test_a_pair_graph_apart_from_its_goal_caching_graphs_is_refused(bundle, tmp_path, capsys, backend):
+def test_a_pair_graph_apart_from_its_goal_caching_graphs_is_refused(bundle, other_cached_model, tmp_path, capsys,
+                                                                    backend):
     import shutil
 
-    out, reference = bundle
+    out, _ = bundle
     pair = tmp_path / "tiny.onnx"
     shutil.copy(out, pair)
     args = ["infer", *map(str, contract.reference_pair()), "--model", str(pair), "--backend", backend,
@@ -113,8 +112,8 @@ def test_a_pair_graph_apart_from_its_goal_caching_graphs_is_refused(bundle, tmp_
     assert rtd_edge.cli.main(args) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "takes its weights from tiny.goal.onnx beside it, which is missing" in err, err
-    for sibling in contract.goal_cache_paths(reference):   # another export's graphs, of the same network
-        shutil.copy(sibling, tmp_path / sibling.name.replace("float", "tiny"))
+    for sibling in contract.goal_cache_paths(other_cached_model):   # another export's graphs, of the same network
+        shutil.copy(sibling, tmp_path / sibling.name.replace("other", "tiny"))
     assert rtd_edge.cli.main(args) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "which is not the graph it was made with" in err, err
@@ -122,8 +121,7 @@ def test_a_pair_graph_apart_from_its_goal_caching_graphs_is_refused(bundle, tmp_
 
 
 def test_bundle_refuses_int8_and_goal_cache_flags_and_needs_calibration(bundle, capsys):
-    out, _ = bundle
-    checkpoint = out.parent.parent / "tiny.pt"
+    out, checkpoint = bundle
     assert rtd_edge.cli.main(["export", str(checkpoint), "-o", str(out.parent / "x.onnx"), "--bundle"]) == 2
     assert "--bundle needs --calib" in capsys.readouterr().err
     assert rtd_edge.cli.main(["export", str(checkpoint), "-o", str(out.parent / "x.onnx"), "--bundle", "--int8",
@@ -186,7 +184,7 @@ def test_size_table_exports_each_size_once_and_measures_both(bundle, toy_dataset
 
     monkeypatch.setenv("RTD_EDGE_AUTO", "rule")   # auto's measurement is test_backends'; here it would time 4 graphs
 
-    checkpoint = bundle[0].parent.parent / "tiny.pt"
+    _, checkpoint = bundle
     # float graphs: the bundle layout's int8 calibration is the bundle fixture's to test
     args = [str(checkpoint), str(toy_dataset), "--work", str(tmp_path), "--sizes", "64", "96", "--runs", "2",
             "--layout", "float", "--json", str(tmp_path / "sizes.json")]
@@ -210,8 +208,8 @@ def test_the_weight_map_rebuilds_the_checkpoint_bit_for_bit(bundle):
     from rtd_edge.bundle_weights import state_sha256
     from rtd_edge.checkpoint import load_checkpoint
 
-    out, _ = bundle
-    source = load_checkpoint(out.parent.parent / "tiny.pt")
+    out, checkpoint = bundle
+    source = load_checkpoint(checkpoint)
     rebuilt = load_checkpoint(out.with_suffix(".weights.json"))
     assert model_files.model_kind(out.with_suffix(".weights.json")) == model_files.CHECKPOINT
     assert sorted(rebuilt.state_dict) == sorted(source.state_dict)
@@ -220,15 +218,15 @@ def test_the_weight_map_rebuilds_the_checkpoint_bit_for_bit(bundle):
     assert rebuilt.config == source.config
 
 
-def test_a_weight_map_refuses_graphs_it_was_not_made_with(bundle, tmp_path, capsys):
+def test_a_weight_map_refuses_graphs_it_was_not_made_with(bundle, other_cached_model, tmp_path, capsys):
     import shutil
 
-    out, reference = bundle
+    out, _ = bundle
     copy = tmp_path / "tiny.onnx"
     for path in (out, *contract.goal_cache_paths(out), out.with_suffix(".weights.json")):
         shutil.copy(path, tmp_path / path.name)
     weight_map = copy.with_suffix(".weights.json")
-    shutil.copy(reference.with_suffix(".detect.onnx"), tmp_path / "tiny.detect.onnx")   # another export's graph
+    shutil.copy(other_cached_model.with_suffix(".detect.onnx"), tmp_path / "tiny.detect.onnx")   # another export
     assert rtd_edge.cli.main(["info", str(weight_map)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "tiny.detect.onnx is not the graph this weight map was made with" in err, err
