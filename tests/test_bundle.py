@@ -179,18 +179,26 @@ def test_infer_and_info_say_what_ran(bundle, scene, tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["auto_backend"] == runs_on
 
 
-def test_size_table_exports_each_size_once_and_measures_both(bundle, toy_dataset, tmp_path, capsys, monkeypatch):
+def test_size_table_exports_each_size_once_and_measures_both(cached_model, toy_dataset, tmp_path, capsys, monkeypatch):
+    import shutil
+
     from rtd_edge.benchmarks import sizes
 
     monkeypatch.setenv("RTD_EDGE_AUTO", "rule")   # auto's measurement is test_backends'; here it would time 4 graphs
 
-    _, checkpoint = bundle
+    checkpoint = cached_model.with_suffix(".pt")   # a 64x64 network, exported at 64 as cached_model
+    at_64 = tmp_path / "float" / "64" / "model.onnx"
+    at_64.parent.mkdir(parents=True)
+    for path, copy in zip((cached_model, *contract.goal_cache_paths(cached_model)),
+                          (at_64, *contract.goal_cache_paths(at_64))):
+        shutil.copy(path, copy)   # this checkpoint's export at 64, there already: reused; 96 is exported
     # float graphs: the bundle layout's int8 calibration is the bundle fixture's to test
     args = [str(checkpoint), str(toy_dataset), "--work", str(tmp_path), "--sizes", "64", "96", "--runs", "2",
             "--layout", "float", "--json", str(tmp_path / "sizes.json")]
     assert sizes.main(args) == 0
-    printed = capsys.readouterr().out
+    printed, log = capsys.readouterr()
     assert "| 64x64 |" in printed and "| 96x96 |" in printed
+    assert f"exporting {checkpoint} at 96x96" in log and "at 64x64" not in log
     report = json.loads((tmp_path / "sizes.json").read_text())
     assert set(report["accuracy"]) == {"64", "96"}
     assert {tuple(r["input_size"]) for r in report["latency"]} == {(64, 64), (96, 96)}
@@ -198,9 +206,9 @@ def test_size_table_exports_each_size_once_and_measures_both(bundle, toy_dataset
     exported = tmp_path / "float" / "96" / "model.onnx"
     info = open_detector(exported, backend="onnxruntime").info
     assert info.input_size == (96, 96) and info.precision == "float32"
-    stamp = exported.stat().st_mtime_ns
+    stamps = [path.stat().st_mtime_ns for path in (at_64, exported)]
     assert sizes.main([*args[:5], "96", "--layout", "float", "--measure", "accuracy"]) == 0   # the export is reused
-    assert exported.stat().st_mtime_ns == stamp
+    assert [path.stat().st_mtime_ns for path in (at_64, exported)] == stamps
 
 
 def test_the_weight_map_rebuilds_the_checkpoint_bit_for_bit(bundle):

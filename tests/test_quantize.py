@@ -5,32 +5,19 @@ import json
 
 import onnx
 import pytest
-import torch
 
 import rtd_edge.cli
-from rtd_edge.checkpoint import save_checkpoint
 from rtd_edge.errors import RuntimeFailure
 from rtd_edge.export import quantize
-from rtd_edge.network import RTDNet
 from rtd_edge.contract import REFERENCE
-from helpers import tiny
 
 
-@pytest.fixture(scope="module")
-def tiny_float_model(tmp_path_factory):
-    torch.manual_seed(0)
-    folder = tmp_path_factory.mktemp("int8")
-    save_checkpoint(folder / "tiny.pt", RTDNet(tiny("paper")))
-    assert rtd_edge.cli.main(["export", str(folder / "tiny.pt"), "-o", str(folder / "tiny.onnx")]) == 0
-    return folder / "tiny.onnx"
-
-
-def test_int8_model_is_calibrated_checked_and_labelled(tiny_float_model, toy_dataset, tmp_path):
+def test_int8_model_is_calibrated_checked_and_labelled(cached_model, toy_dataset, tmp_path):
     from rtd_edge.runtime import open_detector
 
     out = tmp_path / "tiny.int8.onnx"
-    report = quantize.quantize_int8(tiny_float_model, out, toy_dataset, open_detector(tiny_float_model, backend="onnxruntime").info,
-                                    calib_samples=4, check_samples=2)
+    info = open_detector(cached_model, backend="onnxruntime").info
+    report = quantize.quantize_int8(cached_model, out, toy_dataset, info, calib_samples=4, check_samples=2)
     assert report.agreement >= quantize.MIN_AGREEMENT
     model = onnx.load(str(out))
     ops = {n.op_type for n in model.graph.node}
@@ -41,20 +28,20 @@ def test_int8_model_is_calibrated_checked_and_labelled(tiny_float_model, toy_dat
     assert open_detector(out, backend="onnxruntime").info.precision == "int8"
 
 
-def test_int8_under_the_floor_writes_nothing(tiny_float_model, toy_dataset, tmp_path, monkeypatch):
+def test_int8_under_the_floor_writes_nothing(cached_model, toy_dataset, tmp_path, monkeypatch):
     from rtd_edge.runtime import open_detector
 
     monkeypatch.setattr(quantize, "MIN_AGREEMENT", 1.01)       # no model can agree on 101 % of pixels
     monkeypatch.setattr(quantize, "EXCLUSION_ROUNDS", (0, 2))
     out = tmp_path / "never.int8.onnx"
+    info = open_detector(cached_model, backend="onnxruntime").info
     with pytest.raises(RuntimeFailure, match="stays under"):
-        quantize.quantize_int8(tiny_float_model, out, toy_dataset, open_detector(tiny_float_model, backend="onnxruntime").info,
-                               calib_samples=2, check_samples=2)
+        quantize.quantize_int8(cached_model, out, toy_dataset, info, calib_samples=2, check_samples=2)
     assert not out.exists() and list(tmp_path.iterdir()) == []
 
 
-def test_int8_without_calibration_data_is_a_usage_error(tiny_float_model, tmp_path, capsys):
-    checkpoint = tiny_float_model.with_suffix(".pt")
+def test_int8_without_calibration_data_is_a_usage_error(cached_model, tmp_path, capsys):
+    checkpoint = cached_model.with_suffix(".pt")
     assert rtd_edge.cli.main(["export", str(checkpoint), "-o", str(tmp_path / "m.onnx"), "--int8"]) == 2
     assert "--int8 needs --calib" in capsys.readouterr().err
 
