@@ -221,9 +221,9 @@ def test_out_onto_a_file_is_refused(toy_dataset, tmp_path, capsys):
 def stopped_run(toy_dataset, tmp_path_factory) -> Path:
     """A run folder whose state.pt was written after one step of two (the first epoch's)."""
     out = tmp_path_factory.mktemp("stopped") / "run"
-    assert rtd_edge.cli.main(["train", "--data", str(toy_dataset), "--out", str(out), "--recipe", "cpu",
-                              "--size", "64", "--batch-size", "2", "--workers", "0", "--max-train-samples", "4",
-                              "--max-val-samples", "2", "--stop-after-steps", "1"]) == 0
+    assert rtd_edge.cli.main(["train", "--data", str(toy_dataset), "--out", str(out), "--variant", "small",
+                              "--recipe", "cpu", "--size", "64", "--batch-size", "2", "--workers", "0",
+                              "--max-train-samples", "4", "--max-val-samples", "2", "--stop-after-steps", "1"]) == 0
     return out
 
 

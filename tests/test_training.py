@@ -13,9 +13,10 @@ from rtd_edge.checkpoint import load_checkpoint, load_model
 
 
 def train(data, out, *extra):
-    """``rtd-edge train`` at 64x64 unless ``extra`` says otherwise: what these tests prove holds at any size."""
-    return rtd_edge.cli.main(["train", "--data", str(data), "--out", str(out), "--batch-size", "2",
-                              "--val-batch-size", "2", "--workers", "0", "--size", "64", *map(str, extra)])
+    """``rtd-edge train`` of the small network at 64x64 unless ``extra`` says otherwise: what these tests prove
+    of the loop holds for any network at any size, and the small one trains three times as fast."""
+    return rtd_edge.cli.main(["train", "--data", str(data), "--out", str(out), "--variant", "small", "--batch-size",
+                              "2", "--val-batch-size", "2", "--workers", "0", "--size", "64", *map(str, extra)])
 
 
 def test_a_run_writes_state_best_log_and_curves(toy_dataset, tmp_path):
@@ -26,7 +27,7 @@ def test_a_run_writes_state_best_log_and_curves(toy_dataset, tmp_path):
     assert row["epoch"] == 1 and row["samples_seen"] == 4
     assert {"train_loss", "val_loss", "val_miou", "val_f1", "lr"} <= set(row)
     best = load_checkpoint(out / "best.pt")
-    assert best.meta["epoch"] == 1 and best.meta["variant"] == "paper"
+    assert best.meta["epoch"] == 1 and best.meta["variant"] == "small"
     assert best.meta["metrics"]["val_loss"] == pytest.approx(row["val_loss"])
     load_model(out / "best.pt")
 
@@ -147,8 +148,9 @@ def test_a_second_run_into_the_same_folder_is_refused(toy_dataset, tmp_path, cap
 
 def test_early_stopping_after_patience(toy_dataset, tmp_path):
     out = tmp_path / "run"
-    # A learning rate of 1e-12 cannot lower the validation loss: it stops after 1 + patience epochs.
-    assert train(toy_dataset, out, "--epochs", "10", "--patience", "1", "--lr", "1e-12") == 0
+    # A learning rate of 1e-12 cannot lower the validation loss: it stops after 1 + patience epochs. (The paper
+    # network: the small one's BatchNorm statistics still move, and with them the validation loss.)
+    assert train(toy_dataset, out, "--variant", "paper", "--epochs", "10", "--patience", "1", "--lr", "1e-12") == 0
     history = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
     assert len(history) <= 3
 
@@ -158,8 +160,8 @@ def test_two_process_distributed_training(toy_dataset, tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     done = subprocess.run(
         [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29531",
-         "-m", "rtd_edge", "train", "--data", str(toy_dataset), "--out", str(out), "--epochs", "1",
-         "--batch-size", "2", "--val-batch-size", "2", "--workers", "0"],
+         "-m", "rtd_edge", "train", "--data", str(toy_dataset), "--out", str(out), "--variant", "small",
+         "--epochs", "1", "--batch-size", "2", "--val-batch-size", "2", "--workers", "0"],
         env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     history = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
