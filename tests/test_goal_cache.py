@@ -5,12 +5,8 @@ import shutil
 import numpy as np
 import pytest
 
-import rtd_edge.cli
-from rtd_edge.checkpoint import save_checkpoint
 from rtd_edge.errors import InputError
-from rtd_edge.network import RTDNet
 from rtd_edge.runtime import open_detector
-from helpers import tiny
 
 
 def test_export_writes_both_graphs(cached_model):
@@ -85,29 +81,13 @@ def test_goal_graphs_of_another_input_size_are_refused(cached_model, tmp_path):
         open_detector(smaller, backend="onnxruntime")
 
 
-@pytest.fixture(scope="module")
-def detail_model(tmp_path_factory):
-    """A tiny small-variant network (with its detail path) exported with its goal-caching graphs, once
-    for both backends."""
-    import torch
-
-    torch.manual_seed(0)
-    folder = tmp_path_factory.mktemp("detail")
-    model = RTDNet(tiny("small")).eval()
-    torch.nn.init.normal_(model.decoder.refine.out.weight, std=0.1)   # trained-like: the detail path counts
-    save_checkpoint(folder / "detail.pt", model)
-    assert rtd_edge.cli.main(["export", str(folder / "detail.pt"), "-o", str(folder / "detail.onnx"),
-                              "--goal-cache"]) == 0
-    return folder / "detail.onnx"
-
-
 @pytest.mark.parametrize("backend", ["onnxruntime", "openvino"])
-def test_a_detail_network_caches_its_detail_map_too(detail_model, scene, backend):
+def test_a_detail_network_caches_its_detail_map_too(scene, backend):
     from rtd_edge.runtime import open_detector
 
     goal, current, _ = scene
-    detector = open_detector(detail_model, backend=backend, precision="float32")
+    detector = open_detector("small", backend=backend, precision="float32")   # the bundled edge network
     features = detector.encode_goal(goal)
-    assert len(features.maps) == 5 and features.maps[4].shape[-2:] == (16, 16)   # 64 x 64 at stride 4
+    assert len(features.maps) == 5 and features.maps[4].shape[-2:] == (64, 64)   # 256 x 256 at stride 4
     direct, cached = detector.detect(goal, current), detector.detect(features, current)
     assert np.abs(direct.probability - cached.probability).max() < 1e-4
