@@ -70,7 +70,7 @@ def test_metadata_records_contract_and_provenance(exported, authors_checkpoint):
     assert meta["rtd_edge.source_sha256"] == sha256_of(authors_checkpoint)
 
 
-def test_failed_verification_writes_nothing(tiny_checkpoint, tmp_path, monkeypatch):
+def test_failed_verification_writes_nothing(cached_model, tmp_path, monkeypatch):
     out = tmp_path / "bad.onnx"
     out.write_bytes(b"the previous model")
     broken = onnx_export.compare
@@ -78,9 +78,13 @@ def test_failed_verification_writes_nothing(tiny_checkpoint, tmp_path, monkeypat
     def disagreeing(name, reference, candidate, tolerance):
         return broken(name, reference, candidate + 1e-3, tolerance)   # a graph 1e-3 off must be refused
 
+    def traced_before(model, opset, name):   # the checkpoint's pair graph as exported before: no second trace
+        return onnx_export.TracedGraphs(onnx.load(str(cached_model)), features=[])
+
     monkeypatch.setattr(onnx_export, "compare", disagreeing)
+    monkeypatch.setattr(onnx_export, "trace_graph", traced_before)
     with pytest.raises(RuntimeFailure, match="disagrees with PyTorch"):
-        onnx_export.export_onnx(tiny_checkpoint, out, random_pairs=0)
+        onnx_export.export_onnx(cached_model.with_suffix(".pt"), out, random_pairs=0)
     assert out.read_bytes() == b"the previous model"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.onnx"]
 
