@@ -50,7 +50,8 @@ class Correlation(nn.Module):
         B, C, H, W = goal.shape
         if H * W > GRAM_MAX_POSITIONS:
             return F.leaky_relu(self.by_shifts(goal, current), self.negative_slope)
-        gram = goal.flatten(2).transpose(1, 2) @ current.flatten(2) / C   # [B, H*W, H*W]
+        # 1/C on the goal's [B, C, H*W] rather than on the product's [B, H*W, H*W]: a fraction of the work
+        gram = (goal / C).flatten(2).transpose(1, 2) @ current.flatten(2)   # [B, H*W, H*W]
         gram = F.pad(gram, (0, 1))                                        # [B, H*W, H*W + 1]
         index = displacement_index(H, W, self.radius, self.stride, gram.device)
         out = gram.gather(2, index.expand(B, -1, -1))                     # [B, H*W, D*D]
