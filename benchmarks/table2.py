@@ -4,8 +4,8 @@
     python -m rtd_edge.benchmarks.table2 table [--latency] [-o table.md]
 
 ``run`` trains every network x seed that has no record yet under one recipe and budget (``RECIPE``: the
-cpu recipe at 128x128, the same first train samples, the same schedule, samples seen and selection by
-validation mIoU), resuming a run that was stopped, then evaluates its best checkpoint on the test split
+cpu recipe at 128x128 with the classifier started at the class prior, the same first train samples, the
+same schedule, samples seen and selection by validation mIoU), resuming a run that was stopped, then evaluates its best checkpoint on the test split
 (``rtd-edge eval``: masks at the split's 256x256, the network at the size it was trained at) and writes the
 run's record (``RECORDS``: test and validation figures, compute, CPU, data identity, the commands). The
 records are committed: a finished run outlives the machine it ran on, its run folder (log, checkpoints)
@@ -38,9 +38,11 @@ ROWS = {"cscdnet": "CSCDNet", "resblock": "(i) Res blocks, CA", "no-ca": "(ii) s
         "ca-sa": "(iii) serial blocks, CA + SA", "paper": "(iv) serial blocks, CA (the paper's network)"}
 # One recipe and budget for all: 2 epochs over the first 6,000 train samples (12,000 seen), batch 16. Half
 # of it (4,000 seen) left (i) below pixel difference (test mIoU 9.3 against 13.6, one seed): too few to rank.
+# The classifier starts at the class prior: with the reference's init, the seed decided whether a run left
+# all background within this budget (2 of 8 runs did not; their records: RECORDS/reference-init/).
 SIZE = 128
 RECIPE = ["--recipe", "cpu", "--size", str(SIZE), "--max-train-samples", "6000", "--epochs", "2",
-          "--warmup-steps", "50", "--max-val-samples", "300", "--no-bf16", "--workers", "0",
+          "--warmup-steps", "50", "--head-init", "prior", "--max-val-samples", "300", "--no-bf16", "--workers", "0",
           "--checkpoint-minutes", "5"]
 RECORDS = Path(__file__).resolve().parent / "table2_runs"   # one JSON per finished run, committed
 LATENCY = "latency.json"                                     # in RECORDS: each network's latency, measured once
@@ -195,7 +197,8 @@ def table(records: Path, networks: tuple[str, ...], seeds: list[int]) -> str:
         rows.insert(0, f"| pixel difference (threshold {pixel['threshold']}, from the valid split) | "
                        f"{pixel['f1']:.1f} | {pixel['miou']:.1f} | - | {_paper(PAPER['pixel difference'])} | "
                        "- | - | - | - |")
-    notes = ["\nEach run (`commands` in its record, benchmarks/table2_runs/NETWORK-sSEED.json):\n",
+    where = records.relative_to(RECORDS.parent.parent) if records.is_relative_to(RECORDS.parent.parent) else records
+    notes = [f"\nEach run (`commands` in its record, {where}/NETWORK-sSEED.json):\n",
              "| run | trained on | samples seen | best valid mIoU | test F1 / mIoU | CPU hours | date |",
              "|---|---|---:|---:|---:|---:|---|", *each] if each else []
     if latency:

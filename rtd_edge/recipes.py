@@ -20,6 +20,10 @@ from dataclasses import dataclass
 
 SCHEDULES = ("linear-decay", "warmup-cosine")
 SELECTIONS = ("val_loss", "val_miou")
+HEAD_INITS = ("reference", "prior")   # how a run from scratch starts its classifier (rtd_edge.network.start_at_prior)
+# The share of changed pixels "prior" starts the classifier at: about the simulator's mean mask cover, 6.2 %
+# (dataset.json, generator 1.1.0).
+CHANGED_PRIOR = 0.06
 
 
 @dataclass(frozen=True)
@@ -32,6 +36,7 @@ class Recipe:
     select: str                 # which validation figure picks best.pt and counts for patience
     patience: int               # epochs without a better ``select`` figure before stopping
     betas: tuple[float, float] = (0.5, 0.999)
+    head_init: str = "reference"  # one of HEAD_INITS: the reference's Xavier init, or at the class prior
 
 
 RECIPES = {

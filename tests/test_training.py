@@ -97,6 +97,40 @@ def test_the_cpu_recipe_trains_at_its_size_without_dropout(toy_dataset, tmp_path
     assert best["select"] == "val_miou" and best["recipe"] == "cpu"
 
 
+def test_head_init_prior_starts_every_pixel_at_the_prior():
+    """--head-init prior: p(changed) = CHANGED_PRIOR everywhere at the start, for RTDNet and CSCDNet alike; the
+    reference's init leans by the seed (benchmarks/table2.md)."""
+    from helpers import tiny
+    from rtd_edge.network import build_network, start_at_prior
+    from rtd_edge.recipes import CHANGED_PRIOR
+    from rtd_edge.training.loop import build_model
+    from rtd_edge.training.settings import TrainSettings
+
+    torch.manual_seed(0)
+    x = torch.rand(2, 6, 64, 64) * 2 - 1
+    prior = build_model(TrainSettings(data="d", out="o", variant="small", recipe="cpu", size=64, head_init="prior"))
+    reference = build_model(TrainSettings(data="d", out="o", variant="small", recipe="cpu", size=64))
+    narrow_cscdnet = start_at_prior(build_network(tiny("cscdnet")), CHANGED_PRIOR)
+    with torch.no_grad():
+        for model in (prior, narrow_cscdnet):
+            p = model.train()(x).softmax(1)[:, 1]
+            assert abs(p.mean().item() - CHANGED_PRIOR) < 0.01 and 0.03 < p.min() and p.max() < 0.1
+        spread = reference.train()(x).softmax(1)[:, 1]
+    assert spread.max() - spread.min() > 0.5   # Xavier's random logits: the classifier is not at any prior
+
+
+def test_a_state_from_before_head_init_resumes_as_the_reference_init(tmp_path):
+    from dataclasses import asdict
+
+    from rtd_edge.training.run_state import resumed_settings
+    from rtd_edge.training.settings import TrainSettings
+
+    stored = {k: v for k, v in asdict(TrainSettings(data="d", out="o")).items() if k != "head_init"}
+    resumed = resumed_settings(TrainSettings(data="d", out="o", head_init="prior"), {"settings": stored},
+                               tmp_path / "state.pt")
+    assert resumed.head_init == "reference"
+
+
 def test_init_starts_from_another_runs_weights(toy_dataset, tmp_path):
     first, second = tmp_path / "first", tmp_path / "second"
     assert train(toy_dataset, first, "--epochs", "1", "--recipe", "cpu", "--size", "64") == 0

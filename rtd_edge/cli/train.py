@@ -10,7 +10,7 @@ from rtd_edge.cli import checkpoint_argument
 
 def register(sub: argparse._SubParsersAction) -> None:
     from rtd_edge.config import VARIANTS
-    from rtd_edge.recipes import RECIPES
+    from rtd_edge.recipes import CHANGED_PRIOR, HEAD_INITS, RECIPES
 
     p = sub.add_parser("train", help="train the network (a recipe; resumable to the step)",
                        description="Train on a dataset folder. --recipe paper is the authors' released code; "
@@ -32,6 +32,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--warmup-steps", type=int, help="linear warm-up steps (default: the recipe's)")
     p.add_argument("--patience", type=int, help="stop after this many epochs without a better validation "
                                                 "figure (default: the recipe's)")
+    p.add_argument("--head-init", choices=HEAD_INITS,
+                   help="how a run from scratch starts its classifier: reference (the authors' Xavier init) or "
+                        f"prior (every pixel at p(changed) {CHANGED_PRIOR}; rtd_edge.network.start_at_prior) "
+                        "(default: the recipe's)")
     p.add_argument("--init", type=checkpoint_argument,
                    help="start from these weights (a checkpoint, or a bundled model by name), e.g. a run's best.pt")
     p.add_argument("--teacher", help="distil from this soft-targets folder (rtd-edge distill-targets): the "
@@ -90,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
     settings = TrainSettings(
         data=args.data, out=args.out, variant=args.variant, recipe=args.recipe, epochs=args.epochs,
         batch_size=args.batch_size, val_batch_size=args.val_batch_size, lr=args.lr, size=args.size,
-        drop_rate=args.drop_rate, warmup_steps=args.warmup_steps, patience=args.patience,
+        drop_rate=args.drop_rate, warmup_steps=args.warmup_steps, patience=args.patience, head_init=args.head_init,
         init=None if args.init is None else str(args.init),
         teacher=args.teacher, distill_weight=args.distill_weight, seed=args.seed, max_train_samples=args.max_train_samples, max_val_samples=args.max_val_samples,
         bf16=args.bf16, workers=args.workers, checkpoint_every_s=60 * args.checkpoint_minutes,

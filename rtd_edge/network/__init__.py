@@ -1,13 +1,15 @@
 """The networks, one module per part of the paper's figure: RTDNet (the paper's, its ablations and the edge
 network), and CSCDNet (its comparison). ``build_network`` makes the one a config describes."""
 
+import math
+
 import torch
 
 from rtd_edge.config import RTDConfig
 from rtd_edge.network.cscdnet import CSCDNet
 from rtd_edge.network.rtd import RTDNet
 
-__all__ = ["CSCDNet", "Network", "RTDNet", "build_network", "settle_batch_norms"]
+__all__ = ["CSCDNet", "Network", "RTDNet", "build_network", "settle_batch_norms", "start_at_prior"]
 
 Network = RTDNet | CSCDNet
 
@@ -30,3 +32,16 @@ def settle_batch_norms(model: Network, batches: int = 3, batch_size: int = 4) ->
     for norm in norms:
         norm.momentum = 0.1
     return model.eval()
+
+
+@torch.no_grad()
+def start_at_prior(model: Network, prior: float) -> Network:
+    """The classifier of a network trained from scratch started at p(changed) = ``prior`` at every pixel:
+    weights N(0, 0.01), bias log(prior / (1 - prior)) on class 1 (RetinaNet's prior init). The reference's
+    Xavier init starts each seed at its own random lean to one class, some far to 'changed'
+    (benchmarks/table2.md: the start lottery it brings at a small budget)."""
+    classifier = model.classifier
+    torch.nn.init.normal_(classifier.weight, std=0.01)
+    torch.nn.init.zeros_(classifier.bias)
+    classifier.bias[1] = math.log(prior / (1 - prior))
+    return model

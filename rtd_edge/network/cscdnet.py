@@ -135,6 +135,11 @@ class CSCDNet(nn.Module):
         self.decoder = Decoder(cfg)
         init_weights(self)   # the authors' init too: convs Xavier-uniform (ReLU gain), BatchNorm 1 / 0
 
+    @property
+    def classifier(self) -> nn.Conv2d:
+        """The last layer: a 1x1 conv to the class logits."""
+        return self.decoder.classifier
+
     def encode_goal(self, goal: torch.Tensor) -> list[torch.Tensor]:
         """The goal lane alone: f1..f6 of the goal image."""
         return self.encoder_goal(goal)

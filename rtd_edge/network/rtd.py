@@ -47,6 +47,11 @@ class RTDNet(nn.Module):
         self.head = SegmentationHead(cfg.decoder_dims[-1], cfg.num_classes)
         init_weights(self)
 
+    @property
+    def classifier(self) -> nn.Conv2d:
+        """The last layer: a 1x1 conv to the class logits."""
+        return self.head.classifier
+
     def encode_goal(self, goal: torch.Tensor) -> list[torch.Tensor]:
         """The goal lane alone: a robot that knows its goal view can compute this once."""
         return self.encoder_goal(goal)

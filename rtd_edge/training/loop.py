@@ -20,8 +20,8 @@ from rtd_edge.errors import InputError, first_line
 from rtd_edge.output_files import make_output_folder, one_writer
 from rtd_edge.losses import distillation_loss, rtd_loss
 from rtd_edge.metrics import Metrics
-from rtd_edge.network import Network, build_network
-from rtd_edge.recipes import lr_factor
+from rtd_edge.network import Network, build_network, start_at_prior
+from rtd_edge.recipes import CHANGED_PRIOR, lr_factor
 from rtd_edge.training.batches import Batches, make_batches
 from rtd_edge.training.hardware import Distributed, autocast, device_for, use_bf16
 from rtd_edge.training.reporting import dataset_identity, file_identity, report_epoch
@@ -32,12 +32,15 @@ from rtd_edge.training.settings import TrainSettings
 
 def build_model(s: TrainSettings) -> Network:
     """The network a run trains: the variant at the run's size, with the recipe's dropout, from
-    ``s.init`` if given. The size goes into the config, so the checkpoint exports and runs at it."""
+    ``s.init`` if given, else from its init (the classifier at the class prior with ``--head-init prior``).
+    The size goes into the config, so the checkpoint exports and runs at it."""
     try:
         cfg = RTDConfig.for_variant(s.variant, drop_rate=s.drop_rate, input_size=(s.size, s.size))
     except ValueError as err:
         raise InputError(f"--size {s.size}: {first_line(err)}") from None
     model = build_network(cfg)
+    if s.init is None and s.head_init == "prior":
+        start_at_prior(model, CHANGED_PRIOR)
     if s.init is not None:
         start = load_model(s.init)
         ours, theirs = model.cfg.to_dict(), start.cfg.to_dict()

@@ -5,15 +5,15 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 from rtd_edge.errors import InputError
-from rtd_edge.recipes import RECIPES
+from rtd_edge.recipes import HEAD_INITS, RECIPES
 
 # Settings a resumed run keeps from its state (the rest, such as --epochs, may change).
 # --lr on resume is applied after this, as a new base rate.
 RUN_IDENTITY = ("variant", "recipe", "batch_size", "lr", "size", "drop_rate", "patience", "warmup_steps",
                 "schedule", "select", "betas", "seed", "max_train_samples", "init", "bf16", "teacher",
-                "distill_weight")
+                "distill_weight", "head_init")
 # Identity settings with a default: a state that lacks one was trained at that default.
-LATER_IDENTITY = {"teacher": None, "distill_weight": 1.0}
+LATER_IDENTITY = {"teacher": None, "distill_weight": 1.0, "head_init": "reference"}
 
 
 @dataclass
@@ -35,6 +35,7 @@ class TrainSettings:
     schedule: str | None = None
     select: str | None = None
     betas: tuple[float, float] | None = None
+    head_init: str | None = None          # how a run from scratch starts its classifier (recipes.HEAD_INITS)
     seed: int = 0
     max_train_samples: int | None = None
     max_val_samples: int | None = None
@@ -54,3 +55,5 @@ class TrainSettings:
             if getattr(self, name) is None:
                 setattr(self, name, value)
         self.betas = tuple(self.betas)
+        if self.head_init not in HEAD_INITS:
+            raise InputError(f"unknown head init {self.head_init!r}; choose from {', '.join(HEAD_INITS)}")
