@@ -2,6 +2,7 @@
 
     python -m rtd_edge.benchmarks.table2 run   --data DATA --work DIR [--networks ...] [--seeds 1 2] [--jobs 2]
     python -m rtd_edge.benchmarks.table2 table [--latency] [-o table.md]
+    python -m rtd_edge.benchmarks.table2 start --data DATA [--networks ...] [--seeds 1 2]
 
 ``run`` trains every network x seed that has no record yet under one recipe and budget (``RECIPE``: the
 cpu recipe at 128x128 with the classifier started at the class prior, the same first train samples, the
@@ -14,7 +15,8 @@ from the records: mean +- std over seeds of test F1 and mIoU, the paper's figure
 and multiply-adds of each network, the runtime's latency from ``RECORDS/latency.json`` (``--latency``
 measures it first: each network exported to ONNX, ``--backend auto``, 2 threads; run it on quiet cores; the
 weights do not change it, so a freshly initialised network is timed), the compute each run took, and a row
-per run beneath.
+per run beneath. ``start`` prints where each run starts (its loss and mean p(changed) before the first step)
+with the reference's init and with the recipe's prior, beside how far each run got.
 """
 
 from __future__ import annotations
@@ -45,6 +47,8 @@ RECIPE = ["--recipe", "cpu", "--size", str(SIZE), "--max-train-samples", "6000",
           "--warmup-steps", "50", "--head-init", "prior", "--max-val-samples", "300", "--no-bf16", "--workers", "0",
           "--checkpoint-minutes", "5"]
 RECORDS = Path(__file__).resolve().parent / "table2_runs"   # one JSON per finished run, committed
+REFERENCE_INIT = RECORDS / "reference-init"                  # the same recipe's runs with the reference's init
+START_SAMPLES = 32                                           # valid samples the starting points are measured on
 LATENCY = "latency.json"                                     # in RECORDS: each network's latency, measured once
 
 
@@ -117,6 +121,38 @@ def network(name: str):
     from rtd_edge.network import build_network
 
     return build_network(RTDConfig.for_variant(name, input_size=(SIZE, SIZE))).eval()
+
+
+def starting_points(data: Path, records: Path, networks: tuple[str, ...], seeds: list[int]) -> str:
+    """Where each run starts, with the reference's init and with ``--head-init prior``: the network as ``rtd-edge
+    train`` builds it (the seed, then build_model; BatchNorm on batch statistics, as in its first step) on the
+    first START_SAMPLES valid samples at SIZE: its loss and mean p(changed), beside the best validation mIoU
+    of the run's record under each init (REFERENCE_INIT's and ``records``'), where there is one."""
+    import torch
+
+    from rtd_edge.losses import rtd_loss
+    from rtd_edge.training.batches import split_dataset
+    from rtd_edge.training.loop import build_model
+    from rtd_edge.training.settings import TrainSettings
+
+    valid, _ = split_dataset(data, "valid", START_SAMPLES, augment=False, seed=0, size=SIZE)
+    x, y = torch.utils.data.default_collate([valid[i] for i in range(len(valid))])[:2]
+    lines = ["| run | reference init: loss, mean p(changed) | its best valid mIoU | prior: loss, mean p(changed) "
+             "| its best valid mIoU |", "|---|---:|---:|---:|---:|"]
+    for name in networks:
+        for seed in seeds:
+            cells = []
+            for head_init, folder in (("reference", REFERENCE_INIT), ("prior", records)):
+                torch.manual_seed(seed)
+                model = build_model(TrainSettings(data=str(data), out="-", variant=name, recipe="cpu", size=SIZE,
+                                                  seed=seed, head_init=head_init)).train()
+                with torch.no_grad():
+                    logits = model(x)
+                record = record_path(folder, name, seed)
+                best = f"{json.loads(record.read_text())['valid_miou_best']:.1f}" if record.is_file() else "-"
+                cells += [f"{rtd_loss(logits, y).item():.2f}, {logits.softmax(1)[:, 1].mean().item():.2f}", best]
+            lines.append(f"| {name} seed {seed} | {' | '.join(cells)} |")
+    return "\n".join(lines)
 
 
 def measure_latency(networks: tuple[str, ...], path: Path) -> None:
@@ -210,8 +246,8 @@ def table(records: Path, networks: tuple[str, ...], seeds: list[int]) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("step", choices=("run", "table"))
-    parser.add_argument("--data", type=Path, help="run: the dataset folder")
+    parser.add_argument("step", choices=("run", "table", "start"))
+    parser.add_argument("--data", type=Path, help="run, start: the dataset folder")
     parser.add_argument("--work", type=Path, help="run: the run folders (outside the work tree)")
     parser.add_argument("--records", type=Path, default=RECORDS, help="the runs' records (default: %(default)s)")
     parser.add_argument("--networks", nargs="+", choices=NETWORKS, default=list(NETWORKS))
@@ -229,6 +265,11 @@ def main(argv: list[str] | None = None) -> None:
         with ThreadPoolExecutor(args.jobs) as pool:
             for done in [pool.submit(train_and_evaluate, args.data, args.work, args.records, n, s, 1) for n, s in todo]:
                 done.result()
+        return
+    if args.step == "start":
+        if args.data is None:
+            parser.error("start needs --data")
+        print(starting_points(args.data, args.records, tuple(args.networks), args.seeds))
         return
     if args.latency:
         measure_latency(tuple(args.networks), args.records / LATENCY)

@@ -50,3 +50,12 @@ def test_a_finished_run_leaves_a_record_without_this_machines_paths(tmp_path):
     assert record["data"] == {"folder": "my-data", "generator_version": "1.1.0", "seed": 0, "counts": {"test": 9}}
     assert record["commands"][0].startswith("rtd-edge train --data DATA --variant paper --seed 3 --recipe cpu")
     assert str(tmp_path) not in json.dumps(record)
+
+
+def test_start_shows_each_run_at_its_first_step_under_both_inits(toy_dataset, tmp_path):
+    fake_record(tmp_path, "small", 1, 60.0, 20.0)   # a record of the prior init's run: its best valid mIoU
+    lines = table2.starting_points(toy_dataset, tmp_path, ("small",), [1, 2]).splitlines()
+    seed1 = lines[2].strip("| ").split(" | ")
+    assert seed1[0] == "small seed 1" and seed1[2] == "-" and seed1[4] == "21.0"
+    assert seed1[3].endswith(", 0.06")                   # the prior: p(changed) 0.06 on average at the start
+    assert not lines[3].split(" | ")[1].endswith(", 0.06")   # the reference's init: a seed's own lean
