@@ -11,6 +11,10 @@ drawn by a single-threaded random generator, a large share of a CPU step: benchm
 and a short run underfits rather than overfits), training at 128x128 (a quarter of the pixels;
 the network is size-agnostic) and the checkpoint with the best validation mIoU kept. Fine-tune
 at 256x256 afterwards with ``--init`` and ``--size 256``.
+
+Both start the classifier of a run from scratch as the authors' code does (``head_init``
+"reference"); ``--head-init prior`` starts it at the share of changed pixels instead, which took the
+seed's luck out of whether a short run leaves all background (benchmarks/table2.md).
 """
 
 from __future__ import annotations
