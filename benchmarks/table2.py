@@ -6,17 +6,18 @@
 
 ``run`` trains every network x seed that has no record yet under one recipe and budget (``RECIPE``: the
 cpu recipe at 128x128 with the classifier started at the class prior, the same first train samples, the
-same schedule, samples seen and selection by validation mIoU), resuming a run that was stopped, then evaluates its best checkpoint on the test split
-(``rtd-edge eval``: masks at the split's 256x256, the network at the size it was trained at) and writes the
-run's record (``RECORDS``: test and validation figures, compute, CPU, data identity, the commands). The
-records are committed: a finished run outlives the machine it ran on, its run folder (log, checkpoints)
-does not have to. ``--jobs`` runs go side by side, one thread each. ``table`` writes the markdown table
-from the records: mean +- std over seeds of test F1 and mIoU, the paper's figures beside them, parameters
-and multiply-adds of each network, the runtime's latency from ``RECORDS/latency.json`` (``--latency``
-measures it first: each network exported to ONNX, ``--backend auto``, 2 threads; run it on quiet cores; the
-weights do not change it, so a freshly initialised network is timed), the compute each run took, and a row
-per run beneath. ``start`` prints where each run starts (its loss and mean p(changed) before the first step)
-with the reference's init and with the recipe's prior, beside how far each run got.
+same schedule, samples seen and selection by validation mIoU), resuming a run that was stopped, then
+evaluates its best checkpoint on the test split (``rtd-edge eval``: masks at the split's 256x256, the
+network at the size it was trained at) and writes the run's record (``RECORDS``: test and validation
+figures, compute, CPU, data identity, the commands). The records are committed: a finished run outlives
+the machine it ran on, its run folder (log, checkpoints) does not have to. ``--jobs`` runs go side by
+side, one thread each. ``table`` writes the markdown table from the records: mean +- std over seeds of
+test F1 and mIoU, the paper's figures beside them, parameters and multiply-adds of each network, the
+runtime's latency from ``RECORDS/latency.json`` (``--latency`` measures it first: each network exported to
+ONNX, ``--backend auto``, 2 threads; run it on quiet cores; the weights do not change it, so a freshly
+initialised network is timed), the compute each run took, and a row per run beneath. ``start`` prints
+where each run starts (its loss and mean p(changed) before the first step) with the reference's init and
+with the recipe's prior, beside how far each run got.
 """
 
 from __future__ import annotations
