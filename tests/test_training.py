@@ -217,3 +217,40 @@ def test_resume_with_a_new_learning_rate(toy_dataset, tmp_path):
     assert history[0]["lr"] == pytest.approx(1e-4 * 0.99)          # epoch 1 at the default, decayed once
     assert history[1]["lr"] == pytest.approx(5e-4 * 0.98)          # epoch 2 at the new base, decayed twice
     assert state["progress"]["lr_changes"] == [{"from_epoch": 2, "lr": 5e-4}]
+
+
+def test_epoch_slices_walk_the_split_once_before_any_sample_twice():
+    from rtd_edge.training.batches import EpochSlices
+
+    whole = EpochSlices(split_size=10, samples=4, world=1, rank=0, seed=3)
+    order = [i for epoch in range(5) for i in whole.epoch_order(epoch)]   # 20 samples: two laps of 10
+    assert sorted(order[:10]) == sorted(order[10:]) == list(range(10))
+    assert order[:10] != order[10:]                                     # each lap its own permutation
+    # two processes share each epoch's slice between them, and a mid-epoch resume takes up the rest
+    ranks = [EpochSlices(10, 4, world=2, rank=r, seed=3) for r in (0, 1)]
+    for r in ranks:
+        r.set_position(epoch=2, skip=0)
+    assert len(ranks[0]) == 2 and sorted([*ranks[0], *ranks[1]]) == sorted(whole.epoch_order(2))
+    ranks[0].set_position(epoch=2, skip=1)
+    assert list(ranks[0]) == whole.epoch_order(2)[0::2][1:] and len(ranks[0]) == 1
+
+
+def test_epoch_samples_validates_after_each_slice_and_resumes_exactly(toy_dataset, tmp_path):
+    straight, resumed = tmp_path / "straight", tmp_path / "resumed"
+    # epochs of 6 of the 4 training samples, 3 steps each: epoch 2 begins inside the second lap
+    assert train(toy_dataset, straight, "--epochs", "2", "--epoch-samples", "6") == 0
+    history = [json.loads(line) for line in (straight / "log.jsonl").read_text().splitlines()]
+    assert [row["samples_seen"] for row in history] == [6, 12]
+    assert train(toy_dataset, resumed, "--epochs", "2", "--epoch-samples", "6", "--stop-after-steps", "4") == 0
+    assert torch.load(resumed / "state.pt", weights_only=True)["progress"]["step_in_epoch"] == 1
+    assert train(toy_dataset, resumed, "--epochs", "2", "--epoch-samples", "6", "--resume") == 0
+    a = torch.load(straight / "state.pt", weights_only=True)
+    b = torch.load(resumed / "state.pt", weights_only=True)
+    for key in a["model"]:
+        assert torch.equal(a["model"][key], b["model"][key]), key
+    assert b["settings"]["epoch_samples"] == 6
+
+
+def test_an_epoch_smaller_than_a_batch_is_one_line(toy_dataset, tmp_path, capsys):
+    assert train(toy_dataset, tmp_path / "run", "--epochs", "1", "--epoch-samples", "1") == 2
+    assert "--epoch-samples 1 is less than one batch of 2" in capsys.readouterr().err

@@ -45,6 +45,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the weights, the order and the augmentations")
     p.add_argument("--max-train-samples", type=int, help="use only the first N training samples")
     p.add_argument("--max-val-samples", type=int, help="use only the first N validation samples")
+    p.add_argument("--epoch-samples", type=int,
+                   help="an epoch of N training samples, a validation after each, the epochs walking the split "
+                        "pass after pass: a large split is seen once before any sample twice (default: an "
+                        "epoch is one pass)")
     p.add_argument("--workers", type=int, default=1, help="data-loading processes")
     p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=True,
                    help="bfloat16 autocast where the CPU computes it natively (AMX or AVX512-BF16), which "
@@ -61,7 +65,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 RUN_FILES = ("state.pt", "best.pt", "log.jsonl", "curves.png")
 
 POSITIVE = ("epochs", "batch_size", "val_batch_size", "patience", "max_train_samples", "max_val_samples",
-            "stop_after_steps", "size")
+            "epoch_samples", "stop_after_steps", "size")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -96,7 +100,8 @@ def run(args: argparse.Namespace) -> int:
         batch_size=args.batch_size, val_batch_size=args.val_batch_size, lr=args.lr, size=args.size,
         drop_rate=args.drop_rate, warmup_steps=args.warmup_steps, patience=args.patience, head_init=args.head_init,
         init=None if args.init is None else str(args.init),
-        teacher=args.teacher, distill_weight=args.distill_weight, seed=args.seed, max_train_samples=args.max_train_samples, max_val_samples=args.max_val_samples,
+        teacher=args.teacher, distill_weight=args.distill_weight, seed=args.seed,
+        max_train_samples=args.max_train_samples, max_val_samples=args.max_val_samples, epoch_samples=args.epoch_samples,
         bf16=args.bf16, workers=args.workers, checkpoint_every_s=60 * args.checkpoint_minutes,
         stop_after_steps=args.stop_after_steps,
     )

@@ -1,5 +1,5 @@
-"""A run's batches: the training split in the DistributedSampler's order, resumable from inside an
-epoch, and the validation split."""
+"""A run's batches: the training split in the DistributedSampler's order (or, with ``--epoch-samples``,
+in slices of a run-long order), resumable from inside an epoch, and the validation split."""
 
 from __future__ import annotations
 
@@ -45,11 +45,52 @@ class ResumableSampler(Sampler):
         self.base.set_epoch(epoch)
         self.skip = skip
 
+    @property
+    def per_epoch(self) -> int:
+        """This process's samples in a whole epoch."""
+        return len(self.base)
+
     def __iter__(self):
         return iter(list(self.base)[self.skip:])
 
     def __len__(self) -> int:
-        return len(self.base) - self.skip
+        return self.per_epoch - self.skip
+
+
+class EpochSlices(Sampler):
+    """Epochs of ``samples`` samples that walk the split pass after pass: the run's order is a
+    permutation of the split (seeded by seed + 0), then another (seed + 1), and so on, and epoch e
+    takes its e-th slice of ``samples``; this process takes every ``world``-th of them. A split
+    larger than an epoch is then seen once before any sample twice, with a validation after each
+    slice. Resumable from inside an epoch as ResumableSampler is."""
+
+    def __init__(self, split_size: int, samples: int, world: int, rank: int, seed: int):
+        self.split_size, self.samples, self.world, self.rank, self.seed = split_size, samples, world, rank, seed
+        self.epoch = self.skip = 0
+
+    def set_position(self, epoch: int, skip: int) -> None:
+        self.epoch, self.skip = epoch, skip
+
+    @property
+    def per_epoch(self) -> int:
+        return self.samples // self.world
+
+    def epoch_order(self, epoch: int) -> list[int]:
+        """The indices of epoch ``epoch``'s slice, all processes' together."""
+        order, at = [], epoch * self.samples
+        while len(order) < self.samples:
+            lap, offset = divmod(at, self.split_size)
+            permutation = torch.randperm(self.split_size, generator=torch.Generator().manual_seed(self.seed + lap))
+            taken = permutation[offset:offset + self.samples - len(order)].tolist()
+            order += taken
+            at += len(taken)
+        return order
+
+    def __iter__(self):
+        return iter(self.epoch_order(self.epoch)[self.rank::self.world][self.skip:])
+
+    def __len__(self) -> int:
+        return self.per_epoch - self.skip
 
 
 def end_quietly_on_sigterm(worker_id: int) -> None:
@@ -63,7 +104,7 @@ def end_quietly_on_sigterm(worker_id: int) -> None:
 @dataclass
 class Batches:
     train_split: RTDDataset     # the whole training split, whose augmentation follows the epoch
-    sampler: ResumableSampler
+    sampler: ResumableSampler | EpochSlices
     loader: DataLoader          # this process's share of each global batch
     val_loader: DataLoader
     per_rank: int               # samples in this process's share
@@ -80,15 +121,21 @@ def make_batches(s: TrainSettings, d: Distributed, data: Path) -> Batches:
                                            size=s.size, teacher=s.teacher)
     val_set, _ = split_dataset(data, "valid", s.max_val_samples, augment=False, seed=s.seed, size=s.size)
     per_rank = s.batch_size // d.world
-    sampler = ResumableSampler(DistributedSampler(train_set, d.world, d.rank, shuffle=True, seed=s.seed,
-                                                  drop_last=True))
+    if s.epoch_samples is None:
+        sampler = ResumableSampler(DistributedSampler(train_set, d.world, d.rank, shuffle=True, seed=s.seed,
+                                                      drop_last=True))
+    elif s.epoch_samples < s.batch_size:
+        raise InputError(f"--epoch-samples {s.epoch_samples} is less than one batch of {s.batch_size}")
+    else:   # whole batches only: the next epoch's slice starts where this one's last batch ended
+        sampler = EpochSlices(len(train_set), s.epoch_samples // s.batch_size * s.batch_size, d.world, d.rank,
+                              s.seed)
     # The loader's own generator: worker seeds are drawn from it, not from the global RNG that
     # dropout uses, so a run resumed mid-epoch draws the same dropout masks as one that was not.
     loader = DataLoader(train_set, batch_size=per_rank, sampler=sampler, num_workers=s.workers, drop_last=True,
                         generator=torch.Generator().manual_seed(s.seed), worker_init_fn=end_quietly_on_sigterm)
     val_loader = DataLoader(val_set, batch_size=s.val_batch_size, num_workers=s.workers,
                             worker_init_fn=end_quietly_on_sigterm)
-    steps_per_epoch = len(sampler.base) // per_rank
+    steps_per_epoch = sampler.per_epoch // per_rank
     if steps_per_epoch == 0:
         raise InputError(f"{data / 'train'}: fewer training samples than one batch of {s.batch_size}")
     return Batches(train_split, sampler, loader, val_loader, per_rank, steps_per_epoch)

@@ -11,9 +11,9 @@ from rtd_edge.recipes import HEAD_INITS, RECIPES
 # --lr on resume is applied after this, as a new base rate.
 RUN_IDENTITY = ("variant", "recipe", "batch_size", "lr", "size", "drop_rate", "patience", "warmup_steps",
                 "schedule", "select", "betas", "seed", "max_train_samples", "init", "bf16", "teacher",
-                "distill_weight", "head_init")
+                "distill_weight", "head_init", "epoch_samples")
 # Identity settings with a default: a state that lacks one was trained at that default.
-LATER_IDENTITY = {"teacher": None, "distill_weight": 1.0, "head_init": "reference"}
+LATER_IDENTITY = {"teacher": None, "distill_weight": 1.0, "head_init": "reference", "epoch_samples": None}
 
 
 @dataclass
@@ -39,6 +39,7 @@ class TrainSettings:
     seed: int = 0
     max_train_samples: int | None = None
     max_val_samples: int | None = None
+    epoch_samples: int | None = None      # an epoch of this many samples, walking the split (batches.EpochSlices)
     init: str | None = None               # weights to start from, e.g. a 128x128 run's best.pt
     teacher: str | None = None            # soft-targets folder (rtd-edge distill-targets) to distill from
     distill_weight: float = 1.0           # the distillation term's weight beside CE + Dice
