@@ -3,6 +3,7 @@
     python -m rtd_edge.benchmarks.table2 run   --data DATA --work DIR [--networks ...] [--seeds 1 2] [--jobs 2]
     python -m rtd_edge.benchmarks.table2 table [--latency] [-o table.md]
     python -m rtd_edge.benchmarks.table2 start --data DATA [--networks ...] [--seeds 1 2]
+    python -m rtd_edge.benchmarks.table2 page  [--data DATA]       # benchmarks/table2.md's generated blocks anew
 
 ``run`` trains every network x seed that has no record yet under one recipe and budget (``RECIPE``: the
 cpu recipe at 128x128 with the classifier started at the class prior, the same first train samples, the
@@ -17,7 +18,10 @@ runtime's latency from ``RECORDS/latency.json`` (``--latency`` measures it first
 ONNX, ``--backend auto``, 2 threads; run it on quiet cores; the weights do not change it, so a freshly
 initialised network is timed), the compute each run took, and a row per run beneath. ``start`` prints
 where each run starts (its loss and mean p(changed) before the first step) with the reference's init and
-with the recipe's prior, beside how far each run got.
+with the recipe's prior, beside how far each run got. ``page`` refreshes the generated blocks of the page
+(``PAGE``, written by hand around them): each block begins with a marker that holds the ``table`` or
+``start`` arguments it was made with, ``<!-- table2 page: table --records ... -->``, and ends with
+``<!-- table2 page: end -->``; ``start`` blocks only with ``--data``, as they need the valid split.
 """
 
 from __future__ import annotations
@@ -25,6 +29,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
+import shlex
 import statistics
 import subprocess
 import sys
@@ -51,6 +57,10 @@ RECORDS = Path(__file__).resolve().parent / "table2_runs"   # one JSON per finis
 REFERENCE_INIT = RECORDS / "reference-init"                  # the same recipe's runs with the reference's init
 START_SAMPLES = 32                                           # valid samples the starting points are measured on
 LATENCY = "latency.json"                                     # in RECORDS: each network's latency, measured once
+PAGE = Path(__file__).resolve().parent / "table2.md"         # the page: hand-written around generated blocks
+# A generated block of the page: its marker (the step and its arguments), the block, its end marker.
+BLOCK = re.compile(r"(<!-- table2 page: (?P<step>table|start)(?P<args>[^>]*?) -->\n)(?P<body>.*?)"
+                   r"(<!-- table2 page: end -->)", re.S)
 
 
 def rtd_edge(*args: str) -> list[str]:
@@ -245,9 +255,32 @@ def table(records: Path, networks: tuple[str, ...], seeds: list[int]) -> str:
     return "\n".join([head, *rows, *notes])
 
 
-def main(argv: list[str] | None = None) -> None:
+def refresh_page(text: str, data: Path | None) -> str:
+    """The page with each generated block made anew by its marker's step and arguments (``start`` blocks
+    only given ``data``: they are kept as they are without it)."""
+    parser = _parser()
+
+    def block(match: re.Match) -> str:
+        args = parser.parse_args([match["step"], *shlex.split(match["args"])])
+        if args.step == "start":
+            if data is None:
+                return match[0]
+            body = starting_points(data, _records(args.records), tuple(args.networks), args.seeds)
+        else:
+            body = table(_records(args.records), tuple(args.networks), args.seeds)
+        return f"{match[1]}{body}\n{match[5]}"
+
+    return BLOCK.sub(block, text)
+
+
+def _records(path: Path) -> Path:
+    """A marker's --records, relative to the repository's root (RECORDS.parent.parent)."""
+    return path if path.is_absolute() else RECORDS.parent.parent / path
+
+
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("step", choices=("run", "table", "start"))
+    parser.add_argument("step", choices=("run", "table", "start", "page"))
     parser.add_argument("--data", type=Path, help="run, start: the dataset folder")
     parser.add_argument("--work", type=Path, help="run: the run folders (outside the work tree)")
     parser.add_argument("--records", type=Path, default=RECORDS, help="the runs' records (default: %(default)s)")
@@ -257,6 +290,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--latency", action="store_true",
                         help="table: first export and time each network (quiet cores), into RECORDS/latency.json")
     parser.add_argument("-o", "--out", type=Path, help="write the table here (default: print it)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = _parser()
     args = parser.parse_args(argv)
     if args.step == "run":
         if args.data is None or args.work is None:
@@ -271,6 +309,12 @@ def main(argv: list[str] | None = None) -> None:
         if args.data is None:
             parser.error("start needs --data")
         print(starting_points(args.data, args.records, tuple(args.networks), args.seeds))
+        return
+    if args.step == "page":
+        from rtd_edge.output_files import write_text_atomic
+
+        write_text_atomic(PAGE, refresh_page(PAGE.read_text(), args.data))
+        print(f"{PAGE}: generated blocks refreshed")
         return
     if args.latency:
         measure_latency(tuple(args.networks), args.records / LATENCY)

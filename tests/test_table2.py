@@ -59,3 +59,15 @@ def test_start_shows_each_run_at_its_first_step_under_both_inits(toy_dataset, tm
     assert seed1[0] == "small seed 1" and seed1[2] == "-" and seed1[4] == "21.0"
     assert seed1[3].endswith(", 0.06")                   # the prior: p(changed) 0.06 on average at the start
     assert not lines[3].split(" | ")[1].endswith(", 0.06")   # the reference's init: a seed's own lean
+
+
+def test_page_refreshes_each_generated_block_by_its_markers_arguments_and_keeps_the_text(tmp_path):
+    fake_record(tmp_path, "no-ca", 1, 60.0, 20.0)
+    page = (f"Written by hand.\n<!-- table2 page: table --networks no-ca --records {tmp_path} -->\nold table\n"
+            "<!-- table2 page: end -->\nMore by hand.\n"
+            "<!-- table2 page: start --networks no-ca --seeds 1 -->\nold start\n<!-- table2 page: end -->\n")
+    new = table2.refresh_page(page, data=None)
+    assert new == page.replace("old table\n", table2.table(tmp_path, ("no-ca",), [1, 2]) + "\n")
+    assert "| (ii) serial blocks, no CA | 60.0 (1 seed) | 20.0 (1 seed) | 1 |" in new
+    assert "old start" in new                 # a start block needs the valid split: kept without --data
+    assert table2.refresh_page(new, data=None) == new
