@@ -41,6 +41,7 @@ class Recipe:
     patience: int               # epochs without a better ``select`` figure before stopping
     betas: tuple[float, float] = (0.5, 0.999)
     head_init: str = "reference"  # one of HEAD_INITS: the reference's Xavier init, or at the class prior
+    dice: str = "batch"           # the soft Dice's scope (losses.DICE_SCOPES): the reference's batch, or per sample
 
 
 RECIPES = {

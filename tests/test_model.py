@@ -122,6 +122,25 @@ def test_soft_dice_by_hand():
     assert soft_dice_loss(logits, target).item() == pytest.approx(0.5, abs=1e-6)
 
 
+def test_soft_dice_per_sample_counts_a_small_target_as_much_as_a_large_one():
+    """Sample 0: a 1-pixel target, missed; sample 1: a 15-pixel target, 14 of its pixels found. Over the batch
+    the miss is 2 pixels of 16 changed; per sample, sample 0's change-class Dice is 0, as its IoU is."""
+    target = torch.zeros(2, 4, 4, dtype=torch.long)
+    target[0, 0, 0] = 1
+    target[1].view(-1)[:15] = 1
+    found = target.clone()
+    found[0, 0, 0] = 0
+    found[1].view(-1)[14] = 0
+    logits = torch.stack([1 - found, found], 1).float() * 40    # certain: p in {0, 1}
+    per_sample = soft_dice_loss(logits, target, "sample").item()
+    each = [soft_dice_loss(logits[i:i + 1], target[i:i + 1], "batch").item() for i in range(2)]
+    assert per_sample == pytest.approx(sum(each) / 2, abs=1e-6)    # the mean of the samples' own Dice losses
+    assert each[0] == pytest.approx(1 - (0 + 30 / 31) / 2, abs=1e-6)
+    # over the batch: class 1 2*14/(14+16), class 0 2*16/(18+16)
+    assert soft_dice_loss(logits, target, "batch").item() == pytest.approx(1 - (28 / 30 + 32 / 34) / 2, abs=1e-6)
+    assert rtd_loss(logits, target, "sample") > rtd_loss(logits, target) + 0.25
+
+
 def test_depthwise_convs_compute_in_float32_under_bfloat16_autocast():
     torch.manual_seed(0)
     conv = DepthwiseConv2d(8, 8, 3, 1, 1, groups=8)

@@ -131,6 +131,29 @@ def test_a_state_from_before_head_init_resumes_as_the_reference_init(tmp_path):
     assert resumed.head_init == "reference"
 
 
+def test_a_state_from_before_dice_and_epoch_samples_resumes_as_before(tmp_path):
+    from dataclasses import asdict
+
+    from rtd_edge.training.run_state import resumed_settings
+    from rtd_edge.training.settings import TrainSettings
+
+    stored = {k: v for k, v in asdict(TrainSettings(data="d", out="o")).items() if k not in ("dice", "epoch_samples")}
+    resumed = resumed_settings(TrainSettings(data="d", out="o", dice="sample", epoch_samples=64),
+                               {"settings": stored}, tmp_path / "state.pt")
+    assert (resumed.dice, resumed.epoch_samples) == ("batch", None)
+
+
+def test_dice_per_sample_trains_and_is_kept_in_the_run(toy_dataset, tmp_path):
+    from rtd_edge.errors import InputError
+    from rtd_edge.training.settings import TrainSettings
+
+    out = tmp_path / "run"
+    assert train(toy_dataset, out, "--epochs", "1", "--dice", "sample") == 0
+    assert torch.load(out / "state.pt", weights_only=True)["settings"]["dice"] == "sample"
+    with pytest.raises(InputError, match="unknown Dice scope 'pixel'"):
+        TrainSettings(data="d", out="o", dice="pixel")
+
+
 def test_init_starts_from_another_runs_weights(toy_dataset, tmp_path):
     first, second = tmp_path / "first", tmp_path / "second"
     assert train(toy_dataset, first, "--epochs", "1", "--recipe", "cpu", "--size", "64") == 0

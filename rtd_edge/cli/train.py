@@ -10,6 +10,7 @@ from rtd_edge.cli import checkpoint_argument
 
 def register(sub: argparse._SubParsersAction) -> None:
     from rtd_edge.config import VARIANTS
+    from rtd_edge.losses import DICE_SCOPES
     from rtd_edge.recipes import CHANGED_PRIOR, HEAD_INITS, RECIPES
 
     p = sub.add_parser("train", help="train the network (a recipe; resumable to the step)",
@@ -36,6 +37,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="how a run from scratch starts its classifier: reference (the authors' Xavier init) or "
                         f"prior (every pixel at p(changed) {CHANGED_PRIOR}; rtd_edge.network.start_at_prior) "
                         "(default: the recipe's)")
+    p.add_argument("--dice", choices=DICE_SCOPES,
+                   help="the loss's soft Dice term summed over the whole batch (the reference's) or per sample "
+                        "and averaged, as the paper's mIoU averages over samples (default: the recipe's)")
     p.add_argument("--init", type=checkpoint_argument,
                    help="start from these weights (a checkpoint, or a bundled model by name), e.g. a run's best.pt")
     p.add_argument("--teacher", help="distil from this soft-targets folder (rtd-edge distill-targets): the "
@@ -99,6 +103,7 @@ def run(args: argparse.Namespace) -> int:
         data=args.data, out=args.out, variant=args.variant, recipe=args.recipe, epochs=args.epochs,
         batch_size=args.batch_size, val_batch_size=args.val_batch_size, lr=args.lr, size=args.size,
         drop_rate=args.drop_rate, warmup_steps=args.warmup_steps, patience=args.patience, head_init=args.head_init,
+        dice=args.dice,
         init=None if args.init is None else str(args.init),
         teacher=args.teacher, distill_weight=args.distill_weight, seed=args.seed,
         max_train_samples=args.max_train_samples, max_val_samples=args.max_val_samples, epoch_samples=args.epoch_samples,

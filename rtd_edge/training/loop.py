@@ -75,12 +75,12 @@ def build_scheduler(optimizer: torch.optim.Optimizer, s: TrainSettings,
 
 
 def training_step(net, optimizer, x: torch.Tensor, y: torch.Tensor, device: torch.device, bf16: bool,
-                  soft: torch.Tensor | None = None, distill_weight: float = 1.0) -> torch.Tensor:
-    """One optimizer step on a batch (with ``soft``, the teacher's probabilities, distilling); returns
-    the (detached) loss."""
+                  soft: torch.Tensor | None = None, distill_weight: float = 1.0, dice: str = "batch") -> torch.Tensor:
+    """One optimizer step on a batch (with ``soft``, the teacher's probabilities, distilling; ``dice``: the
+    Dice term's scope); returns the (detached) loss."""
     with autocast(device, bf16):
         logits = net(x)
-    loss = rtd_loss(logits, y)
+    loss = rtd_loss(logits, y, dice)
     if soft is not None:
         loss = loss + distill_weight * distillation_loss(logits, soft)
     optimizer.zero_grad(set_to_none=True)
@@ -89,14 +89,15 @@ def training_step(net, optimizer, x: torch.Tensor, y: torch.Tensor, device: torc
     return loss.detach()
 
 
-def evaluate(model, loader, device, bf16: bool) -> dict:
+def evaluate(model, loader, device, bf16: bool, dice: str = "batch") -> dict:
+    """Validation loss (the run's loss: ``dice`` its Dice term's scope), mIoU and F1 over ``loader``."""
     model.eval()
     metrics, loss_sum, n = Metrics(), 0.0, 0
     with torch.no_grad(), autocast(device, bf16):
         for x, y in loader:
             x, y = x.to(device), y.to(device)
             logits = model(x)
-            loss_sum += float(rtd_loss(logits, y)) * len(x)
+            loss_sum += float(rtd_loss(logits, y, dice)) * len(x)
             n += len(x)
             metrics.update(logits.argmax(1).cpu().numpy(), y.cpu().numpy())
     result = metrics.result()
@@ -244,7 +245,8 @@ def _step(run: Run, batch: list[torch.Tensor], epoch: int) -> float:
     on every process where it is not finite on any."""
     batch = [t.to(run.device) for t in batch]
     x, y, soft = batch if len(batch) == 3 else (*batch, None)   # soft: the teacher's, with --teacher
-    loss = float(training_step(run.net, run.optimizer, x, y, run.device, run.bf16, soft, run.s.distill_weight))
+    loss = float(training_step(run.net, run.optimizer, x, y, run.device, run.bf16, soft, run.s.distill_weight,
+                               run.s.dice))
     # The weights are already updated from it: nothing is saved, so state.pt stays as it was.
     if run.d.any_flag(not math.isfinite(loss)):
         raise not_finite("the training loss is", run.state_path, run.scheduler.last_epoch + 1, epoch + 1)
@@ -282,7 +284,7 @@ def _end_epoch(run: Run, epoch: int, progress: dict) -> bool:
     if not run.d.main:
         return False
     row = {"epoch": epoch + 1, "train_loss": train_loss,
-           **evaluate(run.model, run.batches.val_loader, run.device, run.bf16),
+           **evaluate(run.model, run.batches.val_loader, run.device, run.bf16, run.s.dice),
            "lr": run.optimizer.param_groups[0]["lr"], "samples_seen": progress["samples_seen"],
            "size": s.size, "wall_s": round(progress["wall_s"], 1), "cpu_s": round(progress["cpu_s"], 1)}
     progress["history"].append(row)

@@ -5,15 +5,16 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 from rtd_edge.errors import InputError
+from rtd_edge.losses import DICE_SCOPES
 from rtd_edge.recipes import HEAD_INITS, RECIPES
 
 # Settings a resumed run keeps from its state (the rest, such as --epochs, may change).
 # --lr on resume is applied after this, as a new base rate.
 RUN_IDENTITY = ("variant", "recipe", "batch_size", "lr", "size", "drop_rate", "patience", "warmup_steps",
                 "schedule", "select", "betas", "seed", "max_train_samples", "init", "bf16", "teacher",
-                "distill_weight", "head_init", "epoch_samples")
+                "distill_weight", "head_init", "epoch_samples", "dice")
 # Identity settings with a default: a state that lacks one was trained at that default.
-LATER_IDENTITY = {"teacher": None, "distill_weight": 1.0, "head_init": "reference", "epoch_samples": None}
+LATER_IDENTITY = {"teacher": None, "distill_weight": 1.0, "head_init": "reference", "epoch_samples": None, "dice": "batch"}
 
 
 @dataclass
@@ -36,6 +37,7 @@ class TrainSettings:
     select: str | None = None
     betas: tuple[float, float] | None = None
     head_init: str | None = None          # how a run from scratch starts its classifier (recipes.HEAD_INITS)
+    dice: str | None = None               # the loss's soft Dice over the batch or per sample (losses.DICE_SCOPES)
     seed: int = 0
     max_train_samples: int | None = None
     max_val_samples: int | None = None
@@ -58,3 +60,5 @@ class TrainSettings:
         self.betas = tuple(self.betas)
         if self.head_init not in HEAD_INITS:
             raise InputError(f"unknown head init {self.head_init!r}; choose from {', '.join(HEAD_INITS)}")
+        if self.dice not in DICE_SCOPES:
+            raise InputError(f"unknown Dice scope {self.dice!r}; choose from {', '.join(DICE_SCOPES)}")
