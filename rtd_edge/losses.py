@@ -12,7 +12,6 @@ import torch
 import torch.nn.functional as F
 
 DICE_EPS = 1e-7
-DICE_SCOPES = ("batch", "sample")   # what a soft Dice sums over: the whole batch (the reference's), or each sample
 
 
 def soft_dice_loss(logits: torch.Tensor, target: torch.Tensor, scope: str = "batch") -> torch.Tensor:
@@ -26,7 +25,7 @@ def soft_dice_loss(logits: torch.Tensor, target: torch.Tensor, scope: str = "bat
 
 
 def rtd_loss(logits: torch.Tensor, target: torch.Tensor, dice: str = "batch") -> torch.Tensor:
-    """logits [B, 2, H, W], target [B, H, W] int64 in {0, 1}; ``dice``: the Dice term's scope (DICE_SCOPES)."""
+    """logits [B, 2, H, W], target [B, H, W] int64 in {0, 1}; ``dice``: the Dice term's scope (recipes.DICE_SCOPES)."""
     return F.cross_entropy(logits.float(), target) + soft_dice_loss(logits, target, dice)
 
 

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 SCHEDULES = ("linear-decay", "warmup-cosine")
 SELECTIONS = ("val_loss", "val_miou")
 HEAD_INITS = ("reference", "prior")   # how a run from scratch starts its classifier (rtd_edge.network.start_at_prior)
+DICE_SCOPES = ("batch", "sample")    # what the loss's soft Dice sums over (rtd_edge.losses): the batch, or each sample
 # The share of changed pixels "prior" starts the classifier at: about the simulator's mean mask cover, 6.2 %
 # (dataset.json, generator 1.1.0).
 CHANGED_PRIOR = 0.06
@@ -41,7 +42,7 @@ class Recipe:
     patience: int               # epochs without a better ``select`` figure before stopping
     betas: tuple[float, float] = (0.5, 0.999)
     head_init: str = "reference"  # one of HEAD_INITS: the reference's Xavier init, or at the class prior
-    dice: str = "batch"           # the soft Dice's scope (losses.DICE_SCOPES): the reference's batch, or per sample
+    dice: str = "batch"           # one of DICE_SCOPES: the reference's sum over the batch, or per sample
 
 
 RECIPES = {

@@ -259,7 +259,7 @@ def nan_loss(monkeypatch):
     import rtd_edge.training.loop
 
     real = rtd_edge.training.loop.rtd_loss
-    monkeypatch.setattr(rtd_edge.training.loop, "rtd_loss", lambda logits, y: real(logits, y) * float("nan"))
+    monkeypatch.setattr(rtd_edge.training.loop, "rtd_loss", lambda logits, y, dice: real(logits, y, dice) * float("nan"))
 
 
 def test_a_non_finite_loss_stops_a_new_run(toy_dataset, tmp_path, capsys, nan_loss):

@@ -10,8 +10,7 @@ from rtd_edge.cli import checkpoint_argument
 
 def register(sub: argparse._SubParsersAction) -> None:
     from rtd_edge.config import VARIANTS
-    from rtd_edge.losses import DICE_SCOPES
-    from rtd_edge.recipes import CHANGED_PRIOR, HEAD_INITS, RECIPES
+    from rtd_edge.recipes import CHANGED_PRIOR, DICE_SCOPES, HEAD_INITS, RECIPES
 
     p = sub.add_parser("train", help="train the network (a recipe; resumable to the step)",
                        description="Train on a dataset folder. --recipe paper is the authors' released code; "
@@ -106,7 +105,8 @@ def run(args: argparse.Namespace) -> int:
         dice=args.dice,
         init=None if args.init is None else str(args.init),
         teacher=args.teacher, distill_weight=args.distill_weight, seed=args.seed,
-        max_train_samples=args.max_train_samples, max_val_samples=args.max_val_samples, epoch_samples=args.epoch_samples,
+        max_train_samples=args.max_train_samples, max_val_samples=args.max_val_samples,
+        epoch_samples=args.epoch_samples,
         bf16=args.bf16, workers=args.workers, checkpoint_every_s=60 * args.checkpoint_minutes,
         stop_after_steps=args.stop_after_steps,
     )

@@ -5,8 +5,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 from rtd_edge.errors import InputError
-from rtd_edge.losses import DICE_SCOPES
-from rtd_edge.recipes import HEAD_INITS, RECIPES
+from rtd_edge.recipes import DICE_SCOPES, HEAD_INITS, RECIPES
 
 # Settings a resumed run keeps from its state (the rest, such as --epochs, may change).
 # --lr on resume is applied after this, as a new base rate.
@@ -14,7 +13,8 @@ RUN_IDENTITY = ("variant", "recipe", "batch_size", "lr", "size", "drop_rate", "p
                 "schedule", "select", "betas", "seed", "max_train_samples", "init", "bf16", "teacher",
                 "distill_weight", "head_init", "epoch_samples", "dice")
 # Identity settings with a default: a state that lacks one was trained at that default.
-LATER_IDENTITY = {"teacher": None, "distill_weight": 1.0, "head_init": "reference", "epoch_samples": None, "dice": "batch"}
+LATER_IDENTITY = {"teacher": None, "distill_weight": 1.0, "head_init": "reference", "epoch_samples": None,
+                  "dice": "batch"}
 
 
 @dataclass
@@ -37,7 +37,7 @@ class TrainSettings:
     select: str | None = None
     betas: tuple[float, float] | None = None
     head_init: str | None = None          # how a run from scratch starts its classifier (recipes.HEAD_INITS)
-    dice: str | None = None               # the loss's soft Dice over the batch or per sample (losses.DICE_SCOPES)
+    dice: str | None = None               # the loss's soft Dice over the batch or per sample (recipes.DICE_SCOPES)
     seed: int = 0
     max_train_samples: int | None = None
     max_val_samples: int | None = None
