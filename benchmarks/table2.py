@@ -53,11 +53,12 @@ SIZE = 128
 RECIPE = ["--recipe", "cpu", "--size", str(SIZE), "--max-train-samples", "6000", "--epochs", "2",
           "--warmup-steps", "50", "--head-init", "prior", "--max-val-samples", "300", "--no-bf16", "--workers", "0",
           "--checkpoint-minutes", "5"]
-RECORDS = Path(__file__).resolve().parent / "table2_runs"   # one JSON per finished run, committed
+ROOT = Path(__file__).resolve().parent.parent                # the repository: where page markers' paths start
+RECORDS = ROOT / "benchmarks" / "table2_runs"                # one JSON per finished run, committed
 REFERENCE_INIT = RECORDS / "reference-init"                  # the same recipe's runs with the reference's init
 START_SAMPLES = 32                                           # valid samples the starting points are measured on
 LATENCY = "latency.json"                                     # in RECORDS: each network's latency, measured once
-PAGE = Path(__file__).resolve().parent / "table2.md"         # the page: hand-written around generated blocks
+PAGE = ROOT / "benchmarks" / "table2.md"                     # the page: hand-written around generated blocks
 # A generated block of the page: its marker (the step and its arguments), the block, its end marker.
 BLOCK = re.compile(r"(<!-- table2 page: (?P<step>table|start)(?P<args>[^>]*?) -->\n)(?P<body>.*?)"
                    r"(<!-- table2 page: end -->)", re.S)
@@ -244,7 +245,7 @@ def table(records: Path, networks: tuple[str, ...], seeds: list[int]) -> str:
         rows.insert(0, f"| pixel difference (threshold {pixel['threshold']}, from the valid split) | "
                        f"{pixel['f1']:.1f} | {pixel['miou']:.1f} | - | {_paper(PAPER['pixel difference'])} | "
                        "- | - | - | - |")
-    where = records.relative_to(RECORDS.parent.parent) if records.is_relative_to(RECORDS.parent.parent) else records
+    where = records.relative_to(ROOT) if records.is_relative_to(ROOT) else records
     notes = [f"\nEach run (`commands` in its record, {where}/NETWORK-sSEED.json):\n",
              "| run | trained on | samples seen | best valid mIoU | test F1 / mIoU | CPU hours | date |",
              "|---|---|---:|---:|---:|---:|---|", *each] if each else []
@@ -274,8 +275,8 @@ def refresh_page(text: str, data: Path | None) -> str:
 
 
 def _records(path: Path) -> Path:
-    """A marker's --records, relative to the repository's root (RECORDS.parent.parent)."""
-    return path if path.is_absolute() else RECORDS.parent.parent / path
+    """A marker's --records, relative to the repository's root."""
+    return path if path.is_absolute() else ROOT / path
 
 
 def _parser() -> argparse.ArgumentParser:
