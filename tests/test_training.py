@@ -150,6 +150,7 @@ def test_dice_per_sample_trains_and_is_kept_in_the_run(toy_dataset, tmp_path):
     out = tmp_path / "run"
     assert train(toy_dataset, out, "--epochs", "1", "--dice", "sample") == 0
     assert torch.load(out / "state.pt", weights_only=True)["settings"]["dice"] == "sample"
+    assert load_checkpoint(out / "best.pt").meta["dice"] == "sample"   # the model says what loss made it
     with pytest.raises(InputError, match="unknown Dice scope 'pixel'"):
         TrainSettings(data="d", out="o", dice="pixel")
 

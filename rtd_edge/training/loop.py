@@ -309,7 +309,7 @@ def _best_meta(run: Run, epoch: int, row: dict, progress: dict) -> dict:
     return {
         "variant": s.variant, "recipe": s.recipe, "epoch": epoch + 1, "data": dataset_identity(run.data),
         "metrics": {k: row[k] for k in ("val_loss", "val_miou", "val_f1")}, "select": s.select,
-        "init": s.init and file_identity(Path(s.init)),
+        "dice": s.dice, "init": s.init and file_identity(Path(s.init)),
         "teacher": s.teacher and teacher_identity(Path(s.teacher)),
         "distill_weight": s.distill_weight if s.teacher else None, "samples_seen": progress["samples_seen"],
         "train_wall_s": round(progress["wall_s"], 1), "train_cpu_s": round(progress["cpu_s"], 1),
