@@ -53,12 +53,13 @@ SIZE = 128
 RECIPE = ["--recipe", "cpu", "--size", str(SIZE), "--max-train-samples", "6000", "--epochs", "2",
           "--warmup-steps", "50", "--head-init", "prior", "--max-val-samples", "300", "--no-bf16", "--workers", "0",
           "--checkpoint-minutes", "5"]
-ROOT = Path(__file__).resolve().parent.parent                # the repository: where page markers' paths start
-RECORDS = ROOT / "benchmarks" / "table2_runs"                # one JSON per finished run, committed
+HERE = Path(__file__).resolve().parent                       # benchmarks/: the records and the page
+ROOT = HERE.parent                                           # the repository: where page markers' paths start
+RECORDS = HERE / "table2_runs"                               # one JSON per finished run, committed
 REFERENCE_INIT = RECORDS / "reference-init"                  # the same recipe's runs with the reference's init
 START_SAMPLES = 32                                           # valid samples the starting points are measured on
 LATENCY = "latency.json"                                     # in RECORDS: each network's latency, measured once
-PAGE = ROOT / "benchmarks" / "table2.md"                     # the page: hand-written around generated blocks
+PAGE = HERE / "table2.md"                                    # the page: hand-written around generated blocks
 # A generated block of the page: its marker (the step and its arguments), the block, its end marker.
 BLOCK = re.compile(r"(<!-- table2 page: (?P<step>table|start)(?P<args>[^>]*?) -->\n)(?P<body>.*?)"
                    r"(<!-- table2 page: end -->)", re.S)
