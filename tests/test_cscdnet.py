@@ -79,7 +79,7 @@ def test_it_exports_and_runs_on_every_backend(tiny_cscdnet_checkpoint, tmp_path)
         info = open_detector(model, threads=1, backend="onnxruntime").info
         expected = net(torch.from_numpy(np.concatenate([preprocess(goal, info), preprocess(current, info)], 1)))
     for backend in ("onnxruntime", "openvino"):
-        detector = open_detector(model, threads=1, backend=backend)
+        detector = open_detector(model, threads=1, backend=backend, precision="float32")
         assert detector.caches_goals
         pair = detector.logits(detector.prepare(goal), detector.prepare(current))
         cached = detector.logits(detector.encode_goal(goal), detector.prepare(current))

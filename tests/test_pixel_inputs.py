@@ -1,6 +1,7 @@
 """Every backend takes the images' pixels (Detector.prepare) and normalizes them as the contract says, OpenVINO
 inside its graphs: each backend's logits are those of its graphs run as exported on the numpy-normalized input,
-bit for bit at the contract's scale of every rtd-edge export (1/128)."""
+bit for bit at the contract's scale of every rtd-edge export (1/128). In float32, asked for: on a CPU with native
+bfloat16 (AMX, AVX512-BF16) OpenVINO's --precision auto is bfloat16, which is not exact."""
 
 import json
 
@@ -38,7 +39,7 @@ def as_exported(backend: str, path):
 def test_bundled_logits_are_those_of_the_graphs_as_exported(name, backend):
     path = bundled_models()[name]
     goal_path, detect_path = contract.goal_cache_paths(path)
-    detector = open_detector(name, threads=1, backend=backend)
+    detector = open_detector(name, threads=1, backend=backend, precision="float32")
     goal, current = preprocess(GOAL, detector.info), preprocess(CURRENT, detector.info)
     maps = as_exported(backend, goal_path)({"goal": goal})
     expected_cached = as_exported(backend, detect_path)({**maps, "current": current})["logits"]
@@ -55,7 +56,7 @@ def test_another_normalization_and_colour_order_are_the_graphs(backend, make_mod
     """A model whose contract says RGB and another scale and offset: the backend's graph computes them."""
     path = make_model(graph="channel0", metadata=contract_metadata(overrides={
         "color_order": "RGB", "normalization": json.dumps({"scale": 0.02, "offset": -2.5})}))
-    detector = open_detector(path, threads=1, backend=backend)
+    detector = open_detector(path, threads=1, backend=backend, precision="float32")
     rng = np.random.default_rng(5)
     goal, current = (rng.integers(0, 256, (256, 256, 3), dtype=np.uint8) for _ in range(2))
     assert np.array_equal(detector.prepare(current)[0], current[:, :, ::-1])
