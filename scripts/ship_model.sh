@@ -3,7 +3,9 @@
 #   bash scripts/ship_model.sh paper RUN/best.pt DATA    # int8 pair graph, calibrated on DATA
 #   bash scripts/ship_model.sh small RUN/best.pt DATA    # float pair graph: int8 is no faster for it on
 #                                                        # CPUs without VNNI, and float is exact
-# 1. the run's best checkpoint with its weights stored in float16 (runs/ship-NAME/NAME.pt, scratch)
+# 1. the run's best checkpoint with its weights stored in float16 (runs/ship-NAME/NAME.pt, scratch), its
+#    decision threshold chosen on DATA's valid split and folded into its classifier (rtd_edge.decision;
+#    the table in runs/ship-NAME/decision.json and the checkpoint's meta)
 # 2. exported from those weights as a bundle: the pair graph, the float goal-caching graphs in float16
 #    storage and the weight map that rebuilds the checkpoint from them, bit for bit (no .pt ships)
 #    -> rtd_edge/bundled/STEM.onnx, STEM.goal.onnx, STEM.detect.onnx, STEM.weights.json
@@ -21,11 +23,22 @@ esac
 out=runs/ship-$name
 rm -rf "$out/bundle"
 mkdir -p "$out/bundle"
-.venv/bin/python - "$best" "$out/$name.pt" <<'PY'
-import sys
+.venv/bin/python - "$best" "$out/$name.pt" "$data/valid" "$out/decision.json" <<'PY'
+import json, sys
+from pathlib import Path
 from rtd_edge.checkpoint import build_model, load_checkpoint, save_checkpoint
+from rtd_edge.decision import choose_shift, shift_changed_logit, shift_table
 ckpt = load_checkpoint(sys.argv[1])
-save_checkpoint(sys.argv[2], build_model(ckpt, sys.argv[1]), meta=ckpt.meta, half=True)
+model = build_model(ckpt, sys.argv[1])
+table = shift_table(model, Path(sys.argv[3]))
+shift = choose_shift(table)
+for s, row in table.items():
+    print(f"decision shift {s:+.2f}: valid mIoU {row['miou']:.2f}  F1 {row['f1']:.2f}" + ("  <- chosen" if s == shift else ""))
+decision = {"shift": shift, "chosen_on": "valid", "samples": table[shift]["samples"],
+            "table": [{"shift": s, **row} for s, row in table.items()]}
+Path(sys.argv[4]).write_text(json.dumps(decision, indent=1) + "\n")
+meta = {**ckpt.meta, "decision_shift": {k: decision[k] for k in ("shift", "chosen_on", "samples")}}
+save_checkpoint(sys.argv[2], shift_changed_logit(model, shift), meta=meta, half=True)
 PY
 .venv/bin/rtd-edge export "$out/$name.pt" -o "$out/bundle/$stem.onnx" --bundle "${pair[@]}"
 cp "$out"/bundle/"$stem".{onnx,goal.onnx,detect.onnx,weights.json} rtd_edge/bundled/

@@ -1,0 +1,65 @@
+"""The decision threshold: how sure a model must be before it calls a pixel changed, chosen on valid.
+
+Every network here ends in a 1x1 conv to two logits, and the runtime takes their argmax: a pixel is
+changed where ``logit1 - logit0 > 0``, p(changed) above 0.5. The paper's mIoU averages IoU over samples,
+so a small target missed costs a whole sample's IoU while a few extra pixels around a large one cost
+little; the IoU-best threshold can lie below 0.5. A shift ``s`` of the changed class's logit moves it:
+changed where ``logit1 - logit0 > -s``. Folded into the classifier's bias (``shift_changed_logit``),
+the shift costs nothing at run time, and export, int8 calibration, every backend and the ONNX contract
+see an ordinary model. ``shift_table`` measures each of ``SHIFTS`` on a split and ``choose_shift`` takes
+the best, as ``rtd-edge eval`` chooses the pixel-difference threshold on valid.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from rtd_edge.metrics import Metrics
+from rtd_edge.network import Network
+
+SHIFTS = tuple(float(s) for s in np.round(np.arange(-1.0, 2.01, 0.25), 2))   # logit units; 0 is the argmax
+
+
+@torch.no_grad()
+def shift_changed_logit(model: Network, shift: float) -> Network:
+    """The same network with ``shift`` added to the changed class's logit (its classifier's bias):
+    its argmax is the original's ``logit1 - logit0 > -shift``, exactly, up to float rounding of the bias."""
+    model.classifier.bias[1] += shift
+    return model
+
+
+@torch.no_grad()
+def shift_table(model: Network, split_dir: Path, limit: int | None = None, batch_size: int = 16,
+                progress: bool = True) -> dict[float, dict]:
+    """Each of SHIFTS -> the paper's metrics (``Metrics.result``, in percent, without the per-sample
+    array; with ``samples``, their count) of ``model`` on the first ``limit`` samples of ``split_dir``, at the model's input size."""
+    from tqdm import tqdm
+
+    from rtd_edge.data import RTDDataset
+
+    dataset = RTDDataset(split_dir, augment=False, seed=0, size=model.cfg.input_size[0])
+    count = len(dataset) if limit is None else min(limit, len(dataset))
+    metrics = {shift: Metrics() for shift in SHIFTS}
+    model.eval()
+    for start in tqdm(range(0, count, batch_size), desc=f"decision threshold ({split_dir.name})",
+                      disable=None if progress else True):
+        xs, ys = zip(*(dataset[i] for i in range(start, min(count, start + batch_size))))
+        logits = model(torch.stack(xs)).float()
+        margin = (logits[:, 1] - logits[:, 0]).numpy()     # [B, H, W]
+        truth = torch.stack(ys).numpy()
+        for shift, m in metrics.items():
+            m.update(margin > -shift, truth)
+    table = {}
+    for shift, m in metrics.items():
+        result = m.result()
+        result.pop("iou_per_sample")
+        table[shift] = {**result, "samples": m.count}
+    return table
+
+
+def choose_shift(table: dict[float, dict]) -> float:
+    """The shift with the best mIoU; of equal ones, the nearest to the argmax (0)."""
+    return max(table, key=lambda s: (table[s]["miou"], -abs(s)))
