@@ -26,7 +26,8 @@ SHIFTS = tuple(float(s) for s in np.round(np.arange(-1.0, 2.01, 0.25), 2))   # l
 @torch.no_grad()
 def shift_changed_logit(model: Network, shift: float) -> Network:
     """The same network with ``shift`` added to the changed class's logit (its classifier's bias):
-    its argmax is the original's ``logit1 - logit0 > -shift``, exactly, up to float rounding of the bias."""
+    its argmax is the original's ``logit1 - logit0 > -shift`` up to float rounding (a head at a coarser
+    stride upsamples its logits bilinearly, whose weights sum to 1, so the shift passes through)."""
     model.classifier.bias[1] += shift
     return model
 
