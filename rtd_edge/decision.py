@@ -36,23 +36,25 @@ def shift_changed_logit(model: Network, shift: float) -> Network:
 def shift_table(model: Network, split_dir: Path, limit: int | None = None, batch_size: int = 16,
                 progress: bool = True) -> dict[float, dict]:
     """Each of SHIFTS -> the paper's metrics (``Metrics.result``, in percent, without the per-sample
-    array; with ``samples``, their count) of ``model`` on the first ``limit`` samples of ``split_dir``, at the model's input size."""
+    array; with ``samples``, their count) of ``model`` on the first ``limit`` samples of ``split_dir``,
+    at the model's input size."""
+    from torch.utils.data import DataLoader, Subset
     from tqdm import tqdm
 
     from rtd_edge.data import RTDDataset
+    from rtd_edge.evaluation import bar_disabled
 
     dataset = RTDDataset(split_dir, augment=False, seed=0, size=model.cfg.input_size[0])
-    count = len(dataset) if limit is None else min(limit, len(dataset))
+    if limit is not None and limit < len(dataset):
+        dataset = Subset(dataset, range(limit))
     metrics = {shift: Metrics() for shift in SHIFTS}
     model.eval()
-    for start in tqdm(range(0, count, batch_size), desc=f"decision threshold ({split_dir.name})",
-                      disable=None if progress else True):
-        xs, ys = zip(*(dataset[i] for i in range(start, min(count, start + batch_size))))
-        logits = model(torch.stack(xs)).float()
+    for x, truth in tqdm(DataLoader(dataset, batch_size=batch_size), desc=f"decision threshold ({split_dir.name})",
+                         disable=bar_disabled(progress)):
+        logits = model(x).float()
         margin = (logits[:, 1] - logits[:, 0]).numpy()     # [B, H, W]
-        truth = torch.stack(ys).numpy()
         for shift, m in metrics.items():
-            m.update(margin > -shift, truth)
+            m.update(margin > -shift, truth.numpy())
     table = {}
     for shift, m in metrics.items():
         result = m.result()

@@ -43,7 +43,7 @@ def pixel_difference(goal: np.ndarray, current: np.ndarray) -> np.ndarray:
     return np.abs(goal.astype(np.int16) - current.astype(np.int16)).mean(axis=2, dtype=np.float32)
 
 
-def _bar_disabled(progress: bool) -> bool | None:
+def bar_disabled(progress: bool) -> bool | None:
     """tqdm's disable: None draws the bar on a terminal only, never into a log or a pipe."""
     return None if progress else True
 
@@ -54,7 +54,7 @@ def choose_pixel_threshold(split_dir: Path, progress: bool = True) -> int:
 
     metrics = {t: Metrics() for t in PIXEL_THRESHOLDS}
     for name in tqdm(sample_names(split_dir), desc="pixel-difference threshold (valid)",
-                     disable=_bar_disabled(progress)):
+                     disable=bar_disabled(progress)):
         goal, current, mask = load_sample(split_dir, name)
         diff = pixel_difference(goal, current)
         for t, m in metrics.items():
@@ -158,7 +158,7 @@ def evaluate(detector, data: Path, split: str = "test", threshold: float | None 
     else:
         pixel_threshold, source = DEFAULT_PIXEL_THRESHOLD, "default"
     model_metrics, diff_metrics, records = Metrics(), Metrics(), []
-    for name in tqdm(names, desc=f"evaluating {split}", disable=_bar_disabled(progress)):
+    for name in tqdm(names, desc=f"evaluating {split}", disable=bar_disabled(progress)):
         goal, current, mask = load_sample(split_dir, name)
         pred = detector.detect(goal, current, threshold).mask
         model_metrics.update(pred[None], mask[None])

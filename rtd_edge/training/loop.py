@@ -17,6 +17,7 @@ from rtd_edge.checkpoint import load_model, save_checkpoint
 from rtd_edge.config import RTDConfig
 from rtd_edge.distill import teacher_identity
 from rtd_edge.errors import InputError, first_line
+from rtd_edge.evaluation import bar_disabled
 from rtd_edge.output_files import make_output_folder, one_writer
 from rtd_edge.losses import distillation_loss, rtd_loss
 from rtd_edge.metrics import Metrics
@@ -216,7 +217,7 @@ def _train_epoch(run: Run, epoch: int, progress: dict, steps_this_call: int) -> 
     s, batches = run.s, run.batches
     batches.start_epoch(epoch, progress["step_in_epoch"])
     run.net.train()
-    bar = tqdm(batches.loader, desc=f"epoch {epoch + 1}/{s.epochs}", disable=None if run.d.main else True,
+    bar = tqdm(batches.loader, desc=f"epoch {epoch + 1}/{s.epochs}", disable=bar_disabled(run.d.main),
                leave=False, initial=progress["step_in_epoch"], total=batches.steps_per_epoch)
     last_saved = wall = time.time()
     cpu = time.process_time()
