@@ -168,3 +168,61 @@ def test_cli_without_pybullet_says_install_sim(monkeypatch, tmp_path):
     monkeypatch.setitem(sys.modules, "pybullet", None)
     with pytest.raises(InputError, match=r"\[sim\]"):
         args.func(args)
+
+
+# The robot profile: seed 5's first 18 training samples hold a nuisance-only pair (7) and an identical one (17).
+ROBOT_COUNTS = {"train": 18}
+ROBOT_SEED = 5
+
+
+@pytest.fixture(scope="module")
+def robot(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("robot") / "out"
+    make_dataset(out, ROBOT_COUNTS, seed=ROBOT_SEED, workers=2, profile="robot")
+    return out
+
+
+def test_robot_profile_same_seed_same_bytes(robot, tmp_path):
+    again = tmp_path / "again"
+    make_dataset(again, ROBOT_COUNTS, seed=ROBOT_SEED, workers=1, profile="robot")
+    assert hashes(again) == hashes(robot)
+
+
+def test_robot_profile_pairs_and_labels(robot):
+    from rtd_edge.sim.robot import HEIGHT_M, PITCH_DEG, ROLL_DEG, TRANSLATION_M, YAW_DEG
+
+    kinds = set()
+    for i in range(ROBOT_COUNTS["train"]):
+        split_dir, name = robot / "train", f"{i:06d}"
+        meta = json.loads((split_dir / "meta" / f"{name}.json").read_text())
+        goal, current = (cv2.imread(str(split_dir / f / f"{name}.png"), cv2.IMREAD_UNCHANGED)
+                         for f in ("goal", "current"))
+        mask = cv2.imread(str(split_dir / "mask" / f"{name}.png"), cv2.IMREAD_UNCHANGED) > 0
+        kind = meta["pair"]["kind"]
+        kinds.add(kind)
+        assert meta["profile"] == "robot" and "yaw_perturbation_deg" not in meta
+        assert meta["mask_cover"] == pytest.approx(mask.mean(), abs=1e-6)
+        if kind == "identical":
+            assert np.array_equal(goal, current) and not mask.any() and not meta["targets"]
+            continue
+        assert not np.array_equal(goal, current)
+        if kind == "nuisance":
+            assert not mask.any() and not meta["targets"]
+        else:
+            assert mask.sum() >= MIN_VISIBLE_PX and 1 <= len(meta["targets"]) <= 4
+        a, b = meta["camera_goal"], meta["camera_current"]
+        shift = np.subtract(b["eye"], a["eye"])
+        assert np.hypot(*shift[:2]) <= TRANSLATION_M + 1e-3 and abs(shift[2]) <= HEIGHT_M + 1e-3
+        assert abs(b["yaw_deg"] - a["yaw_deg"]) <= YAW_DEG + 1e-2
+        assert abs(b["pitch_deg"] - a["pitch_deg"]) <= PITCH_DEG + 1e-2
+        assert abs(b.get("roll_deg", 0.0)) <= ROLL_DEG + 1e-2
+    assert kinds == {"change", "nuisance", "identical"}
+    info = json.loads((robot / "dataset.json").read_text())
+    assert info["profile"] == "robot"
+
+
+def test_resuming_with_another_profile_is_refused(robot, tmp_path):
+    copy = tmp_path / "copy"
+    shutil.copytree(robot, copy)
+    with pytest.raises(InputError, match="profile 'robot' there, 'paper' now"):
+        make_dataset(copy, ROBOT_COUNTS, seed=ROBOT_SEED, workers=1, profile="paper")

@@ -19,6 +19,7 @@ class Camera:
     yaw: float  # heading, radians, about +z from +x
     pitch: float  # radians, negative looks down
     fov_deg: float  # horizontal = vertical, the image being square
+    roll: float = 0.0  # radians about the viewing axis; the paper profile's cameras never roll
 
     def forward(self) -> np.ndarray:
         c = math.cos(self.pitch)
@@ -28,9 +29,21 @@ class Camera:
         """The same camera with its yaw perturbed (the paper's robot pose noise)."""
         return replace(self, yaw=self.yaw + math.radians(degrees))
 
+    def axes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(forward, right, up) unit vectors, the roll applied to right and up."""
+        f = self.forward()
+        right = np.cross(f, [0, 0, 1.0])
+        right /= np.linalg.norm(right)
+        up = np.cross(right, f)
+        if self.roll:
+            c, s = math.cos(self.roll), math.sin(self.roll)
+            right, up = c * right + s * up, c * up - s * right
+        return f, right, up
+
     def view_matrix(self):
-        target = np.asarray(self.eye) + self.forward()
-        return p.computeViewMatrix(list(self.eye), target.tolist(), [0, 0, 1])
+        f, _, up = self.axes()
+        target = np.asarray(self.eye) + f
+        return p.computeViewMatrix(list(self.eye), target.tolist(), up.tolist() if self.roll else [0, 0, 1])
 
     def projection_matrix(self):
         h, w = INPUT_SIZE
@@ -38,10 +51,7 @@ class Camera:
 
     def project(self, points) -> np.ndarray:
         """Normalized image coordinates (u, v in [-1, 1] inside the image) and depth, per point."""
-        f = self.forward()
-        right = np.cross(f, [0, 0, 1.0])
-        right /= np.linalg.norm(right)
-        up = np.cross(right, f)
+        f, right, up = self.axes()
         d = np.atleast_2d(points) - np.asarray(self.eye)
         z = d @ f
         t = math.tan(math.radians(self.fov_deg) / 2)
@@ -56,5 +66,8 @@ class Camera:
         return bool(z > NEAR and abs(u) < margin and abs(v) < margin)
 
     def as_dict(self) -> dict:
-        return {"eye": [round(c, 4) for c in self.eye], "yaw_deg": round(math.degrees(self.yaw), 3),
-                "pitch_deg": round(math.degrees(self.pitch), 3), "hfov_deg": round(self.fov_deg, 3)}
+        record = {"eye": [round(c, 4) for c in self.eye], "yaw_deg": round(math.degrees(self.yaw), 3),
+                  "pitch_deg": round(math.degrees(self.pitch), 3), "hfov_deg": round(self.fov_deg, 3)}
+        if self.roll:   # only the robot profile rolls: the paper profile's records stay as they were
+            record["roll_deg"] = round(math.degrees(self.roll), 3)
+        return record

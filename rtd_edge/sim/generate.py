@@ -18,28 +18,28 @@ from rtd_edge.errors import InputError, first_line
 from rtd_edge.output_files import (
     check_output_folder, make_output_folder, one_writer, save_image, temp_file_pattern, write_text_atomic,
 )
-from rtd_edge.sim import GENERATOR_VERSION
+from rtd_edge.sim import GENERATOR_VERSION, PROFILES
 from rtd_edge.sim.seeding import SPLITS
 from rtd_edge.sim.stats import split_statistics
 from rtd_edge.sim.writer import IMAGE_FOLDERS, is_finished, make_folders, meta_path
 
 PREVIEW_ROWS_PER_SPLIT = 4
 
-# Per worker process: (builder, output folder, seed), set by _init_worker.
+# Per worker process: (builder, output folder, seed, profile), set by _init_worker.
 _worker = None
 
 
-def _init_worker(cache: str, out: str, seed: int) -> None:
+def _init_worker(cache: str, out: str, seed: int, profile: str) -> None:
     global _worker
     import pybullet as p
 
     from rtd_edge.sim.assets import AssetCache
     from rtd_edge.sim.bodies import Builder
 
-    _worker = (Builder(p.connect(p.DIRECT), AssetCache(Path(cache))), Path(out), seed)
+    _worker = (Builder(p.connect(p.DIRECT), AssetCache(Path(cache))), Path(out), seed, profile)
 
 
-def _init_pool_worker(cache: str, out: str, seed: int) -> None:
+def _init_pool_worker(cache: str, out: str, seed: int, profile: str) -> None:
     """A pool worker that dies with its parent: killed, the parent leaves no worker writing on into the
     folder beside the writer started after it (Linux: PR_SET_PDEATHSIG; elsewhere workers end at their
     next task, when the parent's pipe is gone)."""
@@ -51,7 +51,7 @@ def _init_pool_worker(cache: str, out: str, seed: int) -> None:
         ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
         if os.getppid() != multiprocessing.parent_process().pid:   # it died before prctl: no signal will come
             os._exit(1)
-    _init_worker(cache, out, seed)
+    _init_worker(cache, out, seed, profile)
 
 
 def _make_one(task: tuple[str, int]) -> str:
@@ -59,18 +59,20 @@ def _make_one(task: tuple[str, int]) -> str:
     from rtd_edge.sim.writer import write_sample
 
     split, index = task
-    builder, out, seed = _worker
-    write_sample(out / split, sample_name(index), make_sample(builder, seed, split, index))
+    builder, out, seed, profile = _worker
+    write_sample(out / split, sample_name(index), make_sample(builder, seed, split, index, profile))
     return split
 
 
-def _check(out: Path, counts: dict[str, int], workers: int, seed: int) -> None:
+def _check(out: Path, counts: dict[str, int], workers: int, seed: int, profile: str) -> None:
     unknown = set(counts) - set(SPLITS)
     if unknown:
         raise InputError(f"{out}: unknown split(s) {sorted(unknown)}; expected {list(SPLITS)}")
     for split, n in counts.items():
         if not isinstance(n, int) or n < 0:
             raise InputError(f"{out}: --{split} must be a count >= 0, got {n!r}")
+    if profile not in PROFILES:
+        raise InputError(f"{out}: --profile must be one of {', '.join(PROFILES)}, got {profile!r}")
     if workers < 1:
         raise InputError(f"{out}: --workers must be >= 1, got {workers}")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:   # numpy's SeedSequence takes no other
@@ -102,9 +104,10 @@ def _is_our_dataset(out: Path) -> bool:
                for p in out.iterdir())
 
 
-def _identity(seed: int) -> dict:
+def _identity(seed: int, profile: str) -> dict:
     """What makes a sample's bytes besides its split and index: a resumed run must share it."""
-    return {"generator_version": GENERATOR_VERSION, "seed": seed, "image_size": list(INPUT_SIZE)}
+    return {"generator_version": GENERATOR_VERSION, "profile": profile, "seed": seed,
+            "image_size": list(INPUT_SIZE)}
 
 
 def _read_json(path: Path) -> dict:
@@ -122,12 +125,12 @@ def _differences(record: dict, wanted: dict) -> list[str]:
             if key in record and record[key] != value]
 
 
-def _check_resume(out: Path, counts: dict[str, int], seed: int) -> None:
-    """Refuse to complete a folder made with another seed, generator version or image size, or
-    holding samples beyond the counts asked for: the result would mix two datasets."""
+def _check_resume(out: Path, counts: dict[str, int], seed: int, profile: str) -> None:
+    """Refuse to complete a folder made with another seed, profile, generator version or image size,
+    or holding samples beyond the counts asked for: the result would mix two datasets."""
     from rtd_edge.sim.sample import sample_name
 
-    wanted = _identity(seed)
+    wanted = _identity(seed, profile)
     records = [out / "dataset.json"] if (out / "dataset.json").is_file() else []
     for split, n in counts.items():
         metas = sorted((out / split / "meta").glob("*.json"))
@@ -145,14 +148,14 @@ def _check_resume(out: Path, counts: dict[str, int], seed: int) -> None:
                              f"or resume with what made it")
 
 
-def _run_tasks(tasks: list[tuple[str, int]], out: Path, seed: int, workers: int) -> None:
+def _run_tasks(tasks: list[tuple[str, int]], out: Path, seed: int, workers: int, profile: str) -> None:
     global _worker
     from tqdm import tqdm
 
     with tempfile.TemporaryDirectory(prefix="rtd-sim-assets-") as cache, \
             tqdm(total=len(tasks), unit="sample", desc="make-dataset", disable=None) as bar:  # a terminal only
         if workers == 1 or len(tasks) < 2:
-            _init_worker(cache, str(out), seed)
+            _init_worker(cache, str(out), seed, profile)
             try:
                 for task in tasks:
                     _make_one(task)
@@ -165,7 +168,7 @@ def _run_tasks(tasks: list[tuple[str, int]], out: Path, seed: int, workers: int)
             return
         # spawn, not fork: workers start clean whatever threads the parent runs (tqdm has one).
         ctx = multiprocessing.get_context("spawn")
-        with ctx.Pool(workers, initializer=_init_pool_worker, initargs=(cache, str(out), seed)) as pool:
+        with ctx.Pool(workers, initializer=_init_pool_worker, initargs=(cache, str(out), seed, profile)) as pool:
             for _ in pool.imap_unordered(_make_one, tasks, chunksize=4):
                 bar.update()
 
@@ -198,16 +201,16 @@ def _preview(out: Path, counts: dict[str, int]) -> Path:
 
 
 def make_dataset(out: Path, counts: dict[str, int], seed: int = 0, workers: int = 2,
-                 preview: bool = False) -> dict:
+                 preview: bool = False, profile: str = "paper") -> dict:
     counts = {split: counts.get(split, 0) for split in SPLITS}
-    _check(out, counts, workers, seed)
+    _check(out, counts, workers, seed, profile)
     make_output_folder(out)
     with one_writer(out, "dataset folder"):
-        _check_resume(out, counts, seed)   # under the lock: a second writer cannot slip in after the check
-        return _make(out, counts, seed, workers, preview)
+        _check_resume(out, counts, seed, profile)   # under the lock: no second writer slips in after the check
+        return _make(out, counts, seed, workers, preview, profile)
 
 
-def _make(out: Path, counts: dict[str, int], seed: int, workers: int, preview: bool) -> dict:
+def _make(out: Path, counts: dict[str, int], seed: int, workers: int, preview: bool, profile: str) -> dict:
     from rtd_edge.sim.sample import sample_name
 
     tasks = []
@@ -216,11 +219,11 @@ def _make(out: Path, counts: dict[str, int], seed: int, workers: int, preview: b
             make_folders(out / split)
         tasks += [(split, i) for i in range(n) if not is_finished(out / split, sample_name(i))]
     start = time.perf_counter()
-    _run_tasks(tasks, out, seed, workers)
+    _run_tasks(tasks, out, seed, workers, profile)
     elapsed = time.perf_counter() - start
     metas = {split: _metas(out, split, n) for split, n in counts.items()}
     dataset = {
-        **_identity(seed),
+        **_identity(seed, profile),
         "counts": counts,
         "layout": "SPLIT/{goal,current,mask,mask_goal,mask_current}/NAME.png, SPLIT/meta/NAME.json",
         "statistics": {**{s: split_statistics(m) for s, m in metas.items() if m},

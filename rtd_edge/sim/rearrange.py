@@ -102,16 +102,18 @@ def _move_hinge(b: Builder, rng, hinge: Hinge, role: str) -> Change | None:
                   opening_change=round(abs(g - f), 4), opening_goal=round(f, 4), opening_current=round(g, 4))
 
 
-def rearrange(b: Builder, rng: np.random.Generator, scene: Scene, goal_areas: dict, current_camera: Camera) -> list[Change]:
-    """Apply 1 to 4 targets and maybe distractors to the scene; ``goal_areas`` maps body or
-    (body, links) to its visible pixels in the goal view: only what shows at least
-    MIN_VISIBLE_PX pixels there is changed, so every target is visible in the goal view."""
+def rearrange(b: Builder, rng: np.random.Generator, scene: Scene, goal_areas: dict, current_camera: Camera,
+              targets: bool = True) -> list[Change]:
+    """Apply 1 to 4 targets (none where ``targets`` is False: a no-change pair) and maybe distractors
+    to the scene; ``goal_areas`` maps body or (body, links) to its visible pixels in the goal view:
+    only what shows at least MIN_VISIBLE_PX pixels there is changed, so every target is visible in
+    the goal view."""
     items = [i for i in scene.items if goal_areas.get(i.uid, 0) >= MIN_VISIBLE_PX]
     hinges = [h for h in scene.hinges if goal_areas.get((h.uid, h.links), 0) >= MIN_VISIBLE_PX]
     rng.shuffle(items)
     rng.shuffle(hinges)
     changes: list[Change] = []
-    n_targets = int(rng.choice([1, 2, 3, 4], p=[0.35, 0.3, 0.2, 0.15]))
+    n_targets = int(rng.choice([1, 2, 3, 4], p=[0.35, 0.3, 0.2, 0.15])) if targets else 0
     for _ in range(n_targets):
         change = None
         # With no object in view a door or drawer is the only possible target: try each

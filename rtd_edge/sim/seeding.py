@@ -12,6 +12,7 @@ SPLITS = ("train", "valid", "test")
 # Tags keep the streams for different purposes apart.
 TAG_ENVIRONMENT = 1
 TAG_SAMPLE = 2
+TAG_NUISANCE = 3   # the robot profile's pose, light and camera draws (rtd_edge/sim/robot.py)
 
 
 def rng_for(seed: int, split: str, tag: int, *keys: int) -> np.random.Generator:

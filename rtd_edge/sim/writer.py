@@ -33,7 +33,7 @@ def make_folders(split_dir: Path) -> None:
 def write_sample(split_dir: Path, name: str, sample: Sample) -> None:
     to_png = lambda mask: mask.astype(np.uint8) * 255  # noqa: E731
     images = {"goal": sample.goal, "current": sample.current,
-              "mask": to_png(sample.mask_goal | sample.mask_current),
+              "mask": to_png(sample.mask),
               "mask_goal": to_png(sample.mask_goal), "mask_current": to_png(sample.mask_current)}
     for folder in IMAGE_FOLDERS:
         save_image(split_dir / folder / f"{name}.png", images[folder])

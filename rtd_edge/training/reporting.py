@@ -50,7 +50,7 @@ def dataset_identity(data: Path) -> dict:
     try:
         with open_regular_file(data / "dataset.json") as f:  # a FIFO here is refused, not waited on
             stats = json.loads(f.read())
-        info.update({k: stats[k] for k in ("generator_version", "seed", "counts") if k in stats})
+        info.update({k: stats[k] for k in ("generator_version", "profile", "seed", "counts") if k in stats})
     except (OSError, ValueError):
         pass
     return info
