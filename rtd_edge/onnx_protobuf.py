@@ -21,6 +21,7 @@ NAME, TYPE, TENSOR_TYPE, ELEM_TYPE, SHAPE = 1, 2, 1, 1, 2   # ValueInfoProto -> 
 DIM, DIM_VALUE, DIM_PARAM = 1, 1, 2            # TensorShapeProto.dim: Dimension
 GRAPH_INITIALIZER = 5                          # GraphProto.initializer: TensorProto
 TENSOR_DIMS, TENSOR_DATA_TYPE, TENSOR_NAME, TENSOR_RAW_DATA = 1, 2, 8, 9
+TENSOR_EXTERNAL_DATA, TENSOR_DATA_LOCATION, EXTERNAL = 13, 14, 1   # TensorProto: data in a file it names
 ELEMENT_TYPES = {1: "float", 2: "uint8", 3: "int8", 6: "int32", 7: "int64", 9: "bool", 10: "float16",
                  11: "double", 16: "bfloat16"}   # TensorProto.DataType, as onnxruntime names them
 VARINT, FIXED64, LENGTH_DELIMITED, FIXED32 = 0, 1, 2, 5   # wire types
@@ -113,6 +114,52 @@ def _initializer(payload: bytes) -> Initializer:
         raise ValueError(f"initializer {name!r} is not stored as raw_data")
     dtype = ELEMENT_TYPES.get(fields.get(TENSOR_DATA_TYPE), "unknown")
     return Initializer(name, dtype, tuple(dims), fields[TENSOR_RAW_DATA])
+
+
+# Where a TensorProto may lie in a model (onnx.proto): message -> {field number: the message that field holds}.
+# Nodes hold tensors in attributes (Constant), and graphs in attributes (If, Loop, Scan), which hold their own.
+_TENSOR_HOLDERS = {
+    "model": {GRAPH: "graph", 20: "training", 25: "function"},   # training_info, functions
+    "training": {1: "graph", 2: "graph"},                        # initialization, algorithm
+    "function": {7: "node"},
+    "graph": {1: "node", GRAPH_INITIALIZER: "tensor", 15: "sparse"},   # node, initializer, sparse_initializer
+    "node": {5: "attribute"},
+    "attribute": {5: "tensor", 6: "graph", 10: "tensor", 11: "graph", 22: "sparse", 23: "sparse"},
+    "sparse": {1: "tensor", 2: "tensor"},                        # values, indices
+}
+
+
+def external_tensor(data: bytes) -> str | None:
+    """The name of a tensor that the serialized ModelProto ``data`` stores as external data (an initializer,
+    a Constant's value, one in a subgraph or a function), None where it holds them all. Walked without
+    recursion, so no nesting depth makes it fail; ValueError where the bytes are not protobuf."""
+    f = io.BytesIO(data)
+    pending = [("model", 0, len(data))]
+    while pending:
+        kind, start, end = pending.pop()
+        f.seek(start)
+        for field, value, tag_at in protobuf_fields(f, end):
+            if kind == "tensor":
+                if field == TENSOR_EXTERNAL_DATA or (field == TENSOR_DATA_LOCATION and value == EXTERNAL):
+                    return _tensor_name(data[start:end])
+            elif field in _TENSOR_HOLDERS[kind] and value is None:   # a length-delimited field, skipped unread
+                pending.append((_TENSOR_HOLDERS[kind][field], *_payload_span(f, tag_at)))
+    return None
+
+
+def _tensor_name(payload: bytes) -> str:
+    return (message_fields(payload, (TENSOR_NAME,)).get(TENSOR_NAME) or b"").decode("utf-8", "replace")
+
+
+def _payload_span(f, tag_at: int) -> tuple[int, int]:
+    """(start, end) of the payload of the length-delimited field whose tag is at ``tag_at``; ``f`` is left at
+    its end, where it was."""
+    f.seek(tag_at)
+    _read_varint(f)
+    length = _read_varint(f)
+    start = f.tell()
+    f.seek(start + length)
+    return start, start + length
 
 
 def _packed_varints(payload: bytes) -> list[int]:

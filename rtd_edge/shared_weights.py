@@ -23,8 +23,8 @@ from rtd_edge import contract
 from rtd_edge.errors import InputError
 from rtd_edge.model_digest import verify_model
 from rtd_edge.onnx_protobuf import (ELEMENT_TYPES, GRAPH, GRAPH_INITIALIZER, TENSOR_DATA_TYPE, TENSOR_DIMS,
-                                    TENSOR_NAME, TENSOR_RAW_DATA, Initializer, length_delimited, onnx_initializers,
-                                    onnx_interface, varint)
+                                    TENSOR_NAME, TENSOR_RAW_DATA, Initializer, external_tensor, length_delimited,
+                                    onnx_initializers, onnx_interface, varint)
 
 SHARED_KEY = contract.PREFIX + "shared_weights"
 # How a tensor is made from its source: the same bytes; cast to float32; quantized (DequantizeLinear's
@@ -49,13 +49,29 @@ def complete_model(path: str | os.PathLike, sources: tuple[Path, Path] | None = 
         return str(path)
     sources = sources or contract.goal_cache_paths(path)
     entries = check_sources(path, metadata, sources)
-    graphs = {role: onnx_initializers(sibling) for role, sibling in zip(contract.GOAL_CACHE_ROLES, sources)}
-    own = onnx_initializers(path)
+    data = Path(path).read_bytes()
+    refuse_external_data(path, data)
     try:
+        graphs = {role: onnx_initializers(sibling) for role, sibling in zip(contract.GOAL_CACHE_ROLES, sources)}
+        own = onnx_initializers(path)
         made = b"".join(tensor_proto(derive(entry, graphs, own)) for entry in entries)
     except (ValueError, KeyError, TypeError, IndexError):
         raise InputError(f"{path}: its shared weights do not fit the graphs beside it; re-export the bundle") from None
-    return Path(path).read_bytes() + length_delimited(GRAPH, made)
+    return data + length_delimited(GRAPH, made)
+
+
+def refuse_external_data(path: str | os.PathLike, data: bytes) -> None:
+    """InputError where the model ``data`` (``path``'s bytes) stores a tensor as external data. A backend given
+    a model's bytes finds no folder to resolve a location against but the working directory, and would read
+    whatever file there the model names into its weights (and so into the outputs); rtd-edge's exports hold
+    every weight themselves."""
+    try:
+        name = external_tensor(data)
+    except ValueError:   # sealed, so not damaged: written so
+        raise InputError(f"{path}: not an ONNX model (a malformed message inside it)") from None
+    if name is not None:
+        raise InputError(f"{path}: stores tensor {name!r} as external data, in a file it names; rtd-edge's models "
+                         "hold all their weights, so it is refused: re-export it")
 
 
 def check_sources(path: str | os.PathLike, metadata: dict[str, str], sources: tuple[Path, Path] | None = None) -> list:

@@ -1,15 +1,17 @@
 """A model is the model it claims to be: every ONNX file rtd-edge writes carries a content digest,
 and every backend refuses a file whose bytes have changed since (rtd_edge/model_digest.py)."""
 
+import json
 import shutil
 
+import numpy as np
 import onnx
 import pytest
 
 import rtd_edge.cli
 from rtd_edge import contract
 from rtd_edge.errors import InputError
-from rtd_edge.model_digest import seal, verify_model
+from rtd_edge.model_digest import seal, verify_model, write_sealed
 from rtd_edge.model_files import bundled_models
 from rtd_edge.runtime import open_detector
 from rtd_edge.runtime.backends import installed
@@ -101,3 +103,79 @@ def test_a_flipped_byte_in_a_checkpoint_is_refused(tmp_path, capsys):
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and f"{copy}: damaged checkpoint: record data/" in err, err
     assert not (tmp_path / "m.onnx").exists()
+
+
+def build_reading_model(path, secret_name: str, secret_size: int, stored: str = "initializer"):
+    """A sealed pair graph with a shared-weights entry (so backends get its bytes, not its path) whose uint8 weight
+    ``secret`` is stored as external data naming ``secret_name``, with empty raw_data (so rtd-edge's own parser
+    takes it), and routed into the change logits. ``stored``: "initializer", "bare initializer" (no raw_data at
+    all) or "constant" (a Constant node's value).
+    Its goal-caching graphs beside it are the ones its entry names."""
+    from onnx import TensorProto, helper
+
+    from rtd_edge.shared_weights import SHARED_KEY
+    from helpers import contract_metadata
+
+    size = (64, 64)
+    for sibling in build_goal_cache(path, input_size=size):   # their weights as raw_data, as an export's are
+        proto = onnx.load(str(sibling))
+        raw = [onnx.numpy_helper.from_array(onnx.numpy_helper.to_array(t), t.name) for t in proto.graph.initializer]
+        del proto.graph.initializer[:]
+        proto.graph.initializer.extend(raw)
+        write_sealed(proto, sibling)
+    digests = dict(zip(contract.GOAL_CACHE_ROLES, map(verify_model, contract.goal_cache_paths(path))))
+    secret = TensorProto(name="secret", data_type=TensorProto.UINT8, dims=[secret_size],
+                         **({} if stored == "bare initializer" else {"raw_data": b""}))
+    secret.data_location = TensorProto.EXTERNAL
+    for key, value in (("location", secret_name), ("offset", "0"), ("length", str(secret_size))):
+        secret.external_data.add(key=key, value=value)
+    goal_name, current_name = contract.INPUT_NAMES
+    pixels = size[0] * size[1]
+    nodes = [helper.make_node("Constant", [], ["secret"], value=secret)] if stored == "constant" else []
+    nodes += [
+        helper.make_node("Cast", ["secret"], ["bytes"], to=TensorProto.FLOAT),
+        helper.make_node("Mul", ["bytes", "scale"], ["values"]),   # logits that a probability keeps apart
+        helper.make_node("Pad", ["values", "padding"], ["padded"]),
+        helper.make_node("Reshape", ["padded", "shape"], ["change"]),
+        helper.make_node("Sub", [goal_name, current_name], ["d"]),   # both inputs in use
+        helper.make_node("ReduceMean", ["d"], ["zero"], axes=[1], keepdims=1),
+        helper.make_node("Mul", ["zero", "nothing"], ["background"]),
+        helper.make_node("Concat", ["background", "change"], [contract.OUTPUT_NAME], axis=1),
+    ]
+    initializers = [onnx.numpy_helper.from_array(np.array(values, dtype), name) for name, values, dtype in
+                    (("padding", [0, pixels - secret_size], np.int64), ("shape", [1, 1, *size], np.int64),
+                     ("nothing", 0.0, np.float32), ("scale", 1 / 32, np.float32))]
+    if stored != "constant":
+        initializers.append(secret)
+    image = [helper.make_tensor_value_info(n, TensorProto.FLOAT, [1, 3, *size]) for n in contract.INPUT_NAMES]
+    graph = helper.make_graph(nodes, "reads_a_file", image,
+                              [helper.make_tensor_value_info(contract.OUTPUT_NAME, TensorProto.FLOAT, [1, 2, *size])],
+                              initializers)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    helper.set_model_props(model, {**contract_metadata(input_size=size),
+                                   SHARED_KEY: json.dumps({**digests, "tensors": []})})
+    write_sealed(model, path)
+    return path
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("stored", ["initializer", "bare initializer", "constant"])
+def test_a_model_handed_over_as_bytes_reads_no_file_by_the_names_it_holds(tmp_path, monkeypatch, capsys, backend,
+                                                                          stored):
+    secret = bytes(range(1, 201))   # each byte a logit of its own
+    (tmp_path / "secret").write_bytes(secret)
+    monkeypatch.chdir(tmp_path)     # a relative location is resolved against the working directory
+    model = build_reading_model(tmp_path / "m.onnx", "secret", len(secret), stored)
+    out = tmp_path / "out"
+    out.mkdir()
+    code = rtd_edge.cli.main(["infer", *map(str, contract.reference_pair()), "--model", str(model), "--backend",
+                              backend, "--precision", "float32", "-o", str(out / "mask.png"), "--probs",
+                              str(out / "p.npy"), "--overlay", str(out / "o.png"), "--json", str(out / "r.json")])
+    stdout, err = capsys.readouterr()
+    if (out / "p.npy").exists():    # what the file would have given away: its bytes as probabilities
+        probability = np.load(out / "p.npy").ravel()[:len(secret)].astype(np.float64)
+        assert not np.allclose(32 * np.log(probability / (1 - probability)), list(secret), atol=0.5)
+    assert code == 2 and err.count("\n") == 1 and err.count(str(model)) == 1, err
+    assert f"{model}: stores tensor 'secret' as external data" in err
+    assert not any(out.iterdir()) and stdout == ""

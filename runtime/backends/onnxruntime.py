@@ -94,8 +94,9 @@ def open_session(path: Path, threads: int | None = None, profile_prefix: str | N
     if profile_prefix is not None:
         options.enable_profiling = True
         options.profile_file_prefix = profile_prefix
+    model = complete_model(path)   # its own refusals are already one line naming the file
     try:
-        return ort.InferenceSession(complete_model(path), sess_options=options, providers=["CPUExecutionProvider"])
+        return ort.InferenceSession(model, sess_options=options, providers=["CPUExecutionProvider"])
     except (InvalidProtobuf, InvalidArgument) as err:
         raise InputError(f"{path}: not an ONNX model ({_ort_reason(err)})") from None
     except MemoryError:
