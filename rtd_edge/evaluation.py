@@ -14,6 +14,12 @@ is below 10 %; one sample can count in several rows:
 - below_threshold: a distractor (moved < 30 cm, or a door/drawer < 60 %) predicted as changed
   (at least 10 % of its pixels; needs the dataset's mask_distractor/ folder);
 - door_drawer / moved_object: the kinds of the targets in those samples.
+No-change pairs (an empty truth mask) are left out of it: they score IoU 0 whatever is predicted.
+
+False alarms (``rtd_edge.false_alarms``), for the model and for pixel difference: on no-change pairs the
+share with a region of at least ``min_area`` pixels and the mean changed fraction, on changed pairs the
+regions that touch no target. ``evaluate_identical``: each sample's goal against itself and its current
+against itself, where any region is a false alarm.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ import numpy as np
 
 from rtd_edge.data.layout import load_meta, load_sample, sample_names
 from rtd_edge.errors import InputError
+from rtd_edge.false_alarms import DEFAULT_MIN_AREA, FalseAlarms, IdenticalPairs
 from rtd_edge.output_files import make_output_folder, save_image, write_text_atomic
 from rtd_edge.metrics import Metrics, sample_iou
 from rtd_edge.runtime.images import read_image
@@ -67,6 +74,7 @@ class SampleRecord:
     name: str
     iou: float
     errors: list[str] = field(default_factory=list)
+    no_change: bool = False          # an empty truth mask
 
 
 def meta_problem(meta) -> str | None:
@@ -126,9 +134,11 @@ class Evaluation:
     model: dict
     pixel_difference: dict
     records: list[SampleRecord]
+    false_alarms: dict               # {"model": ..., "pixel_difference": ...}: FalseAlarms.result()
+    identical: dict | None = None    # IdenticalPairs.result(), where evaluate_identical ran
 
     def errors(self) -> dict:
-        failed = [r for r in self.records if r.iou < IOU_FAILURE]
+        failed = [r for r in self.records if r.iou < IOU_FAILURE and not r.no_change]
         counts = {k: 0 for k in ("too_small", "out_of_view", "below_threshold", "door_drawer", "moved_object")}
         for r in failed:
             for cause in r.errors:
@@ -136,8 +146,10 @@ class Evaluation:
         return {"iou_below_percent": IOU_FAILURE, "failed_samples": len(failed), **counts}
 
     def to_dict(self) -> dict:
+        identical = {"identical": self.identical} if self.identical is not None else {}
         return {"split": self.split, "samples": len(self.records), "model": self.model,
-                "pixel_difference": self.pixel_difference, "errors": self.errors()}
+                "pixel_difference": self.pixel_difference, "errors": self.errors(),
+                "false_alarms": self.false_alarms, **identical}
 
 
 def summarise(metrics: Metrics) -> dict:
@@ -146,8 +158,8 @@ def summarise(metrics: Metrics) -> dict:
 
 
 def evaluate(detector, data: Path, split: str = "test", threshold: float | None = None,
-             progress: bool = True) -> Evaluation:
-    """Run ``detector`` over ``data/split``."""
+             progress: bool = True, min_area: int = DEFAULT_MIN_AREA) -> Evaluation:
+    """Run ``detector`` over ``data/split``; false alarms count regions of at least ``min_area`` pixels."""
     from tqdm import tqdm
 
     split_dir = data / split
@@ -158,17 +170,36 @@ def evaluate(detector, data: Path, split: str = "test", threshold: float | None 
     else:
         pixel_threshold, source = DEFAULT_PIXEL_THRESHOLD, "default"
     model_metrics, diff_metrics, records = Metrics(), Metrics(), []
+    model_alarms, diff_alarms = FalseAlarms(min_area), FalseAlarms(min_area)
     for name in tqdm(names, desc=f"evaluating {split}", disable=bar_disabled(progress)):
         goal, current, mask = load_sample(split_dir, name)
         pred = detector.detect(goal, current, threshold).mask
+        diff_pred = pixel_difference(goal, current) > pixel_threshold
         model_metrics.update(pred[None], mask[None])
-        diff_metrics.update((pixel_difference(goal, current) > pixel_threshold)[None], mask[None])
+        diff_metrics.update(diff_pred[None], mask[None])
+        model_alarms.update(pred, mask)
+        diff_alarms.update(diff_pred, mask)
         iou = 100.0 * float(sample_iou(pred[None], mask[None])[0])
+        no_change = not mask.any()
         meta = checked_meta(split_dir, name)
-        causes = failure_causes(meta, pred, split_dir, name) if iou < IOU_FAILURE else []
-        records.append(SampleRecord(name, iou, causes))
+        causes = failure_causes(meta, pred, split_dir, name) if iou < IOU_FAILURE and not no_change else []
+        records.append(SampleRecord(name, iou, causes, no_change))
     diff = {**summarise(diff_metrics), "threshold": pixel_threshold, "threshold_from": source}
-    return Evaluation(split, summarise(model_metrics), diff, records)
+    alarms = {"model": model_alarms.result(), "pixel_difference": diff_alarms.result()}
+    return Evaluation(split, summarise(model_metrics), diff, records, alarms)
+
+
+def evaluate_identical(detector, split_dir: Path, threshold: float | None = None, progress: bool = True,
+                       min_area: int = DEFAULT_MIN_AREA) -> dict:
+    """``IdenticalPairs.result()`` over each sample's goal against itself and current against itself."""
+    from tqdm import tqdm
+
+    pairs = IdenticalPairs(min_area)
+    for name in tqdm(sample_names(split_dir), desc="identical pairs", disable=bar_disabled(progress)):
+        goal, current, _ = load_sample(split_dir, name)
+        for role, image in (("goal", goal), ("current", current)):
+            pairs.update(detector.detect(image, image, threshold).mask, f"{name} {role}")
+    return pairs.result()
 
 
 def markdown(ev: Evaluation, model_name: str) -> str:
@@ -184,7 +215,37 @@ def markdown(ev: Evaluation, model_name: str) -> str:
               "| cause | samples |", "|---|---:|"]
     lines += [f"| {k.replace('_', ' ')} | {v} |" for k, v in errors.items()
               if k not in ("iou_below_percent", "failed_samples")]
+    lines += false_alarm_lines(ev.false_alarms, [label for label, _ in rows])
+    if ev.identical is not None:
+        lines += identical_lines(ev.identical)
     return "\n".join(lines) + "\n"
+
+
+def false_alarm_lines(alarms: dict, labels: list[str]) -> list[str]:
+    """The false-alarm table of ``markdown``: one row per method (labels: the model's, pixel difference's)."""
+    min_area = alarms["model"]["min_area"]
+    lines = ["", f"## False alarms: regions of at least {min_area} pixels", "",
+             "| method | no-change pairs with a region | their mean changed fraction | regions off target, "
+             "in changed pairs | per changed pair |", "|---|---:|---:|---:|---:|"]
+    for label, key in zip(labels, ("model", "pixel_difference")):
+        none, changed = alarms[key]["no_change"], alarms[key]["changed"]
+        quiet = (f"{none['with_region']} of {none['pairs']} ({none['with_region_percent']:.1f} %)",
+                 f"{none['mean_changed_percent']:.2f} %") if none["pairs"] else ("-", "-")
+        per_pair = f"{changed['off_target_per_pair']:.2f}" if changed["pairs"] else "-"
+        lines.append(f"| {label} | {quiet[0]} | {quiet[1]} | {changed['off_target_regions']} in "
+                     f"{changed['pairs']} | {per_pair} |")
+    if not alarms["model"]["no_change"]["pairs"]:
+        lines += ["", "No no-change pairs in this split: every truth mask has a target."]
+    return lines
+
+
+def identical_lines(identical: dict) -> list[str]:
+    """The identical-pair paragraph of ``markdown``."""
+    where = f" ({identical['largest_region_in']})" if identical["largest_region_in"] else ""
+    return ["", f"## Identical pairs: {identical['pairs']} (each goal and each current against itself)", "",
+            f"{identical['with_region']} with a region of at least {identical['min_area']} pixels; the largest "
+            f"region {identical['largest_region_px']} pixels{where}; mean changed fraction "
+            f"{identical['mean_changed_percent']:.2f} %."]
 
 
 def sample_grid(detector, split_dir: Path, records: list[SampleRecord], threshold: float | None) -> np.ndarray:
@@ -193,12 +254,16 @@ def sample_grid(detector, split_dir: Path, records: list[SampleRecord], threshol
     for r in records:
         goal, current, mask = load_sample(split_dir, r.name)
         pred = detector.detect(goal, current, threshold).mask
-        tiles = [goal, current, np.repeat(mask[:, :, None] * 255, 3, 2).astype(np.uint8),
-                 np.repeat(pred[:, :, None] * 255, 3, 2).astype(np.uint8)]
-        row = np.concatenate(tiles, axis=1)
-        cv2.putText(row, f"{r.name}  IoU {r.iou:.1f}", (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 255, 255), 1)
-        rows.append(row)
+        rows.append(contact_row([goal, current, mask, pred], f"{r.name}  IoU {r.iou:.1f}"))
     return np.concatenate(rows, axis=0)
+
+
+def contact_row(tiles: list[np.ndarray], label: str) -> np.ndarray:
+    """BGR images and bool masks (white where changed), all of one size, side by side, labelled top left."""
+    row = np.concatenate([np.repeat(t[:, :, None] * np.uint8(255), 3, 2) if t.dtype == bool else t
+                          for t in tiles], axis=1)
+    cv2.putText(row, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 255, 255), 1)
+    return row
 
 
 def write_report(ev: Evaluation, detector, data: Path, out: Path, model_name: str,

@@ -58,10 +58,18 @@ def drop_specks(mask: np.ndarray, min_area: int) -> np.ndarray:
     """``mask`` without its 8-connected regions of fewer than ``min_area`` pixels."""
     if min_area <= 1:
         return mask
-    count, labels, stats, _ = _components(mask)
-    keep = stats[:, cv2.CC_STAT_AREA] >= min_area
+    labels, areas = region_areas(mask)
+    keep = areas >= min_area
     keep[0] = False  # the background
     return keep[labels]
+
+
+def region_areas(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(labels, areas) of the 8-connected regions of ``mask``, as ``find_regions`` and ``drop_specks`` see
+    them: labels int32 H x W (0 the background, then raster order), areas[k] region k's pixel count
+    (areas[0] the background's)."""
+    _, labels, stats, _ = _components(mask)
+    return labels, stats[:, cv2.CC_STAT_AREA]
 
 
 def _components(mask: np.ndarray):

@@ -10,6 +10,7 @@ from rtd_edge.cli import model_argument
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from rtd_edge.false_alarms import DEFAULT_MIN_AREA
     from rtd_edge.runtime.backends import add_arguments
 
     p = sub.add_parser("eval", help="mIoU and F1 on a dataset split, beside the pixel-difference baseline",
@@ -23,6 +24,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", type=Path, help="write the figures as JSON")
     p.add_argument("-o", "--out", dest="report", type=Path, help="folder for report.md, samples.png and per_sample.csv")
     p.add_argument("--threshold", type=float, help="changed where the probability exceeds T (default: argmax)")
+    p.add_argument("--min-area", metavar="N", type=int, default=DEFAULT_MIN_AREA,
+                   help="false alarms: count regions of N pixels or more, as infer --min-area keeps them "
+                        "(mIoU and F1 are of the whole mask)")
+    p.add_argument("--identical", action="store_true",
+                   help="also run each sample's goal against itself and current against itself: every region "
+                        "there is a false alarm")
     add_arguments(p)
     p.set_defaults(func=run)
 
@@ -31,16 +38,20 @@ def run(args: argparse.Namespace) -> int:
     from rtd_edge.model_files import files_read_by
     from rtd_edge.runtime.backends import open_detector
     from rtd_edge.errors import InputError
-    from rtd_edge.evaluation import evaluate, markdown, write_report
+    from rtd_edge.evaluation import evaluate, evaluate_identical, markdown, write_report
+    from rtd_edge.runtime.detector import check_min_area
     from rtd_edge.output_files import OutputSet, check_outputs, write_text_atomic
 
     if not args.data.is_dir():
         raise InputError(f"{args.data}: no such dataset folder")
+    check_min_area(args.min_area)
     check_outputs([args.json] if args.json else [], folders=[args.report] if args.report else [],
                   inputs=files_read_by(args.model), input_dirs=[args.data])
     detector = open_detector(args.model, args.threads, args.backend, args.precision)
     model_name = str(args.model) if args.model else "bundled default"
-    ev = evaluate(detector, args.data, args.split, args.threshold)
+    ev = evaluate(detector, args.data, args.split, args.threshold, min_area=args.min_area)
+    if args.identical:
+        ev.identical = evaluate_identical(detector, args.data / args.split, args.threshold, min_area=args.min_area)
     print(markdown(ev, model_name))
     print(f"ran on {detector.runs_on}")
     with OutputSet():   # the JSON and the report, both or neither
