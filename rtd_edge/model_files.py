@@ -100,7 +100,9 @@ def bundled_name(path: Path) -> str | None:
 
 def files_read_by(model: Path | None) -> list[Path]:
     """The files opening ``model`` reads (None: the bundled one), to keep outputs off them: the
-    model, and beside an ONNX model its goal-caching graphs."""
+    model, and a bundle's every file, whichever of them is named: its pair graph, its goal-caching
+    graphs (ONNX Runtime and OpenVINO read them, and the weight map rebuilds the checkpoint from their
+    weights, which are the only copy) and its weight map (what --backend torch reads for the pair graph)."""
     from rtd_edge.contract import goal_cache_paths
 
     if model is None:
@@ -108,9 +110,12 @@ def files_read_by(model: Path | None) -> list[Path]:
             model = default_model_path()
         except InputError:   # opening it says so, in its turn
             return []
+    if model.is_file() and is_weight_map(model):   # the graphs beside the file a link points to
+        pair = pair_graph_path(model.resolve())
+        return [model, pair, *goal_cache_paths(pair)]
     if not model.is_file() or model_kind(model) == CHECKPOINT:
         return [model]
-    return [model, *goal_cache_paths(model)]
+    return [model, *goal_cache_paths(model), weight_map_path(model)]
 
 
 def model_kind(path: str | os.PathLike) -> str | None:

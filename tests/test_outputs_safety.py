@@ -177,6 +177,39 @@ def test_export_never_writes_over_its_checkpoint_through_the_goal_cache(capsys, 
     assert checkpoint.read_bytes() == b"weights"
 
 
+@pytest.fixture
+def weight_map(tmp_path):
+    """A copy of the bundled small model: NAME.onnx, its goal-caching graphs and NAME.weights.json, the map that
+    rebuilds its checkpoint from their weights (no .pt ships, so those graphs are the only copy of them)."""
+    from rtd_edge import contract
+    from rtd_edge.model_files import bundled_model_path, weight_map_path
+
+    bundled = bundled_model_path("small")
+    for source in (bundled, *contract.goal_cache_paths(bundled), weight_map_path(bundled)):
+        shutil.copy(source, tmp_path / source.name)
+    return tmp_path / "small.weights.json"
+
+
+@pytest.mark.parametrize("command", [
+    ["export", "{map}", "-o", "small.goal.onnx"],
+    ["export", "{map}", "-o", "small.onnx", "--goal-cache"],
+    ["export", "{map}", "-o", "small.onnx", "--bundle", "--calib", "{data}"],
+    ["info", "{map}", "--json", "small.detect.onnx"],
+    ["eval", "--model", "{map}", "--data", "{data}", "--json", "small.goal.onnx"],
+    ["infer", "{goal}", "{current}", "--model", "small.onnx", "--backend", "torch", "--json", "small.weights.json"],
+    ["infer", "{goal}", "{current}", "--model", "{map}", "--backend", "torch", "--json", "small.onnx"],
+    ["bench", "--model", "small.onnx", "--checkpoint", "{map}", "--json", "small.detect.onnx"],
+])
+def test_no_output_replaces_a_file_a_weight_map_is_rebuilt_from(capsys, pair, weight_map, toy_dataset, tmp_path,
+                                                                 monkeypatch, command):
+    monkeypatch.chdir(tmp_path)
+    before = {p.name: p.read_bytes() for p in tmp_path.glob("small.*")}
+    fields = {"map": weight_map, "data": toy_dataset, "goal": pair[0], "current": pair[1]}
+    code, err = run(capsys, *(arg.format(**fields) for arg in command))
+    assert code == 2 and "is an input" in err, err
+    assert {p.name: p.read_bytes() for p in tmp_path.glob("small.*")} == before
+
+
 def test_make_dataset_refuses_an_unrelated_folder(capsys, tmp_path):
     folder = tmp_path / "photos"
     folder.mkdir()

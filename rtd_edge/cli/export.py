@@ -63,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
     from rtd_edge.contract import goal_cache_paths
     from rtd_edge.errors import InputError
     from rtd_edge.export.onnx_export import export_onnx
+    from rtd_edge.model_files import files_read_by
     from rtd_edge.output_files import OutputSet, check_outputs
 
     output = Path(args.out) if args.out else default_output(Path(args.checkpoint), args.bundle or args.goal_cache)
@@ -83,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
     if args.bundle:
         return _run_bundle(args, output)
     written = [output, *(goal_cache_paths(output) if args.goal_cache else ()), *([int8_path] if args.int8 else ())]
-    check_outputs(written, inputs=[args.checkpoint], input_dirs=[args.calib] if args.int8 else [])
+    check_outputs(written, inputs=files_read_by(args.checkpoint), input_dirs=[args.calib] if args.int8 else [])
     graphs = f"{output} and its goal-caching graphs" if args.goal_cache else str(output)
     progress("export", f"exporting {args.checkpoint} to {graphs}, then verifying against PyTorch "
                        "(a minute or so on a CPU)")
@@ -104,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run_bundle(args: argparse.Namespace, output: Path) -> int:
-    from rtd_edge.model_files import weight_map_path
+    from rtd_edge.model_files import files_read_by, weight_map_path
     from rtd_edge.cli import progress
     from rtd_edge.contract import goal_cache_paths
     from rtd_edge.export.bundle import export_bundle
@@ -112,7 +113,7 @@ def _run_bundle(args: argparse.Namespace, output: Path) -> int:
 
     goal_path, detect_path = goal_cache_paths(output)
     weight_map = weight_map_path(output)
-    check_outputs([output, goal_path, detect_path, weight_map], inputs=[args.checkpoint],
+    check_outputs([output, goal_path, detect_path, weight_map], inputs=files_read_by(args.checkpoint),
                   input_dirs=[args.calib] if args.calib else [])
     pair = (f"the pair graph calibrated to int8 on {args.calib}" if args.bundle_pair == "int8"
             else "the pair graph stored as float16")
