@@ -47,10 +47,40 @@ def test_meta_is_read_where_present(tmp_path):
     assert load_meta(split, "s0") == {"targets": []}
 
 
-@pytest.mark.parametrize("value, foreground", [(128, False), (129, True), (255, True)])
-def test_mask_foreground_above_128(tmp_path, value, foreground):
+@pytest.mark.parametrize("value", [255, 1])
+def test_a_mask_of_0_and_255_or_of_0_and_1_is_read_as_stored(tmp_path, value):
     split = write_split(tmp_path / "s", n=1, mask_value=value)
-    assert load_sample(split, "s0")[2].any() == foreground
+    assert load_sample(split, "s0")[2].sum() == 50 * 50
+
+
+@pytest.mark.parametrize("values, shown", [((0, 128), "0, 128"), ((0, 1, 255), "0, 1, 255"), ((128,), "128"),
+                                           ((0, 2, 3, 4, 5), "0, 2, 3, 4, ...")])
+def test_a_mask_of_other_values_is_refused_in_one_line(tmp_path, values, shown):
+    split = write_split(tmp_path / "s", n=1)
+    mask = np.resize(np.array(values, np.uint8), (256, 256))
+    cv2.imwrite(str(split / "mask" / "s0.png"), mask)
+    with pytest.raises(InputError) as refused:
+        load_sample(split, "s0")
+    assert str(refused.value) == f"{split / 'mask' / 's0.png'}: a mask holds 0 and 255, or 0 and 1; this one holds {shown}"
+
+
+def test_eval_scores_a_dataset_of_0_and_1_masks_as_stored(tmp_path, tiny_model, capsys):
+    import rtd_edge.cli
+
+    scores = []
+    for value in (255, 1):
+        write_split(tmp_path / str(value) / "test", n=2, mask_value=value, rng=np.random.default_rng(0))
+        assert rtd_edge.cli.main(["eval", "--model", str(tiny_model), "--data", str(tmp_path / str(value)),
+                                  "--json", str(tmp_path / f"{value}.json")]) == 0
+        scores.append(json.loads((tmp_path / f"{value}.json").read_text()))
+        del scores[-1]["data"]
+    capsys.readouterr()
+    assert scores[0] == scores[1] and scores[0]["model"]["recall"] > 0, scores
+    grey = tmp_path / "128" / "test"
+    write_split(grey, n=2, mask_value=128)
+    assert rtd_edge.cli.main(["eval", "--model", str(tiny_model), "--data", str(grey.parent)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "s0.png: a mask holds 0 and 255, or 0 and 1; this one holds 0, 128" in err, err
 
 
 def test_colour_mask(tmp_path):

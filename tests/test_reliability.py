@@ -166,4 +166,5 @@ def test_dataset_loader_reads_or_refuses(tmp_path, mask_value, size, channels, c
     except InputError as err:
         assert "a.png" in str(err) and "\n" not in str(err)
         return
-    assert m.dtype == bool and m.shape == (256, 256) and bool(m.all()) == (mask_value > 128)
+    assert m.dtype == bool and m.shape == (256, 256) and bool(m.all()) == (mask_value in (1, 255))
+    assert mask_value in (0, 1, 255)   # any other is no mask: refused above

@@ -1,7 +1,8 @@
 """The dataset layout: SPLIT/{goal,current,mask}/NAME.png (+ optional meta/NAME.json).
 
 This is the authors' layout; ours adds mask_goal/, mask_current/ and meta/, which the
-reader does not need. A mask pixel is foreground where its value is above 128.
+reader does not need. A mask is 0 (background) and 255 (foreground; 65535 in a 16-bit file),
+or 0 and 1; in colour, the brightest channel counts.
 """
 
 from __future__ import annotations
@@ -20,7 +21,6 @@ from rtd_edge.runtime.images import read_image
 
 FOLDERS = ("goal", "current", "mask")
 DATASET_IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
-MASK_THRESHOLD = 128
 
 
 def _files(folder: Path) -> dict[str, Path]:
@@ -74,10 +74,23 @@ def load_sample(split_dir: str | Path, name: str) -> tuple[np.ndarray, np.ndarra
     split_dir = Path(split_dir)
     goal = _read(_find(split_dir, "goal", name), cv2.IMREAD_COLOR)
     current = _read(_find(split_dir, "current", name), cv2.IMREAD_COLOR)
-    mask = _read(_find(split_dir, "mask", name), cv2.IMREAD_UNCHANGED)
+    mask_path = _find(split_dir, "mask", name)
+    return goal, current, foreground(_read(mask_path, cv2.IMREAD_UNCHANGED), mask_path)
+
+
+def foreground(mask: np.ndarray, path: Path) -> np.ndarray:
+    """The foreground of the mask image ``path`` holds: its pixels of value 255 (the full scale) or 1 on 0.
+    Any other value (a grey, a lossy JPEG's) is refused rather than thresholded: a threshold read a mask of
+    0 and 1 as empty, and the scores as 0, without a word."""
     if mask.ndim == 3:  # a colour mask: foreground where any channel is bright
         mask = mask[:, :, :3].max(axis=2)
-    return goal, current, mask > MASK_THRESHOLD
+    full = np.iinfo(mask.dtype).max
+    top = mask.max()
+    if top not in (0, 1, full) or np.count_nonzero(mask) != np.count_nonzero(mask == top):
+        values = np.unique(mask)
+        shown = ", ".join(map(str, values[:4])) + (", ..." if len(values) > 4 else "")
+        raise InputError(f"{path}: a mask holds 0 and {full}, or 0 and 1; this one holds {shown}")
+    return mask != 0
 
 
 def load_meta(split_dir: str | Path, name: str) -> dict | None:
