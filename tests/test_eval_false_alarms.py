@@ -29,7 +29,7 @@ class StubDetector:
     def __init__(self):
         self.masks = {}
 
-    def detect(self, goal, current, threshold=None):
+    def detect(self, goal, current, threshold=None, align=False):
         return SimpleNamespace(mask=self.masks.get(current.tobytes(), empty()).copy())
 
 
