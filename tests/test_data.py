@@ -53,6 +53,12 @@ def test_a_mask_of_0_and_255_or_of_0_and_1_is_read_as_stored(tmp_path, value):
     assert load_sample(split, "s0")[2].sum() == 50 * 50
 
 
+def test_an_empty_mask_is_read_as_nothing_moved(tmp_path):
+    split = write_split(tmp_path / "s", n=1)
+    cv2.imwrite(str(split / "mask" / "s0.png"), np.zeros((256, 256), np.uint8))
+    assert not load_sample(split, "s0")[2].any()
+
+
 @pytest.mark.parametrize("values, shown", [((0, 128), "0, 128"), ((0, 1, 255), "0, 1, 255"), ((128,), "128"),
                                            ((0, 2, 3, 4, 5), "0, 2, 3, 4, ...")])
 def test_a_mask_of_other_values_is_refused_in_one_line(tmp_path, values, shown):

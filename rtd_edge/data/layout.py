@@ -86,7 +86,8 @@ def foreground(mask: np.ndarray, path: Path) -> np.ndarray:
         mask = mask[:, :, :3].max(axis=2)
     full = np.iinfo(mask.dtype).max
     top = mask.max()
-    if top not in (0, 1, full) or np.count_nonzero(mask) != np.count_nonzero(mask == top):
+    # top 0: an empty mask, a pair where nothing was moved (the robot profile's no-change pairs)
+    if top not in (0, 1, full) or (top and np.count_nonzero(mask) != np.count_nonzero(mask == top)):
         values = np.unique(mask)
         shown = ", ".join(map(str, values[:4])) + (", ..." if len(values) > 4 else "")
         raise InputError(f"{path}: a mask holds 0 and {full}, or 0 and 1; this one holds {shown}")
