@@ -43,6 +43,7 @@ DISTRACTOR_HIT = 0.10              # fraction of a distractor's pixels predicted
 PIXEL_THRESHOLDS = tuple(range(5, 125, 5))
 DEFAULT_PIXEL_THRESHOLD = 30
 DOOR_KINDS = ("door", "drawer", "room_door")
+TILE_EDGE_BGR = (96, 96, 96)
 
 
 def pixel_difference(goal: np.ndarray, current: np.ndarray) -> np.ndarray:
@@ -259,9 +260,14 @@ def sample_grid(detector, split_dir: Path, records: list[SampleRecord], threshol
 
 
 def contact_row(tiles: list[np.ndarray], label: str) -> np.ndarray:
-    """BGR images and bool masks (white where changed), all of one size, side by side, labelled top left."""
+    """BGR images and bool masks (white where changed), all of one size, side by side, labelled top left;
+    a grey line at each tile's left and top edge tells two black masks, and two rows, apart."""
     row = np.concatenate([np.repeat(t[:, :, None] * np.uint8(255), 3, 2) if t.dtype == bool else t
                           for t in tiles], axis=1)
+    width = tiles[0].shape[1]
+    for x in range(width, row.shape[1], width):
+        row[:, x] = TILE_EDGE_BGR
+    row[0] = TILE_EDGE_BGR
     cv2.putText(row, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 255, 255), 1)
     return row
 
