@@ -1,10 +1,11 @@
 """``--backend auto`` by measurement: which backend and precision run an ONNX model fastest on this CPU.
 
 The first time a model file is opened with ``--backend auto`` on a CPU, each candidate (every
-installed ONNX backend, in each precision it computes natively here) is opened and timed on a
-synthetic pair at the model's input size: its pair and its goal-cached path, a few runs each in
-turns, medians compared by their sum. The choice is cached in ``$RTD_EDGE_CACHE``
-(default ``$XDG_CACHE_HOME/rtd-edge``, else ``~/.cache/rtd-edge``) as one JSON file per
+installed ONNX backend, in each precision it computes natively here, that can run the model: not
+OpenVINO's bfloat16 for an int8 graph alone) is opened and timed on a synthetic pair at the model's
+input size: its pair and its goal-cached path, a few runs each in turns, medians compared by their
+sum. The choice is cached in ``$RTD_EDGE_CACHE`` (default ``$XDG_CACHE_HOME/rtd-edge``, else
+``~/.cache/rtd-edge``) as one JSON file per
 (CPU, its speed features and cores, threads, model content, installed backend versions), written
 atomically, so two processes starting at once both end with a whole file; a file that does not
 parse is measured again and replaced. ``RTD_EDGE_AUTO=rule`` skips the measurement for the fixed
@@ -145,23 +146,31 @@ def measure(path: Path, threads: int | None, options: list[tuple[str, str]]) -> 
     return {name: [pair.p50_ms, cached.p50_ms] for name, pair, cached in zip(detectors, stats[0::2], stats[1::2])}
 
 
-def fixed_rule() -> tuple[str, str]:
-    """OpenVINO where installed, in its fastest native precision; else ONNX Runtime (backends.choose)."""
-    from rtd_edge.runtime.backends import choose
+def fixed_rule(options: list[tuple[str, str]] | None = None) -> tuple[str, str]:
+    """backends.choose's rule among ``options`` (default: every candidate): the backend of the lowest rank
+    (OpenVINO where installed, else ONNX Runtime), in its fastest native precision."""
+    from rtd_edge.runtime.backends import BACKENDS
 
-    backend, precision = choose()
-    return backend.name, precision
+    def order(option: tuple[str, str]) -> tuple[int, int]:
+        backend = BACKENDS[option[0]]
+        return backend.rank, backend.native_precisions().index(option[1])
+    return min(options or candidates(), key=order)
 
 
 def auto_choice(path: Path, threads: int | None) -> AutoChoice:
     """What ``--backend auto`` runs the ONNX model ``path`` on (see the module's docstring)."""
-    options = candidates()
-    if not options:
+    from rtd_edge.runtime.backends import BACKENDS
+
+    installed = candidates()
+    if not installed:
         from rtd_edge.errors import InputError
 
         raise InputError(f"{path}: no ONNX backend is installed (pip install rtd-edge)")
-    if os.environ.get("RTD_EDGE_AUTO") == "rule" or len(options) == 1:
-        return AutoChoice(*fixed_rule(), how="rule" if len(options) > 1 else "only")
+    # Not those that cannot run this graph (OpenVINO's bfloat16 an int8 graph alone); none left: the first
+    # is chosen and says why when it opens.
+    options = [option for option in installed if BACKENDS[option[0]].cannot_run(path, option[1]) is None] or installed
+    if os.environ.get("RTD_EDGE_AUTO") == "rule" or len(installed) == 1:
+        return AutoChoice(*fixed_rule(options), how="rule" if len(installed) > 1 else "only")
     file = cache_folder() / f"{cache_key(path, threads)}.json"
     cached = read_cached(file, options)
     if cached is not None:

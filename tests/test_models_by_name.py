@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 import rtd_edge.cli
-from rtd_edge import model_files
+from rtd_edge import contract, model_files
+from rtd_edge.errors import InputError
 from rtd_edge.runtime import auto, backends
 from rtd_edge.runtime.cpu import SPEED_FEATURES, cpu_features, physical_cores
 
@@ -208,3 +209,24 @@ def test_export_without_o_never_replaces_a_file(tmp_path, capsys):
     code, _, err = run(capsys, "export", ckpt)
     assert code == 2 and "c.onnx: exists; pass -o" in err
     assert existing.read_bytes() == b"precious"
+
+
+@pytest.mark.parametrize("how", ["rule", "measure"])
+def test_auto_skips_what_cannot_run_the_graph(monkeypatch, make_model, tmp_path, capsys, how):
+    """An int8 graph alone (export --int8's) on a CPU with native bfloat16: OpenVINO's bfloat16 mode cannot run it,
+    so auto runs it on what can, in infer and info alike."""
+    monkeypatch.setenv("RTD_EDGE_AUTO", how)
+    monkeypatch.setenv("RTD_EDGE_CACHE", str(tmp_path / "cache"))
+    native = {"openvino": ("bfloat16", "float32"), "onnxruntime": ("float32",)}
+    monkeypatch.setattr(backends.Backend, "native_precisions", lambda self: native[self.name])
+    alone = make_model("one.int8.onnx", meta={"precision": "int8"})
+    assert ("openvino", "bfloat16") in auto.candidates()
+    choice = auto.auto_choice(alone, 1)
+    assert (choice.backend, choice.precision) != ("openvino", "bfloat16")
+    if how == "rule":
+        assert (choice.backend, choice.precision) == ("openvino", "float32")
+    assert backends.open_detector(alone, 1).runs_on in ("openvino int8", "onnxruntime int8")
+    assert rtd_edge.cli.main(["infer", *map(str, contract.reference_pair()), "--model", str(alone)]) == 0
+    assert rtd_edge.cli.main(["info", str(alone)]) == 0
+    with pytest.raises(InputError, match="cannot run an int8 graph"):   # asked for, it is refused
+        backends.open_detector(alone, 1, "openvino", "bfloat16")

@@ -1,9 +1,11 @@
 """The backends, by name: what runs a model, each opened the same way into the runtime's pipeline.
 
-Each backend is one module with two functions:
+Each backend is one module with two functions, and a third where some graph it reads cannot run in one
+of its precisions:
 
     open_model(path, threads, precision) -> Detector         # the pipeline of runtime/detector.py
     native_precisions() -> tuple[str, ...]                  # what this CPU computes natively, fastest first
+    cannot_run(path, precision) -> str | None               # why not, read from the file (auto skips those)
 
 ``open_detector`` (the Python API), the CLI's ``--backend``/``--precision`` and ``rtd-edge bench``
 all read ``BACKENDS``; options are checked here, once, before a backend opens anything. Adding a
@@ -40,6 +42,11 @@ class Backend:
 
     def native_precisions(self) -> tuple[str, ...]:
         return importlib.import_module(self.module).native_precisions()
+
+    def cannot_run(self, path: Path, precision: str) -> str | None:
+        """Why this backend cannot run the model ``path`` in ``precision`` (None: it can, as far as the file says)."""
+        check = getattr(importlib.import_module(self.module), "cannot_run", None)
+        return check(path, precision) if check else None
 
     def open(self, path: Path, threads: int | None, precision: str):
         return importlib.import_module(self.module).open_model(path, threads, precision)

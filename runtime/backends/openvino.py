@@ -143,10 +143,29 @@ def _chained_interface(path: Path):
     return interface if chained else None
 
 
+def cannot_run(path: Path, precision: str) -> str | None:
+    """Why OpenVINO cannot run the ONNX model ``path`` in ``precision``, None where it can (or where opening it
+    will say what is wrong): its bfloat16 mode compiles no int8 graph, unless float goal-caching graphs beside
+    it answer its pairs."""
+    if precision != "bfloat16" or _chained_interface(path) is not None:
+        return None
+    try:
+        metadata = onnx_interface(path)[0]
+    except (OSError, ValueError):
+        return None
+    if metadata.get(contract.PREFIX + "precision") != "int8":
+        return None
+    return (f"{path}: OpenVINO's bfloat16 mode cannot run an int8 graph; use --precision float32, or "
+            "export the float goal-caching graphs beside it (rtd-edge export --goal-cache)")
+
+
 def open_model(path: Path, threads: int | None, precision: str = "float32") -> Detector:
     """The pair model on OpenVINO's CPU plugin, and its goal-caching graphs where they lie beside it
     (options as ``runtime.backends.choose`` checked them)."""
     path = check_model_file(path)
+    refusal = cannot_run(path, precision)
+    if refusal:   # before anything is compiled
+        raise InputError(refusal)
     core = shared_core()
     interface = _chained_interface(path)
     chained = interface is not None
@@ -178,9 +197,6 @@ def open_model(path: Path, threads: int | None, precision: str = "float32") -> D
         def pair_logits(goal, current):
             maps = goal_cache.goal_lane({goal_name: goal})
             return goal_cache.detect(maps, current_name, current)
-    elif info.precision == "int8" and precision == "bfloat16":
-        raise InputError(f"{path}: OpenVINO's bfloat16 mode cannot run an int8 graph; use --precision float32, or "
-                         "export the float goal-caching graphs beside it (rtd-edge export --goal-cache)")
     else:
         pair = compile_graph(model, [info.output], path)
         if info.precision == "int8":   # a lone int8 graph: OpenVINO runs its quantized layers in int8
