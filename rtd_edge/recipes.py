@@ -26,6 +26,9 @@ SCHEDULES = ("linear-decay", "warmup-cosine")
 SELECTIONS = ("val_loss", "val_miou")
 HEAD_INITS = ("reference", "prior")   # how a run from scratch starts its classifier (rtd_edge.network.start_at_prior)
 DICE_SCOPES = ("batch", "sample")    # what the loss's soft Dice sums over (rtd_edge.losses): the batch, or each sample
+# The training augmentations: "paper" jitter, shift and flip; "robot" adds identical pairs and a small
+# homography of the current photo (rtd_edge.data.torch_dataset.robot_nuisance).
+AUGMENTS = ("paper", "robot")
 # The share of changed pixels "prior" starts the classifier at: about the simulator's mean mask cover, 6.2 %
 # (dataset.json, generator 1.1.0).
 CHANGED_PRIOR = 0.06

@@ -278,3 +278,53 @@ def test_epoch_samples_validates_after_each_slice_and_resumes_exactly(toy_datase
 def test_an_epoch_smaller_than_a_batch_is_one_line(toy_dataset, tmp_path, capsys):
     assert train(toy_dataset, tmp_path / "run", "--epochs", "1", "--epoch-samples", "1") == 2
     assert "--epoch-samples 1 is less than one batch of 2" in capsys.readouterr().err
+
+
+def test_two_datasets_train_as_one_mix_and_validate_on_both(toy_dataset, tmp_path):
+    import shutil
+
+    other = tmp_path / "other"
+    shutil.copytree(toy_dataset, other)
+    out = tmp_path / "run"
+    assert train(toy_dataset, out, "--data", other, "--epochs", "1", "--augment", "robot") == 0
+    row = json.loads((out / "log.jsonl").read_text().splitlines()[0])
+    assert row["samples_seen"] == 8                  # both train splits of 4
+    meta = load_checkpoint(out / "best.pt").meta
+    assert meta["augment"] == "robot" and meta["more_data"][0]["folder"] == "other"
+    assert torch.load(out / "state.pt", weights_only=True)["settings"]["more_data"] == (str(other),)
+
+
+def test_robot_augmentation_makes_identical_pairs_and_warps_the_current_with_its_mask():
+    import numpy as np
+
+    from rtd_edge.data.torch_dataset import robot_nuisance
+
+    rng = np.random.default_rng(0)
+    goal = rng.integers(0, 256, (64, 64, 3), dtype=np.uint8)
+    current = rng.integers(0, 256, (64, 64, 3), dtype=np.uint8)
+    mask = np.zeros((64, 64), bool)
+    mask[20:40, 20:40] = True
+    current[mask] = 255                               # the moved object: white where the mask is
+    kinds = {"identical": 0, "warped": 0, "kept": 0}
+    for seed in range(200):
+        g, c, m, _ = robot_nuisance(np.random.default_rng(seed), goal, current, mask)
+        if np.array_equal(g, c):
+            assert not m.any()
+            kinds["identical"] += 1
+        elif np.array_equal(c, current):
+            assert np.array_equal(m, mask)
+            kinds["kept"] += 1
+        else:
+            kinds["warped"] += 1
+            assert np.array_equal(g, goal)
+            # the label moved with the photo: inside the warped mask the current is the white object
+            inner = cv2_erode(m)
+            assert inner.any() and (c[inner] == 255).all()
+    assert kinds["identical"] and kinds["warped"] and kinds["kept"]
+
+
+def cv2_erode(mask):
+    import cv2
+    import numpy as np
+
+    return cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)

@@ -10,13 +10,15 @@ from rtd_edge.cli import checkpoint_argument
 
 def register(sub: argparse._SubParsersAction) -> None:
     from rtd_edge.config import VARIANTS
-    from rtd_edge.recipes import CHANGED_PRIOR, DICE_SCOPES, HEAD_INITS, RECIPES
+    from rtd_edge.recipes import AUGMENTS, CHANGED_PRIOR, DICE_SCOPES, HEAD_INITS, RECIPES
 
     p = sub.add_parser("train", help="train the network (a recipe; resumable to the step)",
                        description="Train on a dataset folder. --recipe paper is the authors' released code; "
                                    "--recipe cpu the small-budget recipe (rtd_edge/recipes.py). Options left "
                                    "out take the recipe's value.")
-    p.add_argument("--data", required=True, help="dataset folder with train/ and valid/ splits")
+    p.add_argument("--data", required=True, action="append",
+                   help="dataset folder with train/ and valid/ splits; repeat it to train on a mix (e.g. the "
+                        "paper and robot profiles: their train splits joined, validation over every valid split)")
     p.add_argument("-o", "--out", required=True, help="run folder: state.pt, best.pt, log.jsonl, curves.png")
     p.add_argument("--variant", choices=list(VARIANTS), default="paper",
                    help="the network: the paper's, its Table 2 ablations, or small (the edge network)")
@@ -39,6 +41,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dice", choices=DICE_SCOPES,
                    help="the loss's soft Dice term summed over the whole batch (the reference's) or per sample "
                         "and averaged, as the paper's mIoU averages over samples (default: the recipe's)")
+    p.add_argument("--augment", choices=AUGMENTS, default="paper",
+                   help="paper: photometric jitter, a shift and a flip of the whole pair; robot: also pairs of "
+                        "one photo twice with an empty mask, and the current photo with its mask moved by a "
+                        "small homography (a robot's pose error)")
     p.add_argument("--init", type=checkpoint_argument,
                    help="start from these weights (a checkpoint, or a bundled model by name), e.g. a run's best.pt")
     p.add_argument("--teacher", help="distil from this soft-targets folder (rtd-edge distill-targets): the "
@@ -99,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--checkpoint-minutes must be positive, got {args.checkpoint_minutes}")
     check_run_folder(args)
     settings = TrainSettings(
-        data=args.data, out=args.out, variant=args.variant, recipe=args.recipe, epochs=args.epochs,
+        data=args.data[0], more_data=tuple(args.data[1:]), augment=args.augment, out=args.out, variant=args.variant, recipe=args.recipe, epochs=args.epochs,
         batch_size=args.batch_size, val_batch_size=args.val_batch_size, lr=args.lr, size=args.size,
         drop_rate=args.drop_rate, warmup_steps=args.warmup_steps, patience=args.patience, head_init=args.head_init,
         dice=args.dice,
@@ -130,7 +136,7 @@ def check_run_folder(args: argparse.Namespace) -> None:
 
     out = Path(args.out)
     check_outputs([out / name for name in RUN_FILES], folders=[out], inputs=[args.init],
-                  input_dirs=[args.data, *([args.teacher] if args.teacher else [])])
+                  input_dirs=[*args.data, *([args.teacher] if args.teacher else [])])
     if args.resume or (out / "state.pt").exists():
         return
     for name in RUN_FILES:

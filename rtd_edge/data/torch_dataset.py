@@ -17,6 +17,11 @@ MAX_SHIFT_PX = 8
 BRIGHTNESS = 20.0  # +- levels of 255
 CONTRAST = (0.8, 1.2)
 
+# --augment robot (rtd_edge.recipes.AUGMENTS): what a robot's camera does between two photos, on top of the above.
+IDENTICAL_SHARE = 0.05     # pairs made of one photo twice (each jittered alone), with an empty mask
+WARP_SHARE = 0.5           # pairs whose current (and mask) moves by a small homography
+WARP_DEG, WARP_SCALE, WARP_SHIFT_PX, WARP_PERSPECTIVE = 2.0, 0.02, 6.0, 2e-5
+
 
 def to_input(goal: np.ndarray, current: np.ndarray) -> np.ndarray:
     """The model-input contract: BGR uint8 * SCALE + OFFSET, goal channels then current, CHW."""
@@ -40,6 +45,36 @@ def _shift(image: np.ndarray, dx: int, dy: int, border: int) -> np.ndarray:
     h, w = image.shape[:2]
     matrix = np.float32([[1, 0, dx], [0, 1, dy]])
     return cv2.warpAffine(image, matrix, (w, h), flags=cv2.INTER_NEAREST, borderMode=border)
+
+
+def _small_homography(rng: np.random.Generator, size: tuple[int, int]) -> np.ndarray:
+    """A 3x3 homography of a robot's pose error seen in the image: a turn, a zoom, a shift, a tilt."""
+    h, w = size
+    turn = cv2.getRotationMatrix2D((w / 2, h / 2), rng.uniform(-WARP_DEG, WARP_DEG),
+                                   1 + rng.uniform(-WARP_SCALE, WARP_SCALE))
+    matrix = np.vstack([turn, [0, 0, 1]])
+    matrix[:2, 2] += rng.uniform(-WARP_SHIFT_PX, WARP_SHIFT_PX, 2)
+    matrix[2, :2] = rng.uniform(-WARP_PERSPECTIVE, WARP_PERSPECTIVE, 2)
+    return matrix
+
+
+def robot_nuisance(rng: np.random.Generator, goal, current, mask, soft=None):
+    """--augment robot: sometimes one photo twice with nothing changed (the false-alarm floor),
+    sometimes the current photo and its label moved by a small homography (a robot's pose error:
+    the label is in the current photo's frame, so it moves with it)."""
+    if soft is None and rng.random() < IDENTICAL_SHARE:
+        photo = goal if rng.random() < 0.5 else current
+        return photo, photo.copy(), np.zeros_like(mask), soft
+    if rng.random() < WARP_SHARE:
+        h, w = mask.shape
+        matrix = _small_homography(rng, (h, w))
+        current = cv2.warpPerspective(current, matrix, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        mask = cv2.warpPerspective(mask.astype(np.uint8), matrix, (w, h), flags=cv2.INTER_NEAREST,
+                                   borderMode=cv2.BORDER_CONSTANT).astype(bool)
+        if soft is not None:
+            soft = cv2.warpPerspective(np.ascontiguousarray(soft), matrix, (w, h), flags=cv2.INTER_LINEAR,
+                                       borderMode=cv2.BORDER_CONSTANT)
+    return goal, current, mask, soft
 
 
 def augment(rng: np.random.Generator, goal, current, mask, soft=None):
@@ -74,10 +109,12 @@ class RTDDataset(Dataset):
     ``soft_targets`` (rtd_edge.distill: uint8 [N, H, W], one map per sample) adds a third item,
     the teacher's change probability [H, W] float32, augmented and resized with the mask."""
 
-    def __init__(self, split_dir: str | Path, augment: bool = False, seed: int = 0, size: int | None = None):
+    def __init__(self, split_dir: str | Path, augment: bool = False, seed: int = 0, size: int | None = None,
+                 nuisance: bool = False):
         self.split_dir = Path(split_dir)
         self.names = sample_names(self.split_dir)
         self.augment = augment
+        self.nuisance = nuisance   # with augment: robot_nuisance before the paper's augmentations
         self.seed = seed
         self.size = size
         self.epoch = 0
@@ -94,6 +131,9 @@ class RTDDataset(Dataset):
         soft = self.soft_targets[index] if self.soft_targets is not None else None
         if self.augment:
             rng = np.random.default_rng([self.seed, self.epoch, index])
+            if self.nuisance:   # its own stream: the paper augmentations draw as they always did
+                nuisance_rng = np.random.default_rng([self.seed, self.epoch, index, 1])
+                goal, current, mask, soft = robot_nuisance(nuisance_rng, goal, current, mask, soft)
             goal, current, mask, soft = augment(rng, goal, current, mask, soft)
         if self.size is not None:
             goal, current, mask, soft = resize(goal, current, mask, self.size, soft)

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from torch.utils.data import DataLoader, Sampler, Subset
+from torch.utils.data import ConcatDataset, DataLoader, Sampler, Subset
 from torch.utils.data.distributed import DistributedSampler
 
 from rtd_edge.data import RTDDataset
@@ -19,16 +19,29 @@ from rtd_edge.training.hardware import Distributed
 from rtd_edge.training.settings import TrainSettings
 
 
-def split_dataset(data: Path, split: str, limit: int | None, augment: bool, seed: int, size: int,
-                  teacher: str | None = None):
+class JoinedSplits(ConcatDataset):
+    """One split of several datasets (``--data A --data B``: a mix of simulator profiles), one after
+    the other; the augmentations of each follow the epoch."""
+
+    def set_epoch(self, epoch: int) -> None:
+        for part in self.datasets:
+            part.set_epoch(epoch)
+
+
+def split_dataset(data: Path | list[Path], split: str, limit: int | None, augment: bool, seed: int, size: int,
+                  teacher: str | None = None, nuisance: bool = False):
     """The split as a Dataset (its first ``limit`` samples), and the whole split's; with ``teacher``,
-    each sample also carries the teacher's soft targets."""
-    folder = data / split
-    if not folder.is_dir():
-        raise InputError(f"{folder}: no '{split}' split in the dataset folder")
-    dataset = RTDDataset(folder, augment=augment, seed=seed, size=size)
-    if teacher is not None:
-        dataset.soft_targets = open_soft_targets(Path(teacher), data, split, dataset.names)
+    each sample also carries the teacher's soft targets. A list of datasets joins their splits."""
+    parts = []
+    for folder_of_data in data if isinstance(data, list) else [data]:
+        folder = folder_of_data / split
+        if not folder.is_dir():
+            raise InputError(f"{folder}: no '{split}' split in the dataset folder")
+        part = RTDDataset(folder, augment=augment, seed=seed, size=size, nuisance=nuisance)
+        if teacher is not None:
+            part.soft_targets = open_soft_targets(Path(teacher), folder_of_data, split, part.names)
+        parts.append(part)
+    dataset = parts[0] if len(parts) == 1 else JoinedSplits(parts)
     if limit is not None and limit < len(dataset):
         return Subset(dataset, range(limit)), dataset
     return dataset, dataset
@@ -103,7 +116,7 @@ def end_quietly_on_sigterm(worker_id: int) -> None:
 
 @dataclass
 class Batches:
-    train_split: RTDDataset     # the whole training split, whose augmentation follows the epoch
+    train_split: RTDDataset | JoinedSplits   # the whole training split, whose augmentation follows the epoch
     sampler: ResumableSampler | EpochSlices
     loader: DataLoader          # this process's share of each global batch
     val_loader: DataLoader
@@ -117,9 +130,13 @@ class Batches:
 
 
 def make_batches(s: TrainSettings, d: Distributed, data: Path) -> Batches:
-    train_set, train_split = split_dataset(data, "train", s.max_train_samples, augment=True, seed=s.seed,
-                                           size=s.size, teacher=s.teacher)
-    val_set, _ = split_dataset(data, "valid", s.max_val_samples, augment=False, seed=s.seed, size=s.size)
+    datasets = [data, *map(Path, s.more_data)]
+    train_set, train_split = split_dataset(datasets, "train", s.max_train_samples, augment=True, seed=s.seed,
+                                           size=s.size, teacher=s.teacher, nuisance=s.augment == "robot")
+    # --max-val-samples caps each dataset's valid split: a mix is validated on every profile in it.
+    val_parts = [split_dataset(folder, "valid", s.max_val_samples, augment=False, seed=s.seed, size=s.size)[0]
+                 for folder in datasets]
+    val_set = val_parts[0] if len(val_parts) == 1 else ConcatDataset(val_parts)
     per_rank = s.batch_size // d.world
     if s.epoch_samples is None:
         sampler = ResumableSampler(DistributedSampler(train_set, d.world, d.rank, shuffle=True, seed=s.seed,

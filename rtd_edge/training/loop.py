@@ -170,8 +170,9 @@ def _train(s: TrainSettings, resume: bool, d: Distributed, new_lr: float | None 
 
 def _check_call(s: TrainSettings, d: Distributed, data: Path, state_path: Path, resume: bool) -> None:
     """Refuse, before anything is built, what this call cannot train."""
-    if not data.is_dir():
-        raise InputError(f"{data}: no such dataset folder")
+    for folder in (data, *map(Path, s.more_data)):
+        if not folder.is_dir():
+            raise InputError(f"{folder}: no such dataset folder")
     if s.batch_size % d.world:
         raise InputError(f"--batch-size {s.batch_size} does not split over {d.world} processes")
     if not resume and state_path.exists():
@@ -309,6 +310,8 @@ def _best_meta(run: Run, epoch: int, row: dict, progress: dict) -> dict:
     s = run.s
     return {
         "variant": s.variant, "recipe": s.recipe, "epoch": epoch + 1, "data": dataset_identity(run.data),
+        **({"more_data": [dataset_identity(Path(p)) for p in s.more_data]} if s.more_data else {}),
+        "augment": s.augment,
         "metrics": {k: row[k] for k in ("val_loss", "val_miou", "val_f1")}, "select": s.select,
         "dice": s.dice, "init": s.init and file_identity(Path(s.init)),
         "teacher": s.teacher and teacher_identity(Path(s.teacher)),

@@ -5,16 +5,16 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 from rtd_edge.errors import InputError
-from rtd_edge.recipes import DICE_SCOPES, HEAD_INITS, RECIPES
+from rtd_edge.recipes import AUGMENTS, DICE_SCOPES, HEAD_INITS, RECIPES
 
 # Settings a resumed run keeps from its state (the rest, such as --epochs, may change).
 # --lr on resume is applied after this, as a new base rate.
 RUN_IDENTITY = ("variant", "recipe", "batch_size", "lr", "size", "drop_rate", "patience", "warmup_steps",
                 "schedule", "select", "betas", "seed", "max_train_samples", "init", "bf16", "teacher",
-                "distill_weight", "head_init", "epoch_samples", "dice")
+                "distill_weight", "head_init", "epoch_samples", "dice", "augment")
 # Identity settings with a default: a state that lacks one was trained at that default.
 LATER_IDENTITY = {"teacher": None, "distill_weight": 1.0, "head_init": "reference", "epoch_samples": None,
-                  "dice": "batch"}
+                  "dice": "batch", "augment": "paper"}
 
 
 @dataclass
@@ -23,6 +23,7 @@ class TrainSettings:
 
     data: str
     out: str
+    more_data: tuple[str, ...] = ()       # further dataset folders: their train and valid splits join data's
     variant: str = "paper"
     recipe: str = "paper"
     epochs: int = 100
@@ -38,6 +39,7 @@ class TrainSettings:
     betas: tuple[float, float] | None = None
     head_init: str | None = None          # how a run from scratch starts its classifier (recipes.HEAD_INITS)
     dice: str | None = None               # the loss's soft Dice over the batch or per sample (recipes.DICE_SCOPES)
+    augment: str = "paper"                # the training augmentations (recipes.AUGMENTS)
     seed: int = 0
     max_train_samples: int | None = None
     max_val_samples: int | None = None
@@ -62,3 +64,8 @@ class TrainSettings:
             raise InputError(f"unknown head init {self.head_init!r}; choose from {', '.join(HEAD_INITS)}")
         if self.dice not in DICE_SCOPES:
             raise InputError(f"unknown Dice scope {self.dice!r}; choose from {', '.join(DICE_SCOPES)}")
+        if self.augment not in AUGMENTS:
+            raise InputError(f"unknown augmentation {self.augment!r}; choose from {', '.join(AUGMENTS)}")
+        self.more_data = tuple(self.more_data)
+        if self.more_data and self.teacher:
+            raise InputError("--teacher's soft targets belong to one dataset: give one --data with it")
