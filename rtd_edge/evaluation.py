@@ -159,8 +159,9 @@ def summarise(metrics: Metrics) -> dict:
 
 
 def evaluate(detector, data: Path, split: str = "test", threshold: float | None = None,
-             progress: bool = True, min_area: int = DEFAULT_MIN_AREA) -> Evaluation:
-    """Run ``detector`` over ``data/split``; false alarms count regions of at least ``min_area`` pixels."""
+             progress: bool = True, min_area: int = DEFAULT_MIN_AREA, align: bool = False) -> Evaluation:
+    """Run ``detector`` over ``data/split``; false alarms count regions of at least ``min_area`` pixels;
+    ``align``: each current registered to its goal first (``Detector.detect``'s align)."""
     from tqdm import tqdm
 
     split_dir = data / split
@@ -174,7 +175,7 @@ def evaluate(detector, data: Path, split: str = "test", threshold: float | None 
     model_alarms, diff_alarms = FalseAlarms(min_area), FalseAlarms(min_area)
     for name in tqdm(names, desc=f"evaluating {split}", disable=bar_disabled(progress)):
         goal, current, mask = load_sample(split_dir, name)
-        pred = detector.detect(goal, current, threshold).mask
+        pred = detector.detect(goal, current, threshold, align=align).mask
         diff_pred = pixel_difference(goal, current) > pixel_threshold
         model_metrics.update(pred[None], mask[None])
         diff_metrics.update(diff_pred[None], mask[None])

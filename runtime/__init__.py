@@ -9,6 +9,9 @@
     goal = detector.encode_goal("goal.png")     # the bundled model, or one exported --goal-cache
     result = detector.detect(goal, "current.png")   # the current lane and the fusion only
 
+    result = detector.detect("goal.png", "current.png", align=True)   # registered to the goal first
+    result.alignment.aligned, result.valid                             # how it went; the pixels the goal sees
+
 Imports onnxruntime, numpy, opencv and the torch-free parts of rtd_edge only, each name on first
 use: ``rtd_edge.runtime.backends`` (the CLI's --backend choices) or ``rtd_edge.runtime.images`` (the
 dataset reader) load without onnxruntime.
@@ -17,6 +20,7 @@ dataset reader) load without onnxruntime.
 import importlib
 
 _HOMES = {
+    "rtd_edge.runtime.align": ("Alignment",),
     "rtd_edge.runtime.backends": ("BACKENDS", "open_detector"),
     "rtd_edge.runtime.detector": ("DetectionResult", "Detector", "GoalFeatures", "decide"),
     "rtd_edge.runtime.images": ("IMAGE_SUFFIXES", "MAX_PIXELS", "load_image", "preprocess", "read_image"),

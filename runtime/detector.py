@@ -13,6 +13,7 @@ from typing import Callable
 
 import numpy as np
 
+import rtd_edge.runtime.align as registration
 from rtd_edge import contract
 from rtd_edge.errors import InputError, RuntimeFailure
 from rtd_edge.model_digest import verify_model
@@ -24,10 +25,17 @@ from rtd_edge.runtime.regions import Region, drop_specks, find_regions
 @dataclass
 class DetectionResult:
     mask: np.ndarray  # bool, H x W of the current image: True where something was moved
-    probability: np.ndarray  # float32 change probability at the model's resolution (e.g. 256 x 256)
+    # float32 change probability at the model's resolution (e.g. 256 x 256); aligned: in the current image's
+    # frame at that resolution, 0 where the goal does not see it
+    probability: np.ndarray
     regions: list[Region]  # connected regions of the mask, largest first
-    timings: dict[str, float] = field(default_factory=dict)  # ms: preprocess (read, resize), inference, postprocess
+    # ms: preprocess (read, resize), align (with align=True), inference, postprocess
+    timings: dict[str, float] = field(default_factory=dict)
     ran_on: str = ""  # the backend and the precision that computed it, e.g. "openvino bfloat16"
+    # align=True: bool as the mask, False where the goal does not see the current's pixel (unknown: the mask
+    # is False there too); None without align
+    valid: np.ndarray | None = None
+    alignment: registration.Alignment | None = None   # align=True: how the current was registered, or why not
 
     @property
     def changed_fraction(self) -> float:
@@ -40,6 +48,8 @@ class DetectionResult:
             "regions": [region.to_dict() for region in self.regions],
             "timings_ms": dict(self.timings),
             "ran_on": self.ran_on,
+            **({"alignment": {**self.alignment.to_dict(), "known_fraction": float(self.valid.mean())}}
+               if self.alignment is not None else {}),
         }
 
 
@@ -50,6 +60,8 @@ class GoalFeatures:
     maps: tuple[np.ndarray, ...]
     model: str                          # the model file that made them, for messages
     identity: str                       # the content digest of the goal-lane graph that made them
+    pixels: np.ndarray                  # the goal's pixels at the model's input size: align fills with them
+    view: registration.GoalView | None = None   # what align needs of the goal (encode_goal(align=True))
 
 
 Logits = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -146,14 +158,18 @@ class Detector:
         """What detecting from encoded goal features computes in (None: no goal cache)."""
         return self._goal_cache.precision if self._goal_cache is not None else None
 
-    def encode_goal(self, goal: ImageSource) -> GoalFeatures:
-        """The goal lane's maps, to pass to ``detect`` in place of the goal image."""
+    def encode_goal(self, goal: ImageSource, align: bool = False) -> GoalFeatures:
+        """The goal lane's maps, to pass to ``detect`` in place of the goal image; with ``align``, also
+        the goal's keypoints, so that ``detect(features, current, align=True)`` can register to it."""
         if self.closed:
             raise InputError(f"{self.name}: this detector was closed")
         if self._goal_cache is None:
             raise InputError(f"{self.name}: no goal-lane graph beside it (export with --goal-cache)")
-        maps = tuple(self._goal_cache.goal_lane({self.info.inputs[0]: self.prepare(goal, "goal image")}))
-        return GoalFeatures(maps, self.name, self._goal_cache.identity)
+        image = load_image(goal, "goal image")
+        goal_x = pixels(image, self.info)
+        maps = tuple(self._goal_cache.goal_lane({self.info.inputs[0]: goal_x}))
+        view = registration.goal_view(image) if align else None
+        return GoalFeatures(maps, self.name, self._goal_cache.identity, goal_x, view)
 
     def prepare(self, image: ImageSource, name: str = "image") -> np.ndarray:
         """What the backend takes of an image (path or array): its pixels at the model's input size."""
@@ -171,36 +187,71 @@ class Detector:
         return self._goal_cache.detect(goal.maps, self.info.inputs[1], current)
 
     def detect(self, goal: ImageSource | GoalFeatures, current: ImageSource,
-               threshold: float | None = None, min_area: int = 0) -> DetectionResult:
+               threshold: float | None = None, min_area: int = 0, align: bool = False) -> DetectionResult:
         """Mask of what was moved in ``current`` compared with ``goal`` (paths or arrays, any sizes).
 
         Pixels are changed where the changed class wins the argmax of the logits (a tie goes to
         the lower class index, as with ``numpy.argmax``), or, given ``threshold``, where the
         change probability is above it. Regions of fewer than ``min_area`` pixels (of the
         current image) are dropped from the mask and the regions.
+
+        With ``align`` the current is first registered to the goal (runtime/align.py) and detected
+        warped into the goal's frame; the mask and the probability come back in the current's pixels,
+        False (0) where the goal does not see them, which ``valid`` marks unknown. Where registration
+        fails, the pair is detected as it is and ``alignment`` says why. Goal features must then come
+        from ``encode_goal(goal, align=True)``.
         """
         check_threshold(threshold)
         check_min_area(min_area)
         start = time.perf_counter()
         current_image = load_image(current, "current image")
-        goal_x = goal if isinstance(goal, GoalFeatures) else self.prepare(goal, "goal image")
+        cached = isinstance(goal, GoalFeatures)
+        goal_image = None if cached else load_image(goal, "goal image")
+        goal_x = goal if cached else pixels(goal_image, self.info)
         current_x = pixels(current_image, self.info)
-        preprocessed = time.perf_counter()
+        timings = {"preprocess": (time.perf_counter() - start) * 1e3}
+        alignment = None
+        if align:
+            start = time.perf_counter()
+            view = self._goal_view(goal, goal_image)
+            alignment = registration.register(view, current_image)
+            if alignment.aligned:   # the two model grids: the current's resized, and the goal's
+                grid = registration.model_homography(alignment.homography, current_image.shape[:2], view.shape,
+                                                     self.info.input_size)
+                goal_pixels = goal.pixels if cached else goal_x
+                current_x = registration.warp_into_goal(current_x[0], goal_pixels[0], grid)[None]
+            timings["align"] = (time.perf_counter() - start) * 1e3
+        start = time.perf_counter()
         logits = self.logits(goal_x, current_x)
-        inferred = time.perf_counter()
+        timings["inference"] = (time.perf_counter() - start) * 1e3
+        start = time.perf_counter()
         probability, model_mask = decide(logits, self.info.changed_class, threshold, self.name)
+        valid = None
+        if alignment is not None and alignment.aligned:
+            # the mask and its probabilities by the same nearest mapping, as find_regions pairs them
+            probability = registration.back_to_current(probability, grid, probability.shape)
+            model_mask = registration.back_to_current(model_mask.view(np.uint8), grid, model_mask.shape).view(bool)
+            valid = registration.known_pixels(alignment.homography, current_image.shape[:2], view.shape)
+        elif alignment is not None:
+            valid = np.ones(current_image.shape[:2], bool)
         mask = resize_nearest(model_mask.view(np.uint8), current_image.shape[:2]).view(bool)
+        if valid is not None:
+            mask = mask & valid
         mask = drop_specks(mask, min_area)
         regions = find_regions(mask, probability)
-        done = time.perf_counter()
-        timings = {
-            "preprocess": (preprocessed - start) * 1e3,
-            "inference": (inferred - preprocessed) * 1e3,
-            "postprocess": (done - inferred) * 1e3,
-        }
-        cached = isinstance(goal_x, GoalFeatures)
+        timings["postprocess"] = (time.perf_counter() - start) * 1e3
         ran_on = f"{self.backend} {self.goal_cached_precision}" if cached else self.runs_on
-        return DetectionResult(mask=mask, probability=probability, regions=regions, timings=timings, ran_on=ran_on)
+        return DetectionResult(mask=mask, probability=probability, regions=regions, timings=timings, ran_on=ran_on,
+                               valid=valid, alignment=alignment)
+
+    def _goal_view(self, goal: GoalFeatures | None, goal_image: np.ndarray | None) -> registration.GoalView:
+        """What registration needs of the goal: kept in its features, else made from its image."""
+        if goal_image is not None:
+            return registration.goal_view(goal_image)
+        if goal.view is None:
+            raise InputError(f"{self.name}: goal features encoded without alignment; "
+                             f"encode the goal with encode_goal(goal, align=True) to detect with align=True")
+        return goal.view
 
 
 def decide(

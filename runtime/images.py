@@ -100,7 +100,7 @@ def _decode(data: bytes, name: str, flags: int, size: tuple[int, int] | None, fa
         try:
             image = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
         except cv2.error as err:  # a decoder's own limits and asserts
-            raise fail(f"the decoder refused it: {_opencv_reason(err)}") from None
+            raise fail(f"the decoder refused it: {opencv_reason(err)}") from None
     if image is None:
         raise fail("not an image, or corrupt")
     return image
@@ -185,7 +185,7 @@ def resize_nearest(array: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return cv2.resize(array, (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST_EXACT)
 
 
-def _opencv_reason(err: cv2.error) -> str:
+def opencv_reason(err: cv2.error) -> str:
     """OpenCV's message without its file, line and function ('... error: (-215:Assertion failed) X in function Y').
 
     That is the error's ``err`` attribute; an error without one (or with a blank one) gives its own first line.

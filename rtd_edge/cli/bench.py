@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import asdict
 from pathlib import Path
 
 from rtd_edge.cli import model_argument
@@ -26,6 +27,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_threads_argument(p)
     p.add_argument("--runs", type=int, default=30, help="timed runs per configuration")
     p.add_argument("--warmup", type=int, default=3, help="untimed runs per configuration before the timed ones")
+    p.add_argument("--align", action="store_true",
+                   help="detect with --align (registration in every end-to-end run), and time the registration "
+                        "alone beside them")
     p.add_argument("--json", type=Path, help="write the results as JSON")
     p.add_argument("--require-faster-than-eager", action="store_true",
                    help="exit 1 unless every configuration of the exported model (each backend and precision) "
@@ -34,6 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import cv2
     from tqdm import tqdm
 
     from rtd_edge import contract
@@ -47,6 +52,7 @@ def run(args: argparse.Namespace) -> int:
     from rtd_edge.output_files import check_outputs, write_text_atomic
     from rtd_edge.runtime.detector import check_threads
     from rtd_edge.runtime.images import load_image
+    from rtd_edge.runtime import align as registration
 
     check_threads(args.threads)
     if args.images and len(args.images) != 2:
@@ -58,6 +64,8 @@ def run(args: argparse.Namespace) -> int:
                   inputs=[*files_read_by(args.model), *(files_read_by(args.checkpoint) if args.checkpoint else []),
                           *args.images])
     goal, current = load_image(goal_path, "goal image"), load_image(current_path, "current image")
+    if args.align and args.threads:
+        cv2.setNumThreads(args.threads)   # registration's OpenCV calls on the threads the model gets
 
     def log(message: str) -> None:
         progress("bench", message)
@@ -67,17 +75,21 @@ def run(args: argparse.Namespace) -> int:
         for config in configs:
             detector = config.detector
             # Goal cached: the goal's features are made once, before timing, as a robot would.
-            goal_in = detector.encode_goal(goal) if config.goal_cached else goal
+            goal_in = detector.encode_goal(goal, align=args.align) if config.goal_cached else goal
             goal_x = goal_in if config.goal_cached else detector.prepare(goal)
             current_x = detector.prepare(current)
             calls += [lambda d=detector, g=goal_x, c=current_x: d.logits(g, c),
-                      lambda d=detector, g=goal_in: d.detect(g, current)]
+                      lambda d=detector, g=goal_in: d.detect(g, current, align=args.align)]
+        if args.align:   # the goal's keypoints made once, as goal caching keeps them
+            view = registration.goal_view(goal)
+            calls.append(lambda: registration.register(view, current))
         log(f"timing {len(configs)} configuration{'s' if len(configs) != 1 else ''}, "
             f"{args.warmup} + {args.runs} runs each, in turns: "
             + ", ".join(config.name for config in configs))
         # The bar goes to stderr and only on a terminal, never into a log or a pipe.
         with tqdm(total=len(calls) * (args.warmup + args.runs), desc="bench", unit="call", disable=None) as bar:
             stats = time_interleaved(calls, args.runs, args.warmup, after_call=bar.update)
+        align_stats = stats.pop() if args.align else None
         results = [Result(config.name, config.backend, config.precision, args.threads, end_to_end, inference,
                           config.input_size, config.goal_cached, config.default, config.model)
                    for config, inference, end_to_end in zip(configs, stats[0::2], stats[1::2])]
@@ -86,9 +98,15 @@ def run(args: argparse.Namespace) -> int:
     auto = {c.model: c.auto_reason for c in configs if c.auto_reason}   # what auto chose for each model, and why
     for model, reason in auto.items():
         print(f"{model}: {reason}")
+    if align_stats:
+        alignment = registration.register(view, current)
+        outcome = f"aligned, {alignment.inliers} inliers" if alignment.aligned else f"not aligned: {alignment.reason}"
+        print(f"registration alone (the goal's keypoints made once): p50 {align_stats.p50_ms:.1f} ms, "
+              f"p90 {align_stats.p90_ms:.1f} ms ({outcome}); included in every end-to-end figure above")
     if args.json:
         payload = {"machine": machine(), "pair": [str(goal_path), str(current_path)], "auto": auto,
-                   "paper_gpu_ms": PAPER_GPU_MS, "results": [r.to_dict() for r in results]}
+                   "paper_gpu_ms": PAPER_GPU_MS, "results": [r.to_dict() for r in results],
+                   "registration": asdict(align_stats) if align_stats else None}
         write_text_atomic(args.json, json.dumps(payload, indent=2) + "\n")
     if args.require_faster_than_eager:
         eager = {r.model: r.end_to_end.p50_ms for r in results if BACKENDS[r.backend].reads == CHECKPOINT}

@@ -30,6 +30,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--identical", action="store_true",
                    help="also run each sample's goal against itself and current against itself: every region "
                         "there is a false alarm")
+    p.add_argument("--align", action="store_true",
+                   help="register each current image to its goal before detecting (as infer --align)")
     add_arguments(p)
     p.set_defaults(func=run)
 
@@ -49,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
                   inputs=files_read_by(args.model), input_dirs=[args.data])
     detector = open_detector(args.model, args.threads, args.backend, args.precision)
     model_name = str(args.model) if args.model else "bundled default"
-    ev = evaluate(detector, args.data, args.split, args.threshold, min_area=args.min_area)
+    ev = evaluate(detector, args.data, args.split, args.threshold, min_area=args.min_area, align=args.align)
     if args.identical:
         ev.identical = evaluate_identical(detector, args.data / args.split, args.threshold, min_area=args.min_area)
     print(markdown(ev, model_name))
@@ -57,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     with OutputSet():   # the JSON and the report, both or neither
         if args.json:
             payload = {**ev.to_dict(), "model_path": model_name, "data": str(args.data), "threshold": args.threshold,
-                       "ran_on": detector.runs_on}
+                       "align": args.align, "ran_on": detector.runs_on}
             write_text_atomic(args.json, json.dumps(payload, indent=2) + "\n")
         if args.report:
             write_report(ev, detector, args.data, args.report, model_name, args.threshold)

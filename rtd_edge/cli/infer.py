@@ -69,6 +69,11 @@ def register(subparsers) -> None:
                         help="changed where the change probability exceeds T (default: the argmax of the logits)")
     parser.add_argument("--min-area", metavar="N", type=int, default=0,
                         help="drop regions of fewer than N pixels (of CUR) from the mask and the regions")
+    parser.add_argument("--align", action="store_true",
+                        help="register CUR to GOAL first (features and a homography) and detect on the aligned pair: "
+                             "for a robot back at a viewpoint with some pose error, not needed for a fixed camera. "
+                             "Pixels GOAL does not see are unknown, never marked changed; where registration fails "
+                             "the pair is detected as it is and the line says why")
     parser.add_argument("-q", "--quiet", action="store_true",
                         help="print nothing on success (warnings and errors still go to stderr)")
     add_arguments(parser)
@@ -130,7 +135,7 @@ def _run_pair(args: argparse.Namespace, outputs: Outputs) -> int:
     goal = _load_image(args.goal, "goal image")
     current = _load_image(args.current, "current image")
     detector = open_detector(args.model, args.threads, args.backend, args.precision)
-    result = detector.detect(goal, current, threshold=args.threshold, min_area=args.min_area)
+    result = detector.detect(goal, current, threshold=args.threshold, min_area=args.min_area, align=args.align)
     _save(outputs, current, result, goal=str(args.goal), current=str(args.current),
           model=detector.name, threshold=args.threshold, min_area=args.min_area)
     if not args.quiet:
@@ -186,7 +191,7 @@ def _run_one_goal(args: argparse.Namespace, outputs: Outputs) -> int:
     detector = open_detector(args.model, args.threads, args.backend, args.precision)
     if detector.caches_goals:   # then the goal lane runs here alone, not again for every pair
         start = time.perf_counter()
-        goal = detector.encode_goal(goal)
+        goal = detector.encode_goal(goal, align=args.align)
         once = f"the goal encoded once in {_ms_since(start):.0f} ms"
     times, failures = _detect_each(args, detector, outputs, current_dir, names, lambda name: (goal_path, goal))
     _print_totals(args, outputs, times, failures, once=once)
@@ -235,7 +240,8 @@ def _detect_each(args: argparse.Namespace, detector, outputs: Outputs, current_d
         try:
             goal_path, goal = goal_of(name)
             current = load_image(current_dir / name)
-            result = detector.detect(goal, current, threshold=args.threshold, min_area=args.min_area)
+            result = detector.detect(goal, current, threshold=args.threshold, min_area=args.min_area,
+                                     align=args.align)
             written = outputs.for_pair(Path(name).stem)
             _save(written, current, result, goal=str(goal_path), current=str(current_dir / name),
                   model=detector.name, threshold=args.threshold, min_area=args.min_area)
@@ -286,11 +292,21 @@ def _image_names(folder: Path) -> set[str]:
 def summary(result) -> str:
     t = result.timings
     count = len(result.regions)
+    stages = ", ".join(f"{stage} {ms:.0f}" for stage, ms in t.items())
     return (
         f"{count} region{'s' if count != 1 else ''}, {100 * result.changed_fraction:.1f}% changed, "
-        f"{sum(t.values()):.0f} ms (preprocess {t['preprocess']:.0f}, inference {t['inference']:.0f}, "
-        f"postprocess {t['postprocess']:.0f}) on {result.ran_on}"
+        f"{sum(t.values()):.0f} ms ({stages}) on {result.ran_on}{_alignment_note(result)}"
     )
+
+
+def _alignment_note(result) -> str:
+    """With --align: how the pair was registered, or why it was detected as it is."""
+    alignment = result.alignment
+    if alignment is None:
+        return ""
+    if not alignment.aligned:
+        return f"; not aligned ({alignment.reason}): detected as it is"
+    return f"; aligned ({alignment.inliers} inliers, {result.valid.mean():.0%} of CUR seen by GOAL)"
 
 
 def saved_to(outputs: Outputs) -> str:

@@ -23,6 +23,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--threshold", type=float, help="changed where the probability exceeds T (default: argmax)")
     p.add_argument("--min-area", type=int, default=0, help="drop regions of fewer pixels (of the current image)")
     p.add_argument("--overlay", action="store_true", help="also publish change_overlay")
+    p.add_argument("--align", action="store_true",
+                   help="register each current image to the goal before detecting (as infer --align); pixels the "
+                        "goal does not see are never marked changed")
     p.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=[],
                    help="the rest of the command line goes to ROS (remappings, parameters, log levels)")
     p.set_defaults(func=run)
@@ -44,6 +47,6 @@ def run(args: argparse.Namespace) -> int:
     settings = Settings(model=str(args.model or ""), backend=args.backend, precision=args.precision,
                         threads=args.threads or 0,
                         threshold=-1.0 if args.threshold is None else args.threshold, min_area=args.min_area,
-                        overlay=args.overlay)
+                        overlay=args.overlay, align=args.align)
     run_node(settings, args.ros_args, open_detector)
     return 0
