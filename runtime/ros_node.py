@@ -25,11 +25,12 @@ import contextlib
 import json
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 
 import cv2
 import numpy as np
 import rclpy
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -37,6 +38,7 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import String
 
 from rtd_edge.errors import InputError, RTDError, first_line
+from rtd_edge.runtime.detector import check_min_area, check_threads, check_threshold
 from rtd_edge.runtime.images import MAX_PIXELS, load_image
 from rtd_edge.runtime.outputs import render_overlay
 
@@ -107,6 +109,29 @@ class Settings:
     align: bool = False        # register each current image to the goal before detecting (infer --align)
 
 
+_KINDS = {str: "a string", int: "a whole number", float: "a number", bool: "true or false"}
+# What a parameter set while the node runs may change: it applies from the next current image. The others
+# choose the model and what runs it, opened once at start.
+LIVE = ("threshold", "min_area", "overlay")
+
+
+def setting(name: str, value, default):
+    """The ROS parameter ``name``'s ``value`` as the setting takes it (of ``default``'s type; a whole number for
+    a number), checked as the CLI checks the option: InputError naming the parameter otherwise."""
+    kind = type(default)
+    if kind is float and type(value) is int:
+        value = float(value)
+    if type(value) is not kind:
+        raise InputError(f"parameter {name} must be {_KINDS[kind]}, got {value!r}")
+    if name == "threshold":
+        check_threshold(None if value < 0 else value)   # below 0: argmax (NaN is not below 0: refused)
+    elif name == "min_area":
+        check_min_area(value)
+    elif name == "threads":
+        check_threads(value or None)
+    return value
+
+
 class LatestOnly:
     """A one-message slot per kind: a new message replaces the one still waiting (no unbounded queue)."""
 
@@ -141,8 +166,12 @@ class RTDNode(Node):
 
     def __init__(self, settings: Settings, open_detector):
         super().__init__(NODE_NAME)
-        self.settings = Settings(**{name: self.declare_parameter(name, value).value
-                                    for name, value in vars(settings).items()})
+        # Any type declared, so that the check below says what is wrong (an integer threshold is one);
+        # typed, ROS refused a mismatch with an exception naming no parameter.
+        any_type = ParameterDescriptor(dynamic_typing=True)
+        self.settings = Settings(**{field.name: setting(field.name, self.declare_parameter(
+            field.name, getattr(settings, field.name), any_type).value, getattr(settings, field.name))
+            for field in fields(Settings)})
         s = self.settings
         self.detector = open_detector(s.model or None, s.threads or None, s.backend, s.precision)
         self.goal = None              # the goal's features (or its image, for a model without goal caching)
@@ -153,9 +182,27 @@ class RTDNode(Node):
         self.mask_pub = self.create_publisher(Image, "change_mask", 10)
         self.regions_pub = self.create_publisher(String, "change_regions", 10)
         self.overlay_pub = self.create_publisher(Image, "change_overlay", 10) if s.overlay else None
+        self.add_on_set_parameters_callback(self._set_parameters)
         self._worker = threading.Thread(target=self._work, name="rtd_edge-detect", daemon=True)
         self._worker.start()
         self.get_logger().info(f"ready: {self.detector.name} on {self.detector.runs_on}")
+
+    def _set_parameters(self, parameters) -> SetParametersResult:
+        """Parameters set at run time: those in LIVE checked and applied together, any other setting refused
+        with the reason (ROS's own parameters, use_sim_time, are not ours to judge)."""
+        changes = {}
+        for name, value in ((p.name, p.value) for p in parameters if p.name in vars(self.settings)):
+            if name not in LIVE:
+                return SetParametersResult(successful=False, reason=f"{name} is read once, at start: restart "
+                                           f"the node to change it (at run time: {', '.join(LIVE)})")
+            try:
+                changes[name] = setting(name, value, getattr(self.settings, name))
+            except InputError as err:
+                return SetParametersResult(successful=False, reason=str(err))
+        if changes.get("overlay") and self.overlay_pub is None:
+            self.overlay_pub = self.create_publisher(Image, "change_overlay", 10)
+        self.settings = replace(self.settings, **changes)   # one assignment: the worker sees all or none
+        return SetParametersResult(successful=True)
 
     def stop(self) -> None:
         """End the worker thread (after its current message) and release the detector."""
@@ -201,7 +248,7 @@ class RTDNode(Node):
         self.mask_pub.publish(image_msg(result.mask.view(np.uint8) * np.uint8(255), "mono8", msg.header))
         report = {"model": self.detector.name, "threshold": threshold, "min_area": s.min_area, **result.to_dict()}
         self.regions_pub.publish(String(data=json.dumps(report)))
-        if self.overlay_pub is not None:
+        if s.overlay:
             self.overlay_pub.publish(image_msg(render_overlay(current, result), "bgr8", msg.header))
 
 

@@ -2,10 +2,12 @@
 network namespace and checks what it prints (JSON on the last line of stdout).
 
     python tests/ros_scenario.py GOAL CUR -- NODE_ARGS...
+    python tests/ros_scenario.py --start -- NODE_ARGS...
 
 It publishes the goal before the node starts (transient-local must deliver it), starts the node,
-sends bad messages between good current images, collects change_mask and change_regions, then stops
-the node with Ctrl-C's SIGINT.
+sends bad messages between good current images, collects change_mask and change_regions, sets
+parameters at run time and sends one more current image, then stops the node with Ctrl-C's SIGINT. With --start it only starts the node and stops it so once it is ready,
+or reports how it ended before.
 """
 
 import json
@@ -18,6 +20,8 @@ import cv2
 import numpy as np
 import rclpy
 from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.parameter_client import AsyncParameterClient
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
 
@@ -44,7 +48,22 @@ def wait_for(condition, seconds: float, what: str) -> None:
         time.sleep(0.02)
 
 
+def start(node_args: list[str]) -> None:
+    rtd = subprocess.Popen([sys.executable, "-m", "rtd_edge", "ros", *node_args], stderr=subprocess.PIPE,
+                           text=True)
+    log = []
+    for line in rtd.stderr:   # until it says it is ready, or ends
+        log.append(line)
+        if "ready:" in line:
+            rtd.send_signal(signal.SIGINT)
+            break
+    log.append(rtd.communicate(timeout=60)[1])
+    print(json.dumps({"log": "".join(log), "exit_code": rtd.returncode}))
+
+
 def main() -> None:
+    if sys.argv[1] == "--start":
+        return start(sys.argv[3:])
     goal_path, current_path, _, *node_args = sys.argv[1:]
     goal, current = cv2.imread(goal_path, cv2.IMREAD_COLOR), cv2.imread(current_path, cv2.IMREAD_COLOR)
     rclpy.init()
@@ -94,10 +113,19 @@ def run_scenario(rtd, node, masks, regions, overlays, goal_pub, current_pub, cur
     send(image_msg(np.ascontiguousarray(current.astype(np.uint16) * 257), "bgr16"), 3)
 
     wait_for(lambda: len(regions) >= 3 and len(overlays) >= 3, 60, "the regions and overlays of all three")
+    results = set_parameters(node, [("threshold", 0.999), ("min_area", 1_000_000), ("overlay", False),
+                                    ("model", "/etc/passwd"), ("threads", -1), ("threshold", 2.0)])
+    send(image_msg(current, "bgr8"), 4)
+    wait_for(lambda: len(regions) >= 4, 60, "the regions after the parameters were set")
+    time.sleep(0.5)   # an overlay, had one been sent, would have come with them
+    after = {"set": results, "regions": regions[3], "overlays": len(overlays) - 3,
+             "mask_changed": int(np.count_nonzero(np.frombuffer(bytes(masks[3].data), np.uint8)))}
+    masks, regions, overlays = masks[:3], regions[:3], overlays[:3]
     rtd.send_signal(signal.SIGINT)
     _, log = rtd.communicate(timeout=60)
     first = masks[0]
     print(json.dumps({
+        "after_set": after,
         "masks": [{"encoding": m.encoding, "shape": [m.height, m.width], "frame_id": m.header.frame_id,
                    "same_as_first": bytes(m.data) == bytes(first.data)} for m in masks],
         "first_mask": np.frombuffer(bytes(first.data), np.uint8).reshape(first.height, first.width).tolist(),
@@ -107,6 +135,19 @@ def run_scenario(rtd, node, masks, regions, overlays, goal_pub, current_pub, cur
         "log": log,
         "exit_code": rtd.returncode,
     }))
+
+
+def set_parameters(node, values: list[tuple[str, object]]) -> list[list]:
+    """[successful, reason] of setting each (name, value) on the rtd_edge node, one at a time."""
+    client = AsyncParameterClient(node, "rtd_edge")
+    wait_for(lambda: client.services_are_ready(), 60, "the node's parameter services")
+    results = []
+    for name, value in values:
+        future = client.set_parameters([Parameter(name, value=value)])
+        wait_for(future.done, 60, f"setting {name}")
+        result = future.result().results[0]
+        results.append([result.successful, result.reason])
+    return results
 
 
 if __name__ == "__main__":

@@ -106,6 +106,43 @@ def test_ctrl_c_stops_the_node_cleanly(scenario):
     assert "Traceback" not in report["log"] and report["log"].strip().endswith("rtd-edge ros: interrupted")
 
 
+def test_parameters_set_at_run_time_apply_or_are_refused_with_the_reason(scenario):
+    after = scenario[0]["after_set"]
+    assert [ok for ok, _ in after["set"]] == [True, True, True, False, False, False], after["set"]
+    assert [reason.split(" is read once")[0] for _, reason in after["set"][3:5]] == ["model", "threads"]
+    assert "threshold must be a number between 0 and 1" in after["set"][5][1]
+    regions = after["regions"]   # the next answer, at threshold 0.999 without regions under a million pixels
+    assert (regions["threshold"], regions["min_area"], regions["regions"]) == (0.999, 1_000_000, [])
+    assert after["overlays"] == 0 and after["mask_changed"] == 0
+
+
+def start_node(*parameters: str) -> dict:
+    """How `rtd-edge ros` with ``parameters`` (-p NAME:=VALUE) ends: stopped by Ctrl-C once ready, or before."""
+    args = ["--model", "small", "--backend", "onnxruntime", "--ros-args", *(f for p in parameters for f in ("-p", p))]
+    result = in_loopback_namespace(sys.executable, str(SCENARIO), "--start", "--", *args)
+    assert result.returncode == 0, result.stderr + result.stdout
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.parametrize("parameter, line", [
+    ("threshold:=2.0", "threshold must be a number between 0 and 1 (None: argmax), got 2.0"),
+    ("min_area:=-5", "min_area must be a whole number of pixels, 0 or more, got -5"),
+    ("threads:=-1", "threads must be a positive integer up to"),
+    ("threshold:=abc", "parameter threshold must be a number, got 'abc'"),
+    ("min_area:=2.5", "parameter min_area must be a whole number, got 2.5"),
+    ("overlay:=3", "parameter overlay must be true or false, got 3"),
+])
+def test_a_parameter_the_cli_would_refuse_stops_the_node_at_start_in_one_line(parameter, line):
+    report = start_node(parameter)
+    assert report["exit_code"] == 2 and "ready:" not in report["log"], report["log"]
+    assert report["log"].count("\n") == 1 and report["log"].startswith(f"rtd-edge ros: error: {line}"), report["log"]
+
+
+def test_an_integer_threshold_is_a_threshold():
+    report = start_node("threshold:=1", "min_area:=20")
+    assert report["exit_code"] == 130 and "ready:" in report["log"], report["log"]
+
+
 # --- the node's parts, without a graph ----------------------------------------------------------
 
 @pytest.fixture(scope="module")
