@@ -105,7 +105,16 @@ def read_cached(file: Path, allowed: list[tuple[str, str]]) -> AutoChoice | None
                             cache_file=str(file))
     except (OSError, ValueError, KeyError, TypeError):
         return None
-    return choice if (choice.backend, choice.precision) in allowed and record.get("format") == FORMAT else None
+    whole = record.get("format") == FORMAT and _are_timings(choice.timings_ms)
+    return choice if whole and (choice.backend, choice.precision) in allowed else None
+
+
+def _are_timings(timings) -> bool:
+    """Whether ``timings`` is what ``measure`` records: "backend precision" -> [pair ms, cached ms]."""
+    def milliseconds(value) -> bool:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    return isinstance(timings, dict) and all(isinstance(pair, list) and len(pair) == 2 and all(map(milliseconds, pair))
+                                             for pair in timings.values())
 
 
 def write_cached(file: Path, choice: AutoChoice) -> None:

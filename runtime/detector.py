@@ -99,7 +99,7 @@ def open_goal_cache(path: Path, metadata: dict, output: str, read: Callable, com
         return None
     try:
         features = contract.goal_features(json.loads(metadata.get(contract.PREFIX + "config") or "{}"))
-    except (ValueError, AttributeError):   # not JSON, or JSON but not an object
+    except (ValueError, AttributeError, RecursionError):   # not JSON (or nested past the stack), or not an object
         raise InputError(f"{path}: its metadata's config is not a JSON object; re-export it") from None
     runs, digests = [], []
     for sibling, outputs in ((goal_path, list(features)), (detect_path, [output])):

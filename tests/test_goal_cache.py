@@ -91,3 +91,14 @@ def test_a_detail_network_caches_its_detail_map_too(scene, backend):
     assert len(features.maps) == 5 and features.maps[4].shape[-2:] == (64, 64)   # 256 x 256 at stride 4
     direct, cached = detector.detect(goal, current), detector.detect(features, current)
     assert np.abs(direct.probability - cached.probability).max() < 1e-4
+
+
+@pytest.mark.parametrize("backend", ["onnxruntime", "openvino"])
+def test_a_config_nested_past_the_stack_beside_goal_caching_graphs_is_one_line(tmp_path, backend):
+    from helpers import build_goal_cache, build_model, contract_metadata
+
+    deep = "[" * 100_000 + "]" * 100_000   # JSON that Python's parser cannot descend
+    model = build_model(tmp_path / "m.onnx", metadata=contract_metadata(overrides={"config": deep}))
+    build_goal_cache(model)
+    with pytest.raises(InputError, match="its metadata's config is not a JSON object"):
+        open_detector(model, backend=backend, precision="float32")

@@ -230,3 +230,14 @@ def test_auto_skips_what_cannot_run_the_graph(monkeypatch, make_model, tmp_path,
     assert rtd_edge.cli.main(["info", str(alone)]) == 0
     with pytest.raises(InputError, match="cannot run an int8 graph"):   # asked for, it is refused
         backends.open_detector(alone, 1, "openvino", "bfloat16")
+
+
+@pytest.mark.parametrize("timings", ["abc", {"onnxruntime float32": "abc"}, {"onnxruntime float32": [1.0]},
+                                     {"onnxruntime float32": [True, None]}, ["abc"]])
+def test_a_cache_whose_timings_are_not_timings_is_measured_again(measured, tiny_model, capsys, timings):
+    choice = auto.auto_choice(tiny_model, 1)
+    record = json.loads(Path(choice.cache_file).read_text())
+    Path(choice.cache_file).write_text(json.dumps({**record, "timings_ms": timings}))
+    again = auto.auto_choice(tiny_model, 1)
+    assert again.how == "measured" and "auto runs" in again.reason()
+    assert rtd_edge.cli.main(["bench", "--model", str(tiny_model), "--threads", "1", "--runs", "1", "--warmup", "0"]) == 0
