@@ -172,6 +172,9 @@ def evaluate(detector, data: Path, split: str = "test", threshold: float | None 
     else:
         pixel_threshold, source = DEFAULT_PIXEL_THRESHOLD, "default"
     model_metrics, diff_metrics, records = Metrics(), Metrics(), []
+    # mIoU over the pairs where something moved: a no-change pair scores IoU 0 whatever is predicted
+    # (the paper's rule), so the robot profile's 10 % of them are judged by the false alarms instead.
+    changed_metrics = Metrics()
     model_alarms, diff_alarms = FalseAlarms(min_area), FalseAlarms(min_area)
     for name in tqdm(names, desc=f"evaluating {split}", disable=bar_disabled(progress)):
         goal, current, mask = load_sample(split_dir, name)
@@ -179,6 +182,8 @@ def evaluate(detector, data: Path, split: str = "test", threshold: float | None 
         diff_pred = pixel_difference(goal, current) > pixel_threshold
         model_metrics.update(pred[None], mask[None])
         diff_metrics.update(diff_pred[None], mask[None])
+        if mask.any():
+            changed_metrics.update(pred[None], mask[None])
         model_alarms.update(pred, mask)
         diff_alarms.update(diff_pred, mask)
         iou = 100.0 * float(sample_iou(pred[None], mask[None])[0])
@@ -188,19 +193,21 @@ def evaluate(detector, data: Path, split: str = "test", threshold: float | None 
         records.append(SampleRecord(name, iou, causes, no_change))
     diff = {**summarise(diff_metrics), "threshold": pixel_threshold, "threshold_from": source}
     alarms = {"model": model_alarms.result(), "pixel_difference": diff_alarms.result()}
-    return Evaluation(split, summarise(model_metrics), diff, records, alarms)
+    model = {**summarise(model_metrics), "changed_pairs": summarise(changed_metrics) if changed_metrics.count else None}
+    return Evaluation(split, model, diff, records, alarms)
 
 
 def evaluate_identical(detector, split_dir: Path, threshold: float | None = None, progress: bool = True,
-                       min_area: int = DEFAULT_MIN_AREA) -> dict:
-    """``IdenticalPairs.result()`` over each sample's goal against itself and current against itself."""
+                       min_area: int = DEFAULT_MIN_AREA, align: bool = False) -> dict:
+    """``IdenticalPairs.result()`` over each sample's goal against itself and current against itself
+    (``align`` as ``evaluate``'s)."""
     from tqdm import tqdm
 
     pairs = IdenticalPairs(min_area)
     for name in tqdm(sample_names(split_dir), desc="identical pairs", disable=bar_disabled(progress)):
         goal, current, _ = load_sample(split_dir, name)
         for role, image in (("goal", goal), ("current", current)):
-            pairs.update(detector.detect(image, image, threshold).mask, f"{name} {role}")
+            pairs.update(detector.detect(image, image, threshold, align=align).mask, f"{name} {role}")
     return pairs.result()
 
 
@@ -212,6 +219,10 @@ def markdown(ev: Evaluation, model_name: str) -> str:
              "|---|---:|---:|---:|---:|---:|"]
     lines += [f"| {label} | {m['miou']:.1f} | {m['f1']:.1f} | {m['precision']:.1f} | {m['recall']:.1f} | "
               f"{m['change_f1']:.1f} |" for label, m in rows]
+    changed = ev.model["changed_pairs"]
+    if changed is not None and any(r.no_change for r in ev.records):
+        lines += ["", f"On the pairs where something moved alone (no-change pairs score IoU 0 whatever is "
+                      f"predicted): mIoU {changed['miou']:.1f}, F1 {changed['f1']:.1f}."]
     errors = ev.errors()
     lines += ["", f"## Error analysis: {errors['failed_samples']} samples with IoU below {IOU_FAILURE:.0f} %", "",
               "| cause | samples |", "|---|---:|"]

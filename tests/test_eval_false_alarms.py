@@ -129,3 +129,13 @@ def test_eval_refuses_a_negative_min_area(toy_dataset, tiny_model, capsys):
     assert rtd_edge.cli.main(["eval", "--model", str(tiny_model), "--data", str(toy_dataset),
                               "--min-area", "-1"]) == 2
     assert "min_area" in capsys.readouterr().err
+
+
+def test_miou_over_changed_pairs_leaves_the_no_change_pairs_out(hand_made):
+    data, detector = hand_made
+    ev = evaluate(detector, data, "test", progress=False)
+    # d: the 30x30 target found at a 2 px offset (28x28 overlap) beside 225 + 144 + 25 px off it; e: exact
+    iou_d = 28 * 28 / (30 * 30 + 30 * 30 - 28 * 28 + 225 + 144 + 25)
+    assert ev.model["changed_pairs"]["miou"] == pytest.approx(100 * (iou_d + 1.0) / 2, abs=1e-3)
+    assert ev.model["miou"] == pytest.approx(100 * (iou_d + 1.0) / 5, abs=1e-3)   # the paper's rule: 0 for a, b, c
+    assert "pairs where something moved alone" in markdown(ev, "stub")

@@ -53,7 +53,8 @@ def run(args: argparse.Namespace) -> int:
     model_name = str(args.model) if args.model else "bundled default"
     ev = evaluate(detector, args.data, args.split, args.threshold, min_area=args.min_area, align=args.align)
     if args.identical:
-        ev.identical = evaluate_identical(detector, args.data / args.split, args.threshold, min_area=args.min_area)
+        ev.identical = evaluate_identical(detector, args.data / args.split, args.threshold, min_area=args.min_area,
+                                          align=args.align)
     print(markdown(ev, model_name))
     print(f"ran on {detector.runs_on}")
     with OutputSet():   # the JSON and the report, both or neither
