@@ -107,3 +107,21 @@ def test_no_run_sends_openvino_telemetry(tiny_model, tmp_path):
                               timeout=300)
         assert done.returncode == 0, done.stderr
     assert not (home / "intel").exists(), sorted(p.name for p in (home / "intel").iterdir())
+
+
+def test_an_openvino_refusal_keeps_the_lines_that_say_why(tmp_path, capsys):
+    import onnx
+    from onnx import TensorProto, helper
+
+    from rtd_edge.model_digest import write_sealed
+
+    image = [helper.make_tensor_value_info(n, TensorProto.FLOAT, [1, 3, 8, 8]) for n in ("goal", "current")]
+    graph = helper.make_graph([helper.make_node("FooBar", ["goal", "current"], ["logits"], domain="custom.x")], "g",
+                              image, [helper.make_tensor_value_info("logits", TensorProto.FLOAT, [1, 2, 8, 8])])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17), helper.make_opsetid("custom.x", 1)])
+    write_sealed(model, tmp_path / "m.onnx")
+    with pytest.raises(InputError) as refused:
+        open_detector(tmp_path / "m.onnx", 1, "openvino", "float32")
+    message = str(refused.value)
+    assert "\n" not in message and "No conversion rule found for operations: custom.x.FooBar" in message, message
+    assert "failed at src/" not in message and "Exception from" not in message

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import re
+import textwrap
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -55,10 +57,16 @@ def native_precisions() -> tuple[str, ...]:
     return ("bfloat16", "float32") if "BF16" in capabilities else ("float32",)
 
 
+# The lines of an OpenVINO message that say only where it was raised, one per layer it passed through.
+_LOCATION = re.compile(r"(Exception from |Check '.*' failed at )\S+:\d+:?")
+REASON_CHARS = 300   # a one-line error, not the frontend's whole report
+
+
 def _openvino_reason(err: Exception) -> str:
-    """The line of an OpenVINO error that says what went wrong: its messages open with one
-    "Exception from src/...cpp:N:" line per layer it passed through."""
-    return first_line(err, skip=("Exception from ",))
+    """What an OpenVINO error says went wrong, as one line: its lines after those that say where (the
+    reason often comes two or three lines down: "FrontEnd API failed with ...:", then why)."""
+    said = [line.strip() for line in str(err).splitlines() if line.strip() and not _LOCATION.fullmatch(line.strip())]
+    return textwrap.shorten(" ".join(said), REASON_CHARS, placeholder=" ...") if said else first_line(err)
 
 
 @dataclass
