@@ -91,9 +91,9 @@ def _register(goal: GoalView, current: np.ndarray) -> Alignment:
     target = goal.points[[m.trainIdx for m in good]]
     fit, inliers = _fit(source, target, FIT_PX)
     if fit is None:
-        return _failed(f"too few inliers ({inliers} of {len(good)} matches; {MIN_INLIERS} needed)")
+        return _failed(f"too few inliers ({np.count_nonzero(inliers)} of {len(good)} matches; {MIN_INLIERS} needed)")
     refined, tracked_inliers = _refine(grey, goal.grey, source[inliers], fit)
-    if refined is not None:
+    if refined is not None:   # else the tracks were lost (a blurred current): the fit to the matches stands
         fit, inliers = refined, tracked_inliers
     homography = _to_image_pixels(fit, current.shape[:2], grey.shape, goal.shape, goal.grey.shape)
     problem = implausibility(homography, current.shape[:2], goal.shape)
@@ -195,18 +195,20 @@ def _features(grey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _fit(source: np.ndarray, target: np.ndarray, threshold: float) -> tuple[np.ndarray | None, np.ndarray]:
-    """MAGSAC++'s homography from ``source`` to ``target`` points and its inliers (bool), or (None, inlier count)."""
+    """MAGSAC++'s homography from ``source`` to ``target`` points (None: none with MIN_INLIERS), and its inliers
+    (bool, one per point)."""
     homography, inliers = cv2.findHomography(source, target, cv2.USAC_MAGSAC, threshold,
                                              maxIters=2000, confidence=0.999)
-    count = 0 if inliers is None else int(inliers.sum())
-    if homography is None or count < MIN_INLIERS:
-        return None, count
-    return homography, inliers.ravel().astype(bool)
+    inliers = np.zeros(len(source), bool) if inliers is None else inliers.ravel().astype(bool)
+    if homography is None or np.count_nonzero(inliers) < MIN_INLIERS:
+        return None, inliers
+    return homography, inliers
 
 
 def _refine(current: np.ndarray, goal: np.ndarray, points: np.ndarray,
             homography: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
-    """The homography fitted again to ``points`` tracked into the goal from where ``homography`` puts them."""
+    """The homography fitted again to ``points`` tracked into the goal from where ``homography`` puts them,
+    and its inliers among the points tracked (None, ...: too few tracked)."""
     start = points.reshape(-1, 1, 2)
     guess = cv2.perspectiveTransform(start.astype(np.float64), homography).astype(np.float32)
     current, goal = _same_size(current, goal)

@@ -134,6 +134,13 @@ def test_a_flat_grey_image_falls_back_to_the_unaligned_pair_and_says_so(tiny_mod
     assert result.to_dict()["alignment"]["reason"] == result.alignment.reason
 
 
+@pytest.mark.parametrize("shape", [(1, 1), (1, 5000), (5000, 1)])   # (1, 5000): ORB itself refuses it
+def test_images_too_small_or_thin_to_register_fall_back(tiny_model, shape):
+    image = np.random.default_rng(0).integers(0, 256, (*shape, 3), dtype=np.uint8)
+    result = open_detector(tiny_model, backend="onnxruntime").detect(image, image, align=True)
+    assert not result.alignment.aligned and result.alignment.reason and result.mask.shape == shape
+
+
 def test_unrelated_images_are_not_aligned():
     goal = world(256, 256, seed=1)
     noise = np.random.default_rng(2).integers(0, 256, (256, 256, 3), dtype=np.uint8)
