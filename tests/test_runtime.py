@@ -435,7 +435,10 @@ ALLOWED_IMPORTS = {"cv2", "numpy", "onnxruntime", "rtd_edge.errors", "rtd_edge.c
                    "rtd_edge.input_files", "rtd_edge.model_files", "rtd_edge.model_digest", "rtd_edge.runtime",
                    "rtd_edge.onnx_protobuf", "rtd_edge.shared_weights",
                    "__future__"}
-EXTRA_IMPORTS = {"backends/openvino.py": {"openvino"}, "ros_node.py": {"rclpy", "sensor_msgs", "std_msgs"}}
+# The ROS node is the [ros] extra: rclpy, its message packages, and rcl_interfaces (its parameter types,
+# installed with rclpy and declared in the extra since the node imports it).
+EXTRA_IMPORTS = {"backends/openvino.py": {"openvino"},
+                 "ros_node.py": {"rclpy", "rcl_interfaces", "sensor_msgs", "std_msgs"}}
 STDLIB = set(sys.stdlib_module_names)
 
 
