@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from rtd_edge.errors import InputError
-from rtd_edge.model_files import CHECKPOINT, ONNX, bundled_models, require_model
+from rtd_edge.model_files import CHECKPOINT, ONNX, bundled_models, bundled_name, require_model
 from rtd_edge.runtime import backends
 
 
@@ -63,15 +63,17 @@ def model_configurations(path: Path, threads: int | None, prefix: str = "", log=
                 log(f"no {backend.name} {precision} row: {err}")
                 continue
             configs += with_goal_cached(prefix, detector, precision)
+            log(f"opened {prefix}{detector.runs_on}")
     return configs
 
 
 def mark_auto(configs: list[Configuration], path: Path, threads: int | None) -> None:
-    """Mark the configurations ``--backend auto --precision auto`` runs ``path`` on here, saying why."""
+    """Mark the configurations ``--backend auto --precision auto`` runs ``path`` on here; its pair row says why,
+    in the precision that row computes in (an int8 graph's, not the float32 asked of the backend)."""
     choice = backends.auto_choice(path, threads)
     for config in configs:
         config.default = config.backend == choice.backend and config.requested == choice.precision
-        config.auto_reason = choice.reason() if config.default else ""
+        config.auto_reason = choice.reason(config.detector.runs_on) if config.default and not config.goal_cached else ""
 
 
 def named(model: str, configs: list[Configuration]) -> list[Configuration]:
@@ -86,36 +88,44 @@ def torch_configuration(checkpoint: Path, threads: int | None, prefix: str = "")
 
 
 @contextlib.contextmanager
-def configurations(model: Path | None, checkpoint: Path | None, threads: int | None, log=print):
-    """The configurations for ``--model`` / ``--checkpoint`` (temporary exports live as long as the block).
+def configurations(model: Path | None, checkpoint: Path | None, threads: int | None, eager: bool = False, log=print):
+    """The configurations for ``--model`` / ``--checkpoint`` (temporary exports live as long as the block), each
+    row named by its model (a bundled one by its name, whether it is the only one or one of all), backend and
+    precision; ``eager``: with the PyTorch eager row of each model (its checkpoint: ``checkpoint``, a bundled
+    model's weight map, or the checkpoint ``model`` is).
 
-    ``log`` gets a line before each long step (an export on the fly takes about a minute).
+    ``log`` gets a line before each long step (an export on the fly takes about a minute) and one per
+    configuration opened.
     """
     with tempfile.TemporaryDirectory(prefix="rtd-bench-") as scratch:
-        if model is None:   # every bundled model, each backend's graphs timed as shipped
-            configs = []
-            for name, path in bundled_models().items():
-                found = model_configurations(path, threads, f"{name} ", log)
-                mark_auto(found, path, threads)
-                weights = checkpoint or bundled_weights(path)
-                if weights is not None and backends.installed("torch"):
-                    found.append(torch_configuration(weights, threads, f"{name} "))
-                configs += named(name, found)
-            yield configs
+        if model is None or bundled_name(model):   # bundled models, each backend's graphs timed as shipped
+            chosen = bundled_models() if model is None else {bundled_name(model): model}
+            yield [config for name, path in chosen.items()
+                   for config in model_rows(name, path, checkpoint or bundled_weights(path), threads, eager, log)]
             return
         if require_model(model) == CHECKPOINT:
             if not backends.installed("torch"):
                 raise InputError(f"{model}: benchmarking a checkpoint needs the [export] extra (torch, onnx)")
-            checkpoint = model
-            onnx_path = export_float(checkpoint, Path(scratch), log)
-            configs = model_configurations(onnx_path, threads, log=log)
-        else:
-            onnx_path = model
-            configs = model_configurations(model, threads, f"{model.name} ", log)
-        mark_auto(configs, onnx_path, threads)
-        if checkpoint is not None and backends.installed("torch"):
-            configs.append(torch_configuration(checkpoint, threads))
-        yield named(model.name, configs)
+            yield model_rows(model.name, export_float(model, Path(scratch), log), checkpoint or model, threads, eager,
+                             log)
+            return
+        yield model_rows(model.name, model, checkpoint, threads, eager, log)
+
+
+def model_rows(name: str, onnx_path: Path, checkpoint: Path | None, threads: int | None, eager: bool,
+               log=print) -> list[Configuration]:
+    """The ONNX model's configurations, named ``name ...``, auto's marked; with ``eager`` its checkpoint's eager row."""
+    configs = model_configurations(onnx_path, threads, f"{name} ", log)
+    mark_auto(configs, onnx_path, threads)
+    if eager:
+        if checkpoint is None:
+            raise InputError(f"{name}: --eager needs a PyTorch eager row: give the model's checkpoint (--checkpoint "
+                             f"CKPT)")
+        if not backends.installed("torch"):
+            raise InputError(f"{name}: --eager needs a PyTorch eager row, which needs torch (the [train] extra)")
+        configs.append(torch_configuration(checkpoint, threads, f"{name} "))
+        log(f"opened {name} pytorch eager")
+    return named(name, configs)
 
 
 def export_float(checkpoint: Path, scratch: Path, log=print) -> Path:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import platform
+import textwrap
 from dataclasses import asdict, dataclass
 
 from rtd_edge.runtime.cpu import cpu_features, cpu_model, physical_cores
@@ -55,27 +56,44 @@ def machine() -> dict:
 
 
 def table(results: list[Result]) -> str:
-    """One row per configuration, columns sized from their contents. /eager: over the same model's PyTorch
-    eager end-to-end p50; x paper: how many times faster than the paper model's auto pair row."""
+    """One row per configuration (its name says model, backend and precision), columns sized from their contents
+    (within 110 characters for the bundled models' names), then what the columns mean, the threads, and where
+    a model's pair and goal-cached rows on one backend compute in different precisions, why.
+
+    Speed-ups are end-to-end p50s: the paper model's auto pair row (vs paper), the same model's PyTorch eager
+    (vs eager) and the paper's RTX 3090 figure (vs GPU) over this row's."""
     eager = {r.model: r.end_to_end.p50_ms for r in results if r.backend == "torch"}
     paper = next((r.end_to_end.p50_ms for r in results if r.model == "paper" and r.default and not r.goal_cached), None)
-    cores = physical_cores()
-    head = ("configuration", "backend", "prec", "thr", "e2e p50", "p90", "p99", "mean", "pairs/s", "infer p50",
-            "/18ms", "/eager", "x paper")
+    head = ("configuration", "e2e p50", "p90", "infer p50", "speed-up vs paper", "vs eager", "vs GPU")
     rows = []
     for r in results:
         e = r.end_to_end
-        rows.append((f"{r.name} *" if r.default else r.name, r.backend, r.precision, str(r.threads or cores or "-"),
-                     f"{e.p50_ms:.1f}", f"{e.p90_ms:.1f}", f"{e.p99_ms:.1f}", f"{e.mean_ms:.1f}", f"{e.pairs_per_s:.1f}",
-                     f"{r.inference.p50_ms:.1f}", f"{e.p50_ms / PAPER_GPU_MS:.2f}",
-                     f"{e.p50_ms / eager[r.model]:.2f}" if r.model in eager else "-",
-                     f"{paper / e.p50_ms:.1f}" if paper else "-"))
+        rows.append((f"{r.name} *" if r.default else r.name, f"{e.p50_ms:.1f}", f"{e.p90_ms:.1f}",
+                     f"{r.inference.p50_ms:.1f}", f"{paper / e.p50_ms:.2f}" if paper else "-",
+                     f"{eager[r.model] / e.p50_ms:.2f}" if r.model in eager else "-", f"{PAPER_GPU_MS / e.p50_ms:.2f}"))
     widths = [max(len(row[i]) for row in [head, *rows]) for i in range(len(head))]
-    line = lambda cells: "  ".join(c.ljust(w) if i < 3 else c.rjust(w)  # noqa: E731
+    line = lambda cells: "  ".join(c.ljust(w) if i == 0 else c.rjust(w)  # noqa: E731
                                    for i, (c, w) in enumerate(zip(cells, widths)))
+    threads = {r.threads for r in results}
+    cores = physical_cores()
+    counts = sorted(t for t in threads if t)
+    said = (f"{', '.join(map(str, counts))} thread{'s' if counts != [1] else ''}" if counts else
+            f"one thread per physical core ({cores or '?'})")
+    notes = [f"times in ms on {said}: end to end (read, preprocess, infer, decide, regions) and inference alone "
+             f"(infer p50)",
+             "speed-up: times faster end to end than the paper model's * pair row (vs paper), than the same model's "
+             f"PyTorch eager in this run (vs eager), than the paper's RTX 3090 ({PAPER_GPU_MS:g} ms; vs GPU)"]
+    if any(r.default for r in results):
+        notes.append("*: what --backend auto runs on this machine")
+    for model, backend, pair, cached in _precision_pairs(results):
+        notes.append(f"{model} {backend}: its pair graph computes in {pair}, its goal-caching graphs in {cached} "
+                     f"(a bundle ships the pair graph quantized for ONNX Runtime, the goal-caching graphs float)")
     lines = [line(head), "-" * len(line(head)), *(line(row) for row in rows)]
-    lines.append("times in ms; thr: threads; /18ms: end-to-end p50 over the paper's RTX 3090 figure; /eager: over "
-                 "the same model's PyTorch eager end-to-end p50 in this run; x paper: the paper model's auto pair row "
-                 "over this row" + ("; *: what --backend auto runs on this machine" if any(r.default for r in results)
-                                    else ""))
-    return "\n".join(lines)
+    return "\n".join(lines + [wrapped for note in notes for wrapped in textwrap.wrap(note, 110)])
+
+
+def _precision_pairs(results: list[Result]) -> list[tuple[str, str, str, str]]:
+    """(model, backend, pair precision, goal-cached precision) where the two differ."""
+    pairs = {(r.model, r.backend): r.precision for r in results if not r.goal_cached}
+    return [(r.model, r.backend, pairs[r.model, r.backend], r.precision) for r in results
+            if r.goal_cached and pairs.get((r.model, r.backend), r.precision) != r.precision]

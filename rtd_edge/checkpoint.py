@@ -28,8 +28,7 @@ import torch
 from rtd_edge.config import RTDConfig
 from rtd_edge.errors import InputError, first_line
 from rtd_edge.output_files import atomic_path
-from rtd_edge.input_files import regular_file
-from rtd_edge.model_files import CHECKPOINT, is_weight_map, refuse_other_kind
+from rtd_edge.model_files import CHECKPOINT, check_model_file, is_weight_map, refuse_other_kind
 from rtd_edge.network import Network, build_network
 
 FORMAT = "rtd-edge-checkpoint/1"
@@ -146,7 +145,7 @@ def convert_authors_state_dict(state: dict[str, torch.Tensor], source: str) -> t
 
 def read_checkpoint(path: str | os.PathLike) -> Any:
     """torch.load with weights_only=True, with one-line errors for every way a file can be bad."""
-    path = regular_file(path, "checkpoint file")
+    path = check_model_file(path, "checkpoint file")
     if path.stat().st_size == 0:
         raise InputError(f"{path}: empty file, not a checkpoint")
     refuse_other_kind(path, CHECKPOINT)

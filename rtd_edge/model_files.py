@@ -15,7 +15,7 @@ from importlib import resources
 from pathlib import Path
 
 from rtd_edge.errors import InputError
-from rtd_edge.input_files import open_regular_file, regular_file
+from rtd_edge.input_files import NotARegularFile, open_regular_file, regular_file
 from rtd_edge.onnx_protobuf import is_onnx
 
 ONNX = "an ONNX model"
@@ -98,6 +98,13 @@ def bundled_name(path: Path) -> str | None:
     return None
 
 
+def model_label(model: str | os.PathLike | None) -> str:
+    """What a report calls the model: a bundled model's name (None: the default's), else the file's name."""
+    if model is None:
+        return DEFAULT_MODEL_NAME
+    return bundled_name(Path(model)) or Path(model).name
+
+
 def files_read_by(model: Path | None) -> list[Path]:
     """The files opening ``model`` reads (None: the bundled one), to keep outputs off them: the
     model, and a bundle's every file, whichever of them is named: its pair graph, its goal-caching
@@ -146,8 +153,17 @@ def refuse_other_kind(path: str | os.PathLike, wanted: str, hint: str = "") -> N
         raise InputError(f"{path}: is {kind}, not {wanted}{hint}")
 
 
-def check_model_file(path: str | os.PathLike) -> Path:
-    return regular_file(path, "model file")
+def check_model_file(path: str | os.PathLike, what: str = "model file") -> Path:
+    """``path`` if it is a regular file; where there is none and it reads like a name (no folder, no suffix), the
+    line names the bundled models, the likely meaning of ``--model big``."""
+    try:
+        return regular_file(path, what)
+    except NotARegularFile as err:
+        name = Path(path)
+        if name.exists() or len(name.parts) != 1 or name.suffix:
+            raise
+        bundled = ", ".join(BUNDLED_MODELS)
+        raise NotARegularFile(name, f"{err.problem}, nor a bundled model (by name: {bundled})") from None
 
 
 def require_model(path: str | os.PathLike) -> str:

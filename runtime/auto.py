@@ -4,7 +4,16 @@ The first time a model file is opened with ``--backend auto`` on a CPU, each can
 installed ONNX backend, in each precision it computes natively here, that can run the model: not
 OpenVINO's bfloat16 for an int8 graph alone) is opened and timed on a synthetic pair at the model's
 input size: its pair and its goal-cached path, a few runs each in turns, medians compared by their
-sum. The choice is cached in ``$RTD_EDGE_CACHE`` (default ``$XDG_CACHE_HOME/rtd-edge``, else
+sum. The first measurement is announced on stderr, with how long it takes.
+
+A busy machine (a robot's first start, while it boots) can invert the order: backends suffer unequally
+from other processes' load. So the measurement also reads how much of the CPUs other processes took
+while it ran (/proc/stat against this process's own CPU time) and how uneven its runs were. A busy or
+uneven measurement makes a provisional choice: the fixed rule's (below) unless the fastest beat it by a
+clear margin, measured again at the next start, up to MEASUREMENTS times, the quietest measurement kept;
+the first quiet one makes the choice for good. ``rtd-edge bench --auto`` measures again on demand.
+
+The choice is cached in ``$RTD_EDGE_CACHE`` (default ``$XDG_CACHE_HOME/rtd-edge``, else
 ``~/.cache/rtd-edge``) as one JSON file per
 (CPU, its speed features and cores, threads, model content, installed backend versions), written
 atomically, so two processes starting at once both end with a whole file; a file that does not
@@ -20,17 +29,45 @@ import json
 import os
 import sys
 import tempfile
+import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
-FORMAT = "rtd-edge-auto/1"
+FORMAT = "rtd-edge-auto/2"   # 2: provisional choices; a cache of 1 may hold a busy start's choice, so is measured again
 # Enough runs, in blocks that each start with an untimed call, that the first call of a block does not pay
 # for the previous backend's threads and caches (benchmarks/results.md: what fewer runs chose).
 RUNS = 15         # timed runs per candidate and path, after WARMUP
 WARMUP = 3
 ROUNDS = 3        # the runs in blocks taken in turn (runtime/timing.py), as rtd-edge bench does
+# A measurement is busy where other processes took more than BUSY_SHARE of the CPUs while it ran, uneven where
+# any candidate's p90 exceeded its p50 UNEVEN_SPREAD times (bursts of load); either makes its choice provisional.
+BUSY_SHARE = 0.25
+UNEVEN_SPREAD = 1.5
+CLEAR_MARGIN = 1.5   # a provisional choice departs from the fixed rule for a candidate this many times faster
+MEASUREMENTS = 3     # a provisional choice is measured again at later starts, this many measurements at most
+
+
+@dataclass(frozen=True)
+class Measurement:
+    timings_ms: dict[str, list[float]]   # "backend precision" -> [pair p50, goal-cached p50]
+    others_share: float | None           # of the CPUs' time, what other processes took meanwhile (None: unknown)
+    spread: float                        # the largest p90 / p50 of any candidate's path
+
+    @property
+    def quiet(self) -> bool:
+        return (self.others_share or 0.0) <= BUSY_SHARE and self.spread <= UNEVEN_SPREAD
+
+    def pick(self, rule: tuple[str, str]) -> str:
+        """The fastest candidate; on a busy or uneven measurement the fixed rule's ``rule`` unless the fastest
+        beat it by CLEAR_MARGIN."""
+        fastest = min(self.timings_ms, key=lambda name: sum(self.timings_ms[name]))
+        prior = " ".join(rule)
+        if self.quiet or prior not in self.timings_ms:
+            return fastest
+        return fastest if sum(self.timings_ms[fastest]) * CLEAR_MARGIN <= sum(self.timings_ms[prior]) else prior
 
 
 @dataclass
@@ -40,16 +77,34 @@ class AutoChoice:
     how: str                                   # "measured", "cached", "rule" or "only"
     timings_ms: dict[str, list[float]] = field(default_factory=dict)   # "backend precision" -> [pair, cached]
     cache_file: str | None = None
+    provisional: bool = False                  # measured on busy or uneven CPUs: measured again at a later start
+    measurements: int = 1                      # how many measurements this choice has seen (provisional ones)
+    others_share: float | None = None          # the kept measurement's (see Measurement)
+    spread: float = 1.0
 
-    def reason(self) -> str:
-        """One line: what auto runs and why."""
+    def reason(self, runs_on: str | None = None) -> str:
+        """One line: what auto runs and why; ``runs_on``: what that computes in, where the caller knows (an int8
+        graph on the backend asked for float32 computes in int8)."""
+        runs_on = runs_on or f"{self.backend} {self.precision}"
         if self.how in ("rule", "only"):
             why = "the fixed rule: RTD_EDGE_AUTO=rule" if self.how == "rule" else "the only ONNX backend installed"
-            return f"auto runs {self.backend} {self.precision} ({why})"
+            return f"auto runs {runs_on} ({why})"
         figures = ", ".join(f"{name} {pair:.1f} / {cached:.1f}" for name, (pair, cached) in self.timings_ms.items())
         when = "measured now" if self.how == "measured" else f"measured earlier, cached in {self.cache_file}"
-        return (f"auto runs {self.backend} {self.precision}: the fastest pair + goal-cached p50 here "
-                f"({figures} ms; {when})")
+        fastest = min(self.timings_ms, key=lambda name: sum(self.timings_ms[name]))
+        basis = ("the fastest pair + goal-cached p50 here" if fastest == f"{self.backend} {self.precision}" else
+                 f"the fixed rule, {fastest} being faster by less than {CLEAR_MARGIN:g}x on busy CPUs")
+        return f"auto runs {runs_on}: {basis} ({figures} ms; {when}{self._provisional_note()})"
+
+    def _provisional_note(self) -> str:
+        if not self.provisional:
+            return ""
+        busy = (self.others_share or 0.0) > BUSY_SHARE
+        load = (f"other processes took {self.others_share:.0%} of the CPUs" if busy else
+                f"its runs uneven, p90 up to {self.spread:.1f}x p50")
+        later = ("measured again at the next start" if self.measurements < MEASUREMENTS else
+                 "rtd-edge bench --auto measures again")
+        return f"; provisional, {load} ({self.measurements} of {MEASUREMENTS} measurements): {later}"
 
 
 def cache_folder() -> Path:
@@ -101,20 +156,30 @@ def read_cached(file: Path, allowed: list[tuple[str, str]]) -> AutoChoice | None
     """The cached choice, or None where there is none, it does not parse, or it names no candidate now."""
     try:
         record = json.loads(file.read_text())
-        choice = AutoChoice(**{k: record[k] for k in ("backend", "precision", "timings_ms")}, how="cached",
-                            cache_file=str(file))
+        choice = AutoChoice(**{k: record[k] for k in ("backend", "precision", "timings_ms", "provisional",
+                                                      "measurements", "others_share", "spread")},
+                            how="cached", cache_file=str(file))
     except (OSError, ValueError, KeyError, TypeError):
         return None
-    whole = record.get("format") == FORMAT and _are_timings(choice.timings_ms)
+    whole = record.get("format") == FORMAT and _are_timings(choice.timings_ms) and _is_load_record(choice)
     return choice if whole and (choice.backend, choice.precision) in allowed else None
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 def _are_timings(timings) -> bool:
     """Whether ``timings`` is what ``measure`` records: "backend precision" -> [pair ms, cached ms]."""
-    def milliseconds(value) -> bool:
-        return isinstance(value, (int, float)) and not isinstance(value, bool)
-    return isinstance(timings, dict) and all(isinstance(pair, list) and len(pair) == 2 and all(map(milliseconds, pair))
+    return isinstance(timings, dict) and all(isinstance(pair, list) and len(pair) == 2 and all(map(_is_number, pair))
                                              for pair in timings.values())
+
+
+def _is_load_record(choice: AutoChoice) -> bool:
+    """Whether the cached choice's provisional fields are what ``auto_choice`` records."""
+    return (isinstance(choice.provisional, bool) and isinstance(choice.measurements, int)
+            and not isinstance(choice.measurements, bool) and choice.measurements >= 1 and _is_number(choice.spread)
+            and (choice.others_share is None or _is_number(choice.others_share)))
 
 
 def write_cached(file: Path, choice: AutoChoice) -> None:
@@ -134,10 +199,13 @@ def write_cached(file: Path, choice: AutoChoice) -> None:
             pass
 
 
-def measure(path: Path, threads: int | None, options: list[tuple[str, str]]) -> dict[str, list[float]]:
-    """Median ms of each candidate's pair and goal-cached path on a synthetic pair at the model's size."""
+def measure(path: Path, threads: int | None, options: list[tuple[str, str]],
+            announce: Callable[[float], None] = lambda seconds: None) -> Measurement:
+    """Median ms of each candidate's pair and goal-cached path on a synthetic pair at the model's size, and how
+    busy the CPUs were meanwhile. ``announce`` gets the seconds the timing will take, estimated from one call
+    of each (an extra warm-up) once every candidate is open."""
     from rtd_edge.runtime.backends import BACKENDS
-    from rtd_edge.runtime.timing import time_interleaved
+    from rtd_edge.runtime.timing import others_share, read_cpu_times, time_interleaved
 
     detectors = {f"{b} {p}": BACKENDS[b].open(path, threads, p) for b, p in options}
     first = next(iter(detectors.values()))
@@ -151,8 +219,14 @@ def measure(path: Path, threads: int | None, options: list[tuple[str, str]]) -> 
     for detector in detectors.values():
         features = detector.encode_goal(goal) if detector.caches_goals else goal
         calls += [lambda d=detector: d.detect(goal, current), lambda d=detector, f=features: d.detect(f, current)]
+    start = time.perf_counter()
+    for call in calls:
+        call()
+    announce((time.perf_counter() - start) * (WARMUP + RUNS + min(ROUNDS, RUNS)))
+    before = read_cpu_times()
     stats = time_interleaved(calls, RUNS, WARMUP, rounds=ROUNDS)
-    return {name: [pair.p50_ms, cached.p50_ms] for name, pair, cached in zip(detectors, stats[0::2], stats[1::2])}
+    timings = {name: [pair.p50_ms, cached.p50_ms] for name, pair, cached in zip(detectors, stats[0::2], stats[1::2])}
+    return Measurement(timings, others_share(before, read_cpu_times()), max(s.p90_ms / s.p50_ms for s in stats))
 
 
 def fixed_rule(options: list[tuple[str, str]] | None = None) -> tuple[str, str]:
@@ -166,8 +240,9 @@ def fixed_rule(options: list[tuple[str, str]] | None = None) -> tuple[str, str]:
     return min(options or candidates(), key=order)
 
 
-def auto_choice(path: Path, threads: int | None) -> AutoChoice:
-    """What ``--backend auto`` runs the ONNX model ``path`` on (see the module's docstring)."""
+def auto_choice(path: Path, threads: int | None, remeasure: bool = False) -> AutoChoice:
+    """What ``--backend auto`` runs the ONNX model ``path`` on (see the module's docstring); ``remeasure``: measured
+    now whatever the cache holds (``rtd-edge bench --auto``)."""
     from rtd_edge.runtime.backends import BACKENDS
 
     installed = candidates()
@@ -181,15 +256,30 @@ def auto_choice(path: Path, threads: int | None) -> AutoChoice:
     if os.environ.get("RTD_EDGE_AUTO") == "rule" or len(installed) == 1:
         return AutoChoice(*fixed_rule(options), how="rule" if len(installed) > 1 else "only")
     file = cache_folder() / f"{cache_key(path, threads)}.json"
-    cached = read_cached(file, options)
-    if cached is not None:
+    cached = None if remeasure else read_cached(file, options)
+    if cached is not None and not (cached.provisional and cached.measurements < MEASUREMENTS):
         return cached
-    if sys.stderr.isatty():   # a person waiting: say why the first run takes seconds longer
-        print(f"rtd-edge: timing {', '.join(' '.join(o) for o in options)} on {path.name} to choose --backend auto "
-              f"(once per CPU and model; cached in {file.parent})", file=sys.stderr)
-    timings = measure(path, threads, options)
-    best = min(timings, key=lambda name: sum(timings[name]))
-    backend, precision = best.split(" ")
-    choice = AutoChoice(backend, precision, "measured", timings, str(file))
+    measurement = measure(path, threads, options, lambda seconds: announce(path, file, options, seconds, cached,
+                                                                          remeasure))
+    if cached is not None:   # a provisional choice measured again: the quieter measurement is kept
+        earlier = Measurement(cached.timings_ms, cached.others_share, cached.spread)
+        measurement = min((measurement, earlier), key=lambda m: (not m.quiet, m.others_share or 0.0, m.spread))
+    backend, precision = measurement.pick(fixed_rule(options)).split(" ")
+    choice = AutoChoice(backend, precision, "measured", measurement.timings_ms, str(file),
+                        provisional=not measurement.quiet, measurements=cached.measurements + 1 if cached else 1,
+                        others_share=measurement.others_share, spread=measurement.spread)
     write_cached(file, choice)
     return choice
+
+
+def announce(path: Path, file: Path, options: list[tuple[str, str]], seconds: float, provisional: AutoChoice | None,
+             remeasure: bool) -> None:
+    """The line on stderr before a measurement: a first run is seconds longer than the next, and says why."""
+    from rtd_edge.model_files import bundled_name
+
+    name = bundled_name(path) or path.name
+    when = ("again, as asked" if remeasure else
+            f"again, the last measurement having run on busy CPUs ({provisional.measurements + 1} of {MEASUREMENTS})"
+            if provisional else "once")
+    print(f"rtd-edge: choosing a backend for {name} on this CPU, {when}: about {max(1, round(seconds))} s "
+          f"(timing {', '.join(' '.join(o) for o in options)}; cached in {file.parent})", file=sys.stderr, flush=True)

@@ -128,6 +128,15 @@ def save_probability(path: str | os.PathLike, probability: np.ndarray) -> None:
     write_output(path, buffer.getvalue())
 
 
+def run_report(model: str, threshold: float | None, min_area: int) -> dict:
+    """What ``infer --json`` and the ROS node's change_regions say of the run (docs/infer-json.md): the model file,
+    its name, the decision (threshold: null on argmax) and the smallest region kept."""
+    from rtd_edge.model_files import model_label
+
+    return {"model": model, "model_name": model_label(model),
+            "decision": "argmax" if threshold is None else "threshold", "threshold": threshold, "min_area": min_area}
+
+
 def save_report(path: str | os.PathLike, result: DetectionResult, **extra) -> None:
     """JSON of the regions and timings; ``extra`` items (e.g. the input paths) are added on top."""
     write_output(path, (json.dumps({**extra, **result.to_dict()}, indent=2) + "\n").encode("utf-8"))

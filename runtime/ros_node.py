@@ -40,7 +40,7 @@ from std_msgs.msg import String
 from rtd_edge.errors import InputError, RTDError, first_line
 from rtd_edge.runtime.detector import check_min_area, check_threads, check_threshold
 from rtd_edge.runtime.images import MAX_PIXELS, load_image
-from rtd_edge.runtime.outputs import render_overlay
+from rtd_edge.runtime.outputs import render_overlay, run_report
 
 # encoding -> (channels, dtype, the OpenCV channel order it converts to by reversing: True for RGB(A))
 ENCODINGS = {
@@ -246,7 +246,7 @@ class RTDNode(Node):
             self.get_logger().warning(f"current image not aligned ({result.alignment.reason}): detected as it is",
                                       throttle_duration_sec=10.0)   # not one line per frame of a camera
         self.mask_pub.publish(image_msg(result.mask.view(np.uint8) * np.uint8(255), "mono8", msg.header))
-        report = {"model": self.detector.name, "threshold": threshold, "min_area": s.min_area, **result.to_dict()}
+        report = {**run_report(self.detector.name, threshold, s.min_area), **result.to_dict()}
         self.regions_pub.publish(String(data=json.dumps(report)))
         if s.overlay:
             self.overlay_pub.publish(image_msg(render_overlay(current, result), "bgr8", msg.header))

@@ -1,4 +1,5 @@
-"""Timing calls side by side: each call repeated in blocks taken in turn, then its percentiles.
+"""Timing calls side by side: each call repeated in blocks taken in turn, then its percentiles; and how
+much of the CPUs other processes took meanwhile.
 
 ``rtd-edge bench``, the benchmarks and ``--backend auto``'s measurement (runtime/auto.py) all time
 this way, torch-free.
@@ -6,6 +7,7 @@ this way, torch-free.
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -32,7 +34,8 @@ def _stats(ms: np.ndarray) -> Stats:
 
 
 def time_interleaved(fns: list[Callable[[], object]], runs: int, warmup: int = 3,
-                     rounds: int = ROUNDS, after_call: Callable[[], object] = lambda: None) -> list[Stats]:
+                     rounds: int = ROUNDS, after_call: Callable[[], object] = lambda: None,
+                     after_round: Callable[[int, int], object] = lambda done, rounds: None) -> list[Stats]:
     """Time each call ``runs`` times, in ``rounds`` blocks taken in turn (fn 1, fn 2, ..., fn 1, ...).
 
     On a shared machine a burst of load then slows one block of each configuration at most,
@@ -41,7 +44,7 @@ def time_interleaved(fns: list[Callable[[], object]], runs: int, warmup: int = 3
     block's backend may keep its threads spinning after its calls (OpenMP, onnxruntime) and has
     pushed this one's weights out of the caches, which a robot running one model never pays.
     ``after_call`` runs after each timed call and warm-up, outside the timed span (a progress bar's
-    update).
+    update); ``after_round(done, rounds)`` after each round of blocks (a progress line).
     """
     for fn in fns:
         for _ in range(warmup):
@@ -50,7 +53,7 @@ def time_interleaved(fns: list[Callable[[], object]], runs: int, warmup: int = 3
     rounds = max(1, min(rounds, runs))
     blocks = [len(b) for b in np.array_split(np.arange(runs), rounds)]
     times: list[list[float]] = [[] for _ in fns]
-    for size in blocks:
+    for done, size in enumerate(blocks, start=1):
         for fn, samples in zip(fns, times):
             fn()   # the block's untimed first call (see above)
             for _ in range(size):
@@ -58,4 +61,46 @@ def time_interleaved(fns: list[Callable[[], object]], runs: int, warmup: int = 3
                 fn()
                 samples.append(time.perf_counter() - start)
                 after_call()
+        after_round(done, len(blocks))
     return [_stats(np.asarray(samples) * 1e3) for samples in times]
+
+
+@dataclass(frozen=True)
+class CpuTimes:
+    """A reading of CPU time: the busy seconds of the CPUs this process may use (every process's, from
+    /proc/stat, the hypervisor's steal included), this process's own, and the wall clock."""
+
+    busy_s: float
+    own_s: float
+    wall_s: float
+    cpus: int
+
+
+def read_cpu_times(stat: str = "/proc/stat") -> CpuTimes | None:
+    """Now's CpuTimes; None where the system does not say (no /proc/stat, no affinity or rusage)."""
+    try:
+        import resource
+
+        allowed = os.sched_getaffinity(0)
+        ticks = os.sysconf("SC_CLK_TCK")
+        busy = 0
+        with open(stat) as f:
+            for line in f:
+                name, *counters = line.split()
+                if name.startswith("cpu") and name[3:].isdigit() and int(name[3:]) in allowed:
+                    user, nice, system, _idle, _iowait, irq, softirq, steal = map(int, counters[:8])
+                    busy += user + nice + system + irq + softirq + steal
+        usage = resource.getrusage(resource.RUSAGE_SELF)
+    except (ImportError, OSError, ValueError, AttributeError):
+        return None
+    return CpuTimes(busy / ticks, usage.ru_utime + usage.ru_stime, time.monotonic(), len(allowed))
+
+
+def others_share(before: CpuTimes | None, after: CpuTimes | None) -> float | None:
+    """The share of the CPUs' time between two readings that other processes took: 0 when the CPUs were
+    this process's or idle, 1 when others kept them all busy; None where unknown. (In a container whose
+    CPUs the host shares, the host's other tenants count as others.)"""
+    if before is None or after is None or after.wall_s <= before.wall_s or not after.cpus:
+        return None
+    others = (after.busy_s - before.busy_s) - (after.own_s - before.own_s)
+    return min(1.0, max(0.0, others / ((after.wall_s - before.wall_s) * after.cpus)))

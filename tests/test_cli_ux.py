@@ -28,7 +28,7 @@ from rtd_edge.runtime import open_detector, render_overlay
 from rtd_edge.runtime.outputs import MIN_FONT_SCALE, LabelStyle, region_label
 
 SUMMARY = (r"\d+ regions?, \d+\.\d% changed, \d+ ms \(preprocess \d+, inference \d+, postprocess \d+\) "
-           r"on (onnxruntime|openvino|torch) (int8|float32|bfloat16)")
+           r"by \S+ on (onnxruntime|openvino|torch) (int8|float32|bfloat16)")
 
 
 def run_cli(capsys, *args):
@@ -286,9 +286,10 @@ def test_model_kind_of_an_unreadable_path_is_none(tmp_path):
 
 # --- 3: long steps say what they do; bars only on a terminal --------------------------------------
 
-def test_bench_says_what_it_times_on_a_terminal_only(capsys, monkeypatch, tiny_model):
+def test_bench_says_what_it_times_and_draws_its_bar_on_a_terminal_only(capsys, monkeypatch, tiny_model):
     code, out, err = run_cli(capsys, "bench", "--model", tiny_model, "--runs", 1, "--warmup", 0)
-    assert code == 0 and err == "" and tiny_model.name in out      # a pipe: the table alone
+    assert code == 0 and tiny_model.name in out and "bench: 100%" not in err   # a pipe: lines, no bar
+    assert "rtd-edge bench: round 1 of 1 timed" in err
     monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
     code, _, err = run_cli(capsys, "bench", "--model", tiny_model, "--runs", 1, "--warmup", 0)
     assert code == 0
@@ -301,7 +302,7 @@ def test_bench_says_what_it_times_on_a_terminal_only(capsys, monkeypatch, tiny_m
     plural = "s" if len(names) > 1 else ""
     assert timing == [f"rtd-edge bench: timing {len(names)} configuration{plural}, 0 + 1 runs each, in turns: "
                       + ", ".join(names)]
-    assert "bench: 100%" in err                                     # the bar, on a terminal
+    assert "bench: 100%" in err and " timed" not in err             # the bar, on a terminal
 
 
 def test_eval_draws_no_bar_into_a_pipe(capsys, tiny_model, toy_dataset):

@@ -33,7 +33,7 @@ def test_without_outputs_prints_a_summary(cli, pair, tiny_model):
     code, out, err = cli(*pair, "--model", tiny_model, "--threads", 1)
     assert code == 0, err
     assert re.fullmatch(r"2 regions, \d+\.\d% changed, \d+ ms \(preprocess \d+, inference \d+, postprocess \d+\) "
-                        r"on (onnxruntime|openvino) (float32|bfloat16)\n", out)
+                        r"by tiny\.onnx on (onnxruntime|openvino) (float32|bfloat16)\n", out)
 
 
 def test_every_output_is_written(cli, pair, tiny_model, tmp_path, scene):
@@ -53,7 +53,8 @@ def test_every_output_is_written(cli, pair, tiny_model, tmp_path, scene):
     assert cv2.imread(str(out["overlay.png"]), cv2.IMREAD_UNCHANGED).shape == (512, 512, 3)
     report = json.loads(out["r.json"].read_text())
     assert len(report["regions"]) == 2 and report["current"] == str(pair[1])
-    assert report["model"] == str(tiny_model)
+    assert report["model"] == str(tiny_model) and report["model_name"] == tiny_model.name
+    assert report["decision"] == "argmax" and report["threshold"] is None
     assert set(report["timings_ms"]) == {"preprocess", "inference", "postprocess"}
 
 

@@ -55,10 +55,35 @@ def test_infer_and_eval_take_a_name(bundled_package, tmp_path, capsys, toy_datas
     image = np.full((64, 64, 3), 90, np.uint8)
     cv2.imwrite(str(goal), image)
     cv2.imwrite(str(current), image)
-    code, out, err = run(capsys, "infer", goal, current, "--model", "small")
-    assert code == 0 and out.startswith("0 regions"), err
-    code, out, err = run(capsys, "eval", "--model", "paper", "--data", toy_dataset)
-    assert code == 0, err
+    code, out, err = run(capsys, "infer", goal, current, "--model", "small", "--json", tmp_path / "r.json",
+                         "--threshold", 0.5)
+    assert code == 0 and out.startswith("0 regions") and " by small on " in out, err
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert (report["model_name"], report["decision"], report["threshold"]) == ("small", "threshold", 0.5)
+    code, out, err = run(capsys, "eval", "--model", "paper", "--data", toy_dataset, "--json", tmp_path / "e.json")
+    assert code == 0 and "rtd-edge: paper" in out and "bundled default" not in out, err
+    assert json.loads((tmp_path / "e.json").read_text())["model_name"] == "paper"
+    code, out, err = run(capsys, "eval", "--data", toy_dataset)
+    assert code == 0 and f"rtd-edge: {model_files.DEFAULT_MODEL_NAME}" in out, err
+
+
+@pytest.mark.parametrize("command", ["infer", "eval", "bench", "ros", "info", "distill-targets"])
+def test_every_model_option_names_the_bundled_models(command, capsys):
+    with pytest.raises(SystemExit):
+        rtd_edge.cli.main([command, "--help"])
+    names = ", ".join(model_files.BUNDLED_MODELS)
+    assert f"bundled model by name ({names})" in " ".join(capsys.readouterr().out.split())
+
+
+@pytest.mark.parametrize("command", [["infer", "g.png", "c.png", "--model", "big"], ["info", "big"],
+                                     ["export", "big", "-o", "big.onnx"]])
+def test_a_missing_model_by_name_names_the_bundled_ones(command, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    for image in ("g.png", "c.png"):
+        cv2.imwrite(image, np.zeros((8, 8, 3), np.uint8))
+    assert rtd_edge.cli.main(command) == 2
+    what = "checkpoint file" if command[0] == "export" else "model file"
+    assert capsys.readouterr().err.strip().endswith(f"big: no such {what}, nor a bundled model (by name: small, paper)")
 
 
 def test_a_name_this_install_lacks_is_a_usage_error(bundled_package, capsys):
@@ -96,8 +121,21 @@ def test_bench_times_every_bundled_model_and_names_it(bundled_package, tmp_path,
     # Column widths come from the contents: every row of the table is as long as its header.
     lines = table.splitlines()
     start = next(i for i, line in enumerate(lines) if line.startswith("configuration"))
-    body = [line for line in lines[start + 2:] if line and not line.startswith(("times in ms", "small:", "paper:"))]
+    body = lines[start + 2: start + 2 + len(report["results"])]
     assert body and all(len(line) == len(lines[start]) for line in body)
+    assert max(map(len, lines)) <= 110
+
+
+def test_bench_of_one_bundled_model_names_its_rows_as_bench_of_all(bundled_package, tmp_path, capsys):
+    reports, goal = {}, tmp_path / "g.png"
+    cv2.imwrite(str(goal), np.full((64, 64, 3), 90, np.uint8))
+    for model in (), ("--model", "small"):
+        out = tmp_path / "b.json"
+        code, _, err = run(capsys, "bench", *model, goal, goal, "--runs", 1, "--warmup", 0, "--threads", 1,
+                           "--json", out)
+        assert code == 0, err
+        reports[model] = [r["name"] for r in json.loads(out.read_text())["results"]]
+    assert reports[("--model", "small")] == [name for name in reports[()] if name.startswith("small ")]
 
 
 def test_cpu_features_and_cores_come_from_cpuinfo(tmp_path):
@@ -121,6 +159,7 @@ def measured(monkeypatch, tmp_path):
 
 
 def test_auto_measures_once_then_reads_its_cache(measured, tiny_model, monkeypatch):
+    monkeypatch.setattr(auto.Measurement, "quiet", property(lambda self: True))   # whatever this machine's load
     first = auto.auto_choice(tiny_model, 1)
     assert first.how == "measured" and (first.backend, first.precision) in auto.candidates()
     assert set(first.timings_ms) == {f"{b} {p}" for b, p in auto.candidates()}
@@ -130,6 +169,100 @@ def test_auto_measures_once_then_reads_its_cache(measured, tiny_model, monkeypat
     second = auto.auto_choice(tiny_model, 1)
     assert second.how == "cached" and (second.backend, second.precision) == (first.backend, first.precision)
     assert "auto runs" in second.reason() and str(measured) in second.reason()
+
+
+class ScriptedTimings:
+    """Fake timings for auto's measurement, one start after another: each start's p50 per candidate (pair and goal
+    cached alike) and the share of the CPUs other processes take meanwhile, on a fake clock of CPU readings."""
+
+    def __init__(self, monkeypatch, starts):
+        from rtd_edge.runtime import timing
+
+        self.starts, self.clock = list(starts), 0.0
+        monkeypatch.setattr(timing, "time_interleaved", self.time_interleaved)
+        monkeypatch.setattr(timing, "read_cpu_times", self.read_cpu_times)
+        self.busy_s = self.share = 0.0
+
+    def time_interleaved(self, calls, runs, warmup, rounds):
+        from rtd_edge.runtime.timing import Stats
+
+        if not self.starts:
+            pytest.fail("measured again")
+        p50_ms, self.share = self.starts.pop(0)
+        self.clock += 10.0                     # the measurement's 10 s of wall clock, others busy for their share
+        self.busy_s += 10.0 * 2 * self.share + 10.0
+        return [Stats(p50_ms[i // 2], p50_ms[i // 2] * 1.1, p50_ms[i // 2] * 1.2, p50_ms[i // 2], 1, runs)
+                for i in range(len(calls))]
+
+    def read_cpu_times(self):
+        from rtd_edge.runtime.timing import CpuTimes
+
+        return CpuTimes(busy_s=self.busy_s, own_s=self.clock, wall_s=self.clock, cpus=2)
+
+
+@pytest.fixture
+def two_candidates(measured, monkeypatch):
+    """ONNX Runtime float32 and OpenVINO float32 (the fixed rule's), in that order, whatever this CPU computes."""
+    native = {"openvino": ("float32",), "onnxruntime": ("float32",)}
+    monkeypatch.setattr(backends.Backend, "native_precisions", lambda self: native[self.name])
+    assert auto.candidates() == [("onnxruntime", "float32"), ("openvino", "float32")]
+    assert auto.fixed_rule() == ("openvino", "float32")
+
+
+def test_a_busy_first_start_cannot_spoil_the_choice(two_candidates, tiny_model, monkeypatch, capsys):
+    # A robot's first start while it boots: others take 90 % of the CPUs and ONNX Runtime looks twice as fast;
+    # the next start is quiet and OpenVINO is the faster by 1.7x; then the choice stands.
+    ScriptedTimings(monkeypatch, [((10.0, 20.0), 0.9), ((10.0, 6.0), 0.05)])
+    busy = auto.auto_choice(tiny_model, 1)
+    assert (busy.backend, busy.provisional, busy.measurements) == ("onnxruntime", True, 1)
+    assert "provisional, other processes took 90% of the CPUs" in busy.reason()
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "choosing a backend for tiny.onnx on this CPU, once: about " in err
+    quiet = auto.auto_choice(tiny_model, 1)
+    assert (quiet.backend, quiet.provisional, quiet.measurements) == ("openvino", False, 2)
+    assert "again, the last measurement having run on busy CPUs (2 of 3)" in capsys.readouterr().err
+    later = auto.auto_choice(tiny_model, 1)                   # measured no more: ScriptedTimings has no start left
+    assert (later.how, later.backend, later.provisional) == ("cached", "openvino", False)
+    assert capsys.readouterr().err == ""
+
+
+def test_busy_starts_keep_the_quietest_then_stop_until_asked(two_candidates, tiny_model, monkeypatch, capsys):
+    # Three busy starts (the rule's OpenVINO slower by less than the clear margin in the second, the quietest),
+    # then none; bench --auto measures on demand.
+    ScriptedTimings(monkeypatch, [((10.0, 20.0), 0.9), ((10.0, 12.0), 0.5), ((10.0, 30.0), 0.95),
+                                  ((10.0, 6.0), 0.0)])
+    choices = [auto.auto_choice(tiny_model, 1) for _ in range(4)]
+    assert [c.backend for c in choices] == ["onnxruntime", "openvino", "openvino", "openvino"]
+    assert [c.how for c in choices] == ["measured"] * 3 + ["cached"] and choices[-1].provisional
+    assert choices[2].others_share == pytest.approx(0.5)
+    assert "the fixed rule, onnxruntime float32 being faster by less than 1.5x" in choices[-1].reason()
+    assert "rtd-edge bench --auto measures again" in choices[-1].reason()
+    assert capsys.readouterr().err.count("choosing a backend") == 3
+    asked = auto.auto_choice(tiny_model, 1, remeasure=True)
+    assert (asked.backend, asked.provisional, asked.measurements) == ("openvino", False, 1)
+    assert "again, as asked" in capsys.readouterr().err
+
+
+def test_a_measurement_is_busy_by_the_others_share_or_uneven_by_its_spread():
+    timings = {"onnxruntime float32": [10.0, 8.0], "openvino float32": [12.0, 10.0]}
+    rule = ("openvino", "float32")
+    assert auto.Measurement(timings, 0.05, 1.2).pick(rule) == "onnxruntime float32"     # quiet: the fastest
+    assert not auto.Measurement(timings, 0.05, 2.0).quiet                              # uneven
+    assert auto.Measurement(timings, 0.6, 1.2).pick(rule) == "openvino float32"        # busy: the rule, 1.2x
+    assert auto.Measurement(timings, None, 1.2).quiet                                  # load unknown: its spread
+
+
+def test_others_share_reads_proc_stat_against_the_process_own_time(tmp_path):
+    from rtd_edge.runtime.timing import CpuTimes, others_share, read_cpu_times
+
+    before, after = CpuTimes(10.0, 1.0, 100.0, 2), CpuTimes(12.0, 2.0, 101.0, 2)
+    assert others_share(before, after) == pytest.approx(0.5)      # 2 s busy, 1 s of it ours, over 2 CPU-seconds
+    assert others_share(before, before) is None and others_share(None, after) is None
+    stat = tmp_path / "stat"
+    cpu = min(os.sched_getaffinity(0))
+    stat.write_text(f"cpu  1 1 1 1 1 1 1 1 0 0\ncpu{cpu} 100 20 30 5000 7 1 2 40 0 0\ncpu9999 9 9 9 9 9 9 9 9 0 0\n")
+    reading = read_cpu_times(str(stat))
+    assert reading.busy_s == pytest.approx(193 / os.sysconf("SC_CLK_TCK")) and reading.own_s > 0
 
 
 def test_a_corrupt_cache_is_measured_again_and_replaced(measured, tiny_model):

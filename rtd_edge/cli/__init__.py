@@ -17,15 +17,21 @@ import threading
 import traceback
 
 from rtd_edge.errors import InputError, RTDError, first_line
+from rtd_edge.model_files import BUNDLED_MODELS, DEFAULT_MODEL_NAME
+
+# How every --model's help begins: the bundled models by name first.
+MODEL_HELP = f"a bundled model by name ({', '.join(BUNDLED_MODELS)}), an .onnx model"
+DEFAULT_MODEL_HELP = f"(default: the bundled {DEFAULT_MODEL_NAME})"
 
 # 128 + SIGPIPE: what a shell reports for a process that a closed pipe ended.
 EXIT_STDOUT_CLOSED = 141
 
 
-def progress(command: str, message: str) -> None:
+def progress(command: str, message: str, on_any_stderr: bool = False) -> None:
     """A line saying what a long step is doing, for a person at a terminal (like a progress bar, never
-    into a log or a pipe, where the command's result lines and one-line errors stand alone)."""
-    if sys.stderr.isatty():
+    into a log or a pipe, where the command's result lines and one-line errors stand alone); with
+    ``on_any_stderr`` into a log too, for a command of minutes whose log should show where it is (bench)."""
+    if on_any_stderr or sys.stderr.isatty():
         print(f"rtd-edge {command}: {message}", file=sys.stderr)
 
 

@@ -7,7 +7,7 @@ import json
 from dataclasses import asdict
 from pathlib import Path
 
-from rtd_edge.cli import model_argument
+from rtd_edge.cli import MODEL_HELP, model_argument
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -16,12 +16,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="measure latency against the paper's 18 ms and PyTorch eager",
                        description="Time one goal/current pair on every configuration the model allows: "
                                    "inference alone and end to end (read, preprocess, infer, decide, regions), "
-                                   "interleaved so that a busy machine slows all alike. A checkpoint is exported "
-                                   "to ONNX on the fly and adds the PyTorch eager row; without --model, every "
-                                   "configuration of the bundled model, * marking what --backend auto runs.")
-    p.add_argument("--model", type=model_argument, help="a bundled model (small, paper), an .onnx model, or a checkpoint (exported on the fly) "
-                                              "(default: the bundled model)")
-    p.add_argument("--checkpoint", type=Path, help="weights for the PyTorch eager row, when --model is .onnx")
+                                   "interleaved so that a busy machine slows all alike; one line on stderr per "
+                                   "configuration opened and per round timed. A checkpoint is exported to ONNX on "
+                                   "the fly; --eager adds PyTorch eager; without --model, every configuration of "
+                                   "every bundled model, * marking what --backend auto runs.")
+    p.add_argument("--model", type=model_argument, help=f"{MODEL_HELP}, or a checkpoint (exported on the fly) "
+                                                        "(default: every bundled model)")
+    p.add_argument("--eager", action="store_true",
+                   help="add each model's PyTorch eager row (its checkpoint; a bundled model's weights; needs torch): "
+                        "minutes for the paper model")
+    p.add_argument("--checkpoint", type=Path, help="weights for the PyTorch eager row when --model is .onnx "
+                                                   "(implies --eager)")
     p.add_argument("images", nargs="*", type=Path, metavar="GOAL CUR",
                    help="images to time on, as in infer (default: the reference fixture pair, 256x256)")
     add_threads_argument(p)
@@ -33,11 +38,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", type=Path, help="write the results as JSON")
     p.add_argument("--require-faster-than-eager", action="store_true",
                    help="exit 1 unless every configuration of the exported model (each backend and precision) "
-                        "beats PyTorch eager end to end")
+                        "beats PyTorch eager end to end (implies --eager)")
+    p.add_argument("--auto", action="store_true",
+                   help="measure what --backend auto runs the model on (each bundled model without --model) again, "
+                        "replacing the cached choice, and print it; no table. --threads as the runs to come will "
+                        "use it (the choice is cached per thread count)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    import sys
+    import time
+
     import cv2
     from tqdm import tqdm
 
@@ -67,10 +79,13 @@ def run(args: argparse.Namespace) -> int:
     if args.align and args.threads:
         cv2.setNumThreads(args.threads)   # registration's OpenCV calls on the threads the model gets
 
-    def log(message: str) -> None:
-        progress("bench", message)
+    def log(message: str) -> None:   # minutes of work: its steps go to any stderr, a log's too
+        progress("bench", message, on_any_stderr=True)
 
-    with configurations(args.model, args.checkpoint, args.threads, log=log) as configs:
+    if args.auto:
+        return remeasure_auto(args.model, args.threads)
+    eager = args.eager or args.require_faster_than_eager or args.checkpoint is not None
+    with configurations(args.model, args.checkpoint, args.threads, eager, log=log) as configs:
         calls = []
         for config in configs:
             detector = config.detector
@@ -86,9 +101,16 @@ def run(args: argparse.Namespace) -> int:
         log(f"timing {len(configs)} configuration{'s' if len(configs) != 1 else ''}, "
             f"{args.warmup} + {args.runs} runs each, in turns: "
             + ", ".join(config.name for config in configs))
-        # The bar goes to stderr and only on a terminal, never into a log or a pipe.
+        # The bar goes to stderr and only on a terminal; elsewhere a line per round.
+        start = time.monotonic()
+
+        def round_done(done: int, rounds: int) -> None:
+            if not sys.stderr.isatty():
+                left = (time.monotonic() - start) / done * (rounds - done)
+                log(f"round {done} of {rounds} timed" + (f", about {left:.0f} s left" if done < rounds else ""))
+
         with tqdm(total=len(calls) * (args.warmup + args.runs), desc="bench", unit="call", disable=None) as bar:
-            stats = time_interleaved(calls, args.runs, args.warmup, after_call=bar.update)
+            stats = time_interleaved(calls, args.runs, args.warmup, after_call=bar.update, after_round=round_done)
         align_stats = stats.pop() if args.align else None
         results = [Result(config.name, config.backend, config.precision, args.threads, end_to_end, inference,
                           config.input_size, config.goal_cached, config.default, config.model)
@@ -117,4 +139,17 @@ def run(args: argparse.Namespace) -> int:
         if slow:
             raise RuntimeFailure(f"not faster than PyTorch eager end to end: {', '.join(slow)}")
         print(f"ok: every exported-model configuration ({len(exported)}) is faster than PyTorch eager in this run")
+    return 0
+
+
+def remeasure_auto(model: Path | None, threads: int | None) -> int:
+    """``bench --auto``: --backend auto's choice for ``model`` (None: each bundled model) measured now and cached."""
+    from rtd_edge.model_files import ONNX, bundled_models, bundled_name, require_model
+    from rtd_edge.errors import InputError
+    from rtd_edge.runtime.auto import auto_choice
+
+    if model is not None and require_model(model) != ONNX:
+        raise InputError(f"{model}: --auto chooses among the ONNX backends; a checkpoint runs on torch (export it)")
+    for name, path in (bundled_models() if model is None else {bundled_name(model) or model.name: model}).items():
+        print(f"{name}: {auto_choice(path, threads, remeasure=True).reason()}")
     return 0

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from rtd_edge.cli import model_argument
+from rtd_edge.cli import MODEL_HELP, model_argument
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -16,7 +16,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "probabilities (uint8, the dataset's image size) for distilling a smaller "
                                    "network: rtd-edge train --teacher DIR.")
     p.add_argument("--model", type=model_argument, default="paper",
-                   help="the teacher: a bundled model (small, paper), an .onnx model or a checkpoint")
+                   help=f"the teacher: {MODEL_HELP} or a checkpoint")
     p.add_argument("--data", type=Path, required=True, help="dataset folder (SPLIT/{goal,current,mask}/)")
     p.add_argument("--splits", nargs="+", default=["train"], help="splits to label (default: train)")
     p.add_argument("-o", "--out", type=Path, required=True, help="folder for SPLIT.npy and targets.json")

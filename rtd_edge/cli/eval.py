@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from rtd_edge.cli import model_argument
+from rtd_edge.cli import DEFAULT_MODEL_HELP, MODEL_HELP, model_argument
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -17,8 +17,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Run a model over a dataset split and print the paper's metrics (mIoU, "
                                    "precision, recall, F1) beside the pixel-difference baseline, whose threshold "
                                    "is tuned on the valid split; -o adds an error analysis.")
-    p.add_argument("--model", type=model_argument, help="a bundled model (small, paper), an .onnx model (no torch needed) or checkpoint "
-                                              "(default: the bundled model)")
+    p.add_argument("--model", type=model_argument, help=f"{MODEL_HELP} (no torch needed) or a checkpoint "
+                                                        f"{DEFAULT_MODEL_HELP}")
     p.add_argument("--data", type=Path, required=True, help="dataset folder (SPLIT/{goal,current,mask}/)")
     p.add_argument("--split", default="test", help="split to evaluate")
     p.add_argument("--json", type=Path, help="write the figures as JSON")
@@ -37,7 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rtd_edge.model_files import files_read_by
+    from rtd_edge.model_files import files_read_by, model_label
     from rtd_edge.runtime.backends import open_detector
     from rtd_edge.errors import InputError
     from rtd_edge.evaluation import evaluate, evaluate_identical, markdown, write_report
@@ -50,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
     check_outputs([args.json] if args.json else [], folders=[args.report] if args.report else [],
                   inputs=files_read_by(args.model), input_dirs=[args.data])
     detector = open_detector(args.model, args.threads, args.backend, args.precision)
-    model_name = str(args.model) if args.model else "bundled default"
+    model_name = model_label(detector.name)   # a bundled model by its name (small, paper), a file by its own
     ev = evaluate(detector, args.data, args.split, args.threshold, min_area=args.min_area, align=args.align)
     if args.identical:
         ev.identical = evaluate_identical(detector, args.data / args.split, args.threshold, min_area=args.min_area,
@@ -59,7 +59,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"ran on {detector.runs_on}")
     with OutputSet():   # the JSON and the report, both or neither
         if args.json:
-            payload = {**ev.to_dict(), "model_path": model_name, "data": str(args.data), "threshold": args.threshold,
+            payload = {**ev.to_dict(), "model_path": detector.name, "model_name": model_name, "data": str(args.data),
+                       "threshold": args.threshold,
                        "align": args.align, "ran_on": detector.runs_on}
             write_text_atomic(args.json, json.dumps(payload, indent=2) + "\n")
         if args.report:

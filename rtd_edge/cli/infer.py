@@ -31,7 +31,7 @@ from typing import Callable
 from rtd_edge.model_files import files_read_by
 from rtd_edge.runtime.backends import add_arguments, open_detector
 from rtd_edge.errors import InputError, RuntimeFailure, WriteFailure
-from rtd_edge.cli import model_argument, printable
+from rtd_edge.cli import DEFAULT_MODEL_HELP, MODEL_HELP, model_argument, printable
 
 STDIO = Path("-")   # GOAL or CUR from stdin, the mask (-o) to stdout
 
@@ -54,8 +54,8 @@ def register(subparsers) -> None:
     parser.add_argument("current", metavar="CUR", type=Path,
                         help="the room as it is now (image or folder; - reads the image from stdin)")
     parser.add_argument("--model", "-m", metavar="M", type=model_argument,
-                        help="an .onnx model (default: the bundled one) or a .pt/.pth checkpoint "
-                             "(needs the [train] extra)")
+                        help=f"{MODEL_HELP} or a .pt/.pth checkpoint (needs the [train] extra) "
+                             f"{DEFAULT_MODEL_HELP}")
     parser.add_argument("-o", "--out", metavar="MASK.png", type=Path,
                         help="write the mask: one-channel PNG, 255 where something was moved, at CUR's size "
                              "(- writes it to stdout)")
@@ -130,6 +130,8 @@ def _check_stdio(args: argparse.Namespace, outputs: Outputs) -> None:
 
 
 def _run_pair(args: argparse.Namespace, outputs: Outputs) -> int:
+    from rtd_edge.runtime.outputs import run_report
+
     inputs = [path for path in (args.goal, args.current) if path != STDIO]
     _check_output_files(outputs, [*inputs, *files_read_by(args.model)])
     goal = _load_image(args.goal, "goal image")
@@ -137,10 +139,11 @@ def _run_pair(args: argparse.Namespace, outputs: Outputs) -> int:
     detector = open_detector(args.model, args.threads, args.backend, args.precision)
     result = detector.detect(goal, current, threshold=args.threshold, min_area=args.min_area, align=args.align)
     _save(outputs, current, result, goal=str(args.goal), current=str(args.current),
-          model=detector.name, threshold=args.threshold, min_area=args.min_area)
+          **run_report(detector.name, args.threshold, args.min_area))
     if not args.quiet:
         # With the mask on stdout, the line goes where a person still sees it.
-        print(summary(result) + saved_to(outputs), file=sys.stderr if outputs.mask == STDIO else sys.stdout)
+        print(summary(result, detector.name) + saved_to(outputs),
+              file=sys.stderr if outputs.mask == STDIO else sys.stdout)
     return 0
 
 
@@ -230,6 +233,7 @@ def _detect_each(args: argparse.Namespace, detector, outputs: Outputs, current_d
 
     from rtd_edge.output_files import make_output_folder
     from rtd_edge.runtime.images import load_image
+    from rtd_edge.runtime.outputs import run_report
 
     for folder in outputs.given().values():
         make_output_folder(folder)
@@ -244,10 +248,10 @@ def _detect_each(args: argparse.Namespace, detector, outputs: Outputs, current_d
                                      align=args.align)
             written = outputs.for_pair(Path(name).stem)
             _save(written, current, result, goal=str(goal_path), current=str(current_dir / name),
-                  model=detector.name, threshold=args.threshold, min_area=args.min_area)
+                  **run_report(detector.name, args.threshold, args.min_area))
             times.append(sum(result.timings.values()))
             if not args.quiet:
-                tqdm.write(f"{printable(name)}: {summary(result)}{saved_to(written)}", file=sys.stdout)
+                tqdm.write(f"{printable(name)}: {summary(result, detector.name)}{saved_to(written)}", file=sys.stdout)
         except WriteFailure as err:   # a full disk or the like: every later pair would fail alike
             raise WriteFailure(f"{err}; stopped after {len(times)} of {len(names)} pairs") from None
         except (InputError, RuntimeFailure) as err:
@@ -289,13 +293,16 @@ def _image_names(folder: Path) -> set[str]:
     return names
 
 
-def summary(result) -> str:
+def summary(result, model: str) -> str:
+    """A pair's line: regions, % changed, time by stage, the model (a bundled one by name) and what ran it."""
+    from rtd_edge.model_files import model_label
+
     t = result.timings
     count = len(result.regions)
     stages = ", ".join(f"{stage} {ms:.0f}" for stage, ms in t.items())
     return (
         f"{count} region{'s' if count != 1 else ''}, {100 * result.changed_fraction:.1f}% changed, "
-        f"{sum(t.values()):.0f} ms ({stages}) on {result.ran_on}{_alignment_note(result)}"
+        f"{sum(t.values()):.0f} ms ({stages}) by {model_label(model)} on {result.ran_on}{_alignment_note(result)}"
     )
 
 

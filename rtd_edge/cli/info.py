@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from rtd_edge.cli import model_argument
+from rtd_edge.cli import MODEL_HELP, model_argument
 
 # What a model file is called: JSON is never written under such a name (info --json MODEL, the MODEL misplaced).
 MODEL_SUFFIXES = (".onnx", ".pt", ".pth")
@@ -20,7 +20,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "opset, inputs and outputs, the checkpoint it came from and its goal-caching "
                                    "graphs (torch-free).")
     p.add_argument("model", metavar="MODEL", type=model_argument, nargs="?",
-                   help="authors' state_dict (.pth), rtd-edge checkpoint (.pt) or rtd-edge ONNX model (.onnx)")
+                   help=f"{MODEL_HELP} (rtd-edge's), an authors' state_dict (.pth) or an rtd-edge checkpoint (.pt) "
+                        "(default: each bundled model)")
     p.add_argument("--json", metavar="FILE", help="write the description as JSON to FILE (- prints it)")
     p.set_defaults(func=run)
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from rtd_edge.cli import model_argument
+from rtd_edge.cli import DEFAULT_MODEL_HELP, MODEL_HELP, model_argument
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -17,8 +17,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "and with --overlay change_overlay (bgr8). Each option is also a ROS parameter "
                                    "(--ros-args -p threshold:=0.4); ROS arguments go after --ros-args "
                                    "(-r current_image:=/camera/image). Stops on Ctrl-C or SIGTERM.")
-    p.add_argument("--model", type=model_argument, help="a bundled model (small, paper) or an .onnx model "
-                                                        "(default: the bundled model)")
+    p.add_argument("--model", type=model_argument, help=f"{MODEL_HELP} {DEFAULT_MODEL_HELP}")
     add_arguments(p)
     p.add_argument("--threshold", type=float, help="changed where the probability exceeds T (default: argmax)")
     p.add_argument("--min-area", type=int, default=0, help="drop regions of fewer pixels (of the current image)")
