@@ -187,6 +187,12 @@ def train(capsys, data, out, *extra):
                "--max-val-samples", "2", *extra)
 
 
+def resume(capsys, data, out):
+    """``train --resume`` leaving out what the run is (its variant, size, samples: the run's own)."""
+    return run(capsys, "train", "--data", data, "--out", out, "--resume", "--epochs", "1", "--val-batch-size", "2",
+               "--workers", "0", "--max-val-samples", "2")
+
+
 @pytest.mark.parametrize("lr", ["nan", "inf", "-inf", "0"])
 def test_lr_must_be_positive_and_finite(toy_dataset, tmp_path, capsys, lr):
     code, err = train(capsys, toy_dataset, tmp_path / "run", f"--lr={lr}")
@@ -249,7 +255,7 @@ DAMAGES = [
 @pytest.mark.parametrize("damage,problem", [d[1:] for d in DAMAGES], ids=[d[0] for d in DAMAGES])
 def test_a_damaged_state_is_refused_on_resume(toy_dataset, stopped_run, tmp_path, capsys, damage, problem):
     out = damaged_copy(stopped_run, tmp_path, damage)
-    code, err = train(capsys, toy_dataset, out, "--resume")
+    code, err = resume(capsys, toy_dataset, out)
     assert code == 2
     one_line(err, str(out / "state.pt"), problem)
 
@@ -284,7 +290,7 @@ def test_a_non_finite_loss_keeps_the_state_from_before(toy_dataset, stopped_run,
     out = tmp_path / "run"
     shutil.copytree(stopped_run, out)
     before = (out / "state.pt").read_bytes()
-    code, err = train(capsys, toy_dataset, out, "--resume")
+    code, err = resume(capsys, toy_dataset, out)
     assert code == 1
     one_line(err, "not finite at step 2 (epoch 1)", "state.pt from before is kept")
     assert (out / "state.pt").read_bytes() == before

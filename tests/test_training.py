@@ -45,6 +45,39 @@ def test_resume_continues_exactly(toy_dataset, tmp_path):
     assert [r["train_loss"] for r in a["progress"]["history"]] == [r["train_loss"] for r in b["progress"]["history"]]
 
 
+def test_resume_refuses_options_that_contradict_the_run_and_takes_the_rest_from_it(toy_dataset, tmp_path, capsys):
+    import shutil
+
+    out = tmp_path / "run"
+    assert train(toy_dataset, out, "--epochs", "1", "--augment", "robot") == 0
+    capsys.readouterr()
+    state = out / "state.pt"
+    before = state.read_bytes()
+    other_data = tmp_path / "other"
+    shutil.copytree(toy_dataset, other_data)
+    for extra, named in [(["--size", "128"], "--size 128 contradicts the run (--size 64)"),
+                         (["--variant", "paper", "--batch-size", "16"],
+                          "--variant paper, --batch-size 16 contradict the run (--variant small, --batch-size 2)"),
+                         (["--recipe", "cpu"], "--recipe cpu contradicts the run (--recipe paper)"),
+                         (["--init", "small"], "--init "),
+                         (["--augment", "paper"], "--augment paper contradicts the run (--augment robot)"),
+                         (["--data", toy_dataset], f"--data {toy_dataset} --data {toy_dataset} contradicts")]:
+        assert train(toy_dataset, out, "--epochs", "2", "--resume", *extra) == 2, extra
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and f"{state}: " in err and named in err, err
+    assert rtd_edge.cli.main(["train", "--data", str(other_data), "--out", str(out), "--epochs", "2",
+                              "--resume", "--workers", "0"]) == 2
+    assert f"--data {other_data} contradicts the run (--data {toy_dataset})" in capsys.readouterr().err
+    assert state.read_bytes() == before                                   # nothing was trained
+    # Options left out are the run's (--variant small, 64x64, batch 2), however their defaults differ.
+    assert rtd_edge.cli.main(["train", "--data", str(toy_dataset) + "/", "--out", str(out), "--epochs", "2",
+                              "--resume", "--workers", "0", "--val-batch-size", "2"]) == 0
+    resumed = torch.load(state, weights_only=True)
+    assert resumed["epoch"] == 2
+    assert {k: resumed["settings"][k] for k in ("variant", "size", "batch_size", "augment")} == {
+        "variant": "small", "size": 64, "batch_size": 2, "augment": "robot"}
+
+
 def test_a_state_from_before_a_config_field_was_added_resumes(tmp_path):
     """A field added since (head_stride) is read as its default from a state that lacks it; another value is not."""
     import dataclasses

@@ -20,12 +20,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="dataset folder with train/ and valid/ splits; repeat it to train on a mix (e.g. the "
                         "paper and robot profiles: their train splits joined, validation over every valid split)")
     p.add_argument("-o", "--out", required=True, help="run folder: state.pt, best.pt, log.jsonl, curves.png")
-    p.add_argument("--variant", choices=list(VARIANTS), default="paper",
-                   help="the network: the paper's, its Table 2 ablations, or small (the edge network)")
-    p.add_argument("--recipe", choices=list(RECIPES), default="paper",
-                   help="learning rate, schedule, dropout, size and selection (rtd_edge/recipes.py)")
+    # The options that say what a run is default to None, their defaults written in the help (those of
+    # TrainSettings), so that --resume can tell an option given from one left out (see run).
+    p.add_argument("--variant", choices=list(VARIANTS),
+                   help="the network: the paper's, its Table 2 ablations, or small (the edge network) "
+                        "(default: paper)")
+    p.add_argument("--recipe", choices=list(RECIPES),
+                   help="learning rate, schedule, dropout, size and selection (rtd_edge/recipes.py) (default: paper)")
     p.add_argument("--epochs", type=int, default=100, help="epochs in all (the cosine schedule spans them)")
-    p.add_argument("--batch-size", type=int, default=16, help="global batch (split over torchrun processes)")
+    p.add_argument("--batch-size", type=int, help="global batch (split over torchrun processes) (default: 16)")
     p.add_argument("--val-batch-size", type=int, default=16, help="validation batch")
     p.add_argument("--lr", type=float, help="Adam learning rate (default: the recipe's); with --resume, the "
                                             "new base rate from the next step on")
@@ -41,17 +44,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dice", choices=DICE_SCOPES,
                    help="the loss's soft Dice term summed over the whole batch (the reference's) or per sample "
                         "and averaged, as the paper's mIoU averages over samples (default: the recipe's)")
-    p.add_argument("--augment", choices=AUGMENTS, default="paper",
+    p.add_argument("--augment", choices=AUGMENTS,
                    help="paper: photometric jitter, a shift and a flip of the whole pair; robot: also pairs of "
                         "one photo twice with an empty mask, and the current photo with its mask moved by a "
-                        "small homography (a robot's pose error)")
+                        "small homography (a robot's pose error) (default: paper)")
     p.add_argument("--init", type=checkpoint_argument,
                    help="start from these weights (a checkpoint, or a bundled model by name), e.g. a run's best.pt")
     p.add_argument("--teacher", help="distil from this soft-targets folder (rtd-edge distill-targets): the "
                                      "teacher's change probabilities as a second target beside the masks")
-    p.add_argument("--distill-weight", type=float, default=1.0,
-                   help="weight of the distillation term (KL to the teacher) beside CE + Dice")
-    p.add_argument("--seed", type=int, default=0, help="seed of the weights, the order and the augmentations")
+    p.add_argument("--distill-weight", type=float,
+                   help="weight of the distillation term (KL to the teacher) beside CE + Dice (default: 1.0)")
+    p.add_argument("--seed", type=int, help="seed of the weights, the order and the augmentations (default: 0)")
     p.add_argument("--max-train-samples", type=int, help="use only the first N training samples")
     p.add_argument("--max-val-samples", type=int, help="use only the first N validation samples")
     p.add_argument("--epoch-samples", type=int,
@@ -59,14 +62,17 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "pass after pass: a large split is seen once before any sample twice (default: an "
                         "epoch is one pass)")
     p.add_argument("--workers", type=int, default=1, help="data-loading processes")
-    p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=True,
+    p.add_argument("--bf16", action=argparse.BooleanOptionalAction,
                    help="bfloat16 autocast where the CPU computes it natively (AMX or AVX512-BF16), which "
                         "trains faster; elsewhere training stays float32, as emulated bfloat16 is slower "
-                        "(benchmarks/train_speed.md)")
+                        "(benchmarks/train_speed.md) (default: --bf16)")
     p.add_argument("--checkpoint-minutes", type=float, default=10.0,
                    help="write state.pt inside an epoch at least this often")
     p.add_argument("--stop-after-steps", type=int, help="write state.pt and stop after N steps (resume later)")
-    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last state.pt")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --out from its last state.pt: options that say what the run is "
+                        "(--variant, --recipe, --size, --batch-size, --data, ...) may be left out; given, they "
+                        "must be the run's (--lr excepted: a new base rate)")
     p.set_defaults(func=run)
 
 
@@ -99,25 +105,26 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--dropout must be in [0, 1), got {args.drop_rate}")
     if args.warmup_steps is not None and args.warmup_steps < 0:
         raise InputError(f"--warmup-steps must be at least 0, got {args.warmup_steps}")
-    if not (math.isfinite(args.distill_weight) and args.distill_weight >= 0):
+    if args.distill_weight is not None and not (math.isfinite(args.distill_weight) and args.distill_weight >= 0):
         raise InputError(f"--distill-weight must be a finite number >= 0, got {args.distill_weight}")
     if not args.checkpoint_minutes > 0:   # refuses NaN too
         raise InputError(f"--checkpoint-minutes must be positive, got {args.checkpoint_minutes}")
     check_run_folder(args)
-    settings = TrainSettings(
-        data=args.data[0], more_data=tuple(args.data[1:]), augment=args.augment, out=args.out, variant=args.variant, recipe=args.recipe, epochs=args.epochs,
-        batch_size=args.batch_size, val_batch_size=args.val_batch_size, lr=args.lr, size=args.size,
-        drop_rate=args.drop_rate, warmup_steps=args.warmup_steps, patience=args.patience, head_init=args.head_init,
-        dice=args.dice,
-        init=None if args.init is None else str(args.init),
-        teacher=args.teacher, distill_weight=args.distill_weight, seed=args.seed,
-        max_train_samples=args.max_train_samples, max_val_samples=args.max_val_samples,
-        epoch_samples=args.epoch_samples,
-        bf16=args.bf16, workers=args.workers, checkpoint_every_s=60 * args.checkpoint_minutes,
-        stop_after_steps=args.stop_after_steps,
-    )
+    given = {
+        "data": args.data[0], "more_data": tuple(args.data[1:]), "augment": args.augment, "out": args.out,
+        "variant": args.variant, "recipe": args.recipe, "epochs": args.epochs, "batch_size": args.batch_size,
+        "val_batch_size": args.val_batch_size, "lr": args.lr, "size": args.size, "drop_rate": args.drop_rate,
+        "warmup_steps": args.warmup_steps, "patience": args.patience, "head_init": args.head_init,
+        "dice": args.dice, "init": None if args.init is None else str(args.init), "teacher": args.teacher,
+        "distill_weight": args.distill_weight, "seed": args.seed, "max_train_samples": args.max_train_samples,
+        "max_val_samples": args.max_val_samples, "epoch_samples": args.epoch_samples, "bf16": args.bf16,
+        "workers": args.workers, "checkpoint_every_s": 60 * args.checkpoint_minutes,
+        "stop_after_steps": args.stop_after_steps,
+    }
+    given = {name: value for name, value in given.items() if value is not None}   # the rest: TrainSettings'
+    settings = TrainSettings(**given)
     keep_freed_memory()                  # each step reuses the pages the last one freed
-    summary = train(settings, resume=args.resume, new_lr=args.lr if args.resume else None)
+    summary = train(settings, resume=args.resume, new_lr=args.lr if args.resume else None, given=set(given))
     if summary["main"]:
         best = "none yet" if summary["best_epoch"] is None else (
             f"epoch {summary['best_epoch']} ({summary['select']} {summary['best_value']:.4f})")

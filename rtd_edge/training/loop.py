@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import math
 import time
+from collections.abc import Collection
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -127,26 +128,28 @@ class Run:
         return self.out / "state.pt"
 
 
-def train(settings: TrainSettings, resume: bool = False, new_lr: float | None = None) -> dict:
+def train(settings: TrainSettings, resume: bool = False, new_lr: float | None = None,
+          given: Collection[str] = ()) -> dict:
     """Train, or with ``resume`` continue the run in ``settings.out``; ``new_lr`` then replaces the
-    run's base learning rate from the next epoch on (the decay schedule continues)."""
+    run's base learning rate from the next epoch on (the decay schedule continues), and any setting
+    named in ``given`` (those the caller chose, not defaults) must be the run's own."""
     d = Distributed()
     try:
         out = make_output_folder(settings.out)   # on every process: all of them fail alike where it cannot be made
         with one_writer(out, "run folder") if d.main else contextlib.nullcontext():   # rank 0 writes the folder
-            return _train(settings, resume, d, new_lr)
+            return _train(settings, resume, d, new_lr, given)
     finally:
         d.close()
 
 
-def _train(s: TrainSettings, resume: bool, d: Distributed, new_lr: float | None = None) -> dict:
+def _train(s: TrainSettings, resume: bool, d: Distributed, new_lr: float | None, given: Collection[str]) -> dict:
     data, out = Path(s.data), Path(s.out)
     state_path = out / "state.pt"
     _check_call(s, d, data, state_path, resume)
     state = None
     if resume:
         state = read_state(state_path)
-        s = resumed_settings(s, state, state_path)
+        s = resumed_settings(s, state, state_path, given)
 
     device = device_for(d)
     torch.manual_seed(s.seed)

@@ -6,6 +6,7 @@ the history (log.jsonl's rows), samples seen, time spent, and how far into its e
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from dataclasses import asdict
 from pathlib import Path
 
@@ -64,13 +65,50 @@ def check_state(state, state_path: Path) -> None:
         raise InputError(f"{state_path}: damaged training state (no {', '.join(missing)} in its progress)")
 
 
-def resumed_settings(s: TrainSettings, state: dict, state_path: Path) -> TrainSettings:
-    """The stored run's identity with this call's epochs, workers and stopping options."""
+def resumed_settings(s: TrainSettings, state: dict, state_path: Path, given: Collection[str] = ()) -> TrainSettings:
+    """The stored run's identity with this call's epochs, workers and stopping options. ``given``: the
+    settings this call was given explicitly (not left to their defaults); any of them that contradicts
+    the run is refused, naming it, rather than silently replaced by the stored value."""
     stored = {**LATER_IDENTITY, **state["settings"]}
     missing = [k for k in RUN_IDENTITY if k not in stored]
     if missing:
         raise InputError(f"{state_path}: written by an older rtd-edge (no {', '.join(missing)}); start a new run")
+    _refuse_contradictions(s, stored, state_path, given)
     return TrainSettings(**{**asdict(s), **{k: stored[k] for k in RUN_IDENTITY}})
+
+
+def _refuse_contradictions(s: TrainSettings, stored: dict, state_path: Path, given: Collection[str]) -> None:
+    run = {**stored, "data": (stored["data"], *stored.get("more_data", ()))}   # --data, repeated: the training set
+    call = {**asdict(s), "data": (s.data, *s.more_data)}
+    # --lr on resume is the new base rate from the next step on, not a contradiction.
+    checked = [k for k in ("data", *RUN_IDENTITY) if k in given and k != "lr"]
+    wrong = [k for k in checked if _comparable(k, call[k]) != _comparable(k, run[k])]
+    if wrong:
+        asked, was = (", ".join(_as_option(k, values[k]) for k in wrong) for values in (call, run))
+        verb = "contradicts" if len(wrong) == 1 else "contradict"
+        raise InputError(f"{state_path}: {asked} {verb} the run ({was}); leave them out to resume the run as it "
+                         "was, or choose another --out for a new one")
+
+
+def _comparable(name: str, value):
+    """Files by the paths they resolve to ("data/sim/" is "./data/sim"); a stored list as a tuple."""
+    if name == "data":
+        return [Path(folder).resolve() for folder in value]
+    if name in ("init", "teacher") and value is not None:
+        return Path(value).resolve()
+    return tuple(value) if isinstance(value, list) else value
+
+
+def _as_option(name: str, value) -> str:
+    """A setting as the command line gives it: --size 64, --no-bf16, --data a --data b, no --init."""
+    flag = "--" + {"drop_rate": "dropout"}.get(name, name).replace("_", "-")
+    if name == "data":
+        return " ".join(f"--data {folder}" for folder in value)
+    if value is None:
+        return f"no {flag}"
+    if isinstance(value, bool):
+        return flag if value else f"--no-{flag[2:]}"
+    return f"{flag} {value}"
 
 
 def restore_state(state: dict, state_path: Path, model, optimizer, scheduler) -> tuple[int, dict]:
