@@ -6,7 +6,9 @@ Topics (relative names, so they remap the ROS way: ``--ros-args -r goal_image:=/
                     started still arrives; each new goal is encoded once (goal caching)
     current_image   sensor_msgs/Image in; each is compared with the latest goal
     change_mask     sensor_msgs/Image out, mono8 0/255 at the current image's size, its header
-    change_regions  std_msgs/String out, the JSON that ``rtd-edge infer --json`` writes
+    change_regions  std_msgs/String out, the JSON that ``rtd-edge infer --json`` writes, plus "goal":
+                    the header (stamp, frame_id) of the goal image it was compared with, and
+                    "number", that goal's count among the goals the node has read (1, 2, ...)
     change_overlay  sensor_msgs/Image out, bgr8 (with ``overlay``)
 
 With the ``align`` parameter each current image is registered to the goal first (runtime/align.py);
@@ -14,7 +16,10 @@ its pixels the goal does not see are never marked changed, and change_regions sa
 
 Images are converted from bgr8, rgb8, bgra8, rgba8, mono8, mono16 and the 16-bit colour
 encodings; a message that cannot be an image (unknown encoding, ``step`` or ``data`` that do not
-fit its size, past the runtime's limits) is logged in one line and dropped. Detection runs on a
+fit its size, past the runtime's limits) is logged in one line and dropped. A refused goal image
+leaves the node without a goal, not with the one before (which the robot has replaced; a mask
+cannot carry a warning): current images are dropped, with a log line every 10 s, until a goal
+image is read. Detection runs on a
 worker thread of its own: the executor never waits on it, and a current image that arrives while
 one is being processed replaces the waiting one instead of queueing without bound.
 """
@@ -175,7 +180,9 @@ class RTDNode(Node):
         s = self.settings
         self.detector = open_detector(s.model or None, s.threads or None, s.backend, s.precision)
         self.goal = None              # the goal's features (or its image, for a model without goal caching)
-        self._warned_no_goal = False
+        self.goal_header = None       # which goal it is, for change_regions: {"stamp", "frame_id", "number"}
+        self._goals_read = 0
+        self._no_goal = "no goal image yet"   # why self.goal is None
         self._slot = LatestOnly()
         self.create_subscription(Image, "goal_image", lambda m: self._slot.put("goal", m), GOAL_QOS)
         self.create_subscription(Image, "current_image", lambda m: self._slot.put("current", m), 1)
@@ -226,17 +233,21 @@ class RTDNode(Node):
 
     def _set_goal(self, msg: Image) -> None:
         start = time.perf_counter()
+        # Before reading it: a goal refused below leaves no goal, as the one before is no longer the robot's.
+        self.goal, self._no_goal = None, "the last goal image was refused"
         image = load_image(image_from_msg(msg, "goal_image"), "goal_image")
         caches = self.detector.caches_goals
         self.goal = self.detector.encode_goal(image, align=self.settings.align) if caches else image
+        self._goals_read += 1
+        self.goal_header = {"stamp": {"sec": msg.header.stamp.sec, "nanosec": msg.header.stamp.nanosec},
+                            "frame_id": msg.header.frame_id, "number": self._goals_read}
         how = "encoded" if caches else "read"
         self.get_logger().info(f"new goal image {how} in {(time.perf_counter() - start) * 1e3:.0f} ms")
 
     def _detect(self, msg: Image) -> None:
         if self.goal is None:
-            if not self._warned_no_goal:
-                self.get_logger().warning("a current image before any goal image: dropped (and others, until a goal)")
-                self._warned_no_goal = True
+            self.get_logger().warning(f"current image dropped: {self._no_goal}; answering again once a goal image "
+                                      "is read", throttle_duration_sec=10.0)   # not one line per frame of a camera
             return
         s = self.settings
         threshold = s.threshold if s.threshold >= 0 else None
@@ -246,7 +257,7 @@ class RTDNode(Node):
             self.get_logger().warning(f"current image not aligned ({result.alignment.reason}): detected as it is",
                                       throttle_duration_sec=10.0)   # not one line per frame of a camera
         self.mask_pub.publish(image_msg(result.mask.view(np.uint8) * np.uint8(255), "mono8", msg.header))
-        report = {**run_report(self.detector.name, threshold, s.min_area), **result.to_dict()}
+        report = {**run_report(self.detector.name, threshold, s.min_area), **result.to_dict(), "goal": self.goal_header}
         self.regions_pub.publish(String(data=json.dumps(report)))
         if s.overlay:
             self.overlay_pub.publish(image_msg(render_overlay(current, result), "bgr8", msg.header))

@@ -6,7 +6,8 @@ network namespace and checks what it prints (JSON on the last line of stdout).
 
 It publishes the goal before the node starts (transient-local must deliver it), starts the node,
 sends bad messages between good current images, collects change_mask and change_regions, sets
-parameters at run time and sends one more current image, then stops the node with Ctrl-C's SIGINT. With --start it only starts the node and stops it so once it is ready,
+parameters at run time and sends one more current image, then a goal the node must refuse, a current
+image (which must go unanswered), a new goal and a current image, then stops the node with Ctrl-C's SIGINT. With --start it only starts the node and stops it so once it is ready,
 or reports how it ended before.
 """
 
@@ -76,11 +77,13 @@ def main() -> None:
     current_pub = node.create_publisher(Image, "current_image", 10)
     with spinning(node):
         # The goal as rgb8, before the node exists: transient-local keeps it for the late subscriber.
-        goal_pub.publish(image_msg(np.ascontiguousarray(goal[:, :, ::-1]), "rgb8"))
+        first_goal = image_msg(np.ascontiguousarray(goal[:, :, ::-1]), "rgb8")
+        first_goal.header.frame_id, first_goal.header.stamp.sec = "room_goal", 42
+        goal_pub.publish(first_goal)
         rtd = subprocess.Popen([sys.executable, "-m", "rtd_edge", "ros", *node_args], stderr=subprocess.PIPE,
                                text=True)
         try:
-            run_scenario(rtd, node, masks, regions, overlays, goal_pub, current_pub, current)
+            run_scenario(rtd, node, masks, regions, overlays, goal_pub, current_pub, goal, current)
         finally:
             if rtd.poll() is None:   # failed before its Ctrl-C: the node is not left running
                 rtd.kill()
@@ -89,7 +92,7 @@ def main() -> None:
     rclpy.shutdown()
 
 
-def run_scenario(rtd, node, masks, regions, overlays, goal_pub, current_pub, current) -> None:
+def run_scenario(rtd, node, masks, regions, overlays, goal_pub, current_pub, goal, current) -> None:
     wait_for(lambda: current_pub.get_subscription_count() > 0, 60, "the node's current_image subscription")
     wait_for(lambda: node.count_publishers("change_mask") > 0, 60, "the node's change_mask publisher")
 
@@ -120,6 +123,7 @@ def run_scenario(rtd, node, masks, regions, overlays, goal_pub, current_pub, cur
     time.sleep(0.5)   # an overlay, had one been sent, would have come with them
     after = {"set": results, "regions": regions[3], "overlays": len(overlays) - 3,
              "mask_changed": int(np.count_nonzero(np.frombuffer(bytes(masks[3].data), np.uint8)))}
+    after["new_goal"] = replace_goal(goal_pub, current_pub, masks, regions, goal, current)
     masks, regions, overlays = masks[:3], regions[:3], overlays[:3]
     rtd.send_signal(signal.SIGINT)
     _, log = rtd.communicate(timeout=60)
@@ -135,6 +139,23 @@ def run_scenario(rtd, node, masks, regions, overlays, goal_pub, current_pub, cur
         "log": log,
         "exit_code": rtd.returncode,
     }))
+
+
+def replace_goal(goal_pub, current_pub, masks, regions, goal, current) -> dict:
+    """A goal the node refuses (an encoding it does not read), a current image, then a good goal and a
+    current image: what answered each of the two currents (4 answers before)."""
+    goal_pub.publish(image_msg(goal, "8UC3"))
+    time.sleep(1.0)                                                    # the goal arrived and was refused
+    current_pub.publish(image_msg(current, "bgr8"))
+    time.sleep(2.0)                                                    # an answer would have come by now
+    after_refused = len(masks) - 4
+    second = image_msg(goal, "bgr8")
+    second.header.frame_id, second.header.stamp.sec, second.header.stamp.nanosec = "room_goal_2", 43, 7
+    goal_pub.publish(second)
+    time.sleep(1.0)                                                    # the goal arrived and was encoded
+    current_pub.publish(image_msg(current, "bgr8"))
+    wait_for(lambda: len(regions) >= 5, 60, "the answer against the new goal")
+    return {"answers_after_refused": after_refused, "goal": regions[4]["goal"]}
 
 
 def set_parameters(node, values: list[tuple[str, object]]) -> list[list]:

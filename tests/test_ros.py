@@ -87,7 +87,21 @@ def test_the_regions_json_is_infers(scenario):
 
 def test_the_goal_is_encoded_once_for_every_current_image(scenario):
     report, _, _ = scenario
-    assert report["log"].count("new goal image encoded") == 1   # published before the node started, too
+    # The first goal (published before the node started) for its five answers, then the scenario's new goal.
+    assert report["log"].count("new goal image encoded") == 2
+
+
+def test_each_answer_names_its_goal_and_a_refused_goal_leaves_none(scenario):
+    report, _, _ = scenario
+    first = {"stamp": {"sec": 42, "nanosec": 0}, "frame_id": "room_goal", "number": 1}
+    assert [published["goal"] for published in report["regions"]] == [first] * 3
+    assert report["after_set"]["regions"]["goal"] == first
+    # The refused goal (8UC3) is said in one line; the current after it is not compared with the old goal.
+    new_goal = report["after_set"]["new_goal"]
+    assert new_goal["answers_after_refused"] == 0
+    assert "dropped a goal image: goal_image: encoding '8UC3' is not supported" in report["log"]
+    assert "current image dropped: the last goal image was refused" in report["log"]
+    assert new_goal["goal"] == {"stamp": {"sec": 43, "nanosec": 7}, "frame_id": "room_goal_2", "number": 2}
 
 
 def test_each_bad_message_is_dropped_in_one_line_and_the_node_answers_on(scenario):
