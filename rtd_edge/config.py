@@ -25,7 +25,7 @@ STAGES = 4              # encoder stages and decoder stages; the cross-attention
 DETAIL_STRIDE = 4       # the detail path's maps are 1/4 of the input's side
 
 # The edge network: the same architecture at a CPU's budget, chosen from measured candidates
-# (benchmarks/edge_candidates.py; the model card's "small" section says why each field).
+# (benchmarks/edge_candidates.py; model_card/history.md, "Design", says why each field).
 SMALL = {
     "patch_size": 8,                              # 32x32 stage-1 tokens from the full 256x256 image
     "embed_dims": (32, 64, 160, 256), "serial_depths": (1, 1, 1, 1), "mlp_ratios": (4, 4, 4, 4),

@@ -5,7 +5,7 @@
 validation loss kept.
 
 ``cpu`` is for a small compute budget (two CPU cores, hours rather than the paper's GPU day),
-chosen by measurement (model_card/README.md, "How it was trained"): a ten times higher learning
+chosen by measurement (model_card/history.md, "How it was trained"): a ten times higher learning
 rate with a linear warm-up and a cosine decay to zero over the run, no dropout (its masks are
 drawn by a single-threaded random generator, a large share of a CPU step: benchmarks/train_speed.md;
 and a short run underfits rather than overfits), training at 128x128 (a quarter of the pixels;

@@ -38,7 +38,7 @@ def interpolation_matrix(size: int, factor: int, device=None) -> torch.Tensor:
 def upsample_by_products(x: torch.Tensor, factor: int) -> torch.Tensor:
     """``upsample`` as two matrix products (rows, then columns): the same bilinear values within float
     rounding. For a map of few channels (the logits) far cheaper in OpenVINO than its Interpolate,
-    whose cost follows the output's pixels, not its channels (model_card/README.md: the head at the detail scale)."""
+    whose cost follows the output's pixels, not its channels (model_card/history.md: the head at the detail scale)."""
     height, width = x.shape[-2:]
     if factor == 1 or min(height, width) < 2:
         return upsample(x, factor)
