@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     import numpy as np
 
-DEFAULT_MIN_AREA = 100   # pixels: infer's --min-area of the demo (README), specks below it
+DEFAULT_MIN_AREA = 100   # pixels: a region that counts as a false alarm (eval --min-area); specks below it
 
 
 def _regions(pred: np.ndarray, min_area: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -44,6 +44,7 @@ from std_msgs.msg import String
 
 from rtd_edge.errors import InputError, RTDError, first_line
 from rtd_edge.runtime.detector import check_min_area, check_threads, check_threshold
+from rtd_edge.runtime.regions import SMALLEST_TARGET_PX
 from rtd_edge.runtime.images import MAX_PIXELS, load_image
 from rtd_edge.runtime.outputs import render_overlay, run_report
 
@@ -109,7 +110,7 @@ class Settings:
     precision: str = "auto"
     threads: int = 0           # 0: the backend's choice
     threshold: float = -1.0    # below 0: argmax
-    min_area: int = 0
+    min_area: int = SMALLEST_TARGET_PX   # as infer's --min-area
     overlay: bool = False
     align: bool = False        # register each current image to the goal before detecting (infer --align)
 

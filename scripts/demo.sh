@@ -6,6 +6,6 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh openvino
 mkdir -p out
-# --min-area 100: regions under 100 pixels (0.15 % of the image) are specks at edges, not moved objects.
-.venv/bin/rtd-edge infer examples/room_goal.png examples/room_cur.png --min-area 100 \
+# infer's default --min-area (20 pixels, the smallest target in the simulator's test split) drops the specks.
+.venv/bin/rtd-edge infer examples/room_goal.png examples/room_cur.png \
     -o out/mask.png --overlay out/overlay.png --json out/regions.json

@@ -269,7 +269,20 @@ def test_the_overlay_labels_each_box_with_its_number_and_probability(tiny_model,
     x, y, _, _ = result.regions[0].bbox
     label = overlay[:y, x:x + 40]
     rows_drawn = np.flatnonzero((label != current[:y, x:x + 40]).any(axis=(1, 2)))
-    assert len(rows_drawn) >= 10      # a legible label above the box, not a stray pixel
+    assert len(rows_drawn) >= 14      # a legible label above the box (1/18 of 256 px tall), not a stray pixel
+    legend = overlay[-16:, :200]
+    assert (legend == 0).mean() > 0.5 and (legend == 255).any()   # the legend line: white on black
+
+
+def test_infer_drops_specks_under_the_smallest_simulated_target_by_default(cli, pair, tiny_model, tmp_path, capsys):
+    from rtd_edge.runtime.regions import SMALLEST_TARGET_PX
+
+    code, _, err = cli(*pair, "--model", tiny_model, "--json", tmp_path / "r.json")
+    assert code == 0, err
+    assert json.loads((tmp_path / "r.json").read_text())["min_area"] == SMALLEST_TARGET_PX == 20
+    with pytest.raises(SystemExit):
+        rtd_edge.cli.main(["infer", "--help"])
+    assert "the smallest target in view in the simulator's test split" in " ".join(capsys.readouterr().out.split())
 
 
 def test_labels_grow_with_the_image_and_stay_legible_when_small():

@@ -364,7 +364,7 @@ def test_checkpoint_runs_through_the_shared_pipeline(cli, tmp_path):
 
     checkpoint = tmp_path / "authors.pth"
     torch.save(build_authors_state_dict(), checkpoint)
-    code, _, err = cli(GOAL, CURRENT, "--model", checkpoint, "--threads", 2,
+    code, _, err = cli(GOAL, CURRENT, "--model", checkpoint, "--threads", 2, "--min-area", 0,
                        "--probs", tmp_path / "p.npy", "-o", tmp_path / "m.png")
     assert code == 0, err
     logits = np.load(EXPECTED_LOGITS)[0].astype(np.float64)

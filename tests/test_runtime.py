@@ -394,19 +394,26 @@ def test_outputs_round_trip(detector, scene, tmp_path):
     assert np.array_equal(overlay, render_overlay(big, result)) and overlay.shape == (384, 512, 3)
 
 
-def test_overlay_tints_the_mask_and_boxes_the_regions(detector, scene):
+def test_overlay_tints_and_outlines_each_region_in_a_colour_that_stands_out(detector, scene):
+    from rtd_edge.runtime.outputs import REGION_BGR, RIM_BGR
+
     goal, current, boxes = scene
     result = detector.detect(goal, current)
-    overlay = render_overlay(current, result)
     x, y, w, h = boxes[0]
-    inside = overlay[y + 5, x + 5].astype(int)
-    assert inside[2] > inside[0] + 50  # red over the white box
-    assert tuple(overlay[y, x + 5]) == (0, 255, 0)  # the box's top edge
+    for background, colour in ((250, REGION_BGR[1]), (20, REGION_BGR[0]), ((0, 60, 230), REGION_BGR[1])):
+        scene_now = current.copy()
+        scene_now[y:y + h, x:x + w] = background          # white, black and red-orange objects
+        overlay = render_overlay(scene_now, result)
+        assert tuple(overlay[y, x + 5]) == colour         # the outline along the region's top edge
+        assert tuple(overlay[y - 1, x + 5]) == RIM_BGR or y - 1 < 0   # its dark rim just outside
+        tinted = overlay[y + 5, x + 5].astype(int)
+        assert np.abs(tinted - scene_now[y + 5, x + 5]).max() > 30   # the tint shows
     untouched = np.ones((256, 256), bool)
     for bx, by, bw, bh in boxes:
-        untouched[by:by + bh, bx:bx + bw] = False
-        untouched[max(0, by - 20):by, bx:bx + 60] = False  # the region's label above its box
-    assert np.array_equal(overlay[untouched], current[untouched])
+        untouched[max(0, by - 3):by + bh + 3, max(0, bx - 3):bx + bw + 3] = False
+        untouched[max(0, by - 24):by, max(0, bx - 60):bx + 80] = False  # its label above its box, in the image
+    untouched[-20:] = False                                # the legend line at the bottom
+    assert np.array_equal(overlay[untouched], scene_now[untouched])
 
 
 def test_a_failed_write_leaves_the_existing_file_untouched(detector, scene, tmp_path, monkeypatch):

@@ -62,13 +62,17 @@ def register(subparsers) -> None:
     parser.add_argument("--probs", metavar="P.npy", type=Path,
                         help="write the float32 change probabilities at the model's resolution")
     parser.add_argument("--overlay", metavar="O.png", type=Path,
-                        help="write CUR with the mask tinted and each region boxed, labelled with its number and "
-                             "mean probability")
+                        help="write CUR with each region tinted and outlined in yellow or blue, whichever stands out "
+                             "from the scene under it, labelled 'N p' (its number, largest first, and mean change "
+                             "probability), a legend line saying so")
     parser.add_argument("--json", metavar="R.json", type=Path, help="write the regions and timings as JSON")
     parser.add_argument("--threshold", metavar="T", type=float,
                         help="changed where the change probability exceeds T (default: the argmax of the logits)")
-    parser.add_argument("--min-area", metavar="N", type=int, default=0,
-                        help="drop regions of fewer than N pixels (of CUR) from the mask and the regions")
+    # Its default is regions.SMALLEST_TARGET_PX, set in run(): the parser loads without OpenCV.
+    parser.add_argument("--min-area", metavar="N", type=int,
+                        help="drop regions of fewer than N pixels (of CUR) from the mask and the regions (default: 20, "
+                             "the smallest target in view in the simulator's test split, 200 pairs at 256x256, which "
+                             "drops half the specks off target there; 0 keeps every region)")
     parser.add_argument("--align", action="store_true",
                         help="register CUR to GOAL first (features and a homography) and detect on the aligned pair: "
                              "for a robot back at a viewpoint with some pose error, not needed for a fixed camera. "
@@ -100,7 +104,10 @@ class Outputs:
 
 def run(args: argparse.Namespace) -> int:
     from rtd_edge.runtime.detector import check_min_area, check_threads, check_threshold
+    from rtd_edge.runtime.regions import SMALLEST_TARGET_PX
 
+    if args.min_area is None:
+        args.min_area = SMALLEST_TARGET_PX
     check_threshold(args.threshold)
     check_threads(args.threads)
     check_min_area(args.min_area)

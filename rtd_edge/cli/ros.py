@@ -20,7 +20,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--model", type=model_argument, help=f"{MODEL_HELP} {DEFAULT_MODEL_HELP}")
     add_arguments(p)
     p.add_argument("--threshold", type=float, help="changed where the probability exceeds T (default: argmax)")
-    p.add_argument("--min-area", type=int, default=0, help="drop regions of fewer pixels (of the current image)")
+    p.add_argument("--min-area", type=int, help="drop regions of fewer pixels (of the current image) (default: 20, "
+                                                "as infer's)")
     p.add_argument("--overlay", action="store_true", help="also publish change_overlay")
     p.add_argument("--align", action="store_true",
                    help="register each current image to the goal before detecting (as infer --align); pixels the "
@@ -33,7 +34,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from rtd_edge.errors import InputError
     from rtd_edge.runtime.detector import check_min_area, check_threads, check_threshold
+    from rtd_edge.runtime.regions import SMALLEST_TARGET_PX
 
+    if args.min_area is None:
+        args.min_area = SMALLEST_TARGET_PX
     check_threads(args.threads)
     check_threshold(args.threshold)
     check_min_area(args.min_area)
