@@ -39,6 +39,7 @@ def build_model(
     graph "diff":    change logit = mean over channels of |goal - current| - DIFF_MARGIN, other logit 0.
     graph "channel0": change logit = current's first input channel (tells the colour order apart).
     graph "nan":      change logit = sqrt(-1 - |goal - current|): NaN everywhere, a broken network.
+    graph "endless":  "diff" after a Loop of 2^62 trips (in native code for good): a backend that never returns.
     The change logit sits at index ``changed_class``.
     """
     import onnx
@@ -48,7 +49,7 @@ def build_model(
     goal_name, current_name = input_names
     nodes = []
     initializers = [helper.make_tensor("margin", TensorProto.FLOAT, [], [DIFF_MARGIN])]
-    if graph in ("diff", "nan"):
+    if graph in ("diff", "nan", "endless"):
         nodes += [
             helper.make_node("Sub", [goal_name, current_name], ["d"]),
             helper.make_node("Abs", ["d"], ["ad"]),
@@ -56,6 +57,9 @@ def build_model(
         ]
         if graph == "diff":
             nodes.append(helper.make_node("Sub", ["md", "margin"], ["change"]))
+        elif graph == "endless":
+            nodes += endless_loop("md", "looped")
+            nodes.append(helper.make_node("Sub", ["looped", "margin"], ["change"]))
         else:
             initializers.append(helper.make_tensor("minus_one", TensorProto.FLOAT, [], [-1.0]))
             nodes += [
@@ -90,6 +94,24 @@ def build_model(
     onnx.checker.check_model(model)
     write_sealed(model, path)
     return path
+
+
+def endless_loop(value: str, out: str) -> list:
+    """Nodes giving ``out`` = ``value`` after a Loop of 2^62 trips that adds 0 to it each trip (the value
+    comes from the inputs, so no optimizer folds the loop away)."""
+    from onnx import TensorProto, helper
+
+    body = helper.make_graph(
+        [helper.make_node("Identity", ["cond"], ["cond_out"]), helper.make_node("Add", ["v", "zero"], ["v_out"])],
+        "trip", [helper.make_tensor_value_info("i", TensorProto.INT64, []),
+                 helper.make_tensor_value_info("cond", TensorProto.BOOL, []),
+                 helper.make_tensor_value_info("v", TensorProto.FLOAT, None)],
+        [helper.make_tensor_value_info("cond_out", TensorProto.BOOL, []),
+         helper.make_tensor_value_info("v_out", TensorProto.FLOAT, None)],
+        [helper.make_tensor("zero", TensorProto.FLOAT, [], [0.0])])
+    return [helper.make_node("Constant", [], ["trips"], value=helper.make_tensor("t", TensorProto.INT64, [], [2 ** 62])),
+            helper.make_node("Constant", [], ["go"], value=helper.make_tensor("g", TensorProto.BOOL, [], [True])),
+            helper.make_node("Loop", ["trips", "go", value], [out], body=body)]
 
 
 def build_goal_cache(model_path: Path, input_size=(256, 256)) -> tuple[Path, Path]:

@@ -361,6 +361,47 @@ def test_sigterm_during_a_write_removes_its_temporary_file_and_exits_143(tmp_pat
     assert list(tmp_path.iterdir()) == []
 
 
+def catches_sigterm(pid: int) -> bool:
+    """Whether process ``pid`` has a handler for SIGTERM (the CLI's, installed before the command runs)."""
+    status = Path(f"/proc/{pid}/status").read_text()
+    caught = int(next(line.split()[1] for line in status.splitlines() if line.startswith("SigCgt:")), 16)
+    return bool(caught & (1 << (signal.SIGTERM - 1)))
+
+
+def test_sigterm_ends_infer_and_info_while_the_backend_never_returns(pair, tmp_path):
+    """A model whose Loop runs 2^62 trips keeps the main thread in ONNX Runtime for good: the stop
+    must still end each command within seconds, with its one line and 143 (info measures auto's choice)."""
+    import time
+
+    from helpers import build_model
+
+    model = build_model(tmp_path / "endless.onnx", graph="endless")
+    env = {**os.environ, "RTD_EDGE_AUTO": "measure"}
+    commands = [["infer", *map(str, pair), "--model", str(model), "--backend", "onnxruntime", "--threads", "1"],
+                ["info", str(model)]]
+    processes = [subprocess.Popen([sys.executable, "-m", "rtd_edge", *command], stdout=subprocess.PIPE,
+                                  stderr=subprocess.PIPE, text=True, env=env) for command in commands]
+    try:
+        deadline = time.monotonic() + 60
+        while not all(p.poll() is None and catches_sigterm(p.pid) for p in processes):
+            assert time.monotonic() < deadline and all(p.poll() is None for p in processes), "did not start"
+            time.sleep(0.1)
+        time.sleep(3)                                   # into the Loop by now
+        assert all(p.poll() is None for p in processes)
+        for p in processes:
+            p.send_signal(signal.SIGTERM)
+        stopped = time.monotonic()
+        for command, p in zip(commands, processes):
+            _, err = p.communicate(timeout=20)
+            assert time.monotonic() - stopped < 15, command[0]
+            assert p.returncode == 143 and err.strip().endswith(f"rtd-edge {command[0]}: terminated"), err
+    finally:
+        for p in processes:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+
+
 def test_temporary_files_carry_the_pid_of_their_writer(tmp_path):
     from rtd_edge.output_files import atomic_path
 

@@ -79,6 +79,8 @@ _command = ""                      # and the command it runs, for the watchdog's
 _stopping: str | None = None       # "terminated" or "interrupted" once a stop signal came
 _stop_reported = False             # its line printed
 _report_lock = threading.Lock()
+# Reentrant: a second signal's handler can run in the main thread while the first one's holds it.
+_stopping_lock = threading.RLock()
 STOP_CODES = {"interrupted": 130, "terminated": 143}
 
 
@@ -94,12 +96,21 @@ STOP_GRACE_S = 10.0
 
 
 def _stop(how: str, exception: type[BaseException]):
-    global _stopping
     if in_forked_child():
         # Reached by a signal to the whole process group (Ctrl-C, systemd's stop, kill -- -PGID): it
         # ends quietly, and the command reports the stop, not a worker's death by signal.
         os._exit(0)
-    if _stopping is None:
+    _start_stopping(how)
+    raise exception
+
+
+def _start_stopping(how: str) -> None:
+    """The stop's watchdog, once: armed by the signal's handler, or by the StopListener first where the
+    main thread is inside native code and the handler waits for it."""
+    global _stopping
+    with _stopping_lock:
+        if _stopping is not None:
+            return
         _stopping = how
         # What fails while the command unwinds (a data loader's clean-up finding its workers gone) is
         # part of the stop, not news.
@@ -107,7 +118,49 @@ def _stop(how: str, exception: type[BaseException]):
         watchdog = threading.Timer(STOP_GRACE_S, _leave_now, args=(how,))
         watchdog.daemon = True
         watchdog.start()
-    raise exception
+
+
+class StopListener:
+    """Python runs a signal's handler in the main thread between bytecodes, so while that thread is in
+    one long native call (an inference in ONNX Runtime or OpenVINO, which may never return) SIGTERM
+    and SIGINT did nothing. The C-level handler still writes the signal's number to the wakeup fd at
+    once: this thread reads it and arms the stop's watchdog, so the command ends within STOP_GRACE_S
+    whatever the backend is doing (it unwinds, removing its temporary files, if the call returns first)."""
+
+    SIGNALS = {signal.SIGTERM: "terminated", signal.SIGINT: "interrupted"}
+
+    def __init__(self):
+        self._read, self._write = os.pipe()
+        os.set_blocking(self._write, False)   # as set_wakeup_fd requires; the reader blocks
+        self._previous = signal.set_wakeup_fd(self._write, warn_on_full_buffer=False)
+        self._thread = threading.Thread(target=self._listen, name="rtd-edge-stop-listener", daemon=True)
+        self._thread.start()
+
+    def _listen(self) -> None:
+        while True:
+            for number in os.read(self._read, 64):
+                if number == 0:   # close()'s byte: no signal is numbered 0
+                    return
+                if number in self.SIGNALS:
+                    _start_stopping(self.SIGNALS[number])
+
+    def close(self) -> None:
+        signal.set_wakeup_fd(self._previous)
+        os.write(self._write, b"\0")
+        self._thread.join()
+        os.close(self._read)
+        os.close(self._write)
+
+    @staticmethod
+    def forget_in_child() -> None:
+        """A forked child (a data-loader worker) inherits the wakeup fd: its own signals (a worker
+        terminated by its loader) would reach the parent's listener as the parent's stop."""
+        if _command_pid is not None:
+            with contextlib.suppress(ValueError):   # a fork from a thread other than the main one
+                signal.set_wakeup_fd(-1)
+
+
+os.register_at_fork(after_in_child=StopListener.forget_in_child)
 
 
 def _report_stop(how: str) -> None:
@@ -145,13 +198,21 @@ def _raise_interrupted(signum, frame):
 
 
 def _stop_signals_raise(command: str):
-    """Install the SIGTERM and SIGINT handlers; returns the ones they replaced (None off the main
-    thread: no signals there)."""
+    """Install the SIGTERM and SIGINT handlers and their StopListener; returns what undoes that (None
+    off the main thread: no signals there)."""
     global _command_pid, _command, _stopping, _stop_reported
     if threading.current_thread() is not threading.main_thread():
         return None
     _command_pid, _command, _stopping, _stop_reported = os.getpid(), command, None, False
-    return signal.signal(signal.SIGTERM, _raise_terminated), signal.signal(signal.SIGINT, _raise_interrupted)
+    previous = signal.signal(signal.SIGTERM, _raise_terminated), signal.signal(signal.SIGINT, _raise_interrupted)
+    listener = StopListener()
+
+    def restore() -> None:
+        listener.close()
+        signal.signal(signal.SIGTERM, previous[0])
+        signal.signal(signal.SIGINT, previous[1])
+
+    return restore
 
 
 def check_working_directory() -> None:
@@ -188,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
             stream.reconfigure(errors="backslashreplace")
     parser = build_parser()
     args = parser.parse_args(argv)
-    previous_handlers, previous_unraisablehook = _stop_signals_raise(args.command), sys.unraisablehook
+    restore_signals, previous_unraisablehook = _stop_signals_raise(args.command), sys.unraisablehook
     try:
         check_working_directory()
         code = int(args.func(args) or 0)
@@ -214,9 +275,8 @@ def main(argv: list[str] | None = None) -> int:
         return fail(args, f"internal error: {type(err).__name__}: {first_line(err)}{more}", 1)
     finally:
         sys.unraisablehook = previous_unraisablehook
-        if previous_handlers is not None:
-            signal.signal(signal.SIGTERM, previous_handlers[0])
-            signal.signal(signal.SIGINT, previous_handlers[1])
+        if restore_signals is not None:
+            restore_signals()
 
 
 def console_main() -> None:
