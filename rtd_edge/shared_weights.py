@@ -53,6 +53,7 @@ def complete_model(path: str | os.PathLike, sources: tuple[Path, Path] | None = 
     refuse_external_data(path, data)
     try:
         graphs = {role: onnx_initializers(sibling) for role, sibling in zip(contract.GOAL_CACHE_ROLES, sources)}
+        check_recipe_size(path, entries, graphs)
         own = onnx_initializers(path)
         made = b"".join(tensor_proto(derive(entry, graphs, own)) for entry in entries)
     except (ValueError, KeyError, TypeError, IndexError):
@@ -96,6 +97,30 @@ def check_sources(path: str | os.PathLike, metadata: dict[str, str], sources: tu
             raise InputError(f"{path}: takes its weights from {sibling}, which is not the graph it was made with; "
                              f"re-export the bundle")
     return entries
+
+
+def check_recipe_size(path: str | os.PathLike, entries: list, graphs: dict[str, dict[str, Initializer]]) -> None:
+    """Before any tensor is made: a recipe makes at most one tensor per initializer of the graphs it takes them
+    from, in at most twice their bytes (float16 cast to float32), so a small pair graph cannot ask for copies
+    of a weight without end. A bundle's recipe makes fewer (some weights are the pair graph's own)."""
+    held = sum(map(len, graphs.values()))
+    if len(entries) > held:
+        raise InputError(f"{path}: its shared-weights recipe makes {len(entries)} tensors from the {held} its "
+                         "goal-caching graphs hold; re-export the bundle")
+    held_bytes = sum(len(tensor.raw) for graph in graphs.values() for tensor in graph.values())
+    made_bytes = sum(_made_bytes(entry, graphs) for entry in entries)
+    if made_bytes > 2 * held_bytes:
+        raise InputError(f"{path}: its shared-weights recipe makes {made_bytes} bytes of tensors from the "
+                         f"{held_bytes} its goal-caching graphs hold; re-export the bundle")
+
+
+def _made_bytes(entry: list, graphs: dict[str, dict[str, Initializer]]) -> int:
+    _, role, source_name, how, *args = entry
+    source = graphs[role][source_name]
+    if how == COPY:
+        return len(source.raw)
+    itemsize = 4 if how == FLOAT32 else np.dtype(KINDS[args[0]]).itemsize
+    return int(np.prod(source.shape, dtype=np.int64)) * itemsize
 
 
 def derive(entry: list, graphs: dict[str, dict[str, Initializer]], own: dict[str, Initializer]) -> Initializer:

@@ -105,6 +105,41 @@ def test_a_flipped_byte_in_a_checkpoint_is_refused(tmp_path, capsys):
     assert not (tmp_path / "m.onnx").exists()
 
 
+def raw_goal_cache(path, size) -> dict[str, str]:
+    """Goal-caching graphs beside ``path`` with their weights as raw_data, as an export's are; their digests."""
+    for sibling in build_goal_cache(path, input_size=size):
+        proto = onnx.load(str(sibling))
+        raw = [onnx.numpy_helper.from_array(onnx.numpy_helper.to_array(t), t.name) for t in proto.graph.initializer]
+        del proto.graph.initializer[:]
+        proto.graph.initializer.extend(raw)
+        write_sealed(proto, sibling)
+    return dict(zip(contract.GOAL_CACHE_ROLES, map(verify_model, contract.goal_cache_paths(path))))
+
+
+def test_a_shared_weights_recipe_making_more_than_its_graphs_hold_is_refused_before_making_it(tmp_path, capsys):
+    """1,200 copies of one weight from a 41 KB pair graph took 3.76 GB: a recipe makes at most one tensor per
+    initializer of the graphs it takes them from (and at most twice their bytes)."""
+    from rtd_edge.onnx_protobuf import onnx_initializers
+    from rtd_edge.shared_weights import SHARED_KEY
+    from helpers import contract_metadata
+
+    model = build_model(tmp_path / "m.onnx", input_size=(64, 64))
+    digests = raw_goal_cache(model, (64, 64))
+    sources = dict(zip(contract.GOAL_CACHE_ROLES, map(onnx_initializers, contract.goal_cache_paths(model))))
+    role, name = next((role, name) for role, graph in sources.items() for name in graph)
+    entries = [[f"copy{i}", role, name, "copy"] for i in range(1200)]
+    proto = onnx.load(str(model))
+    onnx.helper.set_model_props(proto, {**contract_metadata(input_size=(64, 64)),
+                                        SHARED_KEY: json.dumps({**digests, "tensors": entries})})
+    write_sealed(proto, model)
+    code = rtd_edge.cli.main(["infer", *map(str, contract.reference_pair()), "--model", str(model),
+                              "--backend", "onnxruntime"])
+    err = capsys.readouterr().err
+    held = sum(map(len, sources.values()))
+    assert code == 2 and err.count("\n") == 1, err
+    assert f"its shared-weights recipe makes 1200 tensors from the {held} its goal-caching graphs hold" in err, err
+
+
 def build_reading_model(path, secret_name: str, secret_size: int, stored: str = "initializer"):
     """A sealed pair graph with a shared-weights entry (so backends get its bytes, not its path) whose uint8 weight
     ``secret`` is stored as external data naming ``secret_name``, with empty raw_data (so rtd-edge's own parser
@@ -117,13 +152,7 @@ def build_reading_model(path, secret_name: str, secret_size: int, stored: str = 
     from helpers import contract_metadata
 
     size = (64, 64)
-    for sibling in build_goal_cache(path, input_size=size):   # their weights as raw_data, as an export's are
-        proto = onnx.load(str(sibling))
-        raw = [onnx.numpy_helper.from_array(onnx.numpy_helper.to_array(t), t.name) for t in proto.graph.initializer]
-        del proto.graph.initializer[:]
-        proto.graph.initializer.extend(raw)
-        write_sealed(proto, sibling)
-    digests = dict(zip(contract.GOAL_CACHE_ROLES, map(verify_model, contract.goal_cache_paths(path))))
+    digests = raw_goal_cache(path, size)
     secret = TensorProto(name="secret", data_type=TensorProto.UINT8, dims=[secret_size],
                          **({} if stored == "bare initializer" else {"raw_data": b""}))
     secret.data_location = TensorProto.EXTERNAL
