@@ -101,6 +101,19 @@ def read_weight_map(path: str | Path) -> dict:
     return rebuild(weight_map, *graphs, source=str(path))
 
 
+def _check_keys(located: dict, stored: dict, expected: dict, source: str) -> None:
+    """Each tensor of the config's network named once, and no other, before any is copied to float32: 600
+    extra keys in a 86 KB map took 2.96 GB before the strict load refused them (naming none)."""
+    given = [*located, *stored]
+    extra = sorted(set(given) - set(expected))
+    missing = sorted(set(expected) - set(given))
+    twice = sorted(set(located) & set(stored))
+    for problem, keys in (("unexpected key", extra), ("missing key", missing), ("key located and stored", twice)):
+        if keys:
+            more = f" and {len(keys) - 1} more" if len(keys) > 1 else ""
+            raise InputError(f"{source}: malformed weight map ({problem} {keys[0]!r}{more})")
+
+
 def rebuild(weight_map: dict, goal: Path, detect: Path, source: str) -> dict:
     """The checkpoint payload of ``weight_map`` over the graphs ``goal`` and ``detect``; InputError naming
     ``source`` where a graph is missing, not the one the map was made with, or the weights differ."""
@@ -116,6 +129,7 @@ def rebuild(weight_map: dict, goal: Path, detect: Path, source: str) -> dict:
             raise InputError(f"{source}: its graph {graph.name} is missing; reinstall the model")
         if verify_model(graph) != graph_digests.get(role):
             raise InputError(f"{source}: {graph.name} is not the graph this weight map was made with")
+    _check_keys(located, stored, fused.state_dict(), source)
     state = {}
     try:
         initializers = {role: onnx_initializers(graph) for role, graph in zip(GOAL_CACHE_ROLES, (goal, detect))}

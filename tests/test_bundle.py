@@ -248,6 +248,35 @@ def test_a_weight_map_refuses_graphs_it_was_not_made_with(bundle, other_cached_m
     assert not (tmp_path / "m.onnx").exists()
 
 
+def test_a_weight_map_naming_other_tensors_is_refused_before_any_is_copied(bundle, tmp_path, capsys, monkeypatch):
+    """600 extra located keys took 2.96 GB (a float32 copy each) before the strict load refused them, naming none."""
+    import json
+    import shutil
+
+    import rtd_edge.bundle_weights as bundle_weights
+
+    out, _ = bundle
+    for path in (out, *contract.goal_cache_paths(out), out.with_suffix(".weights.json")):
+        shutil.copy(path, tmp_path / path.name)
+    weight_map = tmp_path / "tiny.weights.json"
+    original = json.loads(weight_map.read_text())
+    copied = []
+    monkeypatch.setattr(bundle_weights, "_float32_view", lambda init: copied.append(init.name))
+    first_located = next(iter(original["located"]))
+    for change, problem in [
+        (lambda m: m["located"].update({f"extra.{i}": m["located"][first_located] for i in range(600)}),
+         "unexpected key 'extra.0' and 599 more"),
+        (lambda m: m["located"].pop(first_located), f"missing key {first_located!r}"),
+    ]:
+        damaged = json.loads(json.dumps(original))
+        change(damaged)
+        weight_map.write_text(json.dumps(damaged))
+        assert rtd_edge.cli.main(["info", str(weight_map)]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and f"malformed weight map ({problem})" in err, err
+    assert copied == []
+
+
 @pytest.mark.parametrize("name", ["small", "paper"])
 def test_each_bundled_model_is_its_checkpoint(name):
     """The bundled weight map rebuilds a network that computes what the bundle's float graphs compute."""
