@@ -28,6 +28,14 @@ from rtd_edge.runtime.images import opencv_reason
 
 REGISTRATION_SIDE = 512      # pixels on the longer side of both images while registering
 FEATURES = 1000              # ORB keypoints per image at most: matching costs their product (2,000: five times 1,000's)
+# ORB's FAST corner threshold (OpenCV's default 20): at 7 a blurred, noisy or dim room still gives keypoints
+# (the robot profile's valid pairs: 45 of 60 registered against 34 at 20)
+FAST_THRESHOLD = 7
+# Where features find no homography (a plain wall, a blurred photo), ECC on the images' intensities:
+# accepted when its correlation reaches ECC_MIN_CORRELATION and beats the unaligned pair's by ECC_GAIN
+ECC_SIDE = 256               # ECC's finest level, pixels on the longer side (coarse levels at 1/2 and 1/4)
+ECC_MIN_CORRELATION = 0.8
+ECC_GAIN = 0.02
 RATIO = 0.8                  # Lowe's ratio test: best match closer than this share of the second best
 MIN_INLIERS = 20             # fewer matches consistent with one homography: no registration
 FIT_PX = 3.0                 # MAGSAC++'s inlier threshold on the ORB matches (registration pixels)
@@ -56,9 +64,15 @@ class Alignment:
     homography: np.ndarray | None = None   # 3 x 3 float64: current pixels -> goal pixels; None when not aligned
     inliers: int = 0                       # matches the homography explains
     reason: str = ""                       # why it was not aligned ("" when it was)
+    method: str = "features"               # what found it: "features" (ORB matches) or "ecc" (the intensities)
+
+    def describe(self) -> str:
+        """How it was found, for a summary line: "12 inliers" or "by ECC"."""
+        return f"{self.inliers} inliers" if self.method == "features" else "by ECC"
 
     def to_dict(self) -> dict:
-        return {"aligned": self.aligned, "reason": self.reason or None, "inliers": self.inliers,
+        return {"aligned": self.aligned, "method": self.method if self.aligned else None,
+                "reason": self.reason or None, "inliers": self.inliers,
                 "homography": None if self.homography is None else self.homography.tolist()}
 
 
@@ -79,6 +93,49 @@ def register(goal: GoalView, current: np.ndarray) -> Alignment:
 
 def _register(goal: GoalView, current: np.ndarray) -> Alignment:
     grey = _registration_grey(current)
+    by_features = _register_by_features(goal, current, grey)
+    if by_features.aligned or by_features.reason.startswith("implausible"):
+        return by_features
+    by_intensity = _register_by_intensity(goal, current, grey)
+    if by_intensity.aligned:
+        return by_intensity
+    return _failed(f"{by_features.reason}; {by_intensity.reason}")
+
+
+def _register_by_intensity(goal: GoalView, current: np.ndarray, grey: np.ndarray) -> Alignment:
+    """ECC's homography from the current to the goal, coarse to fine from the identity (it converges within
+    a robot's return error), or why not. Its correlation is on images normalised in mean and contrast, so a
+    change of light does not stop it; a fit must correlate better than the pair as it is."""
+    scale = ECC_SIDE / max(grey.shape)
+    blur = lambda image: cv2.GaussianBlur(  # noqa: E731
+        cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA).astype(np.float32), (0, 0), 1.0)
+    goal_small, current_small = _same_size(blur(goal.grey), blur(grey))
+    fit = np.eye(3, dtype=np.float32)             # ECC's warp: goal pixels -> current pixels
+    correlation = 0.0
+    for level in (0.25, 0.5, 1.0):
+        to_level = np.diag([level, level, 1.0]).astype(np.float32)
+        template = cv2.resize(goal_small, None, fx=level, fy=level, interpolation=cv2.INTER_AREA)
+        moving = cv2.resize(current_small, None, fx=level, fy=level, interpolation=cv2.INTER_AREA)
+        guess = (to_level @ fit @ np.linalg.inv(to_level)).astype(np.float32)
+        try:
+            correlation, guess = cv2.findTransformECC(
+                template, moving, guess, cv2.MOTION_HOMOGRAPHY,
+                (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-4), None, 1)
+        except cv2.error as err:   # no convergence: a flat image or a view too far off
+            return _failed(f"ECC found no fit ({opencv_reason(err)})")
+        fit = np.linalg.inv(to_level) @ guess @ to_level
+    unaligned = float(np.corrcoef(goal_small.ravel(), current_small.ravel())[0, 1])
+    if not correlation >= max(ECC_MIN_CORRELATION, unaligned + ECC_GAIN):   # NaN (a flat image) fails too
+        return _failed(f"ECC's fit correlates {correlation:.2f} against {unaligned:.2f} unaligned")
+    grid = (round(grey.shape[0] * scale), round(grey.shape[1] * scale))
+    goal_grid = (round(goal.grey.shape[0] * scale), round(goal.grey.shape[1] * scale))
+    homography = _to_image_pixels(np.linalg.inv(fit.astype(np.float64)), current.shape[:2], grid, goal.shape,
+                                  goal_grid)
+    problem = implausibility(homography, current.shape[:2], goal.shape)
+    return _failed(problem) if problem else Alignment(True, homography, 0, method="ecc")
+
+
+def _register_by_features(goal: GoalView, current: np.ndarray, grey: np.ndarray) -> Alignment:
     points, descriptors = _features(grey)
     if min(len(points), len(goal.points)) < MIN_INLIERS:
         return _failed(f"too few features ({len(goal.points)} in the goal, {len(points)} in the current; "
@@ -186,7 +243,7 @@ def _registration_grey(image: np.ndarray) -> np.ndarray:
 
 def _features(grey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     try:
-        keypoints, descriptors = cv2.ORB_create(FEATURES).detectAndCompute(grey, None)
+        keypoints, descriptors = cv2.ORB_create(FEATURES, fastThreshold=FAST_THRESHOLD).detectAndCompute(grey, None)
     except cv2.error:   # an image too thin for ORB's pyramid (a strip of a few pixels) has none to offer
         descriptors = None
     if descriptors is None:   # no keypoint at all (a flat or tiny image)

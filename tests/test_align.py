@@ -217,3 +217,42 @@ def test_eval_and_bench_take_align(toy_dataset, tiny_model, tmp_path, capsys):
     assert code == 0
     assert json.loads((tmp_path / "b.json").read_text())["registration"]["p50_ms"] > 0
     assert "registration alone" in capsys.readouterr().out
+
+
+def test_where_features_find_nothing_ecc_registers_within_a_pixel():
+    # a smooth world (blur 6: no corner for ORB), darker in the current (a change of light): the intensities
+    shape = (256, 256)
+    truth = return_pose(shape, degrees=2.0, scale=1.02, shift=(5.0, -3.0))
+    goal, current = views(shape, truth, blur=6.0)
+    current = cv2.convertScaleAbs(current, alpha=0.8, beta=10)
+    view = align.goal_view(goal)
+    assert not align._register_by_features(view, current, align._registration_grey(current)).aligned
+    alignment = align.register(view, current)
+    assert alignment.aligned and alignment.method == "ecc", alignment.reason
+    assert alignment.describe() == "by ECC" and alignment.to_dict()["method"] == "ecc"
+    assert corner_error(alignment.homography, truth, shape) <= 1.0
+    assert corner_error(np.eye(3), truth, shape) > 4.0
+
+
+def test_ecc_does_not_align_what_it_cannot_improve():
+    goal, _ = views((256, 256), np.eye(3), blur=6.0)
+    other, _ = views((256, 256), np.eye(3), seed=7, blur=6.0)   # another smooth world: nothing to register
+    alignment = align._register_by_intensity(align.goal_view(goal), other, align._registration_grey(other))
+    assert not alignment.aligned and "ECC" in alignment.reason
+
+
+def test_training_pairs_are_registered_as_detect_registers_them():
+    from rtd_edge.data.torch_dataset import homography_to_goal, into_goal_frame
+
+    shape = (256, 256)
+    truth = return_pose(shape, degrees=3.0, scale=1.02, shift=(6.0, -4.0))
+    goal, current = views(shape, truth)
+    mask = np.zeros(shape, bool)
+    mask[100:140, 90:130] = True                       # a label in the current's frame
+    homography = homography_to_goal(goal, current)
+    assert homography is not None and corner_error(homography, truth, shape) <= CORNER_TOLERANCE_PX
+    _, aligned, moved, _ = into_goal_frame(goal, current, mask, homography)
+    expected = cv2.warpPerspective(mask.astype(np.uint8), truth, shape[::-1], flags=cv2.INTER_NEAREST) > 0
+    assert (moved != expected).sum() <= 0.05 * expected.sum()     # the label moved with the photo
+    inside = cv2.erode(np.ones(shape, np.uint8), np.ones((15, 15), np.uint8)).astype(bool)
+    assert np.abs(aligned.astype(int) - goal.astype(int))[inside].mean() < 6    # the photo now sits on the goal

@@ -361,3 +361,10 @@ def cv2_erode(mask):
     import numpy as np
 
     return cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+
+
+def test_align_registers_each_pair_and_is_kept_in_the_run(toy_dataset, tmp_path):
+    out = tmp_path / "run"
+    assert train(toy_dataset, out, "--epochs", "1", "--align") == 0
+    assert load_checkpoint(out / "best.pt").meta["align"] is True
+    assert torch.load(out / "state.pt", weights_only=True)["settings"]["align"] is True

@@ -122,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"{model}: {reason}")
     if align_stats:
         alignment = registration.register(view, current)
-        outcome = f"aligned, {alignment.inliers} inliers" if alignment.aligned else f"not aligned: {alignment.reason}"
+        outcome = f"aligned, {alignment.describe()}" if alignment.aligned else f"not aligned: {alignment.reason}"
         print(f"registration alone (the goal's keypoints made once): p50 {align_stats.p50_ms:.1f} ms, "
               f"p90 {align_stats.p90_ms:.1f} ms ({outcome}); included in every end-to-end figure above")
     if args.json:

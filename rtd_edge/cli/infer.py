@@ -320,7 +320,7 @@ def _alignment_note(result) -> str:
         return ""
     if not alignment.aligned:
         return f"; not aligned ({alignment.reason}): detected as it is"
-    return f"; aligned ({alignment.inliers} inliers, {result.valid.mean():.0%} of CUR seen by GOAL)"
+    return f"; aligned ({alignment.describe()}, {result.valid.mean():.0%} of CUR seen by GOAL)"
 
 
 def saved_to(outputs: Outputs) -> str:

@@ -48,6 +48,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="paper: photometric jitter, a shift and a flip of the whole pair; robot: also pairs of "
                         "one photo twice with an empty mask, and the current photo with its mask moved by a "
                         "small homography (a robot's pose error) (default: paper)")
+    p.add_argument("--align", action="store_true", default=None,
+                   help="register each current photo to its goal first, as `rtd-edge infer --align` shows a pair to "
+                        "the network (runtime/align.py), its mask moved alike: a model for --align")
     p.add_argument("--init", type=checkpoint_argument,
                    help="start from these weights (a checkpoint, or a bundled model by name), e.g. a run's best.pt")
     p.add_argument("--teacher", help="distil from this soft-targets folder (rtd-edge distill-targets): the "
@@ -111,7 +114,8 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--checkpoint-minutes must be positive, got {args.checkpoint_minutes}")
     check_run_folder(args)
     given = {
-        "data": args.data[0], "more_data": tuple(args.data[1:]), "augment": args.augment, "out": args.out,
+        "data": args.data[0], "more_data": tuple(args.data[1:]), "augment": args.augment, "align": args.align,
+        "out": args.out,
         "variant": args.variant, "recipe": args.recipe, "epochs": args.epochs, "batch_size": args.batch_size,
         "val_batch_size": args.val_batch_size, "lr": args.lr, "size": args.size, "drop_rate": args.drop_rate,
         "warmup_steps": args.warmup_steps, "patience": args.patience, "head_init": args.head_init,

@@ -11,6 +11,7 @@ from torch.utils.data import Dataset
 
 from rtd_edge.contract import OFFSET, SCALE, normalize_pixels
 from rtd_edge.data.layout import load_sample, sample_names
+from rtd_edge.runtime import align as registration
 from rtd_edge.distill import LEVELS
 
 MAX_SHIFT_PX = 8
@@ -93,6 +94,24 @@ def augment(rng: np.random.Generator, goal, current, mask, soft=None):
     return goal, current, mask, soft
 
 
+def homography_to_goal(goal: np.ndarray, current: np.ndarray) -> np.ndarray | None:
+    """The homography ``detect(align=True)`` would register the current to the goal with, None where it would
+    detect the pair unaligned."""
+    alignment = registration.register(registration.goal_view(goal), current)
+    return alignment.homography if alignment.aligned else None
+
+
+def into_goal_frame(goal, current, mask, homography: np.ndarray, soft=None):
+    """The current, its mask and soft targets in the goal's frame, as ``detect(align=True)`` shows the pair to
+    the network (the goal's pixels where the current does not reach, where the mask is then empty)."""
+    h, w = mask.shape
+    current = registration.warp_into_goal(current, goal, homography)
+    move = lambda labels: cv2.warpPerspective(np.ascontiguousarray(labels), homography, (w, h),  # noqa: E731
+                                              flags=cv2.INTER_NEAREST, borderValue=0)
+    mask = move(mask.astype(np.uint8)).astype(bool)
+    return goal, current, mask, move(soft) if soft is not None else None
+
+
 def resize(goal, current, mask, size: int, soft=None):
     """Images and soft targets by pixel-area averaging, the mask by nearest neighbour (it stays a set of labels)."""
     if goal.shape[:2] == (size, size):
@@ -110,11 +129,13 @@ class RTDDataset(Dataset):
     the teacher's change probability [H, W] float32, augmented and resized with the mask."""
 
     def __init__(self, split_dir: str | Path, augment: bool = False, seed: int = 0, size: int | None = None,
-                 nuisance: bool = False):
+                 nuisance: bool = False, align: bool = False):
         self.split_dir = Path(split_dir)
         self.names = sample_names(self.split_dir)
         self.augment = augment
         self.nuisance = nuisance   # with augment: robot_nuisance before the paper's augmentations
+        self.align = align         # each current registered to its goal first (homography_to_goal)
+        self.homographies: dict[int, np.ndarray | None] = {}   # by index: registration is the costly part
         self.seed = seed
         self.size = size
         self.epoch = 0
@@ -129,6 +150,11 @@ class RTDDataset(Dataset):
     def __getitem__(self, index: int) -> tuple[torch.Tensor, ...]:
         goal, current, mask = load_sample(self.split_dir, self.names[index])
         soft = self.soft_targets[index] if self.soft_targets is not None else None
+        if self.align:
+            if index not in self.homographies:
+                self.homographies[index] = homography_to_goal(goal, current)
+            if self.homographies[index] is not None:
+                goal, current, mask, soft = into_goal_frame(goal, current, mask, self.homographies[index], soft)
         if self.augment:
             rng = np.random.default_rng([self.seed, self.epoch, index])
             if self.nuisance:   # its own stream: the paper augmentations draw as they always did

@@ -29,7 +29,7 @@ class JoinedSplits(ConcatDataset):
 
 
 def split_dataset(data: Path | list[Path], split: str, limit: int | None, augment: bool, seed: int, size: int,
-                  teacher: str | None = None, nuisance: bool = False):
+                  teacher: str | None = None, nuisance: bool = False, align: bool = False):
     """The split as a Dataset (its first ``limit`` samples), and the whole split's; with ``teacher``,
     each sample also carries the teacher's soft targets. A list of datasets joins their splits."""
     parts = []
@@ -37,7 +37,7 @@ def split_dataset(data: Path | list[Path], split: str, limit: int | None, augmen
         folder = folder_of_data / split
         if not folder.is_dir():
             raise InputError(f"{folder}: no '{split}' split in the dataset folder")
-        part = RTDDataset(folder, augment=augment, seed=seed, size=size, nuisance=nuisance)
+        part = RTDDataset(folder, augment=augment, seed=seed, size=size, nuisance=nuisance, align=align)
         if teacher is not None:
             part.soft_targets = open_soft_targets(Path(teacher), folder_of_data, split, part.names)
         parts.append(part)
@@ -132,9 +132,11 @@ class Batches:
 def make_batches(s: TrainSettings, d: Distributed, data: Path) -> Batches:
     datasets = [data, *map(Path, s.more_data)]
     train_set, train_split = split_dataset(datasets, "train", s.max_train_samples, augment=True, seed=s.seed,
-                                           size=s.size, teacher=s.teacher, nuisance=s.augment == "robot")
+                                           size=s.size, teacher=s.teacher, nuisance=s.augment == "robot",
+                                           align=s.align)
     # --max-val-samples caps each dataset's valid split: a mix is validated on every profile in it.
-    val_parts = [split_dataset(folder, "valid", s.max_val_samples, augment=False, seed=s.seed, size=s.size)[0]
+    val_parts = [split_dataset(folder, "valid", s.max_val_samples, augment=False, seed=s.seed, size=s.size,
+                               align=s.align)[0]
                  for folder in datasets]
     val_set = val_parts[0] if len(val_parts) == 1 else ConcatDataset(val_parts)
     per_rank = s.batch_size // d.world

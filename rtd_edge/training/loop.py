@@ -314,7 +314,7 @@ def _best_meta(run: Run, epoch: int, row: dict, progress: dict) -> dict:
     return {
         "variant": s.variant, "recipe": s.recipe, "epoch": epoch + 1, "data": dataset_identity(run.data),
         **({"more_data": [dataset_identity(Path(p)) for p in s.more_data]} if s.more_data else {}),
-        "augment": s.augment,
+        "augment": s.augment, "align": s.align,
         "metrics": {k: row[k] for k in ("val_loss", "val_miou", "val_f1")}, "select": s.select,
         "dice": s.dice, "init": s.init and file_identity(Path(s.init)),
         "teacher": s.teacher and teacher_identity(Path(s.teacher)),

@@ -11,10 +11,10 @@ from rtd_edge.recipes import AUGMENTS, DICE_SCOPES, HEAD_INITS, RECIPES
 # --lr on resume is applied after this, as a new base rate.
 RUN_IDENTITY = ("variant", "recipe", "batch_size", "lr", "size", "drop_rate", "patience", "warmup_steps",
                 "schedule", "select", "betas", "seed", "max_train_samples", "init", "bf16", "teacher",
-                "distill_weight", "head_init", "epoch_samples", "dice", "augment")
+                "distill_weight", "head_init", "epoch_samples", "dice", "augment", "align")
 # Identity settings with a default: a state that lacks one was trained at that default.
 LATER_IDENTITY = {"teacher": None, "distill_weight": 1.0, "head_init": "reference", "epoch_samples": None,
-                  "dice": "batch", "augment": "paper"}
+                  "dice": "batch", "augment": "paper", "align": False}
 
 
 @dataclass
@@ -40,6 +40,7 @@ class TrainSettings:
     head_init: str | None = None          # how a run from scratch starts its classifier (recipes.HEAD_INITS)
     dice: str | None = None               # the loss's soft Dice over the batch or per sample (recipes.DICE_SCOPES)
     augment: str = "paper"                # the training augmentations (recipes.AUGMENTS)
+    align: bool = False                   # each current registered to its goal first (a model for --align)
     seed: int = 0
     max_train_samples: int | None = None
     max_val_samples: int | None = None
