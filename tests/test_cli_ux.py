@@ -83,7 +83,7 @@ def test_folder_mode_prints_one_line_per_pair_with_its_files(cli, folders, tiny_
 def test_make_dataset_prints_the_preview_path(capsys, tmp_path, monkeypatch):
     import rtd_edge.sim
 
-    def fake_make_dataset(out, counts, seed, workers, preview):
+    def fake_make_dataset(out, counts, seed, workers, preview, profile):
         (out / "preview.png").parent.mkdir(parents=True, exist_ok=True)
         (out / "preview.png").write_bytes(b"png")
         return {"statistics": {"all": {"targets_per_kind": {}, "mask_cover": {"mean": 0.0}}}}

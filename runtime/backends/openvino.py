@@ -30,7 +30,7 @@ from rtd_edge.model_files import check_model_file
 from rtd_edge.onnx_protobuf import onnx_interface
 from rtd_edge.runtime.detector import Detector, open_goal_cache
 from rtd_edge.contract import ModelInfo, read_model_info
-from rtd_edge.shared_weights import check_sources, complete_model
+from rtd_edge.shared_weights import SHARED_KEY, check_sources, complete_model
 
 HINTS = {"float32": "f32", "bfloat16": "bf16"}   # OpenVINO's own words for INFERENCE_PRECISION_HINT
 
@@ -161,7 +161,8 @@ def cannot_run(path: Path, precision: str) -> str | None:
         metadata = onnx_interface(path)[0]
     except (OSError, ValueError):
         return None
-    if metadata.get(contract.PREFIX + "precision") != "int8":
+    # a bundle's pair graph without its goal-caching graphs: opening it says they are missing, the real fault
+    if metadata.get(contract.PREFIX + "precision") != "int8" or SHARED_KEY in metadata:
         return None
     return (f"{path}: OpenVINO's bfloat16 mode cannot run an int8 graph; use --precision float32, or "
             "export the float goal-caching graphs beside it (rtd-edge export --goal-cache)")
