@@ -50,7 +50,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "small homography (a robot's pose error) (default: paper)")
     p.add_argument("--align", action="store_true", default=None,
                    help="register each current photo to its goal first, as `rtd-edge infer --align` shows a pair to "
-                        "the network (runtime/align.py), its mask moved alike: a model for --align")
+                        "the network (runtime/align.py), its mask moved alike: a model for --align. Robot-profile "
+                        "datasets only: the paper profile's labels join the goal's and the current's frames")
     p.add_argument("--init", type=checkpoint_argument,
                    help="start from these weights (a checkpoint, or a bundled model by name), e.g. a run's best.pt")
     p.add_argument("--teacher", help="distil from this soft-targets folder (rtd-edge distill-targets): the "

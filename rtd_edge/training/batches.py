@@ -16,6 +16,7 @@ from rtd_edge.data import RTDDataset
 from rtd_edge.distill import open_soft_targets
 from rtd_edge.errors import InputError
 from rtd_edge.training.hardware import Distributed
+from rtd_edge.training.reporting import dataset_identity
 from rtd_edge.training.settings import TrainSettings
 
 
@@ -37,7 +38,10 @@ def split_dataset(data: Path | list[Path], split: str, limit: int | None, augmen
         folder = folder_of_data / split
         if not folder.is_dir():
             raise InputError(f"{folder}: no '{split}' split in the dataset folder")
-        part = RTDDataset(folder, augment=augment, seed=seed, size=size, nuisance=nuisance, align=align)
+        # Registration moves a label with the current photo, which is right where the label is drawn in the
+        # current's frame (the robot profile); the paper profile's joins two frames, and stays as it is.
+        registered = align and dataset_identity(folder_of_data).get("profile") == "robot"
+        part = RTDDataset(folder, augment=augment, seed=seed, size=size, nuisance=nuisance, align=registered)
         if teacher is not None:
             part.soft_targets = open_soft_targets(Path(teacher), folder_of_data, split, part.names)
         parts.append(part)
