@@ -59,14 +59,15 @@ def _small_homography(rng: np.random.Generator, size: tuple[int, int]) -> np.nda
     return matrix
 
 
-def robot_nuisance(rng: np.random.Generator, goal, current, mask, soft=None):
+def robot_nuisance(rng: np.random.Generator, goal, current, mask, soft=None, warp: bool = True):
     """--augment robot: sometimes one photo twice with nothing changed (the false-alarm floor),
-    sometimes the current photo and its label moved by a small homography (a robot's pose error:
-    the label is in the current photo's frame, so it moves with it)."""
+    sometimes (``warp``) the current photo and its label moved by a small homography (a robot's pose
+    error: where the label is in the current photo's frame, it moves with it; the paper profile's
+    label also marks the goal's pixels in the goal's frame, and is not warped)."""
     if soft is None and rng.random() < IDENTICAL_SHARE:
         photo = goal if rng.random() < 0.5 else current
         return photo, photo.copy(), np.zeros_like(mask), soft
-    if rng.random() < WARP_SHARE:
+    if rng.random() < WARP_SHARE and warp:
         h, w = mask.shape
         matrix = _small_homography(rng, (h, w))
         current = cv2.warpPerspective(current, matrix, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
@@ -129,12 +130,14 @@ class RTDDataset(Dataset):
     the teacher's change probability [H, W] float32, augmented and resized with the mask."""
 
     def __init__(self, split_dir: str | Path, augment: bool = False, seed: int = 0, size: int | None = None,
-                 nuisance: bool = False, align: bool = False):
+                 nuisance: bool = False, align: bool = False, label_in_current_frame: bool = False):
         self.split_dir = Path(split_dir)
         self.names = sample_names(self.split_dir)
         self.augment = augment
         self.nuisance = nuisance   # with augment: robot_nuisance before the paper's augmentations
         self.align = align         # each current registered to its goal first (homography_to_goal)
+        # the mask drawn in the current's frame (the robot profile): it may move with the current photo
+        self.label_in_current_frame = label_in_current_frame
         self.homographies: dict[int, np.ndarray | None] = {}   # by index: registration is the costly part
         self.seed = seed
         self.size = size
@@ -159,7 +162,8 @@ class RTDDataset(Dataset):
             rng = np.random.default_rng([self.seed, self.epoch, index])
             if self.nuisance:   # its own stream: the paper augmentations draw as they always did
                 nuisance_rng = np.random.default_rng([self.seed, self.epoch, index, 1])
-                goal, current, mask, soft = robot_nuisance(nuisance_rng, goal, current, mask, soft)
+                goal, current, mask, soft = robot_nuisance(nuisance_rng, goal, current, mask, soft,
+                                                           warp=self.label_in_current_frame)
             goal, current, mask, soft = augment(rng, goal, current, mask, soft)
         if self.size is not None:
             goal, current, mask, soft = resize(goal, current, mask, self.size, soft)

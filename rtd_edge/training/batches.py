@@ -38,10 +38,12 @@ def split_dataset(data: Path | list[Path], split: str, limit: int | None, augmen
         folder = folder_of_data / split
         if not folder.is_dir():
             raise InputError(f"{folder}: no '{split}' split in the dataset folder")
-        # Registration moves a label with the current photo, which is right where the label is drawn in the
-        # current's frame (the robot profile); the paper profile's joins two frames, and stays as it is.
-        registered = align and dataset_identity(folder_of_data).get("profile") == "robot"
-        part = RTDDataset(folder, augment=augment, seed=seed, size=size, nuisance=nuisance, align=registered)
+        # Registration and the robot augmentation's warp move a label with the current photo, which is right
+        # where the label is drawn in the current's frame (the robot profile); the paper profile's joins two
+        # frames, and stays as it is.
+        in_current_frame = dataset_identity(folder_of_data).get("profile") == "robot"
+        part = RTDDataset(folder, augment=augment, seed=seed, size=size, nuisance=nuisance,
+                          align=align and in_current_frame, label_in_current_frame=in_current_frame)
         if teacher is not None:
             part.soft_targets = open_soft_targets(Path(teacher), folder_of_data, split, part.names)
         parts.append(part)
