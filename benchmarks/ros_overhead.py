@@ -1,17 +1,21 @@
 """What ROS adds per pair: a current image published to `rtd-edge ros` until its change_mask arrives,
-minus the node's own detect time (change_regions' timings), median over the runs.
+minus the node's own detect time (change_regions' timings), median over the runs; raw (bgr8) and
+compressed (JPEG at OpenCV's quality 95, compressed_image_transport's default, encoded before the clock
+starts, as the camera's side does it: the node's decoding is in what ROS adds).
 
 Run it in a loopback-only network namespace (DDS discovery would otherwise reach the network):
 
     unshare -n -m --propagation private sh -c 'ip link set lo up && ip link set lo multicast on &&
         mount -t tmpfs tmpfs /dev/shm && exec .venv/bin/python -m rtd_edge.benchmarks.ros_overhead --model small'
 
-Prints the CPU, the round trip, detect and the difference (ms, p50 and p90), one row per image size.
+Prints the CPU, the round trip, detect and the difference (ms, p50 and p90), one row per image size and
+transport.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import signal
 import statistics
@@ -22,16 +26,19 @@ import time
 
 import cv2
 
+SIDES = (256, 640, 1280)   # 4:3 images: 256x192, 640x480, 1280x960
+WARM_UP = 3
+
 
 def main() -> None:
     import rclpy
     from rclpy.node import Node
-    from sensor_msgs.msg import Image
-    from std_msgs.msg import Header, String
+    from sensor_msgs.msg import CompressedImage, Image
+    from std_msgs.msg import String
 
     from rtd_edge.contract import reference_pair
     from rtd_edge.runtime.cpu import cpu_features, cpu_model
-    from rtd_edge.runtime.ros_node import GOAL_QOS, image_msg, spinning
+    from rtd_edge.runtime.ros_node import GOAL_QOS, spinning
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--model", default="small")
@@ -39,53 +46,83 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=30)
     args = parser.parse_args()
 
-    goal, current = (cv2.imread(str(p), cv2.IMREAD_COLOR) for p in reference_pair())
+    pair = [cv2.imread(str(p), cv2.IMREAD_COLOR) for p in reference_pair()]
     rclpy.init()
     node = Node("rtd_edge_bench")
     arrived = threading.Event()
     answers: list[dict] = []
     node.create_subscription(Image, "change_mask", lambda m: arrived.set(), 10)
     node.create_subscription(String, "change_regions", lambda m: answers.append(json.loads(m.data)), 10)
-    goal_pub = node.create_publisher(Image, "goal_image", GOAL_QOS)
-    current_pub = node.create_publisher(Image, "current_image", 10)
+    publishers = {transport: (node.create_publisher(kind, f"goal_image{suffix}", GOAL_QOS),
+                              node.create_publisher(kind, f"current_image{suffix}", 10))
+                  for transport, kind, suffix in (("raw", Image, ""), ("compressed", CompressedImage, "/compressed"))}
     with spinning(node):
-        rtd = subprocess.Popen([sys.executable, "-m", "rtd_edge", "ros", "--model", args.model, "--threads",
-                                str(args.threads)], stderr=subprocess.DEVNULL)
-        try:
-            while current_pub.get_subscription_count() == 0 or node.count_publishers("change_mask") == 0:
-                time.sleep(0.05)
-            print(f"CPU: {cpu_model()}; features: {' '.join(cpu_features())}; model {args.model}, "
-                  f"threads {args.threads}, {args.runs} runs")
-            print("| image | round trip p50 | detect p50 | ROS adds p50 | ROS adds p90 |")
-            print("|---|---|---|---|---|")
-            for side in (256, 640, 1280):
-                header = Header()
-                goal_pub.publish(image_msg(cv2.resize(goal, (side, side * 3 // 4)), "bgr8", header))
-                time.sleep(1.0)   # encoded before the timed currents
-                frame = image_msg(cv2.resize(current, (side, side * 3 // 4)), "bgr8", header)
-                trips, detects = [], []
-                for run in range(args.runs + 3):
-                    arrived.clear()
-                    before = len(answers)
-                    start = time.perf_counter()
-                    current_pub.publish(frame)
-                    if not arrived.wait(30):
-                        raise SystemExit("no change_mask within 30 s")
-                    trip = (time.perf_counter() - start) * 1e3
-                    while len(answers) == before:
-                        time.sleep(0.001)
-                    if run >= 3:   # warm-up
-                        trips.append(trip)
-                        detects.append(sum(answers[-1]["timings_ms"].values()))
-                added = sorted(t - d for t, d in zip(trips, detects))
-                print(f"| {side}x{side * 3 // 4} | {statistics.median(trips):.1f} | {statistics.median(detects):.1f} | "
-                      f"{statistics.median(added):.1f} | {added[int(0.9 * (len(added) - 1))]:.1f} |")
-        finally:
-            rtd.send_signal(signal.SIGINT)
-            rtd.wait(timeout=60)
-
+        print(f"CPU: {cpu_model()}; features: {' '.join(cpu_features())}; model {args.model}, "
+              f"threads {args.threads}, {args.runs} runs")
+        print("| image | transport | round trip p50 | detect p50 | ROS adds p50 | ROS adds p90 |")
+        print("|---|---|---|---|---|---|")
+        for transport, (goal_pub, current_pub) in publishers.items():
+            with rtd_node(args, transport, node, current_pub):
+                for side in SIDES:
+                    goal, current = (message(cv2.resize(image, (side, side * 3 // 4)), transport) for image in pair)
+                    goal_pub.publish(goal)
+                    time.sleep(1.0)   # encoded before the timed currents
+                    trips, detects = round_trips(current_pub, current, arrived, answers, args.runs)
+                    added = sorted(t - d for t, d in zip(trips, detects))
+                    print(f"| {side}x{side * 3 // 4} | {transport} | {statistics.median(trips):.1f} | "
+                          f"{statistics.median(detects):.1f} | {statistics.median(added):.1f} | "
+                          f"{added[int(0.9 * (len(added) - 1))]:.1f} |")
     node.destroy_node()
     rclpy.shutdown()
+
+
+def message(image, transport: str):
+    """``image`` as the message ``transport`` carries: bgr8, or a JPEG (encoded here, off the clock)."""
+    from sensor_msgs.msg import CompressedImage
+    from std_msgs.msg import Header
+
+    from rtd_edge.runtime.ros_node import image_msg
+
+    if transport == "raw":
+        return image_msg(image, "bgr8", Header())
+    return CompressedImage(format="jpeg", data=cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes())
+
+
+@contextlib.contextmanager
+def rtd_node(args, transport: str, node, current_pub):
+    """`rtd-edge ros` with ``image_transport`` ``transport`` for the block, once it is subscribed and its
+    change_mask seen (an answer sent before would be lost); stopped after it."""
+    rtd = subprocess.Popen([sys.executable, "-m", "rtd_edge", "ros", "--model", args.model, "--threads",
+                            str(args.threads), "--ros-args", "-p", f"image_transport:={transport}"],
+                           stderr=subprocess.DEVNULL)
+    try:
+        while current_pub.get_subscription_count() == 0 or node.count_publishers("change_mask") == 0:
+            if rtd.poll() is not None:
+                raise SystemExit(f"rtd-edge ros ended (exit code {rtd.returncode}) before subscribing")
+            time.sleep(0.05)
+        yield
+    finally:
+        rtd.send_signal(signal.SIGINT)
+        rtd.wait(timeout=60)
+
+
+def round_trips(current_pub, frame, arrived: threading.Event, answers: list, runs: int):
+    """Each run's round trip and the node's detect time (ms), after the warm-up runs."""
+    trips, detects = [], []
+    for run in range(runs + WARM_UP):
+        arrived.clear()
+        before = len(answers)
+        start = time.perf_counter()
+        current_pub.publish(frame)
+        if not arrived.wait(30):
+            raise SystemExit("no change_mask within 30 s")
+        trip = (time.perf_counter() - start) * 1e3
+        while len(answers) == before:
+            time.sleep(0.001)
+        if run >= WARM_UP:
+            trips.append(trip)
+            detects.append(sum(answers[-1]["timings_ms"].values()))
+    return trips, detects
 
 
 if __name__ == "__main__":

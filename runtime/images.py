@@ -75,11 +75,15 @@ def read_image(path: str | os.PathLike, flags: int = cv2.IMREAD_UNCHANGED,
 
 def read_image_stream(stream: BinaryIO, name: str, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
     """Decode the image a binary stream holds (``rtd-edge infer goal.png -`` reads stdin), with a file's limits."""
+    return decode_image(stream.read(MAX_FILE_BYTES + 1), name, flags)
+
+
+def decode_image(data: bytes, name: str, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
+    """Decode an image held in memory (a stream's bytes, a ROS CompressedImage's), with a file's limits."""
 
     def fail(reason: str) -> InputError:
         return InputError(f"{name}: cannot read image ({reason})")
 
-    data = stream.read(MAX_FILE_BYTES + 1)
     if not data:
         raise fail("empty input")
     if len(data) > MAX_FILE_BYTES:

@@ -4,12 +4,19 @@ Topics (relative names, so they remap the ROS way: ``--ros-args -r goal_image:=/
 
     goal_image      sensor_msgs/Image in; transient-local, so a goal published before the node
                     started still arrives; each new goal is encoded once (goal caching)
-    current_image   sensor_msgs/Image in; each is compared with the latest goal
+    current_image   sensor_msgs/Image in, with the sensor-data QoS of camera drivers (best effort: a
+                    reliable subscription would not match them); each is compared with the latest goal
     change_mask     sensor_msgs/Image out, mono8 0/255 at the current image's size, its header
     change_regions  std_msgs/String out, the JSON that ``rtd-edge infer --json`` writes, plus "goal":
                     the header (stamp, frame_id) of the goal image it was compared with, and
                     "number", that goal's count among the goals the node has read (1, 2, ...)
     change_overlay  sensor_msgs/Image out, bgr8 (with ``overlay``)
+
+With ``image_transport:=compressed`` both inputs are sensor_msgs/CompressedImage (JPEG or PNG) on
+image_transport's names, ``goal_image/compressed`` and ``current_image/compressed`` (after remapping the
+base name, as image_transport does), decoded as ``infer`` decodes a file. Each subscription's history,
+depth, reliability and durability can be overridden by rclpy's ``qos_overrides`` parameters
+(``-p qos_overrides./current_image.subscription.reliability:=reliable``).
 
 With the ``align`` parameter each current image is registered to the goal first (runtime/align.py);
 its pixels the goal does not see are never marked changed, and change_regions says how it went.
@@ -27,6 +34,7 @@ one is being processed replaces the waiting one instead of queueing without boun
 from __future__ import annotations
 
 import contextlib
+import copy
 import json
 import threading
 import time
@@ -36,16 +44,18 @@ import cv2
 import numpy as np
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.exceptions import ParameterException
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from sensor_msgs.msg import Image
+from rclpy.qos import DurabilityPolicy, QoSPolicyKind, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos_overriding_options import QoSOverridingOptions
+from sensor_msgs.msg import CompressedImage, Image
 from std_msgs.msg import String
 
 from rtd_edge.errors import InputError, RTDError, first_line
 from rtd_edge.runtime.detector import check_min_area, check_threads, check_threshold
 from rtd_edge.runtime.regions import SMALLEST_TARGET_PX
-from rtd_edge.runtime.images import MAX_PIXELS, load_image
+from rtd_edge.runtime.images import MAX_PIXELS, decode_image, load_image
 from rtd_edge.runtime.outputs import render_overlay, run_report
 
 # encoding -> (channels, dtype, the OpenCV channel order it converts to by reversing: True for RGB(A))
@@ -58,6 +68,15 @@ ENCODINGS = {
 NODE_NAME = "rtd_edge"
 # goal_image's: a goal published before a subscriber started still reaches it (publishers must match).
 GOAL_QOS = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
+# current_image's: what camera drivers publish with (best effort, volatile, keep last 5); a reliable
+# subscription would not match them, and a stale frame is not worth resending.
+CURRENT_QOS = qos_profile_sensor_data
+# What the qos_overrides parameters may change on the two subscriptions (rclpy's defaults, and durability,
+# which decides whether a goal published before the node started still arrives).
+QOS_OVERRIDES = QoSOverridingOptions([QoSPolicyKind.HISTORY, QoSPolicyKind.DEPTH, QoSPolicyKind.RELIABILITY,
+                                      QoSPolicyKind.DURABILITY])
+# image_transport parameter -> the message its inputs are; compressed topics are "<base>/compressed".
+TRANSPORTS = {"raw": Image, "compressed": CompressedImage}
 
 
 def image_from_msg(msg: Image, name: str) -> np.ndarray:
@@ -89,6 +108,14 @@ def image_from_msg(msg: Image, name: str) -> np.ndarray:
     return image
 
 
+def image_of(msg: Image | CompressedImage, name: str) -> np.ndarray:
+    """A message's image as BGR uint8: a CompressedImage's bytes through the decoder, header checks and
+    limits of an image file (infer's refusals), an Image's pixels through ``image_from_msg``."""
+    if isinstance(msg, CompressedImage):
+        return load_image(decode_image(bytes(msg.data), name), name)
+    return load_image(image_from_msg(msg, name), name)
+
+
 def image_msg(array: np.ndarray, encoding: str, header) -> Image:
     """A mono8 or bgr8 uint8 array as a sensor_msgs/Image with ``header``."""
     msg = Image()
@@ -113,6 +140,7 @@ class Settings:
     min_area: int = SMALLEST_TARGET_PX   # as infer's --min-area
     overlay: bool = False
     align: bool = False        # register each current image to the goal before detecting (infer --align)
+    image_transport: str = "raw"   # a ROS parameter only: "compressed" subscribes <base>/compressed
 
 
 _KINDS = {str: "a string", int: "a whole number", float: "a number", bool: "true or false"}
@@ -135,6 +163,8 @@ def setting(name: str, value, default):
         check_min_area(value)
     elif name == "threads":
         check_threads(value or None)
+    elif name == "image_transport" and value not in TRANSPORTS:
+        raise InputError(f"parameter image_transport must be {' or '.join(TRANSPORTS)}, got {value!r}")
     return value
 
 
@@ -142,16 +172,16 @@ class LatestOnly:
     """A one-message slot per kind: a new message replaces the one still waiting (no unbounded queue)."""
 
     def __init__(self):
-        self._waiting: dict[str, Image] = {}
+        self._waiting: dict[str, Image | CompressedImage] = {}
         self._changed = threading.Condition()
         self.closed = False
 
-    def put(self, kind: str, msg: Image) -> None:
+    def put(self, kind: str, msg: Image | CompressedImage) -> None:
         with self._changed:
             self._waiting[kind] = msg
             self._changed.notify()
 
-    def take(self) -> tuple[str, Image] | None:
+    def take(self) -> tuple[str, Image | CompressedImage] | None:
         """The waiting goal first, else the waiting current image; None once closed."""
         with self._changed:
             while not self._waiting and not self.closed:
@@ -185,8 +215,8 @@ class RTDNode(Node):
         self._goals_read = 0
         self._no_goal = "no goal image yet"   # why self.goal is None
         self._slot = LatestOnly()
-        self.create_subscription(Image, "goal_image", lambda m: self._slot.put("goal", m), GOAL_QOS)
-        self.create_subscription(Image, "current_image", lambda m: self._slot.put("current", m), 1)
+        self.topics = {"goal": self._subscribe("goal", "goal_image", GOAL_QOS),
+                       "current": self._subscribe("current", "current_image", CURRENT_QOS)}
         self.mask_pub = self.create_publisher(Image, "change_mask", 10)
         self.regions_pub = self.create_publisher(String, "change_regions", 10)
         self.overlay_pub = self.create_publisher(Image, "change_overlay", 10) if s.overlay else None
@@ -194,6 +224,20 @@ class RTDNode(Node):
         self._worker = threading.Thread(target=self._work, name="rtd_edge-detect", daemon=True)
         self._worker.start()
         self.get_logger().info(f"ready: {self.detector.name} on {self.detector.runs_on}")
+
+    def _subscribe(self, kind: str, base: str, qos: QoSProfile) -> str:
+        """Subscribe ``base`` in the image_transport chosen, its QoS overridable; the topic's name, for logs.
+        A compressed topic is named as image_transport names it, after the base name is remapped, so that
+        ``-r current_image:=/camera/image_raw`` subscribes /camera/image_raw/compressed."""
+        transport = self.settings.image_transport
+        suffix = "" if transport == "raw" else f"/{transport}"
+        topic = f"{self.resolve_topic_name(base)}{suffix}" if suffix else base
+        try:   # a copy: rclpy writes the overrides into the profile it is given
+            self.create_subscription(TRANSPORTS[transport], topic, lambda m: self._slot.put(kind, m),
+                                     copy.copy(qos), qos_overriding_options=QOS_OVERRIDES)
+        except (RuntimeError, ParameterException) as err:   # a qos_overrides parameter rclpy refuses
+            raise InputError(f"{base}'s QoS: {first_line(err)}") from None
+        return base + suffix
 
     def _set_parameters(self, parameters) -> SetParametersResult:
         """Parameters set at run time: those in LIVE checked and applied together, any other setting refused
@@ -236,7 +280,7 @@ class RTDNode(Node):
         start = time.perf_counter()
         # Before reading it: a goal refused below leaves no goal, as the one before is no longer the robot's.
         self.goal, self._no_goal = None, "the last goal image was refused"
-        image = load_image(image_from_msg(msg, "goal_image"), "goal_image")
+        image = image_of(msg, self.topics["goal"])
         caches = self.detector.caches_goals
         self.goal = self.detector.encode_goal(image, align=self.settings.align) if caches else image
         self._goals_read += 1
@@ -252,7 +296,7 @@ class RTDNode(Node):
             return
         s = self.settings
         threshold = s.threshold if s.threshold >= 0 else None
-        current = load_image(image_from_msg(msg, "current_image"), "current_image")
+        current = image_of(msg, self.topics["current"])
         result = self.detector.detect(self.goal, current, threshold=threshold, min_area=s.min_area, align=s.align)
         if result.alignment is not None and not result.alignment.aligned:
             self.get_logger().warning(f"current image not aligned ({result.alignment.reason}): detected as it is",

@@ -3,12 +3,15 @@ network namespace and checks what it prints (JSON on the last line of stdout).
 
     python tests/ros_scenario.py GOAL CUR -- NODE_ARGS...
     python tests/ros_scenario.py --start -- NODE_ARGS...
+    python tests/ros_scenario.py --compressed GOAL.png CUR.png CUR.jpg -- NODE_ARGS...
 
 It publishes the goal before the node starts (transient-local must deliver it), starts the node,
 sends bad messages between good current images, collects change_mask and change_regions, sets
 parameters at run time and sends one more current image, then a goal the node must refuse, a current
-image (which must go unanswered), a new goal and a current image, then stops the node with Ctrl-C's SIGINT. With --start it only starts the node and stops it so once it is ready,
-or reports how it ended before.
+image (which must go unanswered), a new goal and a current image, then stops the node with Ctrl-C's SIGINT. With --start it only starts the node and stops it so once it is ready
+(saying how its current_image subscription's QoS came out), or reports how it ended before. With
+--compressed it publishes the files' own bytes as CompressedImage: the PNG goal, then from a best-effort
+publisher (a camera driver's QoS) the JPEG current, the JPEG cut in half, and the PNG current.
 """
 
 import json
@@ -23,7 +26,8 @@ import rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
-from sensor_msgs.msg import Image
+from rclpy.qos import qos_profile_sensor_data
+from sensor_msgs.msg import CompressedImage, Image
 from std_msgs.msg import String
 
 from rtd_edge.runtime.ros_node import GOAL_QOS, spinning
@@ -49,22 +53,91 @@ def wait_for(condition, seconds: float, what: str) -> None:
         time.sleep(0.02)
 
 
+def subscription_qos(node: Node, topic: str) -> list[list[str]]:
+    """[reliability, durability] of each of the rtd_edge node's subscriptions to ``topic``, once it is seen."""
+    def found():
+        return [[info.qos_profile.reliability.name, info.qos_profile.durability.name]
+                for info in node.get_subscriptions_info_by_topic(topic) if info.node_name == "rtd_edge"]
+
+    wait_for(found, 60, f"the node's subscription to {topic}")
+    return found()
+
+
 def start(node_args: list[str]) -> None:
+    rclpy.init()
+    node = Node("rtd_edge_test")
     rtd = subprocess.Popen([sys.executable, "-m", "rtd_edge", "ros", *node_args], stderr=subprocess.PIPE,
                            text=True)
-    log = []
+    log, qos = [], None
     for line in rtd.stderr:   # until it says it is ready, or ends
         log.append(line)
         if "ready:" in line:
+            qos = subscription_qos(node, "/current_image")
             rtd.send_signal(signal.SIGINT)
             break
     log.append(rtd.communicate(timeout=60)[1])
-    print(json.dumps({"log": "".join(log), "exit_code": rtd.returncode}))
+    node.destroy_node()
+    rclpy.shutdown()
+    print(json.dumps({"log": "".join(log), "exit_code": rtd.returncode, "current_qos": qos}))
+
+
+def compressed_msg(data: bytes, image_format: str, frame_id: str = "") -> CompressedImage:
+    msg = CompressedImage(format=image_format, data=data)
+    msg.header.frame_id = frame_id
+    return msg
+
+
+def compressed(goal_path: str, png_path: str, jpeg_path: str, node_args: list[str]) -> None:
+    goal, png, jpeg = (open(path, "rb").read() for path in (goal_path, png_path, jpeg_path))
+    rclpy.init()
+    node = Node("rtd_edge_test")
+    masks = {}   # frame_id -> the first change_mask answering it (best effort: a message may be resent)
+    node.create_subscription(Image, "change_mask", lambda m: masks.setdefault(m.header.frame_id, m), 10)
+    goal_pub = node.create_publisher(CompressedImage, "goal_image/compressed", GOAL_QOS)
+    current_pub = node.create_publisher(CompressedImage, "current_image/compressed", qos_profile_sensor_data)
+
+    def until_answered(msg: CompressedImage) -> None:
+        """Sent again each second until answered: best effort may lose one before both ends have matched."""
+        deadline = time.monotonic() + 60
+        while msg.header.frame_id not in masks:
+            if time.monotonic() > deadline:
+                raise SystemExit(f"timed out waiting for the answer to {msg.header.frame_id}")
+            current_pub.publish(msg)
+            time.sleep(1.0)
+
+    with spinning(node):
+        goal_pub.publish(compressed_msg(goal, "png"))
+        rtd = subprocess.Popen([sys.executable, "-m", "rtd_edge", "ros", *node_args], stderr=subprocess.PIPE,
+                               text=True)
+        try:
+            wait_for(lambda: current_pub.get_subscription_count() > 0, 60, "the node's compressed subscription")
+            qos = {topic: subscription_qos(node, topic) for topic in ("/goal_image/compressed",
+                                                                     "/current_image/compressed")}
+            time.sleep(1.0)                                            # the goal arrived and was encoded
+            until_answered(compressed_msg(jpeg, "jpeg", "jpeg"))
+            current_pub.publish(compressed_msg(jpeg[:len(jpeg) // 2], "jpeg", "cut"))   # cut off in transit
+            time.sleep(0.5)
+            until_answered(compressed_msg(png, "png", "png"))        # still answering after it
+            rtd.send_signal(signal.SIGINT)
+            _, log = rtd.communicate(timeout=60)
+        finally:
+            if rtd.poll() is None:   # failed before its Ctrl-C: the node is not left running
+                rtd.kill()
+                rtd.wait()
+    node.destroy_node()
+    rclpy.shutdown()
+    print(json.dumps({
+        "masks": {frame_id: np.frombuffer(bytes(m.data), np.uint8).reshape(m.height, m.width).tolist()
+                  for frame_id, m in masks.items()},
+        "qos": qos, "log": log, "exit_code": rtd.returncode,
+    }))
 
 
 def main() -> None:
     if sys.argv[1] == "--start":
         return start(sys.argv[3:])
+    if sys.argv[1] == "--compressed":
+        return compressed(*sys.argv[2:5], sys.argv[6:])
     goal_path, current_path, _, *node_args = sys.argv[1:]
     goal, current = cv2.imread(goal_path, cv2.IMREAD_COLOR), cv2.imread(current_path, cv2.IMREAD_COLOR)
     rclpy.init()

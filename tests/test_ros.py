@@ -145,6 +145,9 @@ def start_node(*parameters: str) -> dict:
     ("threshold:=abc", "parameter threshold must be a number, got 'abc'"),
     ("min_area:=2.5", "parameter min_area must be a whole number, got 2.5"),
     ("overlay:=3", "parameter overlay must be true or false, got 3"),
+    ("image_transport:=theora", "parameter image_transport must be raw or compressed, got 'theora'"),
+    ("qos_overrides./current_image.subscription.reliability:=sometimes",
+     "current_image's QoS: Unexpected QoS override for policy `reliability`: `sometimes`"),
 ])
 def test_a_parameter_the_cli_would_refuse_stops_the_node_at_start_in_one_line(parameter, line):
     report = start_node(parameter)
@@ -155,6 +158,55 @@ def test_a_parameter_the_cli_would_refuse_stops_the_node_at_start_in_one_line(pa
 def test_an_integer_threshold_is_a_threshold():
     report = start_node("threshold:=1", "min_area:=20")
     assert report["exit_code"] == 130 and "ready:" in report["log"], report["log"]
+
+
+def test_qos_overrides_parameters_change_the_current_images_subscription():
+    report = start_node("qos_overrides./current_image.subscription.reliability:=reliable")
+    assert report["current_qos"] == [["RELIABLE", "VOLATILE"]], report["log"]
+
+
+@pytest.fixture(scope="module")
+def compressed(tmp_path_factory):
+    """The compressed scenario's report (PNG goal; JPEG, cut JPEG and PNG currents), and infer's masks for
+    the goal with each current's file."""
+    folder = tmp_path_factory.mktemp("ros_compressed")
+    goal, current = (str(p) for p in reference_pair())
+    jpeg = folder / "current.jpg"
+    assert cv2.imwrite(str(jpeg), cv2.imread(current, cv2.IMREAD_UNCHANGED))
+    masks = {}
+    for name, path in (("png", current), ("jpeg", str(jpeg))):
+        assert rtd_edge.cli.main(["infer", goal, path, "--model", "small", "--backend", "onnxruntime",
+                                  "-o", str(folder / f"{name}.png")]) == 0
+        masks[name] = cv2.imread(str(folder / f"{name}.png"), cv2.IMREAD_UNCHANGED)
+    result = in_loopback_namespace(sys.executable, str(SCENARIO), "--compressed", goal, current, str(jpeg), "--",
+                                   "--model", "small", "--backend", "onnxruntime",
+                                   "--ros-args", "-p", "image_transport:=compressed")
+    assert result.returncode == 0, result.stderr + result.stdout
+    return json.loads(result.stdout.strip().splitlines()[-1]), masks
+
+
+def test_a_compressed_current_gives_infers_mask_for_the_same_file(compressed):
+    report, masks = compressed
+    for name in ("png", "jpeg"):   # the JPEG's mask is infer's on that JPEG: the node decodes its bytes alike
+        assert np.array_equal(np.array(report["masks"][name], np.uint8), masks[name]), name
+
+
+def test_a_corrupt_compressed_current_is_dropped_in_one_line_and_the_next_answered(compressed):
+    report, _ = compressed
+    dropped = [line for line in report["log"].splitlines() if "dropped a current image" in line]
+    assert dropped == [dropped[0]] and dropped[0].endswith(
+        "current_image/compressed: cannot read image (not an image, or corrupt)"), report["log"]
+    assert "cut" not in report["masks"] and "png" in report["masks"]
+    assert report["exit_code"] == 130 and "Traceback" not in report["log"]
+
+
+def test_current_images_are_subscribed_best_effort_and_a_best_effort_publisher_is_answered(compressed):
+    report, _ = compressed
+    # A camera driver's sensor-data publisher (best effort) matches no reliable subscription; the goal stays
+    # reliable and transient-local, so that a goal published before the node started arrives.
+    assert report["qos"] == {"/current_image/compressed": [["BEST_EFFORT", "VOLATILE"]],
+                             "/goal_image/compressed": [["RELIABLE", "TRANSIENT_LOCAL"]]}
+    assert {"jpeg", "png"} <= set(report["masks"])   # published best effort, answered
 
 
 # --- the node's parts, without a graph ----------------------------------------------------------

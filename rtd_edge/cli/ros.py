@@ -12,7 +12,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("ros", help="run as a ROS 2 node: goal_image + current_image in, change_mask out",
                        description="A ROS 2 node named rtd_edge (the [ros] extra): subscribes goal_image "
-                                   "(transient-local) and current_image (sensor_msgs/Image), publishes "
+                                   "(transient-local) and current_image (sensor_msgs/Image, best effort; their /compressed "
+                                   "topics with --ros-args -p image_transport:=compressed), publishes "
                                    "change_mask (mono8), change_regions (std_msgs/String, infer --json's JSON) "
                                    "and with --overlay change_overlay (bgr8). Each option is also a ROS parameter "
                                    "(--ros-args -p threshold:=0.4); ROS arguments go after --ros-args "
