@@ -63,6 +63,10 @@ def shift_table(model: Network, split_dir: Path, limit: int | None = None, batch
     return table
 
 
-def choose_shift(table: dict[float, dict]) -> float:
-    """The shift with the best mIoU; of equal ones, the nearest to the argmax (0)."""
-    return max(table, key=lambda s: (table[s]["miou"], -abs(s)))
+def choose_shift(table: dict[float, dict], most: float | None = None) -> float:
+    """The shift with the best mIoU, of those up to ``most`` where given (a larger shift marks more pixels,
+    and buys its mIoU with regions on pairs where nothing moved); of equal ones, the nearest to the argmax (0)."""
+    allowed = [s for s in table if most is None or s <= most]
+    if not allowed:
+        raise ValueError(f"no measured shift is at most {most}")
+    return max(allowed, key=lambda s: (table[s]["miou"], -abs(s)))

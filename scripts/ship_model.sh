@@ -3,6 +3,8 @@
 #   bash scripts/ship_model.sh paper RUN/best.pt DATA    # int8 pair graph, calibrated on DATA
 #   bash scripts/ship_model.sh small RUN/best.pt DATA    # float pair graph: int8 is no faster for it on
 #                                                        # CPUs without VNNI, and float is exact
+#   MAX_SHIFT=0.5 bash scripts/ship_model.sh ...         # the decision shift chosen among those up to 0.5:
+#                                                        # larger ones mark more regions where nothing moved
 # 1. the run's best checkpoint with its weights stored in float16 (runs/ship-NAME/NAME.pt, scratch), its
 #    decision threshold chosen on DATA's valid split and folded into its classifier (rtd_edge.decision;
 #    the table in runs/ship-NAME/decision.json and the checkpoint's meta)
@@ -23,7 +25,7 @@ esac
 out=runs/ship-$name
 rm -rf "$out/bundle"
 mkdir -p "$out/bundle"
-.venv/bin/python - "$best" "$out/$name.pt" "$data/valid" "$out/decision.json" <<'PY'
+.venv/bin/python - "$best" "$out/$name.pt" "$data/valid" "$out/decision.json" "${MAX_SHIFT:-}" <<'PY'
 import json, sys
 from pathlib import Path
 from rtd_edge.checkpoint import build_model, load_checkpoint, save_checkpoint
@@ -31,13 +33,14 @@ from rtd_edge.decision import choose_shift, shift_changed_logit, shift_table
 ckpt = load_checkpoint(sys.argv[1])
 model = build_model(ckpt, sys.argv[1])
 table = shift_table(model, Path(sys.argv[3]))
-shift = choose_shift(table)
+most = float(sys.argv[5]) if sys.argv[5] else None
+shift = choose_shift(table, most)
 for s, row in table.items():
     print(f"decision shift {s:+.2f}: valid mIoU {row['miou']:.2f}  F1 {row['f1']:.2f}" + ("  <- chosen" if s == shift else ""))
-decision = {"shift": shift, "chosen_on": "valid", "samples": table[shift]["samples"],
+decision = {"shift": shift, "chosen_on": "valid", "at_most": most, "samples": table[shift]["samples"],
             "table": [{"shift": s, **row} for s, row in table.items()]}
 Path(sys.argv[4]).write_text(json.dumps(decision, indent=1) + "\n")
-meta = {**ckpt.meta, "decision_shift": {k: decision[k] for k in ("shift", "chosen_on", "samples")}}
+meta = {**ckpt.meta, "decision_shift": {k: decision[k] for k in ("shift", "chosen_on", "at_most", "samples")}}
 save_checkpoint(sys.argv[2], shift_changed_logit(model, shift), meta=meta, half=True)
 PY
 .venv/bin/rtd-edge export "$out/$name.pt" -o "$out/bundle/$stem.onnx" --bundle "${pair[@]}"

@@ -50,3 +50,13 @@ def test_of_equal_shifts_the_one_nearest_the_argmax_is_chosen():
 
     assert choose_shift({-0.5: {"miou": 40.0}, 0.25: {"miou": 41.0}, 0.75: {"miou": 41.0}}) == 0.25
     assert choose_shift({-0.25: {"miou": 41.0}, 0.0: {"miou": 41.0}, 0.25: {"miou": 41.0}}) == 0.0
+
+
+def test_a_cap_keeps_the_choice_among_the_shifts_up_to_it():
+    from rtd_edge.decision import choose_shift
+
+    table = {0.0: {"miou": 40.0}, 0.5: {"miou": 41.0}, 1.25: {"miou": 42.0}}
+    assert choose_shift(table) == 1.25
+    assert choose_shift(table, most=0.5) == 0.5
+    with pytest.raises(ValueError, match="at most -1"):
+        choose_shift(table, most=-1)
