@@ -130,9 +130,11 @@ def model_rows(name: str, onnx_path: Path, checkpoint: Path | None, threads: int
 
 def export_float(checkpoint: Path, scratch: Path, log=print) -> Path:
     """The float ONNX graphs of ``checkpoint`` (pair and goal-caching), exported and verified into ``scratch``."""
+    from rtd_edge.checkpoint import load_checkpoint
     from rtd_edge.export.onnx_export import export_onnx
 
     onnx_path = scratch / "float.onnx"
+    load_checkpoint(checkpoint)   # a file it refuses is refused in its one line, before any progress line
     log(f"exporting the float graphs of {checkpoint} (pair and goal-caching, verified against PyTorch)")
     export_onnx(checkpoint, onnx_path, goal_cache=True)
     return onnx_path
