@@ -87,13 +87,19 @@ def table(results: list[Result]) -> str:
         notes.append("*: what --backend auto runs on this machine")
     for model, backend, pair, cached in _precision_pairs(results):
         notes.append(f"{model} {backend}: its pair graph computes in {pair}, its goal-caching graphs in {cached} "
-                     f"(a bundle ships the pair graph quantized for ONNX Runtime, the goal-caching graphs float)")
+                     f"(the paper model's bundle ships its pair graph quantized for ONNX Runtime, the goal-caching "
+                     f"graphs float)")
     lines = [line(head), "-" * len(line(head)), *(line(row) for row in rows)]
     return "\n".join(lines + [wrapped for note in notes for wrapped in textwrap.wrap(note, 110)])
 
 
 def _precision_pairs(results: list[Result]) -> list[tuple[str, str, str, str]]:
-    """(model, backend, pair precision, goal-cached precision) where the two differ."""
-    pairs = {(r.model, r.backend): r.precision for r in results if not r.goal_cached}
-    return [(r.model, r.backend, pairs[r.model, r.backend], r.precision) for r in results
-            if r.goal_cached and pairs.get((r.model, r.backend), r.precision) != r.precision]
+    """(model, backend, pair precision, goal-cached precision) where the two differ; a goal-cached row is the
+    one configuration's second row, after its pair row (a backend has one configuration per precision)."""
+    found, pair = [], None
+    for r in results:
+        if not r.goal_cached:
+            pair = r
+        elif pair is not None and (pair.model, pair.backend) == (r.model, r.backend) and pair.precision != r.precision:
+            found.append((r.model, r.backend, pair.precision, r.precision))
+    return found

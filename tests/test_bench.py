@@ -113,7 +113,9 @@ def test_the_table_fits_110_columns_and_says_why_precisions_differ():
             row("paper", "onnxruntime", "int8", 80.0), row("paper", "onnxruntime", "float32", 50.0, cached=True),
             row("paper", "openvino", "bfloat16", 40.0, default=True),
             row("paper", "openvino", "bfloat16", 30.0, cached=True, default=True),
-            row("paper", "torch", "float32", 400.0)]
+            row("paper", "torch", "float32", 400.0),
+            # a second configuration of the same backend, in another precision: its rows pair with each other
+            row("small", "openvino", "float32", 7.0), row("small", "openvino", "float32", 5.0, cached=True)]
     lines = table(rows).splitlines()
     assert max(map(len, lines)) <= 110
     assert len({len(line) for line in lines[:1] + lines[2:9]}) == 1        # header and rows align
@@ -121,7 +123,7 @@ def test_the_table_fits_110_columns_and_says_why_precisions_differ():
     small = lines[2].split()
     assert small[:4] == ["small", "openvino", "bfloat16", "*"] and small[-3:] == ["6.67", "-", "3.00"]
     assert lines[6].split()[-3:] == ["1.00", "10.00", "0.45"]             # paper's auto pair row: 400 / 40, 18 / 40
-    notes = " ".join(lines[9:])
+    notes = " ".join(lines[2 + len(rows):])
     assert "times in ms on 2 threads" in notes
     assert "paper onnxruntime: its pair graph computes in int8, its goal-caching graphs in float32" in notes
     assert "small openvino" not in notes and "paper openvino" not in notes
