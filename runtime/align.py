@@ -92,20 +92,24 @@ def register(goal: GoalView, current: np.ndarray) -> Alignment:
 
 
 def _register(goal: GoalView, current: np.ndarray) -> Alignment:
+    """The features' homography, or where they find none ECC's; then the one plausibility check for either."""
     grey = _registration_grey(current)
-    by_features = _register_by_features(goal, current, grey)
-    if by_features.aligned or by_features.reason.startswith("implausible"):
-        return by_features
-    by_intensity = _register_by_intensity(goal, current, grey)
-    if by_intensity.aligned:
-        return by_intensity
-    return _failed(f"{by_features.reason}; {by_intensity.reason}")
+    fit = _register_by_features(goal, current, grey)
+    failed_before = ""
+    if not fit.aligned:
+        failed_before = f"{fit.reason}; "
+        fit = _register_by_intensity(goal, current, grey)
+        if not fit.aligned:
+            return _failed(failed_before + fit.reason)
+    problem = implausibility(fit.homography, current.shape[:2], goal.shape)
+    return _failed(failed_before + problem) if problem else fit
 
 
 def _register_by_intensity(goal: GoalView, current: np.ndarray, grey: np.ndarray) -> Alignment:
-    """ECC's homography from the current to the goal, coarse to fine from the identity (it converges within
-    a robot's return error), or why not. Its correlation is on images normalised in mean and contrast, so a
-    change of light does not stop it; a fit must correlate better than the pair as it is."""
+    """ECC's homography from the current to the goal (not yet checked for plausibility), coarse to fine from
+    the identity (it converges within a robot's return error), or why not. Its correlation is on images
+    normalised in mean and contrast, so a change of light does not stop it; a fit must correlate better than
+    the pair as it is."""
     scale = ECC_SIDE / max(grey.shape)
     blur = lambda image: cv2.GaussianBlur(  # noqa: E731
         cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA).astype(np.float32), (0, 0), 1.0)
@@ -131,11 +135,11 @@ def _register_by_intensity(goal: GoalView, current: np.ndarray, grey: np.ndarray
     goal_grid = (round(goal.grey.shape[0] * scale), round(goal.grey.shape[1] * scale))
     homography = _to_image_pixels(np.linalg.inv(fit.astype(np.float64)), current.shape[:2], grid, goal.shape,
                                   goal_grid)
-    problem = implausibility(homography, current.shape[:2], goal.shape)
-    return _failed(problem) if problem else Alignment(True, homography, 0, method="ecc")
+    return Alignment(True, homography, 0, method="ecc")
 
 
 def _register_by_features(goal: GoalView, current: np.ndarray, grey: np.ndarray) -> Alignment:
+    """ORB's matches fitted by MAGSAC++ and refined by tracks (not yet checked for plausibility), or why not."""
     points, descriptors = _features(grey)
     if min(len(points), len(goal.points)) < MIN_INLIERS:
         return _failed(f"too few features ({len(goal.points)} in the goal, {len(points)} in the current; "
@@ -153,9 +157,6 @@ def _register_by_features(goal: GoalView, current: np.ndarray, grey: np.ndarray)
     if refined is not None:   # else the tracks were lost (a blurred current): the fit to the matches stands
         fit, inliers = refined, tracked_inliers
     homography = _to_image_pixels(fit, current.shape[:2], grey.shape, goal.shape, goal.grey.shape)
-    problem = implausibility(homography, current.shape[:2], goal.shape)
-    if problem:
-        return _failed(problem)
     return Alignment(True, homography, int(np.count_nonzero(inliers)))
 
 

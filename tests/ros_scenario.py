@@ -14,6 +14,7 @@ image (which must go unanswered), a new goal and a current image, then stops the
 publisher (a camera driver's QoS) the JPEG current, the JPEG cut in half, and the PNG current.
 """
 
+import contextlib
 import json
 import signal
 import subprocess
@@ -63,19 +64,32 @@ def subscription_qos(node: Node, topic: str) -> list[list[str]]:
     return found()
 
 
+@contextlib.contextmanager
+def node_process(node_args: list[str]):
+    """`rtd-edge ros NODE_ARGS` as a child process (its stderr piped), killed if the scenario fails before
+    stopping it: no node is left running."""
+    rtd = subprocess.Popen([sys.executable, "-m", "rtd_edge", "ros", *node_args], stderr=subprocess.PIPE,
+                           text=True)
+    try:
+        yield rtd
+    finally:
+        if rtd.poll() is None:
+            rtd.kill()
+            rtd.wait()
+
+
 def start(node_args: list[str]) -> None:
     rclpy.init()
     node = Node("rtd_edge_test")
-    rtd = subprocess.Popen([sys.executable, "-m", "rtd_edge", "ros", *node_args], stderr=subprocess.PIPE,
-                           text=True)
     log, qos = [], None
-    for line in rtd.stderr:   # until it says it is ready, or ends
-        log.append(line)
-        if "ready:" in line:
-            qos = subscription_qos(node, "/current_image")
-            rtd.send_signal(signal.SIGINT)
-            break
-    log.append(rtd.communicate(timeout=60)[1])
+    with node_process(node_args) as rtd:
+        for line in rtd.stderr:   # until it says it is ready, or ends
+            log.append(line)
+            if "ready:" in line:
+                qos = subscription_qos(node, "/current_image")
+                rtd.send_signal(signal.SIGINT)
+                break
+        log.append(rtd.communicate(timeout=60)[1])
     node.destroy_node()
     rclpy.shutdown()
     print(json.dumps({"log": "".join(log), "exit_code": rtd.returncode, "current_qos": qos}))
@@ -107,9 +121,7 @@ def compressed(goal_path: str, png_path: str, jpeg_path: str, node_args: list[st
 
     with spinning(node):
         goal_pub.publish(compressed_msg(goal, "png"))
-        rtd = subprocess.Popen([sys.executable, "-m", "rtd_edge", "ros", *node_args], stderr=subprocess.PIPE,
-                               text=True)
-        try:
+        with node_process(node_args) as rtd:
             wait_for(lambda: current_pub.get_subscription_count() > 0, 60, "the node's compressed subscription")
             qos = {topic: subscription_qos(node, topic) for topic in ("/goal_image/compressed",
                                                                      "/current_image/compressed")}
@@ -120,10 +132,6 @@ def compressed(goal_path: str, png_path: str, jpeg_path: str, node_args: list[st
             until_answered(compressed_msg(png, "png", "png"))        # still answering after it
             rtd.send_signal(signal.SIGINT)
             _, log = rtd.communicate(timeout=60)
-        finally:
-            if rtd.poll() is None:   # failed before its Ctrl-C: the node is not left running
-                rtd.kill()
-                rtd.wait()
     node.destroy_node()
     rclpy.shutdown()
     print(json.dumps({
@@ -153,14 +161,8 @@ def main() -> None:
         first_goal = image_msg(np.ascontiguousarray(goal[:, :, ::-1]), "rgb8")
         first_goal.header.frame_id, first_goal.header.stamp.sec = "room_goal", 42
         goal_pub.publish(first_goal)
-        rtd = subprocess.Popen([sys.executable, "-m", "rtd_edge", "ros", *node_args], stderr=subprocess.PIPE,
-                               text=True)
-        try:
+        with node_process(node_args) as rtd:
             run_scenario(rtd, node, masks, regions, overlays, goal_pub, current_pub, goal, current)
-        finally:
-            if rtd.poll() is None:   # failed before its Ctrl-C: the node is not left running
-                rtd.kill()
-                rtd.wait()
     node.destroy_node()
     rclpy.shutdown()
 
