@@ -180,14 +180,14 @@ def evaluate(detector, data: Path, split: str = "test", threshold: float | None 
         goal, current, mask = load_sample(split_dir, name)
         pred = detector.detect(goal, current, threshold, align=align).mask
         diff_pred = pixel_difference(goal, current) > pixel_threshold
+        no_change = not mask.any()
         model_metrics.update(pred[None], mask[None])
         diff_metrics.update(diff_pred[None], mask[None])
-        if mask.any():
+        if not no_change:
             changed_metrics.update(pred[None], mask[None])
         model_alarms.update(pred, mask)
         diff_alarms.update(diff_pred, mask)
         iou = 100.0 * float(sample_iou(pred[None], mask[None])[0])
-        no_change = not mask.any()
         meta = checked_meta(split_dir, name)
         causes = failure_causes(meta, pred, split_dir, name) if iou < IOU_FAILURE and not no_change else []
         records.append(SampleRecord(name, iou, causes, no_change))

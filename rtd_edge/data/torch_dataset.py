@@ -11,8 +11,8 @@ from torch.utils.data import Dataset
 
 from rtd_edge.contract import OFFSET, SCALE, normalize_pixels
 from rtd_edge.data.layout import load_sample, sample_names
-from rtd_edge.runtime import align as registration
 from rtd_edge.distill import LEVELS
+from rtd_edge.runtime import align as registration
 
 MAX_SHIFT_PX = 8
 BRIGHTNESS = 20.0  # +- levels of 255

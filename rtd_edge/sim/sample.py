@@ -103,7 +103,7 @@ def _attempt(b: Builder, rng, nuisance_rng, seed, split, index, env_index, attem
         if c.role == "target":
             mask_goal |= in_goal
             mask_current |= in_current
-            before |= pixels_of(before_seg, c.uid, c.links)
+            before |= in_goal if before_seg is goal_seg else pixels_of(before_seg, c.uid, c.links)
         record = {k: v for k, v in asdict(c).items() if v is not None and k not in ("uid", "links")}
         record.update(area_goal_px=int(in_goal.sum()), area_current_px=int(in_current.sum()))
         # Out of view: seen in one state only (moved out of or into the picture, or hidden).
