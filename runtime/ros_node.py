@@ -215,6 +215,7 @@ class RTDNode(Node):
         self._goals_read = 0
         self._no_goal = "no goal image yet"   # why self.goal is None
         self._slot = LatestOnly()
+        self._subscribed: list[str] = []   # "topic (reliability, durability)" of each subscription
         self.topics = {"goal": self._subscribe("goal", "goal_image", GOAL_QOS),
                        "current": self._subscribe("current", "current_image", CURRENT_QOS)}
         self.mask_pub = self.create_publisher(Image, "change_mask", 10)
@@ -223,7 +224,8 @@ class RTDNode(Node):
         self.add_on_set_parameters_callback(self._set_parameters)
         self._worker = threading.Thread(target=self._work, name="rtd_edge-detect", daemon=True)
         self._worker.start()
-        self.get_logger().info(f"ready: {self.detector.name} on {self.detector.runs_on}")
+        self.get_logger().info(f"ready: {self.detector.name} on {self.detector.runs_on}; "
+                               + ", ".join(self._subscribed))
 
     def _subscribe(self, kind: str, base: str, qos: QoSProfile) -> str:
         """Subscribe ``base`` in the image_transport chosen, its QoS overridable; the topic's name, for logs.
@@ -233,10 +235,15 @@ class RTDNode(Node):
         suffix = "" if transport == "raw" else f"/{transport}"
         topic = f"{self.resolve_topic_name(base)}{suffix}" if suffix else base
         try:   # a copy: rclpy writes the overrides into the profile it is given
-            self.create_subscription(TRANSPORTS[transport], topic, lambda m: self._slot.put(kind, m),
-                                     copy.copy(qos), qos_overriding_options=QOS_OVERRIDES)
+            subscription = self.create_subscription(TRANSPORTS[transport], topic, lambda m: self._slot.put(kind, m),
+                                                    copy.copy(qos), qos_overriding_options=QOS_OVERRIDES)
         except (RuntimeError, ParameterException) as err:   # a qos_overrides parameter rclpy refuses
             raise InputError(f"{base}'s QoS: {first_line(err)}") from None
+        # Said once ready, overrides applied: a QoS that does not match the camera's is the usual reason
+        # a node hears nothing.
+        profile = subscription.qos_profile
+        self._subscribed.append(f"{subscription.topic_name} ({profile.reliability.name.lower().replace('_', ' ')}, "
+                                f"{profile.durability.name.lower().replace('_', ' ')})")
         return base + suffix
 
     def _set_parameters(self, parameters) -> SetParametersResult:

@@ -16,6 +16,7 @@ publisher (a camera driver's QoS) the JPEG current, the JPEG cut in half, and th
 
 import contextlib
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -79,19 +80,17 @@ def node_process(node_args: list[str]):
 
 
 def start(node_args: list[str]) -> None:
-    rclpy.init()
-    node = Node("rtd_edge_test")
+    """Start the node, stop it with SIGINT once ready. Its current_image QoS is read from its ready line
+    (no ROS node of ours: nothing here waits on discovery)."""
     log, qos = [], None
     with node_process(node_args) as rtd:
         for line in rtd.stderr:   # until it says it is ready, or ends
             log.append(line)
             if "ready:" in line:
-                qos = subscription_qos(node, "/current_image")
+                qos = re.search(r"/current_image \(([^)]*)\)", line).group(1)
                 rtd.send_signal(signal.SIGINT)
                 break
         log.append(rtd.communicate(timeout=60)[1])
-    node.destroy_node()
-    rclpy.shutdown()
     print(json.dumps({"log": "".join(log), "exit_code": rtd.returncode, "current_qos": qos}))
 
 

@@ -158,11 +158,12 @@ def test_a_parameter_the_cli_would_refuse_stops_the_node_at_start_in_one_line(pa
 def test_an_integer_threshold_is_a_threshold():
     report = start_node("threshold:=1", "min_area:=20")
     assert report["exit_code"] == 130 and "ready:" in report["log"], report["log"]
+    assert report["current_qos"] == "best effort, volatile", report["log"]   # the sensor-data default
 
 
 def test_qos_overrides_parameters_change_the_current_images_subscription():
     report = start_node("qos_overrides./current_image.subscription.reliability:=reliable")
-    assert report["current_qos"] == [["RELIABLE", "VOLATILE"]], report["log"]
+    assert report["current_qos"] == "reliable, volatile", report["log"]
 
 
 @pytest.fixture(scope="module")
