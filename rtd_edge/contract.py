@@ -249,7 +249,8 @@ def _is_number(x) -> bool:
 
 
 def _check_graph(info: ModelInfo, graph_inputs, graph_outputs, fail) -> None:
-    """The metadata must describe this graph: same names, float inputs of [1, 3, H, W], 2-class output."""
+    """The metadata must describe this graph: same names, float inputs of [1, 3, H, W], 2-class [1, 2, H, W]
+    output."""
     by_name = {spec.name: spec for spec in graph_inputs}
     if sorted(by_name) != sorted(info.inputs):
         raise fail(f"graph inputs {sorted(by_name)} do not match the metadata's {list(info.inputs)}")
@@ -264,8 +265,10 @@ def _check_graph(info: ModelInfo, graph_inputs, graph_outputs, fail) -> None:
     if info.output not in outputs:
         raise fail(f"graph has no output {info.output!r} (it has {sorted(outputs)})")
     shape = outputs[info.output].shape
-    if len(shape) != 4 or not _shape_fits(shape[1:2], (2,)):
-        raise fail(f"output {info.output!r} has shape {list(shape)}, expected [1, 2, H, W] logits")
+    height, width = info.input_size
+    if not _shape_fits(shape, (1, 2, height, width)):   # where the graph's shapes say so: OpenVINO infers them
+        raise fail(f"output {info.output!r} has shape {list(shape)}, expected [1, 2, {height}, {width}] logits "
+                   f"(two classes at the input size)")
 
 
 def _shape_fits(shape: Sequence[int | str | None], expected: Sequence[int]) -> bool:

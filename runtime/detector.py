@@ -180,11 +180,20 @@ class Detector:
         if self.closed:
             raise InputError(f"{self.name}: this detector was closed")
         if not isinstance(goal, GoalFeatures):
-            return self._pair_logits(goal, current)
+            return self._checked(self._pair_logits(goal, current))
         if self._goal_cache is None or goal.identity != self._goal_cache.identity:
             raise InputError(f"{self.name}: goal features from {goal.model} do not fit this model "
                              f"(encoded by another goal-lane graph)")
-        return self._goal_cache.detect(goal.maps, self.info.inputs[1], current)
+        return self._checked(self._goal_cache.detect(goal.maps, self.info.inputs[1], current))
+
+    def _checked(self, logits: np.ndarray) -> np.ndarray:
+        """The contract's [1, 2, H, W] at the input size, before anything is made of them: a graph whose
+        declared output shape lies (onnxruntime runs it as it computes) writes no outsized probabilities."""
+        expected = (1, 2, *self.info.input_size)
+        if logits.shape != expected:
+            raise RuntimeFailure(f"{self.name}: produced logits of shape {list(logits.shape)}, "
+                                 f"the contract says {list(expected)}")
+        return logits
 
     def detect(self, goal: ImageSource | GoalFeatures, current: ImageSource,
                threshold: float | None = None, min_area: int = 0, align: bool = False) -> DetectionResult:

@@ -40,6 +40,10 @@ def build_model(
     graph "channel0": change logit = current's first input channel (tells the colour order apart).
     graph "nan":      change logit = sqrt(-1 - |goal - current|): NaN everywhere, a broken network.
     graph "endless":  "diff" after a Loop of 2^62 trips (in native code for good): a backend that never returns.
+    graph "outsized": the mean difference plus zeros of [1, 2, 4h, 4w] (ConstantOfShape) while the output is
+                      declared [1, 2, h, w]: logits 16 times what the contract allows, from a few hundred bytes.
+    graph "outsized_late": the same with inputs of symbolic size: no backend knows the logits' shape before
+                      it runs the graph.
     The change logit sits at index ``changed_class``.
     """
     import onnx
@@ -66,6 +70,18 @@ def build_model(
                 helper.make_node("Sub", ["minus_one", "md"], ["negative"]),
                 helper.make_node("Sqrt", ["negative"], ["change"]),
             ]
+    elif graph in ("outsized", "outsized_late"):   # the shape computed from the goal's
+        initializers += [helper.make_tensor("times", TensorProto.INT64, [4], [1, 1, 4, 4]),
+                         helper.make_tensor("less", TensorProto.INT64, [4], [0, 1, 0, 0])]
+        nodes += [
+            helper.make_node("Shape", [goal_name], ["goal_shape"]),                    # [1, 3, h, w]
+            helper.make_node("Mul", ["goal_shape", "times"], ["wide_shape"]),
+            helper.make_node("Sub", ["wide_shape", "less"], ["big_shape"]),             # [1, 2, 4h, 4w]
+            helper.make_node("ConstantOfShape", ["big_shape"], ["zeros"]),
+            helper.make_node("Sub", [goal_name, current_name], ["d"]),
+            helper.make_node("ReduceMean", ["d"], ["md"], axes=[1, 2, 3], keepdims=1),
+            helper.make_node("Add", ["zeros", "md"], [output_name]),
+        ]
     elif graph == "channel0":
         initializers += [helper.make_tensor(n, TensorProto.INT64, [1], [v]) for n, v in
                          (("s0", 0), ("s1", 1), ("ax", 1))]
@@ -78,10 +94,12 @@ def build_model(
         ]
     else:
         raise ValueError(graph)
-    nodes.append(helper.make_node("Sub", ["change", "change"], ["zero"]))
-    order = ["zero", "change"] if changed_class == 1 else ["change", "zero"]
-    nodes.append(helper.make_node("Concat", order, [output_name], axis=1))
-    inputs = [helper.make_tensor_value_info(n, TensorProto.FLOAT, [1, 3, h, w]) for n in input_names]
+    if not graph.startswith("outsized"):   # their output is made above
+        nodes.append(helper.make_node("Sub", ["change", "change"], ["zero"]))
+        order = ["zero", "change"] if changed_class == 1 else ["change", "zero"]
+        nodes.append(helper.make_node("Concat", order, [output_name], axis=1))
+    sizes = ["height", "width"] if graph == "outsized_late" else [h, w]
+    inputs = [helper.make_tensor_value_info(n, TensorProto.FLOAT, [1, 3, *sizes]) for n in input_names]
     output = helper.make_tensor_value_info(output_name, TensorProto.FLOAT, [1, 2, h, w])
     model = helper.make_model(
         helper.make_graph(nodes, "tiny_rtd", inputs, [output], initializers),

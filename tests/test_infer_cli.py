@@ -119,6 +119,25 @@ def test_a_failing_network_exits_1(cli, pair, make_model):
     assert_one_line_error(err, "non-finite logits")
 
 
+@pytest.mark.parametrize("graph, backend, code, line", [
+    # shapes known when the graph is read (both backends infer them): refused before anything is allocated
+    ("outsized", "onnxruntime", 2, "output 'logits' has shape [1, 2, 1024, 1024], expected [1, 2, 256, 256]"),
+    ("outsized", "openvino", 2, "output 'logits' has shape [1, 2, 1024, 1024], expected [1, 2, 256, 256]"),
+    # known only once it has run: refused then, before anything is made of them
+    ("outsized_late", "onnxruntime", 1, "produced logits of shape [1, 2, 1024, 1024], the contract says [1, 2, 256, 256]"),
+    ("outsized_late", "openvino", 1, "produced logits of shape [1, 2, 1024, 1024], the contract says [1, 2, 256, 256]"),
+])
+def test_logits_larger_than_the_contract_are_refused_and_nothing_is_written(cli, pair, make_model, tmp_path,
+                                                                           graph, backend, code, line):
+    model = make_model(graph=graph)
+    outputs = [tmp_path / "mask.png", tmp_path / "p.npy", tmp_path / "r.json", tmp_path / "overlay.png"]
+    got, _, err = cli(*pair, "--model", model, "--backend", backend, "-o", outputs[0], "--probs", outputs[1],
+                      "--json", outputs[2], "--overlay", outputs[3])
+    assert got == code
+    assert_one_line_error(err, line)
+    assert not any(p.exists() for p in outputs)
+
+
 def test_without_a_bundled_model_asks_for_one(cli, pair, monkeypatch):
     monkeypatch.setitem(model_files.BUNDLED_MODELS, model_files.DEFAULT_MODEL_NAME, "bundled/not-shipped")
     code, _, err = cli(*pair)
