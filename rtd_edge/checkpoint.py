@@ -166,11 +166,21 @@ def read_checkpoint(path: str | os.PathLike) -> Any:
         raise InputError(f"{path}: not a PyTorch checkpoint ({first_line(err)})") from None
 
 
+# torch.save stores its records uncompressed, and weights hardly compress: an archive whose records
+# inflate to more than this many times its own size is a zip bomb (a 262 KB file held a 256 MiB tensor).
+MAX_INFLATION = 4
+
+
 def check_archive_crcs(path: Path) -> None:
     """torch.save's zip format stores a CRC-32 with every record, and torch.load does not check them:
-    a flipped byte in the weights loads silently. Check them here (the legacy pickle format has none)."""
+    a flipped byte in the weights loads silently. Check them here (the legacy pickle format has none),
+    after the records' declared sizes, so that nothing is inflated beyond MAX_INFLATION times the file."""
     try:
         with zipfile.ZipFile(path) as archive:
+            inflated, size = sum(record.file_size for record in archive.infolist()), path.stat().st_size
+            if inflated > MAX_INFLATION * size + (1 << 20):
+                raise InputError(f"{path}: refused: its records inflate to {inflated / 2 ** 20:.0f} MiB from a "
+                                 f"{size / 2 ** 10:.0f} KiB file (torch.save stores them uncompressed)")
             damaged = archive.testzip()
     except zipfile.BadZipFile:
         return   # not a zip (the legacy format) or not one at all: torch.load says which

@@ -2,6 +2,7 @@
 
 import os
 import pickle
+import zipfile
 
 import pytest
 import torch
@@ -143,3 +144,26 @@ def test_hostile_pickle_inside_torch_zip_is_refused(tmp_path):
     with pytest.raises(InputError, match="refused"):
         load_model(path)
     assert not Exploit.marker.exists()
+
+
+def test_a_deflated_archive_is_refused_before_anything_is_inflated(tmp_path, monkeypatch):
+    """torch.save's records re-packed deflated: 64 MiB of zeros in a file of a few hundred KiB."""
+    saved = tmp_path / "saved.pt"
+    torch.save({"state_dict": {"big": torch.zeros(16 << 20)}}, saved)
+    bomb = tmp_path / "bomb.pt"
+    with zipfile.ZipFile(saved) as source, zipfile.ZipFile(bomb, "w", zipfile.ZIP_DEFLATED) as packed:
+        for record in source.infolist():
+            packed.writestr(record.filename, source.read(record))
+    assert bomb.stat().st_size < 1 << 20
+    monkeypatch.setattr(torch, "load", lambda *a, **k: pytest.fail("torch.load was reached"))
+    monkeypatch.setattr(zipfile.ZipFile, "testzip", lambda self: pytest.fail("the records were inflated"))
+    with pytest.raises(InputError, match=r"bomb.pt: refused: its records inflate to 64 MiB from a \d+ KiB file"):
+        load_model(bomb)
+
+
+def test_a_saved_checkpoint_is_well_within_the_inflation_bound(tmp_path):
+    path = tmp_path / "ok.pt"
+    save_checkpoint(path, RTDNet(RTDConfig()).eval())
+    with zipfile.ZipFile(path) as archive:
+        assert sum(r.file_size for r in archive.infolist()) <= path.stat().st_size
+    load_model(path)
