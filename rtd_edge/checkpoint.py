@@ -18,6 +18,7 @@ import json
 import os
 import pickle
 import re
+import warnings
 import zipfile
 from importlib import resources
 from pathlib import Path
@@ -28,7 +29,7 @@ import torch
 from rtd_edge.config import RTDConfig
 from rtd_edge.errors import InputError, first_line
 from rtd_edge.output_files import atomic_path
-from rtd_edge.model_files import CHECKPOINT, check_model_file, is_weight_map, refuse_other_kind
+from rtd_edge.model_files import CHECKPOINT, check_model_file, is_weight_map, model_kind
 from rtd_edge.network import Network, build_network
 
 FORMAT = "rtd-edge-checkpoint/1"
@@ -148,15 +149,26 @@ def read_checkpoint(path: str | os.PathLike) -> Any:
     path = check_model_file(path, "checkpoint file")
     if path.stat().st_size == 0:
         raise InputError(f"{path}: empty file, not a checkpoint")
-    refuse_other_kind(path, CHECKPOINT)
+    kind = model_kind(path)
+    if kind is None:   # before torch reads it: its unpickler calls any junk "pickled objects beyond tensors"
+        raise InputError(f"{path}: is not {CHECKPOINT} (neither torch.save's archive, its legacy pickle, nor "
+                         f"a bundled model's weight map)")
+    if kind != CHECKPOINT:
+        raise InputError(f"{path}: is {kind}, not {CHECKPOINT}")
     if is_weight_map(path):
         from rtd_edge.bundle_weights import read_weight_map
 
         return read_weight_map(path)
     check_archive_crcs(path)
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():   # torch's warning about a pickle protocol: the line below says it
+            warnings.simplefilter("ignore", UserWarning)
+            return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as err:
+        protocol = _legacy_protocol(path)
+        if protocol is not None and protocol > 2:   # torch.save's legacy format is protocol 2
+            raise InputError(f"{path}: refused: a pickle of protocol {protocol}, which torch's weights-only loader "
+                             f"cannot check (it could run code when loaded); re-save the weights with torch.save") from None
         if "Weights only load failed" in str(err):
             raise InputError(
                 f"{path}: refused: the file holds pickled objects beyond tensors (it could run code when loaded)"
@@ -169,6 +181,13 @@ def read_checkpoint(path: str | os.PathLike) -> Any:
 # torch.save stores its records uncompressed, and weights hardly compress: an archive whose records
 # inflate to more than this many times its own size is a zip bomb (a 262 KB file held a 256 MiB tensor).
 MAX_INFLATION = 4
+
+
+def _legacy_protocol(path: Path) -> int | None:
+    """The pickle protocol of a file in torch.save's legacy format (a bare pickle), None for an archive."""
+    with open(path, "rb") as f:
+        head = f.read(2)
+    return head[1] if len(head) == 2 and head[:1] == b"\x80" else None
 
 
 def check_archive_crcs(path: Path) -> None:

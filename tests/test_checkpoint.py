@@ -167,3 +167,18 @@ def test_a_saved_checkpoint_is_well_within_the_inflation_bound(tmp_path):
     with zipfile.ZipFile(path) as archive:
         assert sum(r.file_size for r in archive.infolist()) <= path.stat().st_size
     load_model(path)
+
+
+def test_a_json_file_is_not_called_pickled_code(tmp_path):
+    path = tmp_path / "config.pt"
+    path.write_text('{"lr": 0.001}')
+    with pytest.raises(InputError, match=r"config.pt: is not a PyTorch checkpoint \(neither torch.save's archive"):
+        load_model(path)
+
+
+def test_a_protocol_4_pickle_says_so_without_torch_warnings(tmp_path, recwarn):
+    path = tmp_path / "p4.pt"
+    path.write_bytes(pickle.dumps({"state_dict": {}}, protocol=4))
+    with pytest.raises(InputError, match="refused: a pickle of protocol 4, which torch's weights-only loader cannot check"):
+        load_model(path)
+    assert not [w for w in recwarn if "pickle protocol" in str(w.message)]
