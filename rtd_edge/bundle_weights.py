@@ -114,6 +114,12 @@ def _check_keys(located: dict, stored: dict, expected: dict, source: str) -> Non
             raise InputError(f"{source}: malformed weight map ({problem} {keys[0]!r}{more})")
 
 
+def _check_shape(key: str, value: torch.Tensor, wanted: torch.Tensor, source: str) -> None:
+    if value.shape != wanted.shape:
+        raise InputError(f"{source}: malformed weight map (key {key!r} has shape {list(value.shape)}, "
+                         f"the network needs {list(wanted.shape)})")
+
+
 def rebuild(weight_map: dict, goal: Path, detect: Path, source: str) -> dict:
     """The checkpoint payload of ``weight_map`` over the graphs ``goal`` and ``detect``; InputError naming
     ``source`` where a graph is missing, not the one the map was made with, or the weights differ."""
@@ -129,19 +135,25 @@ def rebuild(weight_map: dict, goal: Path, detect: Path, source: str) -> dict:
             raise InputError(f"{source}: its graph {graph.name} is missing; reinstall the model")
         if verify_model(graph) != graph_digests.get(role):
             raise InputError(f"{source}: {graph.name} is not the graph this weight map was made with")
-    _check_keys(located, stored, fused.state_dict(), source)
+    wanted = fused.state_dict()
+    _check_keys(located, stored, wanted, source)
     state = {}
+    key = None
     try:
         initializers = {role: onnx_initializers(graph) for role, graph in zip(GOAL_CACHE_ROLES, (goal, detect))}
         for key, (role, name, transposed) in located.items():
             values = _float32_view(initializers[role][name])
             state[key] = torch.from_numpy(np.ascontiguousarray(values.T if transposed else values))
+            _check_shape(key, state[key], wanted[key], source)
         for key, entry in stored.items():
             raw = base64.b64decode(entry["data"])
             state[key] = torch.from_numpy(np.frombuffer(raw, dtype=entry["dtype"]).reshape(entry["shape"]).copy())
+            _check_shape(key, state[key], wanted[key], source)
+        key = None
         fused.load_state_dict(state, strict=True)
     except (KeyError, TypeError, ValueError, RuntimeError) as err:
-        raise InputError(f"{source}: malformed weight map ({first_line(err)})") from None
+        where = f"key {key!r}: " if key is not None else ""
+        raise InputError(f"{source}: malformed weight map ({where}{first_line(err)})") from None
     plain = unfuse(fused).state_dict()
     if state_sha256(plain) != expected:
         raise InputError(f"{source}: the weights rebuilt from its graphs differ from the checkpoint it was made from")

@@ -275,6 +275,15 @@ def test_a_weight_map_naming_other_tensors_is_refused_before_any_is_copied(bundl
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and f"malformed weight map ({problem})" in err, err
     assert copied == []
+    key, entry = next(iter(original["stored"].items()))   # a tensor of the right size, in another shape
+    damaged = json.loads(json.dumps(original))
+    damaged["stored"][key]["shape"] = [*entry["shape"], 1]
+    weight_map.write_text(json.dumps(damaged))
+    monkeypatch.undo()
+    assert rtd_edge.cli.main(["info", str(weight_map)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1, err
+    assert f"malformed weight map (key {key!r} has shape {[*entry['shape'], 1]}, the network needs {entry['shape']})" in err
 
 
 @pytest.mark.parametrize("name", ["small", "paper"])
