@@ -51,7 +51,11 @@ def first_split(data: Path, preferred: tuple[str, ...], avoid: str | None = None
     for split in preferred:
         if split != avoid and (data / split).is_dir():
             return split
-    raise InputError(f"{data}: needs a {' or '.join(preferred)} split for int8 calibration")
+    if avoid is None:
+        raise InputError(f"{data}: needs a {' or '.join(preferred)} split for int8 calibration")
+    others = " or ".join(f"{s}/" for s in preferred if s != avoid)
+    raise InputError(f"{data}: int8 calibrates on {avoid}/ and needs another split ({others}) to check "
+                     f"the int8 model against the float one on pairs it was not calibrated on")
 
 
 def check_calibration_data(data: Path) -> None:

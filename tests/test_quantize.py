@@ -7,7 +7,7 @@ import onnx
 import pytest
 
 import rtd_edge.cli
-from rtd_edge.errors import RuntimeFailure
+from rtd_edge.errors import InputError, RuntimeFailure
 from rtd_edge.export import quantize
 from rtd_edge.contract import REFERENCE
 
@@ -51,3 +51,13 @@ def test_calibration_pairs_come_at_the_models_input_size(toy_dataset):
     info = dataclasses.replace(REFERENCE, input_size=(160, 160))
     _, feeds = quantize.split_pairs(toy_dataset, quantize.CALIBRATION_SPLITS, 2, info)
     assert [x.shape for feed in feeds for x in feed.values()] == [(1, 3, 160, 160)] * 4
+
+
+def test_a_lone_train_split_asks_for_a_second_one_to_check_against(tmp_path):
+    from helpers import write_toy_split
+
+    write_toy_split(tmp_path / "data" / "train", 2, seed=0)
+    with pytest.raises(InputError) as err:
+        quantize.check_calibration_data(tmp_path / "data")
+    assert str(err.value).endswith("int8 calibrates on train/ and needs another split (valid/ or test/) to check the "
+                                   "int8 model against the float one on pairs it was not calibrated on")
