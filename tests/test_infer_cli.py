@@ -87,6 +87,7 @@ def test_a_bad_output_path_fails_before_touching_the_others(cli, pair, tiny_mode
     (["--threshold", "1.5"], ["threshold must be a number between 0 and 1"]),
     (["--threads", "0"], ["threads must be a positive integer"]),
     (["-o", "mask.jpg"], ["give it a .png name"]),
+    (["--probs", "p.png"], ["p.png: the probabilities are written as a numpy array (.npy); give it a .npy name"]),
 ])
 def test_bad_options_exit_2(cli, pair, tiny_model, args, fragments):
     code, _, err = cli(*pair, "--model", tiny_model, *args)

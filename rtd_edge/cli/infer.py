@@ -349,19 +349,22 @@ def _save(paths: Outputs, current_image, result, **report_extra) -> None:
 
 
 def _check_output_files(outputs: Outputs, inputs: list[Path]) -> None:
-    """Before any work: every output is writable, a PNG where it must be, and clobbers no input."""
+    """Before any work: every output is writable, named for what it holds (PNG, .npy), and clobbers no input."""
     from rtd_edge.output_files import check_outputs
 
     seen: dict[Path, str] = {}
     files = {kind: path for kind, path in outputs.given().items() if path != STDIO}
     for kind, path in files.items():
-        if kind in ("mask", "overlay") and path.suffix.lower() != ".png":
-            raise InputError(f"{path}: the {kind} is written as PNG; give it a .png name")
         key = path.resolve()
         if key in seen:
             raise InputError(f"{path}: given for both the {seen[key]} and the {kind}")
         seen[key] = kind
-    check_outputs(files.values(), inputs=inputs)
+    check_outputs(files.values(), inputs=inputs)   # special files and inputs first: the graver refusals
+    for kind, path in files.items():
+        if kind in ("mask", "overlay") and path.suffix.lower() != ".png":
+            raise InputError(f"{path}: the {kind} is written as PNG; give it a .png name")
+        if kind == "probs" and path.suffix.lower() != ".npy":
+            raise InputError(f"{path}: the probabilities are written as a numpy array (.npy); give it a .npy name")
 
 
 def _check_output_folders(outputs: Outputs, input_dirs: tuple[Path, ...], names: list[str],
