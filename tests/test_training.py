@@ -368,3 +368,13 @@ def test_align_registers_each_pair_and_is_kept_in_the_run(toy_dataset, tmp_path)
     assert train(toy_dataset, out, "--epochs", "1", "--align") == 0
     assert load_checkpoint(out / "best.pt").meta["align"] is True
     assert torch.load(out / "state.pt", weights_only=True)["settings"]["align"] is True
+
+
+def test_a_refused_run_leaves_no_empty_run_folder(toy_dataset, tmp_path, capsys):
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    for out in (tmp_path / "new" / "deeper" / "run", kept):
+        assert rtd_edge.cli.main(["train", "--data", str(tmp_path / "absent"), "--out", str(out)]) == 2
+        assert "absent: no such dataset folder" in capsys.readouterr().err
+    assert not (tmp_path / "new").exists()   # the folders this call made, gone with it
+    assert kept.is_dir()                     # one that was there before stays

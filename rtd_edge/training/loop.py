@@ -134,12 +134,27 @@ def train(settings: TrainSettings, resume: bool = False, new_lr: float | None = 
     run's base learning rate from the next epoch on (the decay schedule continues), and any setting
     named in ``given`` (those the caller chose, not defaults) must be the run's own."""
     d = Distributed()
+    out = Path(settings.out).absolute()
+    made = [folder for folder in (out, *out.parents) if not folder.exists()]
     try:
         out = make_output_folder(settings.out)   # on every process: all of them fail alike where it cannot be made
         with one_writer(out, "run folder") if d.main else contextlib.nullcontext():   # rank 0 writes the folder
             return _train(settings, resume, d, new_lr, given)
+    except BaseException:
+        if d.main:
+            _remove_empty(made)   # a run refused (or stopped) before writing leaves no empty run folder behind
+        raise
     finally:
         d.close()
+
+
+def _remove_empty(folders: list[Path]) -> None:
+    """The folders this call made, innermost first, as far as they are still empty."""
+    for folder in folders:
+        try:
+            folder.rmdir()
+        except OSError:   # something was written into it (or it is gone): keep it and those above
+            return
 
 
 def _train(s: TrainSettings, resume: bool, d: Distributed, new_lr: float | None, given: Collection[str]) -> dict:
