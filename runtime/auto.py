@@ -16,14 +16,15 @@ the first quiet one makes the choice for good. ``rtd-edge bench --auto`` measure
 The choice is cached in ``$RTD_EDGE_CACHE`` (default ``$XDG_CACHE_HOME/rtd-edge``, else
 ``~/.cache/rtd-edge``) as one JSON file per
 (CPU, its speed features and cores, threads, model content, installed backend versions), written
-atomically, so two processes starting at once both end with a whole file; a file that does not
-parse is measured again and replaced. ``RTD_EDGE_AUTO=rule`` skips the measurement for the fixed
-rule (OpenVINO where installed, in its fastest native precision; else ONNX Runtime).
+atomically; of two processes starting at once, the second waits for the first's measurement and reads
+its choice; a file that does not parse is measured again and replaced. ``RTD_EDGE_AUTO=rule`` skips the
+measurement for the fixed rule (OpenVINO where installed, in its fastest native precision; else ONNX Runtime).
 Torch-free: the robot's runtime runs it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -32,7 +33,7 @@ import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -183,8 +184,8 @@ def _is_load_record(choice: AutoChoice) -> bool:
 
 
 def write_cached(file: Path, choice: AutoChoice) -> None:
-    """Atomically (a temporary file in the same folder, then a rename); a cache that cannot be written is
-    no failure: the next process measures again."""
+    """Atomically (a temporary file in the same folder, then a rename). A cache that cannot be written is no
+    failure, but every start then measures again, seconds each: a warning says so, and how to avoid it."""
     try:
         file.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=file.parent, prefix=".auto-", suffix=".tmp")
@@ -192,11 +193,40 @@ def write_cached(file: Path, choice: AutoChoice) -> None:
             json.dump({"format": FORMAT, **{k: v for k, v in asdict(choice).items() if k not in ("how", "cache_file")}},
                       f, indent=1)
         os.replace(tmp, file)
-    except OSError:
+    except OSError as err:
         try:
             os.unlink(tmp)
         except (OSError, UnboundLocalError):
             pass
+        print(f"rtd-edge: warning: cannot keep the backend choice in {file.parent} ({err.strerror or err}), so "
+              f"each start measures again; set RTD_EDGE_CACHE to a writable folder, or RTD_EDGE_AUTO=rule",
+              file=sys.stderr, flush=True)
+
+
+@contextlib.contextmanager
+def one_measurement(file: Path) -> Iterator[None]:
+    """While one process measures for ``file``, another starting with the same model waits and reads its
+    choice: measuring side by side, each timed the other's load (2-3 times the quiet figures). The lock is
+    flock(2) on a file beside the cache's, released by the kernel however its holder ends; where it cannot
+    be made (a cache folder that cannot be written), each measures alone."""
+    try:
+        import fcntl
+
+        file.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(file.with_suffix(".lock"), os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+    except (ImportError, OSError):
+        yield
+        return
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(f"rtd-edge: waiting for another process's backend measurement ({file.name})", file=sys.stderr,
+                  flush=True)
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
 
 
 def measure(path: Path, threads: int | None, options: list[tuple[str, str]],
@@ -256,6 +286,13 @@ def auto_choice(path: Path, threads: int | None, remeasure: bool = False) -> Aut
     if os.environ.get("RTD_EDGE_AUTO") == "rule" or len(installed) == 1:
         return AutoChoice(*fixed_rule(options), how="rule" if len(installed) > 1 else "only")
     file = cache_folder() / f"{cache_key(path, threads)}.json"
+    with one_measurement(file):
+        return _measured_choice(path, threads, options, file, remeasure)
+
+
+def _measured_choice(path: Path, threads: int | None, options: list[tuple[str, str]], file: Path,
+                     remeasure: bool) -> AutoChoice:
+    """The choice in ``file`` where it is settled, else measured (again) now and kept there."""
     cached = None if remeasure else read_cached(file, options)
     if cached is not None and not (cached.provisional and cached.measurements < MEASUREMENTS):
         return cached

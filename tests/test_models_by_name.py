@@ -171,6 +171,40 @@ def test_auto_measures_once_then_reads_its_cache(measured, tiny_model, monkeypat
     assert "auto runs" in second.reason() and str(measured) in second.reason()
 
 
+def test_a_second_start_waits_for_the_first_measurement_and_reads_its_choice(measured, tiny_model, monkeypatch,
+                                                                          capfd):
+    import fcntl
+    import threading
+    import time
+
+    monkeypatch.setattr(auto.Measurement, "quiet", property(lambda self: True))
+    cache = Path(auto.auto_choice(tiny_model, 1).cache_file)
+    settled = cache.read_bytes()
+    cache.unlink()   # as if the first process were still measuring: the lock held, nothing written yet
+    with open(cache.with_suffix(".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        monkeypatch.setattr(auto, "measure", lambda *a: pytest.fail("measured beside the first"))
+        second = []
+        waiter = threading.Thread(target=lambda: second.append(auto.auto_choice(tiny_model, 1)))
+        waiter.start()
+        time.sleep(0.5)
+        assert waiter.is_alive() and not second
+        cache.write_bytes(settled)   # the first process's choice, written before it lets go
+    waiter.join(timeout=30)
+    assert second and second[0].how == "cached"
+    assert "waiting for another process's backend measurement" in capfd.readouterr().err
+
+
+def test_a_cache_that_cannot_be_kept_says_each_start_measures_again(tiny_model, tmp_path, monkeypatch, capsys):
+    (tmp_path / "a_file").write_text("")
+    monkeypatch.setenv("RTD_EDGE_AUTO", "measure")
+    monkeypatch.setenv("RTD_EDGE_CACHE", str(tmp_path / "a_file" / "cache"))   # under a file: never a folder
+    choice = auto.auto_choice(tiny_model, 1)
+    assert choice.how == "measured"
+    err = capsys.readouterr().err
+    assert "warning: cannot keep the backend choice in" in err and "each start measures again" in err, err
+
+
 class ScriptedTimings:
     """Fake timings for auto's measurement, one start after another: each start's p50 per candidate (pair and goal
     cached alike) and the share of the CPUs other processes take meanwhile, on a fake clock of CPU readings."""
@@ -297,8 +331,9 @@ def test_two_processes_measuring_at_once_both_leave_a_whole_cache(measured, tiny
                               stderr=subprocess.PIPE, text=True) for _ in range(2)]
     results = [p.communicate(timeout=120) for p in procs]
     assert all(p.returncode == 0 for p in procs), results
-    files = list(measured.iterdir())
-    assert len(files) == 1 and json.loads(files[0].read_text())["format"] == auto.FORMAT   # no temporary left
+    files = sorted(measured.iterdir(), key=lambda f: f.suffix)
+    assert [f.suffix for f in files] == [".json", ".lock"]   # no temporary left; the lock they took turns with
+    assert json.loads(files[0].read_text())["format"] == auto.FORMAT
 
 
 def test_auto_imports_no_torch(tiny_model, torch_blocked_env, tmp_path):
