@@ -4,7 +4,9 @@ Accepted: a file path or a numpy array in OpenCV's layout (H x W grayscale, H x 
 BGRA), 8-bit or 16-bit, of any size up to MAX_PIXELS. Float images are refused: their range
 (0..1? 0..255? HDR?) cannot be guessed, so the caller converts them. Alpha is dropped and 16-bit
 is scaled to 8-bit as round(x / 257). EXIF orientation is not applied (``IMREAD_UNCHANGED``
-keeps the stored pixels), so the mask lines up with the file's pixels.
+keeps the stored pixels; only a TIFF's own Orientation tag is, by OpenCV's TIFF decoder), so the
+mask lines up with the pixels read, and a file read by path or from bytes warns (``ImageNote``) where
+it holds an orientation so ignored, or frames or pages past the first.
 
 A file is read only in a format whose header gives its size (PNG, JPEG, WebP, BMP, TIFF and
 BigTIFF, PBM/PGM/PPM, Sun raster), and only after that size is checked: OpenCV picks its decoder
@@ -17,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import warnings
 from pathlib import Path
 from typing import BinaryIO, Iterator, Union
 
@@ -26,7 +29,7 @@ import numpy as np
 from rtd_edge.contract import normalize_pixels
 from rtd_edge.errors import InputError, first_line
 from rtd_edge.input_files import NotARegularFile, open_regular_file
-from rtd_edge.runtime.image_headers import UnreadableHeader, header_size
+from rtd_edge.runtime.image_headers import UnreadableHeader, header_size, image_notes
 from rtd_edge.contract import ModelInfo
 
 # Larger images are refused before decoding, so a malicious or mistaken file cannot exhaust the
@@ -43,6 +46,12 @@ IMAGE_SUFFIXES = frozenset({
 })
 
 ImageSource = Union[str, os.PathLike, np.ndarray]
+
+
+class ImageNote(UserWarning):
+    """A file holds more than the pixels read (an EXIF orientation not applied, more frames or pages): a
+    changed-looking mask may come from that, so the user is told."""
+
 
 def load_image(source: ImageSource, name: str | None = None) -> np.ndarray:
     """Return ``source`` as a contiguous BGR uint8 array of shape H x W x 3.
@@ -107,6 +116,8 @@ def _decode(data: bytes, name: str, flags: int, size: tuple[int, int] | None, fa
             raise fail(f"the decoder refused it: {opencv_reason(err)}") from None
     if image is None:
         raise fail("not an image, or corrupt")
+    for note in image_notes(data):
+        warnings.warn(f"{name}: {note}", ImageNote)
     return image
 
 

@@ -15,6 +15,7 @@ import signal
 import sys
 import threading
 import traceback
+import warnings
 
 from rtd_edge.errors import InputError, RTDError, first_line
 from rtd_edge.model_files import BUNDLED_MODELS, DEFAULT_MODEL_NAME
@@ -252,7 +253,8 @@ def main(argv: list[str] | None = None) -> int:
     restore_signals, previous_unraisablehook = _stop_signals_raise(args.command), sys.unraisablehook
     try:
         check_working_directory()
-        code = int(args.func(args) or 0)
+        with _image_notes_as_lines(args.command):
+            code = int(args.func(args) or 0)
         sys.stdout.flush()   # so that a reader gone away shows here, not at interpreter exit
         return code
     except BrokenPipeError:
@@ -277,6 +279,29 @@ def main(argv: list[str] | None = None) -> int:
         sys.unraisablehook = previous_unraisablehook
         if restore_signals is not None:
             restore_signals()
+
+
+@contextlib.contextmanager
+def _image_notes_as_lines(command: str):
+    """While the command runs, an ImageNote (an input holds more than the pixels read) is one line on stderr
+    like the command's own warnings, once per message; any other warning shows as Python shows it."""
+    shown: set[str] = set()
+    with warnings.catch_warnings():
+        python_show = warnings.showwarning
+
+        def show(message, category, filename, lineno, file=None, line=None):
+            # Only a command that reads images has imported the module that defines ImageNote (cv2's import is slow).
+            images = sys.modules.get("rtd_edge.runtime.images")
+            if images is None or not issubclass(category, images.ImageNote):
+                return python_show(message, category, filename, lineno, file, line)
+            if str(message) not in shown:
+                from tqdm import tqdm   # its write keeps a progress bar (infer's folder modes) below the line
+
+                shown.add(str(message))
+                tqdm.write(f"rtd-edge {command}: warning: {printable(str(message))}", file=sys.stderr)
+
+        warnings.showwarning = show
+        yield
 
 
 def console_main() -> None:
