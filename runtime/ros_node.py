@@ -9,8 +9,20 @@ Topics (relative names, so they remap the ROS way: ``--ros-args -r goal_image:=/
     change_mask     sensor_msgs/Image out, mono8 0/255 at the current image's size, its header
     change_regions  std_msgs/String out, the JSON that ``rtd-edge infer --json`` writes, plus "goal":
                     the header (stamp, frame_id) of the goal image it was compared with, and
-                    "number", that goal's count among the goals the node has read (1, 2, ...)
+                    "number", that goal's count among the goals the node has read (1, 2, ...), and
+                    "goal_name", the name it was taken under
     change_overlay  sensor_msgs/Image out, bgr8 (with ``overlay``)
+
+Service: ``capture_goal`` (std_srvs/Trigger): the next current image becomes the goal (encoded once),
+named goal_name; the response says so once it is taken, or why not (none within ``capture_timeout``
+seconds, default 5, or refused: the goal before stays).
+
+Goals by name: with ``goals_folder`` each goal (captured or a goal_image message) is kept as
+``<goals_folder>/<goal_name>.png`` (lossless, written atomically); setting ``goal_name`` while the node
+runs switches to the goal kept under that name, and at start the one kept under ``goal_name`` is the
+goal, so a restart keeps the goals. A name with no goal kept leaves the node without one (current images
+unanswered) until one is captured or published under it: another viewpoint's goal would mark the room
+changed. Names are 1 to 64 letters, digits, ``_`` or ``-``.
 
 With ``image_transport:=compressed`` both inputs are sensor_msgs/CompressedImage (JPEG or PNG) on
 image_transport's names, ``goal_image/compressed`` and ``current_image/compressed`` (after remapping the
@@ -36,23 +48,29 @@ from __future__ import annotations
 import contextlib
 import copy
 import json
+import math
+import re
 import threading
 import time
 from dataclasses import dataclass, fields, replace
+from pathlib import Path
 
 import cv2
 import numpy as np
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.exceptions import ParameterException
-from rclpy.executors import SingleThreadedExecutor
+from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSPolicyKind, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from sensor_msgs.msg import CompressedImage, Image
 from std_msgs.msg import String
+from std_srvs.srv import Trigger
 
 from rtd_edge.errors import InputError, RTDError, first_line
+from rtd_edge.output_files import check_output_folder, make_output_folder, save_image
 from rtd_edge.runtime.detector import check_min_area, check_threads, check_threshold
 from rtd_edge.runtime.regions import SMALLEST_TARGET_PX
 from rtd_edge.runtime.images import MAX_PIXELS, decode_image, load_image
@@ -77,6 +95,8 @@ QOS_OVERRIDES = QoSOverridingOptions([QoSPolicyKind.HISTORY, QoSPolicyKind.DEPTH
                                       QoSPolicyKind.DURABILITY])
 # image_transport parameter -> the message its inputs are; compressed topics are "<base>/compressed".
 TRANSPORTS = {"raw": Image, "compressed": CompressedImage}
+# A goal's name is its file's name in goals_folder: no path separators, dots or spaces, nothing to escape.
+GOAL_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")
 
 
 def image_from_msg(msg: Image, name: str) -> np.ndarray:
@@ -141,12 +161,15 @@ class Settings:
     overlay: bool = False
     align: bool = False        # register each current image to the goal before detecting (infer --align)
     image_transport: str = "raw"   # a ROS parameter only: "compressed" subscribes <base>/compressed
+    goals_folder: str = ""     # where goals are kept as NAME.png ("" : in memory only, none kept)
+    goal_name: str = "default"   # the goal compared (and the name a new one is kept under)
+    capture_timeout: float = 5.0   # a ROS parameter only: seconds capture_goal waits for a current image
 
 
 _KINDS = {str: "a string", int: "a whole number", float: "a number", bool: "true or false"}
 # What a parameter set while the node runs may change: it applies from the next current image. The others
 # choose the model and what runs it, opened once at start.
-LIVE = ("threshold", "min_area", "overlay")
+LIVE = ("threshold", "min_area", "overlay", "goal_name", "capture_timeout")
 
 
 def setting(name: str, value, default):
@@ -165,30 +188,43 @@ def setting(name: str, value, default):
         check_threads(value or None)
     elif name == "image_transport" and value not in TRANSPORTS:
         raise InputError(f"parameter image_transport must be {' or '.join(TRANSPORTS)}, got {value!r}")
+    elif name == "goal_name" and not GOAL_NAME.fullmatch(value):
+        raise InputError(f"parameter goal_name must be 1 to 64 letters, digits, _ or -, got {value!r}")
+    elif name == "goals_folder" and value:
+        try:
+            check_output_folder(value)
+        except InputError as err:
+            raise InputError(f"parameter goals_folder: {err}") from None
+    elif name == "capture_timeout" and not (0 < value < math.inf):
+        raise InputError(f"parameter capture_timeout must be a number of seconds above 0, got {value!r}")
     return value
 
 
 class LatestOnly:
-    """A one-message slot per kind: a new message replaces the one still waiting (no unbounded queue)."""
+    """A one-item slot per kind: a new item replaces the one still waiting (no unbounded queue)."""
 
     def __init__(self):
-        self._waiting: dict[str, Image | CompressedImage] = {}
+        self._waiting: dict[str, object] = {}   # in the order put: what changes the goal, in the robot's order
         self._changed = threading.Condition()
         self.closed = False
 
-    def put(self, kind: str, msg: Image | CompressedImage) -> None:
+    def put(self, kind: str, item) -> bool:
+        """Whether an item of ``kind`` was waiting (and is replaced: never taken)."""
         with self._changed:
-            self._waiting[kind] = msg
+            replaced = self._waiting.pop(kind, None) is not None   # popped: the new one goes last
+            self._waiting[kind] = item
             self._changed.notify()
+            return replaced
 
-    def take(self) -> tuple[str, Image | CompressedImage] | None:
-        """The waiting goal first, else the waiting current image; None once closed."""
+    def take(self) -> tuple[str, object] | None:
+        """What changes the goal first (goal, capture, saved goal: in the order put), else the waiting current
+        image; None once closed."""
         with self._changed:
             while not self._waiting and not self.closed:
                 self._changed.wait()
             if self.closed:
                 return None
-            kind = "goal" if "goal" in self._waiting else "current"
+            kind = next((kind for kind in self._waiting if kind != "current"), "current")
             return kind, self._waiting.pop(kind)
 
     def close(self) -> None:
@@ -197,8 +233,23 @@ class LatestOnly:
             self._changed.notify_all()
 
 
+class Capture:
+    """One capture_goal call: taken by the first current image after it, answered by the worker."""
+
+    def __init__(self, name: str):
+        self.name = name         # the goal_name it was asked under
+        self.taken = False       # a current image is on its way to the worker as this goal
+        self.done = threading.Event()
+        self.success, self.message = False, ""
+
+    def answer(self, success: bool, message: str) -> None:
+        self.success, self.message = success, message
+        self.done.set()
+
+
 class RTDNode(Node):
-    """Subscribes the two image topics, detects on a worker thread, publishes mask, regions, overlay."""
+    """Subscribes the two image topics, detects on a worker thread, publishes mask, regions, overlay; takes goals
+    from the camera on capture_goal, keeps them by name."""
 
     def __init__(self, settings: Settings, open_detector):
         super().__init__(NODE_NAME)
@@ -209,25 +260,37 @@ class RTDNode(Node):
             field.name, getattr(settings, field.name), any_type).value, getattr(settings, field.name))
             for field in fields(Settings)})
         s = self.settings
+        if s.goals_folder:
+            make_output_folder(s.goals_folder)
         self.detector = open_detector(s.model or None, s.threads or None, s.backend, s.precision)
         self.goal = None              # the goal's features (or its image, for a model without goal caching)
         self.goal_header = None       # which goal it is, for change_regions: {"stamp", "frame_id", "number"}
+        self.goal_name = None         # the name it was taken under (goal_name then), for change_regions
         self._goals_read = 0
         self._no_goal = "no goal image yet"   # why self.goal is None
+        self._capture: Capture | None = None   # the capture_goal call waiting for a current image
+        self._capture_lock = threading.Lock()   # the service's thread, the subscriptions' and the worker's
         self._slot = LatestOnly()
+        if s.goals_folder:   # the goal kept under goal_name by the node before: restarting keeps the goals
+            self._slot.put("saved", s.goal_name)
         self._subscribed: list[str] = []   # "topic (reliability, durability)" of each subscription
-        self.topics = {"goal": self._subscribe("goal", "goal_image", GOAL_QOS),
-                       "current": self._subscribe("current", "current_image", CURRENT_QOS)}
+        self.topics = {
+            "goal": self._subscribe("goal_image", GOAL_QOS, self._on_goal),
+            "current": self._subscribe("current_image", CURRENT_QOS, self._on_current)}
         self.mask_pub = self.create_publisher(Image, "change_mask", 10)
         self.regions_pub = self.create_publisher(String, "change_regions", 10)
         self.overlay_pub = self.create_publisher(Image, "change_overlay", 10) if s.overlay else None
+        # Its own callback group: its callback waits for the worker while the subscriptions go on (spinning's
+        # executor has a thread for each).
+        self.create_service(Trigger, "capture_goal", self._capture_goal,
+                            callback_group=MutuallyExclusiveCallbackGroup())
         self.add_on_set_parameters_callback(self._set_parameters)
         self._worker = threading.Thread(target=self._work, name="rtd_edge-detect", daemon=True)
         self._worker.start()
         self.get_logger().info(f"ready: {self.detector.name} on {self.detector.runs_on}; "
                                + ", ".join(self._subscribed))
 
-    def _subscribe(self, kind: str, base: str, qos: QoSProfile) -> str:
+    def _subscribe(self, base: str, qos: QoSProfile, callback) -> str:
         """Subscribe ``base`` in the image_transport chosen, its QoS overridable; the topic's name, for logs.
         A compressed topic is named as image_transport names it, after the base name is remapped, so that
         ``-r current_image:=/camera/image_raw`` subscribes /camera/image_raw/compressed."""
@@ -235,8 +298,8 @@ class RTDNode(Node):
         suffix = "" if transport == "raw" else f"/{transport}"
         topic = f"{self.resolve_topic_name(base)}{suffix}" if suffix else base
         try:   # a copy: rclpy writes the overrides into the profile it is given
-            subscription = self.create_subscription(TRANSPORTS[transport], topic, lambda m: self._slot.put(kind, m),
-                                                    copy.copy(qos), qos_overriding_options=QOS_OVERRIDES)
+            subscription = self.create_subscription(TRANSPORTS[transport], topic, callback, copy.copy(qos),
+                                                    qos_overriding_options=QOS_OVERRIDES)
         except (RuntimeError, ParameterException) as err:   # a qos_overrides parameter rclpy refuses
             raise InputError(f"{base}'s QoS: {first_line(err)}") from None
         # Said once ready, overrides applied: a QoS that does not match the camera's is the usual reason
@@ -246,9 +309,47 @@ class RTDNode(Node):
                                 f"{profile.durability.name.lower().replace('_', ' ')})")
         return base + suffix
 
+    def _on_goal(self, msg: Image | CompressedImage) -> None:
+        self._slot.put("goal", (msg, self.settings.goal_name))   # named as goal_name is when it arrives
+
+    def _on_current(self, msg: Image | CompressedImage) -> None:
+        """A current image: the goal a capture_goal call waits for, else one to answer (replacing the one
+        still waiting)."""
+        with self._capture_lock:
+            capture = self._capture
+            if capture is not None and not capture.taken:
+                capture.taken = True
+                self._slot.put("capture", (msg, capture))
+                return
+        self._slot.put("current", msg)
+
+    def _capture_goal(self, _request, response):
+        """capture_goal: the next current image becomes the goal. Waits (on its own thread) for the worker to
+        have taken it, or capture_timeout seconds for none to arrive."""
+        capture, timeout = Capture(self.settings.goal_name), self.settings.capture_timeout
+        with self._capture_lock:
+            self._capture = capture
+        if not capture.done.wait(timeout):
+            with self._capture_lock:
+                if not capture.taken:
+                    self._capture = None
+                    capture.answer(False, f"no image arrived on {self.topics['current']} within {timeout:g} s; "
+                                   "the goal is unchanged")
+            capture.done.wait()   # taken: the worker answers once it has encoded (or refused) it
+        response.success, response.message = capture.success, capture.message
+        return response
+
+    def refuse_capture(self, reason: str) -> None:
+        """Answer a capture_goal call that no current image has reached yet (the node is stopping)."""
+        with self._capture_lock:
+            if self._capture is not None and not self._capture.taken:
+                self._capture.answer(False, reason)
+                self._capture = None
+
     def _set_parameters(self, parameters) -> SetParametersResult:
         """Parameters set at run time: those in LIVE checked and applied together, any other setting refused
-        with the reason (ROS's own parameters, use_sim_time, are not ours to judge)."""
+        with the reason (ROS's own parameters, use_sim_time, are not ours to judge). A new goal_name switches
+        to the goal kept under it (read by the worker)."""
         changes = {}
         for name, value in ((p.name, p.value) for p in parameters if p.name in vars(self.settings)):
             if name not in LIVE:
@@ -260,7 +361,10 @@ class RTDNode(Node):
                 return SetParametersResult(successful=False, reason=str(err))
         if changes.get("overlay") and self.overlay_pub is None:
             self.overlay_pub = self.create_publisher(Image, "change_overlay", 10)
+        switch = changes.get("goal_name", self.settings.goal_name) != self.settings.goal_name
         self.settings = replace(self.settings, **changes)   # one assignment: the worker sees all or none
+        if switch:
+            self._slot.put("saved", self.settings.goal_name)
         return SetParametersResult(successful=True)
 
     def stop(self) -> None:
@@ -269,47 +373,114 @@ class RTDNode(Node):
         self._worker.join()
         self.detector.close()
 
+    # What a refused item of each kind was, for the log line.
+    _WHAT = {"goal": "a goal image", "current": "a current image", "capture": "the captured image",
+             "saved": "the saved goal"}
+
     def _work(self) -> None:
+        handlers = {"goal": self._set_goal, "current": self._detect, "capture": self._capture_from,
+                    "saved": self._read_saved}
         while (item := self._slot.take()) is not None:
-            kind, msg = item
+            kind, payload = item
             try:
-                if kind == "goal":
-                    self._set_goal(msg)
-                else:
-                    self._detect(msg)
+                handlers[kind](payload)
             except RTDError as err:   # bad input: one line, dropped; the node answers the next one
-                self.get_logger().warning(f"dropped a {kind} image: {err}")
+                self.get_logger().warning(f"dropped {self._WHAT[kind]}: {err}")
             except Exception as err:   # a bug of ours: said so, and the worker (and the node) go on
-                self.get_logger().error(f"dropped a {kind} image: internal error: {type(err).__name__}: "
+                self.get_logger().error(f"dropped {self._WHAT[kind]}: internal error: {type(err).__name__}: "
                                         f"{first_line(err)}")
 
-    def _set_goal(self, msg: Image) -> None:
+    def _encoded(self, image: np.ndarray):
+        """The goal as the detector compares with it: encoded once (goal caching), else the image itself."""
+        return self.detector.encode_goal(image, align=self.settings.align) if self.detector.caches_goals else image
+
+    def _use(self, goal, name: str, stamp: tuple[int, int], frame_id: str) -> None:
+        self._goals_read += 1
+        self.goal_header = {"stamp": {"sec": stamp[0], "nanosec": stamp[1]}, "frame_id": frame_id,
+                            "number": self._goals_read}
+        self.goal, self.goal_name = goal, name
+
+    def _goal_path(self, name: str) -> Path:
+        return Path(self.settings.goals_folder, f"{name}.png")
+
+    def _keep(self, image: np.ndarray, name: str) -> str:
+        """Write the goal as goals_folder/NAME.png (lossless, atomically: never half a file); how it went."""
+        if not self.settings.goals_folder:
+            return "not kept on disk (no goals_folder)"
+        save_image(self._goal_path(name), image)
+        return f"kept as {self._goal_path(name)}"
+
+    def _set_goal(self, payload) -> None:
+        msg, name = payload
         start = time.perf_counter()
         # Before reading it: a goal refused below leaves no goal, as the one before is no longer the robot's.
         self.goal, self._no_goal = None, "the last goal image was refused"
         image = image_of(msg, self.topics["goal"])
-        caches = self.detector.caches_goals
-        self.goal = self.detector.encode_goal(image, align=self.settings.align) if caches else image
-        self._goals_read += 1
-        self.goal_header = {"stamp": {"sec": msg.header.stamp.sec, "nanosec": msg.header.stamp.nanosec},
-                            "frame_id": msg.header.frame_id, "number": self._goals_read}
-        how = "encoded" if caches else "read"
-        self.get_logger().info(f"new goal image {how} in {(time.perf_counter() - start) * 1e3:.0f} ms")
+        self._use(self._encoded(image), name, (msg.header.stamp.sec, msg.header.stamp.nanosec), msg.header.frame_id)
+        how = "encoded" if self.detector.caches_goals else "read"
+        try:   # in use even if it cannot be kept: it is the robot's goal now
+            kept = self._keep(image, name)
+        except RTDError as err:
+            kept = f"NOT kept: {err}"
+        self.get_logger().info(f"new goal image {how} in {(time.perf_counter() - start) * 1e3:.0f} ms "
+                               f"as goal {name!r}, {kept}")
 
-    def _detect(self, msg: Image) -> None:
+    def _capture_from(self, payload) -> None:
+        """A capture_goal's current image: the goal if it reads, encodes and is kept; else the goal before stays
+        (the caller is told, unlike a goal_image message's sender)."""
+        msg, capture = payload
+        try:
+            start = time.perf_counter()
+            image = image_of(msg, self.topics["current"])
+            goal = self._encoded(image)
+            kept = self._keep(image, capture.name)
+            self._use(goal, capture.name, (msg.header.stamp.sec, msg.header.stamp.nanosec), msg.header.frame_id)
+            text = (f"goal {capture.name!r} taken from {self.topics['current']} ({image.shape[1]}x{image.shape[0]}, "
+                    f"frame_id {msg.header.frame_id!r}), {kept}")
+            self.get_logger().info(f"{text}; encoded in {(time.perf_counter() - start) * 1e3:.0f} ms")
+            capture.answer(True, text)
+        except Exception as err:
+            capture.answer(False, f"{first_line(err)}; the goal is unchanged")
+            raise
+        finally:
+            with self._capture_lock:
+                if self._capture is capture:
+                    self._capture = None
+
+    def _read_saved(self, name: str) -> None:
+        """Switch to the goal kept under ``name`` (at start, or goal_name set); none kept: no goal until one is
+        captured or published, as comparing this viewpoint with another's goal would mark the room changed."""
+        path = self._goal_path(name)
+        self.goal = None
+        if not self.settings.goals_folder or not path.is_file():
+            where = f"in {self.settings.goals_folder}" if self.settings.goals_folder else "(no goals_folder)"
+            self._no_goal = f"no goal kept as {name!r} {where}: call capture_goal or publish goal_image"
+            self.get_logger().info(f"goal_name {name!r}: {self._no_goal}")
+            return
+        self._no_goal = f"the goal kept as {name!r} could not be read"
+        start = time.perf_counter()
+        image = load_image(path)
+        mtime = path.stat().st_mtime_ns   # its stamp: when it was kept (the file has no header)
+        self._use(self._encoded(image), name, (mtime // 10**9, mtime % 10**9), "")
+        how = "encoded" if self.detector.caches_goals else "read"
+        took = (time.perf_counter() - start) * 1e3
+        self.get_logger().info(f"goal {name!r} read from {path}, {how} in {took:.0f} ms")
+
+    def _detect(self, msg: Image | CompressedImage) -> None:
         if self.goal is None:
             self.get_logger().warning(f"current image dropped: {self._no_goal}; answering again once a goal image "
                                       "is read", throttle_duration_sec=10.0)   # not one line per frame of a camera
             return
-        s = self.settings
+        s, goal, goal_header, goal_name = self.settings, self.goal, self.goal_header, self.goal_name
         threshold = s.threshold if s.threshold >= 0 else None
         current = image_of(msg, self.topics["current"])
-        result = self.detector.detect(self.goal, current, threshold=threshold, min_area=s.min_area, align=s.align)
+        result = self.detector.detect(goal, current, threshold=threshold, min_area=s.min_area, align=s.align)
         if result.alignment is not None and not result.alignment.aligned:
             self.get_logger().warning(f"current image not aligned ({result.alignment.reason}): detected as it is",
                                       throttle_duration_sec=10.0)   # not one line per frame of a camera
         self.mask_pub.publish(image_msg(result.mask.view(np.uint8) * np.uint8(255), "mono8", msg.header))
-        report = {**run_report(self.detector.name, threshold, s.min_area), **result.to_dict(), "goal": self.goal_header}
+        report = {**run_report(self.detector.name, threshold, s.min_area), **result.to_dict(), "goal": goal_header,
+                  "goal_name": goal_name}
         self.regions_pub.publish(String(data=json.dumps(report)))
         if s.overlay:
             self.overlay_pub.publish(image_msg(render_overlay(current, result), "bgr8", msg.header))
@@ -319,8 +490,9 @@ class RTDNode(Node):
 def spinning(node: Node):
     """``node``'s callbacks run by an executor on a thread of its own for the block; after it, the
     executor is shut down and the thread joined, the first half of rclpy's shutdown order (executor,
-    spin thread, node, rclpy: the other way round aborts the process)."""
-    executor = SingleThreadedExecutor()
+    spin thread, node, rclpy: the other way round aborts the process). Two threads: capture_goal's
+    callback waits for a current image, in a callback group of its own, while the other runs the rest."""
+    executor = MultiThreadedExecutor(num_threads=2)
     executor.add_node(node)
     spin = threading.Thread(target=executor.spin, name=f"{node.get_name()}-spin", daemon=True)
     spin.start()
@@ -342,7 +514,10 @@ def run_node(settings: Settings, ros_args: list[str], open_detector) -> None:
         node = RTDNode(settings, open_detector)
         try:
             with spinning(node):
-                threading.Event().wait()   # until a signal raises here
+                try:
+                    threading.Event().wait()   # until a signal raises here
+                finally:   # the executor waits for a capture_goal call to return before it shuts down
+                    node.refuse_capture("the node is stopping; the goal is unchanged")
         finally:
             node.stop()
             node.destroy_node()

@@ -4,14 +4,20 @@ network namespace and checks what it prints (JSON on the last line of stdout).
     python tests/ros_scenario.py GOAL CUR -- NODE_ARGS...
     python tests/ros_scenario.py --start -- NODE_ARGS...
     python tests/ros_scenario.py --compressed GOAL.png CUR.png CUR.jpg -- NODE_ARGS...
+    python tests/ros_scenario.py --goals FOLDER GOAL CUR -- NODE_ARGS...
 
 It publishes the goal before the node starts (transient-local must deliver it), starts the node,
 sends bad messages between good current images, collects change_mask and change_regions, sets
 parameters at run time and sends one more current image, then a goal the node must refuse, a current
-image (which must go unanswered), a new goal and a current image, then stops the node with Ctrl-C's SIGINT. With --start it only starts the node and stops it so once it is ready
+image (which must go unanswered), a new goal and a current image, then stops the node with Ctrl-C's SIGINT.
+With --start it only starts the node and stops it so once it is ready
 (saying how its current_image subscription's QoS came out), or reports how it ended before. With
 --compressed it publishes the files' own bytes as CompressedImage: the PNG goal, then from a best-effort
-publisher (a camera driver's QoS) the JPEG current, the JPEG cut in half, and the PNG current.
+publisher (a camera driver's QoS) the JPEG current, the JPEG cut in half, and the PNG current. With
+--goals it starts the node with goals kept in FOLDER under the name "shelf" and no goal message at all:
+a capture_goal nothing answers, GOAL captured as "shelf", CUR; goal_name
+set to "table", GOAL mirrored captured, CUR; goal_name back to "shelf", CUR; bad names; then it restarts the node
+and sends CUR, which the goal kept as "shelf" answers.
 """
 
 import contextlib
@@ -31,6 +37,7 @@ from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import CompressedImage, Image
 from std_msgs.msg import String
+from std_srvs.srv import Trigger
 
 from rtd_edge.runtime.ros_node import GOAL_QOS, spinning
 
@@ -140,11 +147,119 @@ def compressed(goal_path: str, png_path: str, jpeg_path: str, node_args: list[st
     }))
 
 
+class Listener:
+    """The test's node for --goals: change_mask and change_regions collected, current images published,
+    capture_goal called, parameters set."""
+
+    def __init__(self):
+        self.node = Node("rtd_edge_test")
+        self.masks, self.regions = [], []
+        self.node.create_subscription(Image, "change_mask", self.masks.append, 10)
+        self.node.create_subscription(String, "change_regions", lambda m: self.regions.append(json.loads(m.data)), 10)
+        self.current_pub = self.node.create_publisher(Image, "current_image", 10)
+        self.capture = self.node.create_client(Trigger, "capture_goal")
+
+    def ready(self) -> None:
+        """The node's subscription, publishers and service are seen (a fresh node: after a restart too)."""
+        wait_for(lambda: self.current_pub.get_subscription_count() > 0, 60, "the node's current_image subscription")
+        wait_for(lambda: self.node.count_publishers("change_regions") > 0, 60, "the node's change_regions")
+        wait_for(self.capture.service_is_ready, 60, "the capture_goal service")
+
+    def settled(self) -> int:
+        """The number of answers, once no more are coming (those to frames sent while a capture waited)."""
+        seen = -1
+        while seen != len(self.masks) or len(self.masks) != len(self.regions):
+            seen = len(self.masks)
+            time.sleep(0.7)
+        return seen
+
+    def answer(self, image: np.ndarray, frame_id: str, resend: float | None = None) -> dict:
+        """Publish ``image`` (again each ``resend`` seconds, until answered) and return its answer: the mask
+        and the regions JSON."""
+        before = self.settled()
+        msg = image_msg(image, "bgr8")
+        msg.header.frame_id = frame_id
+        deadline = time.monotonic() + 60
+
+        def answered():
+            return len(self.masks) > before and len(self.regions) > before
+
+        while not answered():
+            if time.monotonic() > deadline:
+                raise SystemExit(f"timed out waiting for the answer to {frame_id}")
+            self.current_pub.publish(msg)
+            if resend is None:
+                wait_for(answered, 60, f"the answer to {frame_id}")
+            else:
+                time.sleep(resend)
+        mask = self.masks[before]
+        return {"frame_id": mask.header.frame_id, "goal_name": self.regions[before]["goal_name"],
+                "goal": self.regions[before]["goal"],
+                "mask": np.frombuffer(bytes(mask.data), np.uint8).reshape(mask.height, mask.width).tolist()}
+
+    def capture_goal(self, image: np.ndarray | None, frame_id: str = "") -> list:
+        """Call capture_goal, publishing ``image`` every 0.2 s until it answers (the call must reach the node
+        first: the frames before it are answered, not taken); [success, message]."""
+        future = self.capture.call_async(Trigger.Request())
+        msg = None if image is None else image_msg(image, "bgr8")
+        if msg is not None:
+            msg.header.frame_id = frame_id
+        deadline = time.monotonic() + 60
+        while not future.done():
+            if time.monotonic() > deadline:
+                raise SystemExit("timed out waiting for capture_goal's answer")
+            if msg is not None:
+                self.current_pub.publish(msg)
+            time.sleep(0.2)
+        return [future.result().success, future.result().message]
+
+
+def goals(folder: str, goal_path: str, current_path: str, node_args: list[str]) -> None:
+    goal, current = cv2.imread(goal_path, cv2.IMREAD_COLOR), cv2.imread(current_path, cv2.IMREAD_COLOR)
+    node_args = ["--goals-folder", folder, "--goal-name", "shelf", *node_args]
+    rclpy.init()
+    listener = Listener()
+    report = {}
+    with spinning(listener.node):
+        with node_process(node_args) as rtd:
+            listener.ready()
+            report["first"] = first_run(listener, goal, current)
+            rtd.send_signal(signal.SIGINT)
+            report["log"], report["exit_code"] = rtd.communicate(timeout=60)[1], rtd.returncode
+        with node_process(node_args) as rtd:   # the same folder and name, no goal message: the goal kept
+            listener.ready()
+            report["restarted"] = listener.answer(current, "after_restart", resend=1.0)
+            rtd.send_signal(signal.SIGINT)
+            report["restart_log"], report["restart_exit_code"] = rtd.communicate(timeout=60)[1], rtd.returncode
+    listener.node.destroy_node()
+    rclpy.shutdown()
+    print(json.dumps(report))
+
+
+def first_run(listener: Listener, goal: np.ndarray, current: np.ndarray) -> dict:
+    node, out = listener.node, {}
+    out["set_timeout"] = set_parameters(node, [("capture_timeout", 0.5)])
+    out["capture_none"] = listener.capture_goal(None)           # no current image comes: refused in 0.5 s
+    out["set_timeout"] += set_parameters(node, [("capture_timeout", 30.0)])
+    out["capture_shelf"] = listener.capture_goal(goal, "capture_shelf")
+    out["shelf"] = listener.answer(current, "current_shelf")
+    out["set_table"] = set_parameters(node, [("goal_name", "table")])
+    out["capture_table"] = listener.capture_goal(cv2.flip(goal, 1), "capture_table")   # GOAL mirrored
+    out["table"] = listener.answer(current, "current_table")
+    out["set_shelf"] = set_parameters(node, [("goal_name", "shelf")])
+    out["shelf_again"] = listener.answer(current, "current_shelf_again")
+    out["set_bad"] = set_parameters(node, [("goal_name", "../shelf"), ("goal_name", "a b"), ("goal_name", "x" * 65),
+                                           ("goal_name", ""), ("goals_folder", "/tmp")])
+    return out
+
+
 def main() -> None:
     if sys.argv[1] == "--start":
         return start(sys.argv[3:])
     if sys.argv[1] == "--compressed":
         return compressed(*sys.argv[2:5], sys.argv[6:])
+    if sys.argv[1] == "--goals":
+        return goals(*sys.argv[2:5], sys.argv[6:])
     goal_path, current_path, _, *node_args = sys.argv[1:]
     goal, current = cv2.imread(goal_path, cv2.IMREAD_COLOR), cv2.imread(current_path, cv2.IMREAD_COLOR)
     rclpy.init()

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 import rtd_edge.cli
+import rtd_edge.errors
 from rtd_edge.contract import reference_pair
 
 SCENARIO = Path(__file__).with_name("ros_scenario.py")
@@ -59,7 +60,8 @@ def scenario(tmp_path_factory):
                                    "--backend", "onnxruntime", "--overlay")
     assert result.returncode == 0, result.stderr + result.stdout
     report = json.loads(result.stdout.strip().splitlines()[-1])
-    return report, cv2.imread(str(folder / "mask.png"), cv2.IMREAD_UNCHANGED), json.loads((folder / "r.json").read_text())
+    mask = cv2.imread(str(folder / "mask.png"), cv2.IMREAD_UNCHANGED)
+    return report, mask, json.loads((folder / "r.json").read_text())
 
 
 def test_the_mask_is_infers_byte_for_byte(scenario):
@@ -146,6 +148,7 @@ def start_node(*parameters: str) -> dict:
     ("min_area:=2.5", "parameter min_area must be a whole number, got 2.5"),
     ("overlay:=3", "parameter overlay must be true or false, got 3"),
     ("image_transport:=theora", "parameter image_transport must be raw or compressed, got 'theora'"),
+    ("goal_name:=../shelf", "parameter goal_name must be 1 to 64 letters, digits, _ or -, got '../shelf'"),
     ("qos_overrides./current_image.subscription.reliability:=sometimes",
      "current_image's QoS: Unexpected QoS override for policy `reliability`: `sometimes`"),
 ])
@@ -210,6 +213,85 @@ def test_current_images_are_subscribed_best_effort_and_a_best_effort_publisher_i
     assert {"jpeg", "png"} <= set(report["masks"])   # published best effort, answered
 
 
+@pytest.fixture(scope="module")
+def goals(tmp_path_factory):
+    """The --goals scenario's report (goals kept in a folder, captured from the camera, switched by name, a
+    restart), the folder, and infer's masks for the goal with the current (shelf's) and for the goal mirrored,
+    as the scenario captures it, with the current (table's: the reference pair itself has no change to mark)."""
+    folder = tmp_path_factory.mktemp("ros_goals")
+    kept = folder / "goals"
+    goal, current = (str(p) for p in reference_pair())
+    mirrored = str(folder / "mirrored.png")
+    assert cv2.imwrite(mirrored, cv2.flip(cv2.imread(goal, cv2.IMREAD_COLOR), 1))
+    masks = {}
+    for name, pair in (("shelf", (goal, current)), ("table", (mirrored, current))):
+        assert rtd_edge.cli.main(["infer", *pair, "--model", "small", "--backend", "onnxruntime",
+                                  "-o", str(folder / f"{name}.png")]) == 0
+        masks[name] = cv2.imread(str(folder / f"{name}.png"), cv2.IMREAD_UNCHANGED)
+    result = in_loopback_namespace(sys.executable, str(SCENARIO), "--goals", str(kept), goal, current, "--",
+                                   "--model", "small", "--backend", "onnxruntime")
+    assert result.returncode == 0, result.stderr + result.stdout
+    return json.loads(result.stdout.strip().splitlines()[-1]), kept, masks
+
+
+def test_capture_goal_takes_the_next_current_image_and_then_answers_as_infer_does(goals):
+    report, kept, masks = goals
+    first = report["first"]
+    assert first["capture_shelf"] == [True, f"goal 'shelf' taken from current_image (256x256, frame_id "
+                                            f"'capture_shelf'), kept as {kept / 'shelf.png'}"]
+    shelf = first["shelf"]
+    assert np.array_equal(np.array(shelf["mask"], np.uint8), masks["shelf"])   # byte for byte
+    assert (shelf["frame_id"], shelf["goal_name"], shelf["goal"]["frame_id"]) == ("current_shelf", "shelf",
+                                                                                   "capture_shelf")
+    assert report["log"].count("; encoded in") == 2   # each captured goal encoded once, not per answer
+
+
+def test_capture_goal_without_a_current_image_fails_with_the_reason(goals):
+    first = goals[0]["first"]
+    assert first["set_timeout"] == [[True, ""], [True, ""]]
+    assert first["capture_none"] == [False, "no image arrived on current_image within 0.5 s; the goal is unchanged"]
+
+
+def test_two_named_goals_are_answered_in_turn_each_answer_naming_its_goal(goals):
+    report, _, masks = goals
+    first = report["first"]
+    assert first["set_table"] == [[True, ""]] and first["set_shelf"] == [[True, ""]]
+    assert first["capture_table"][0] and "goal 'table' taken" in first["capture_table"][1]
+    assert np.count_nonzero(masks["table"]) > 10_000 > np.count_nonzero(masks["shelf"])   # apart
+    for answer, name in ((first["table"], "table"), (first["shelf_again"], "shelf")):
+        assert answer["goal_name"] == name
+        assert np.array_equal(np.array(answer["mask"], np.uint8), masks[name]), name
+    # Back to shelf: the goal kept on disk, read again (a file has no header: frame_id empty), the third goal read.
+    assert first["shelf_again"]["goal"]["frame_id"] == "" and first["shelf_again"]["goal"]["number"] == 3
+    assert f"goal 'shelf' read from {goals[1] / 'shelf.png'}" in report["log"]
+
+
+def test_goals_are_kept_as_lossless_pngs_and_nothing_else(goals):
+    _, kept, _ = goals
+    goal, current = (cv2.imread(str(p), cv2.IMREAD_COLOR) for p in reference_pair())
+    assert sorted(p.name for p in kept.iterdir()) == ["shelf.png", "table.png"]   # no temporary file left
+    assert np.array_equal(cv2.imread(str(kept / "shelf.png"), cv2.IMREAD_UNCHANGED), goal)
+    assert np.array_equal(cv2.imread(str(kept / "table.png"), cv2.IMREAD_UNCHANGED), cv2.flip(goal, 1))
+
+
+def test_a_restarted_node_answers_against_the_goal_it_kept(goals):
+    report, kept, masks = goals
+    restarted = report["restarted"]
+    assert restarted["goal_name"] == "shelf" and restarted["goal"]["frame_id"] == ""
+    assert np.array_equal(np.array(restarted["mask"], np.uint8), masks["shelf"])
+    assert f"goal 'shelf' read from {kept / 'shelf.png'}" in report["restart_log"]
+    assert (report["exit_code"], report["restart_exit_code"]) == (130, 130)
+    assert "Traceback" not in report["log"] + report["restart_log"]
+
+
+def test_a_bad_goal_name_set_at_run_time_is_refused_with_the_reason(goals):
+    refused = goals[0]["first"]["set_bad"]
+    assert [ok for ok, _ in refused] == [False] * 5
+    for (_, reason), name in zip(refused, ["../shelf", "a b", "x" * 65, ""]):
+        assert reason == f"parameter goal_name must be 1 to 64 letters, digits, _ or -, got {name!r}"
+    assert refused[4][1].startswith("goals_folder is read once, at start")
+
+
 # --- the node's parts, without a graph ----------------------------------------------------------
 
 @pytest.fixture(scope="module")
@@ -228,6 +310,36 @@ def test_a_new_current_image_replaces_the_waiting_one_and_the_goal_goes_first(ro
     assert slot.take() == ("current", "current 4")   # one waiting, the newest: no queue without bound
     slot.close()
     assert slot.take() is None
+
+
+def test_what_changes_the_goal_goes_first_in_the_order_put(ros_node):
+    slot = ros_node.LatestOnly()
+    assert not slot.put("current", "frame")
+    for kind, item in (("saved", "shelf"), ("goal", "goal"), ("capture", "capture"), ("saved", "table")):
+        slot.put(kind, item)
+    assert [slot.take() for _ in range(4)] == [("goal", "goal"), ("capture", "capture"), ("saved", "table"),
+                                              ("current", "frame")]
+    assert not slot.put("current", "a") and slot.put("current", "b")   # b replaced a: a is a dropped frame
+
+
+@pytest.mark.parametrize("name, value, line", [
+    ("goal_name", "a.b", "parameter goal_name must be 1 to 64 letters, digits, _ or -, got 'a.b'"),
+    ("goal_name", "é", "parameter goal_name must be 1 to 64 letters, digits, _ or -, got 'é'"),
+    ("capture_timeout", 0.0, "parameter capture_timeout must be a number of seconds above 0, got 0.0"),
+    ("capture_timeout", float("nan"), "parameter capture_timeout must be a number of seconds above 0, got nan"),
+    ("capture_timeout", float("inf"), "parameter capture_timeout must be a number of seconds above 0, got inf"),
+    ("goals_folder", "/etc/passwd", "parameter goals_folder: /etc/passwd: exists and is not a folder"),
+])
+def test_goal_parameters_are_checked(ros_node, name, value, line):
+    with pytest.raises(rtd_edge.errors.InputError) as err:
+        ros_node.setting(name, value, getattr(ros_node.Settings(), name))
+    assert str(err.value) == line
+
+
+def test_goal_names_are_file_names_of_letters_digits_underscore_and_dash(ros_node):
+    for name in ("shelf", "Table_2", "cabinet-left", "x" * 64):
+        assert ros_node.setting("goal_name", name, "default") == name
+    assert ros_node.setting("capture_timeout", 2, 5.0) == 2.0
 
 
 @pytest.mark.parametrize("encoding, bigendian", [("mono16", 0), ("mono16", 1), ("rgba16", 1), ("bgra8", 0)])

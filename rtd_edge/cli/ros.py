@@ -12,10 +12,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("ros", help="run as a ROS 2 node: goal_image + current_image in, change_mask out",
                        description="A ROS 2 node named rtd_edge (the [ros] extra): subscribes goal_image "
-                                   "(transient-local) and current_image (sensor_msgs/Image, best effort; their /compressed "
-                                   "topics with --ros-args -p image_transport:=compressed), publishes "
+                                   "(transient-local) and current_image (sensor_msgs/Image, best effort; their "
+                                   "/compressed topics with --ros-args -p image_transport:=compressed), publishes "
                                    "change_mask (mono8), change_regions (std_msgs/String, infer --json's JSON) "
-                                   "and with --overlay change_overlay (bgr8). Each option is also a ROS parameter "
+                                   "and with --overlay change_overlay (bgr8); its "
+                                   "capture_goal service (std_srvs/Trigger) takes the next current image as the "
+                                   "goal. Each option is also a ROS parameter "
                                    "(--ros-args -p threshold:=0.4); ROS arguments go after --ros-args "
                                    "(-r current_image:=/camera/image). Stops on Ctrl-C or SIGTERM.")
     p.add_argument("--model", type=model_argument, help=f"{MODEL_HELP} {DEFAULT_MODEL_HELP}")
@@ -27,6 +29,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--align", action="store_true",
                    help="register each current image to the goal before detecting (as infer --align); pixels the "
                         "goal does not see are never marked changed")
+    p.add_argument("--goals-folder", default="", metavar="FOLDER",
+                   help="keep each goal as FOLDER/NAME.png and start with the one kept under --goal-name "
+                        "(default: keep none)")
+    p.add_argument("--goal-name", default="default", metavar="NAME",
+                   help="the goal compared, and the name a new goal is kept under; set goal_name while it runs to "
+                        "switch viewpoints (default: default)")
     p.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=[],
                    help="the rest of the command line goes to ROS (remappings, parameters, log levels)")
     p.set_defaults(func=run)
@@ -51,6 +59,7 @@ def run(args: argparse.Namespace) -> int:
     settings = Settings(model=str(args.model or ""), backend=args.backend, precision=args.precision,
                         threads=args.threads or 0,
                         threshold=-1.0 if args.threshold is None else args.threshold, min_area=args.min_area,
-                        overlay=args.overlay, align=args.align)
+                        overlay=args.overlay, align=args.align, goals_folder=args.goals_folder,
+                        goal_name=args.goal_name)
     run_node(settings, args.ros_args, open_detector)
     return 0
