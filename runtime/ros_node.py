@@ -12,6 +12,10 @@ Topics (relative names, so they remap the ROS way: ``--ros-args -r goal_image:=/
                     "number", that goal's count among the goals the node has read (1, 2, ...), and
                     "goal_name", the name it was taken under
     change_overlay  sensor_msgs/Image out, bgr8 (with ``overlay``)
+    /diagnostics    diagnostic_msgs/DiagnosticArray out at 1 Hz: "rtd_edge: detector", hardware_id the
+                    model; WARN without a goal or after frames dropped in the last second; backend, model,
+                    model_file, goal_name, latency_p50_ms (arrival to answer, the last 100), frames_answered,
+                    frames_dropped (replaced while waiting, refused, or without a goal), align
 
 Service: ``capture_goal`` (std_srvs/Trigger): the next current image becomes the goal (encoded once),
 named goal_name; the response says so once it is taken, or why not (none within ``capture_timeout``
@@ -50,14 +54,17 @@ import copy
 import json
 import math
 import re
+import statistics
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.exceptions import ParameterException
@@ -70,6 +77,7 @@ from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
 from rtd_edge.errors import InputError, RTDError, first_line
+from rtd_edge.model_files import model_label
 from rtd_edge.output_files import check_output_folder, make_output_folder, save_image
 from rtd_edge.runtime.detector import check_min_area, check_threads, check_threshold
 from rtd_edge.runtime.regions import SMALLEST_TARGET_PX
@@ -97,6 +105,8 @@ QOS_OVERRIDES = QoSOverridingOptions([QoSPolicyKind.HISTORY, QoSPolicyKind.DEPTH
 TRANSPORTS = {"raw": Image, "compressed": CompressedImage}
 # A goal's name is its file's name in goals_folder: no path separators, dots or spaces, nothing to escape.
 GOAL_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")
+LATENCIES = 100              # the answers latency_p50_ms is the median of (the last ones)
+DIAGNOSTICS_PERIOD_S = 1.0   # /diagnostics at 1 Hz, as diagnostic_updater publishes
 
 
 def image_from_msg(msg: Image, name: str) -> np.ndarray:
@@ -233,6 +243,32 @@ class LatestOnly:
             self._changed.notify_all()
 
 
+class Health:
+    """What /diagnostics says of the answers: frames answered and dropped, the last answers' median latency."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._latencies: deque[float] = deque(maxlen=LATENCIES)
+        self.answered = self.dropped = 0
+        self._dropped_reported = 0   # frames_dropped at the last report: the drops since are the last second's
+
+    def answer(self, latency_s: float) -> None:
+        with self._lock:
+            self.answered += 1
+            self._latencies.append(latency_s)
+
+    def drop(self) -> None:
+        with self._lock:
+            self.dropped += 1
+
+    def report(self) -> tuple[int, int, int, float | None]:
+        """answered, dropped, dropped since the last report, p50 latency in ms (None before an answer)."""
+        with self._lock:
+            recent, self._dropped_reported = self.dropped - self._dropped_reported, self.dropped
+            p50 = statistics.median(self._latencies) * 1e3 if self._latencies else None
+            return self.answered, self.dropped, recent, p50
+
+
 class Capture:
     """One capture_goal call: taken by the first current image after it, answered by the worker."""
 
@@ -249,7 +285,7 @@ class Capture:
 
 class RTDNode(Node):
     """Subscribes the two image topics, detects on a worker thread, publishes mask, regions, overlay; takes goals
-    from the camera on capture_goal, keeps them by name."""
+    from the camera on capture_goal, keeps them by name, reports its health on /diagnostics."""
 
     def __init__(self, settings: Settings, open_detector):
         super().__init__(NODE_NAME)
@@ -268,6 +304,7 @@ class RTDNode(Node):
         self.goal_name = None         # the name it was taken under (goal_name then), for change_regions
         self._goals_read = 0
         self._no_goal = "no goal image yet"   # why self.goal is None
+        self.health = Health()
         self._capture: Capture | None = None   # the capture_goal call waiting for a current image
         self._capture_lock = threading.Lock()   # the service's thread, the subscriptions' and the worker's
         self._slot = LatestOnly()
@@ -280,10 +317,12 @@ class RTDNode(Node):
         self.mask_pub = self.create_publisher(Image, "change_mask", 10)
         self.regions_pub = self.create_publisher(String, "change_regions", 10)
         self.overlay_pub = self.create_publisher(Image, "change_overlay", 10) if s.overlay else None
+        self.diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         # Its own callback group: its callback waits for the worker while the subscriptions go on (spinning's
         # executor has a thread for each).
         self.create_service(Trigger, "capture_goal", self._capture_goal,
                             callback_group=MutuallyExclusiveCallbackGroup())
+        self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics)
         self.add_on_set_parameters_callback(self._set_parameters)
         self._worker = threading.Thread(target=self._work, name="rtd_edge-detect", daemon=True)
         self._worker.start()
@@ -314,14 +353,16 @@ class RTDNode(Node):
 
     def _on_current(self, msg: Image | CompressedImage) -> None:
         """A current image: the goal a capture_goal call waits for, else one to answer (replacing the one
-        still waiting)."""
+        still waiting, which is then dropped)."""
+        arrived = time.monotonic()
         with self._capture_lock:
             capture = self._capture
             if capture is not None and not capture.taken:
                 capture.taken = True
                 self._slot.put("capture", (msg, capture))
                 return
-        self._slot.put("current", msg)
+        if self._slot.put("current", (msg, arrived)):
+            self.health.drop()
 
     def _capture_goal(self, _request, response):
         """capture_goal: the next current image becomes the goal. Waits (on its own thread) for the worker to
@@ -385,10 +426,16 @@ class RTDNode(Node):
             try:
                 handlers[kind](payload)
             except RTDError as err:   # bad input: one line, dropped; the node answers the next one
+                self._refused(kind)
                 self.get_logger().warning(f"dropped {self._WHAT[kind]}: {err}")
             except Exception as err:   # a bug of ours: said so, and the worker (and the node) go on
+                self._refused(kind)
                 self.get_logger().error(f"dropped {self._WHAT[kind]}: internal error: {type(err).__name__}: "
                                         f"{first_line(err)}")
+
+    def _refused(self, kind: str) -> None:
+        if kind == "current":   # a frame the robot waited for an answer to: dropped (a goal is no frame)
+            self.health.drop()
 
     def _encoded(self, image: np.ndarray):
         """The goal as the detector compares with it: encoded once (goal caching), else the image itself."""
@@ -466,8 +513,10 @@ class RTDNode(Node):
         took = (time.perf_counter() - start) * 1e3
         self.get_logger().info(f"goal {name!r} read from {path}, {how} in {took:.0f} ms")
 
-    def _detect(self, msg: Image | CompressedImage) -> None:
+    def _detect(self, payload) -> None:
+        msg, arrived = payload
         if self.goal is None:
+            self.health.drop()
             self.get_logger().warning(f"current image dropped: {self._no_goal}; answering again once a goal image "
                                       "is read", throttle_duration_sec=10.0)   # not one line per frame of a camera
             return
@@ -484,6 +533,25 @@ class RTDNode(Node):
         self.regions_pub.publish(String(data=json.dumps(report)))
         if s.overlay:
             self.overlay_pub.publish(image_msg(render_overlay(current, result), "bgr8", msg.header))
+        self.health.answer(time.monotonic() - arrived)
+
+    def _publish_diagnostics(self) -> None:
+        """One DiagnosticStatus, as diagnostic_aggregator and rqt_robot_monitor read them: WARN while there is
+        no goal or after frames dropped in the last second."""
+        answered, dropped, recent, p50 = self.health.report()
+        problem = (f"no goal: {self._no_goal}" if self.goal is None
+                   else f"{recent} frame{'s' * (recent != 1)} dropped in the last second" if recent else "")
+        model = model_label(self.detector.name)   # "small", as change_regions' model_name
+        values = {"backend": self.detector.runs_on, "model": model, "model_file": self.detector.name,
+                  "goal_name": self.settings.goal_name, "latency_p50_ms": "n/a" if p50 is None else f"{p50:.1f}",
+                  "frames_answered": str(answered), "frames_dropped": str(dropped),
+                  "align": "on" if self.settings.align else "off"}
+        status = DiagnosticStatus(level=DiagnosticStatus.WARN if problem else DiagnosticStatus.OK,
+                                  name=f"{NODE_NAME}: detector", message=problem or "answering", hardware_id=model,
+                                  values=[KeyValue(key=key, value=value) for key, value in values.items()])
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self.diagnostics_pub.publish(array)
 
 
 @contextlib.contextmanager

@@ -15,9 +15,9 @@ With --start it only starts the node and stops it so once it is ready
 --compressed it publishes the files' own bytes as CompressedImage: the PNG goal, then from a best-effort
 publisher (a camera driver's QoS) the JPEG current, the JPEG cut in half, and the PNG current. With
 --goals it starts the node with goals kept in FOLDER under the name "shelf" and no goal message at all:
-a capture_goal nothing answers, GOAL captured as "shelf", CUR; goal_name
+a current image (unanswered), a capture_goal nothing answers, GOAL captured as "shelf", CUR; goal_name
 set to "table", GOAL mirrored captured, CUR; goal_name back to "shelf", CUR; bad names; then it restarts the node
-and sends CUR, which the goal kept as "shelf" answers.
+and sends CUR, which the goal kept as "shelf" answers. /diagnostics is read throughout.
 """
 
 import contextlib
@@ -35,6 +35,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import qos_profile_sensor_data
+from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import CompressedImage, Image
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
@@ -148,16 +149,24 @@ def compressed(goal_path: str, png_path: str, jpeg_path: str, node_args: list[st
 
 
 class Listener:
-    """The test's node for --goals: change_mask and change_regions collected, current images published,
-    capture_goal called, parameters set."""
+    """The test's node for --goals: change_mask, change_regions and /diagnostics collected, current images
+    published, capture_goal called, parameters set."""
 
     def __init__(self):
         self.node = Node("rtd_edge_test")
-        self.masks, self.regions = [], []
+        self.masks, self.regions, self.diagnostics = [], [], []
         self.node.create_subscription(Image, "change_mask", self.masks.append, 10)
         self.node.create_subscription(String, "change_regions", lambda m: self.regions.append(json.loads(m.data)), 10)
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._diagnostics, 10)
         self.current_pub = self.node.create_publisher(Image, "current_image", 10)
         self.capture = self.node.create_client(Trigger, "capture_goal")
+
+    def _diagnostics(self, msg: DiagnosticArray) -> None:
+        for status in msg.status:
+            if status.name == "rtd_edge: detector":
+                self.diagnostics.append({"level": int.from_bytes(status.level, "little"), "message": status.message,
+                                         "hardware_id": status.hardware_id,
+                                         "values": {kv.key: kv.value for kv in status.values}})
 
     def ready(self) -> None:
         """The node's subscription, publishers and service are seen (a fresh node: after a restart too)."""
@@ -213,6 +222,18 @@ class Listener:
             time.sleep(0.2)
         return [future.result().success, future.result().message]
 
+    def diagnosed(self, condition, what: str, sending: Image | None = None) -> dict:
+        """The first /diagnostics status from now on that meets ``condition``, ``sending`` a current image each
+        0.5 s meanwhile (best effort: the first may be lost while the node's end has not matched ours)."""
+        start, deadline = len(self.diagnostics), time.monotonic() + 30
+        while not any(condition(d) for d in self.diagnostics[start:]):
+            if time.monotonic() > deadline:
+                raise SystemExit(f"timed out waiting for {what}")
+            if sending is not None:
+                self.current_pub.publish(sending)
+            time.sleep(0.5)
+        return next(d for d in self.diagnostics[start:] if condition(d))
+
 
 def goals(folder: str, goal_path: str, current_path: str, node_args: list[str]) -> None:
     goal, current = cv2.imread(goal_path, cv2.IMREAD_COLOR), cv2.imread(current_path, cv2.IMREAD_COLOR)
@@ -238,6 +259,9 @@ def goals(folder: str, goal_path: str, current_path: str, node_args: list[str]) 
 
 def first_run(listener: Listener, goal: np.ndarray, current: np.ndarray) -> dict:
     node, out = listener.node, {}
+    out["no_goal_diagnostics"] = listener.diagnosed(lambda d: d["values"]["frames_dropped"] != "0",
+                                                    "diagnostics counting an unanswered frame",
+                                                    sending=image_msg(current, "bgr8"))   # no goal kept yet
     out["set_timeout"] = set_parameters(node, [("capture_timeout", 0.5)])
     out["capture_none"] = listener.capture_goal(None)           # no current image comes: refused in 0.5 s
     out["set_timeout"] += set_parameters(node, [("capture_timeout", 30.0)])
@@ -250,6 +274,10 @@ def first_run(listener: Listener, goal: np.ndarray, current: np.ndarray) -> dict
     out["shelf_again"] = listener.answer(current, "current_shelf_again")
     out["set_bad"] = set_parameters(node, [("goal_name", "../shelf"), ("goal_name", "a b"), ("goal_name", "x" * 65),
                                            ("goal_name", ""), ("goals_folder", "/tmp")])
+    answered = listener.settled()
+    out["answered"] = answered
+    out["diagnostics"] = listener.diagnosed(lambda d: d["values"]["frames_answered"] == str(answered) and
+                                            d["level"] == 0, "diagnostics counting every answer, no drop since")
     return out
 
 

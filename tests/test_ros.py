@@ -292,6 +292,28 @@ def test_a_bad_goal_name_set_at_run_time_is_refused_with_the_reason(goals):
     assert refused[4][1].startswith("goals_folder is read once, at start")
 
 
+def test_diagnostics_say_how_the_node_is_doing(goals):
+    report, kept, _ = goals
+    first = report["first"]
+    keys = {"backend", "model", "model_file", "goal_name", "latency_p50_ms", "frames_answered", "frames_dropped",
+            "align"}
+    before = first["no_goal_diagnostics"]   # no goal kept yet: WARN, the reason, the frame it did not answer
+    assert before["level"] == 1 and set(before["values"]) == keys, before
+    assert before["message"] == (f"no goal: no goal kept as 'shelf' in {kept}: call capture_goal or publish "
+                                 "goal_image")
+    assert {k: before["values"][k] for k in ("goal_name", "frames_answered", "latency_p50_ms")} \
+        == {"goal_name": "shelf", "frames_answered": "0", "latency_p50_ms": "n/a"}
+    assert int(before["values"]["frames_dropped"]) >= 1
+    after = first["diagnostics"]
+    values = after["values"]
+    assert (after["level"], after["message"], after["hardware_id"], values["model"]) == (0, "answering", "small",
+                                                                                       "small"), after
+    assert values["model_file"].endswith("small.onnx")
+    assert values["backend"].startswith("onnxruntime") and values["align"] == "off" and values["goal_name"] == "shelf"
+    assert int(values["frames_answered"]) == first["answered"] >= 3 and int(values["frames_dropped"]) >= 1
+    assert float(values["latency_p50_ms"]) > 0
+
+
 # --- the node's parts, without a graph ----------------------------------------------------------
 
 @pytest.fixture(scope="module")
@@ -320,6 +342,19 @@ def test_what_changes_the_goal_goes_first_in_the_order_put(ros_node):
     assert [slot.take() for _ in range(4)] == [("goal", "goal"), ("capture", "capture"), ("saved", "table"),
                                               ("current", "frame")]
     assert not slot.put("current", "a") and slot.put("current", "b")   # b replaced a: a is a dropped frame
+
+
+def test_health_counts_answers_and_drops_and_takes_the_median_latency(ros_node):
+    health = ros_node.Health()
+    assert health.report() == (0, 0, 0, None)
+    for latency in (0.010, 0.030, 0.020):
+        health.answer(latency)
+    health.drop()
+    assert health.report() == (3, 1, 1, pytest.approx(20.0))
+    assert health.report()[2] == 0   # dropped since the last report: none in the last second
+    for _ in range(ros_node.LATENCIES):
+        health.answer(0.5)
+    assert health.report()[3] == pytest.approx(500.0)   # the last answers only
 
 
 @pytest.mark.parametrize("name, value, line", [

@@ -15,7 +15,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "(transient-local) and current_image (sensor_msgs/Image, best effort; their "
                                    "/compressed topics with --ros-args -p image_transport:=compressed), publishes "
                                    "change_mask (mono8), change_regions (std_msgs/String, infer --json's JSON) "
-                                   "and with --overlay change_overlay (bgr8); its "
+                                   "and with --overlay change_overlay (bgr8), and /diagnostics at 1 Hz; its "
                                    "capture_goal service (std_srvs/Trigger) takes the next current image as the "
                                    "goal. Each option is also a ROS parameter "
                                    "(--ros-args -p threshold:=0.4); ROS arguments go after --ros-args "
