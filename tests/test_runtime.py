@@ -445,7 +445,7 @@ ALLOWED_IMPORTS = {"cv2", "numpy", "onnxruntime", "rtd_edge.errors", "rtd_edge.c
 # The ROS node is the [ros] extra: rclpy, its message packages, and rcl_interfaces (its parameter types,
 # installed with rclpy and declared in the extra since the node imports it).
 EXTRA_IMPORTS = {"backends/openvino.py": {"openvino"},
-                 "ros_node.py": {"rclpy", "rcl_interfaces", "sensor_msgs", "std_msgs"}}
+                 "ros_node.py": {"rclpy", "rcl_interfaces", "sensor_msgs", "std_msgs", "std_srvs", "diagnostic_msgs"}}
 STDLIB = set(sys.stdlib_module_names)
 
 
