@@ -22,7 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rtd_edge.contract import reference_pair
+from rtd_edge.model.contract import reference_pair
 from rtd_edge.runtime import align, open_detector
 from rtd_edge.runtime.cpu import cpu_features, cpu_model
 from rtd_edge.runtime.timing import time_interleaved

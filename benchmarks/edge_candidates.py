@@ -18,7 +18,7 @@ import hashlib
 import sys
 from pathlib import Path
 
-from rtd_edge.config import VARIANTS, RTDConfig
+from rtd_edge.model.config import VARIANTS, RTDConfig
 from rtd_edge.errors import InputError
 
 # Fields that differ from the paper's RTDConfig; "small" is the shipped edge network (half width, depth 1, a detail path,
@@ -68,9 +68,9 @@ def export_candidate(name: str, work: Path, log) -> tuple[Path, dict]:
     import onnx
     import torch
 
-    from rtd_edge import contract
-    from rtd_edge.checkpoint import save_checkpoint
-    from rtd_edge.complexity import count_macs, count_parameters
+    from rtd_edge.model import contract
+    from rtd_edge.network.checkpoint import save_checkpoint
+    from rtd_edge.network.complexity import count_macs, count_parameters
     from rtd_edge.export.onnx_export import export_onnx
     from rtd_edge.network import RTDNet
 
@@ -92,9 +92,9 @@ def export_candidate(name: str, work: Path, log) -> tuple[Path, dict]:
 
 
 def main(argv=None) -> int:
-    from rtd_edge.benchmarks.latency import machine
+    from rtd_edge.runtime.bench.latency import machine
     from rtd_edge.runtime.timing import time_interleaved
-    from rtd_edge.contract import reference_pair
+    from rtd_edge.model.contract import reference_pair
     from rtd_edge.runtime import backends
     from rtd_edge.runtime.images import load_image
 

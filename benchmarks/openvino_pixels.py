@@ -17,7 +17,7 @@ from unittest import mock
 
 import numpy as np
 
-from rtd_edge import contract
+from rtd_edge.model import contract
 from rtd_edge.runtime import open_detector
 from rtd_edge.runtime.backends import openvino as openvino_backend
 from rtd_edge.runtime.detector import decide

@@ -44,7 +44,7 @@ def profile(model: str, threads: int = 2, runs: int = 10) -> tuple[dict[str, flo
 def profile_openvino(model: str, threads: int = 2, runs: int = 10) -> tuple[dict[str, float], dict[str, float]]:
     """The same from OpenVINO's per-node counters, the graph compiled as the runtime compiles it (float32)."""
     from rtd_edge.runtime.backends.openvino import shared_core
-    from rtd_edge.shared_weights import complete_model
+    from rtd_edge.model.shared_weights import complete_model
 
     core = shared_core()
     graph = core.read_model(complete_model(model))

@@ -7,7 +7,7 @@ was moved. A check of behaviour, not a training set; the pairs and their edits: 
 For each photo, case and method (each model through ``open_detector``; pixel difference, eval's baseline, at
 its default threshold): the regions of at least ``--min-area`` pixels of the 640-wide current (as
 ``infer --min-area`` keeps them), the changed fraction of the whole mask and, where something was moved, the
-IoU against the truth (the paper's, ``rtd_edge.metrics``). ``--align`` passes ``align=True`` to each model's
+IoU against the truth (the paper's, ``rtd_edge.evaluation.metrics``). ``--align`` passes ``align=True`` to each model's
 ``detect``; pixel difference is never aligned. ``--out`` writes a contact sheet per photo, PHOTO.png: a row per
 case, goal | current | truth | each method's mask. Prints a summary over the photos, then each photo's rows.
 """
@@ -28,9 +28,9 @@ import numpy as np
 
 from rtd_edge.benchmarks.photo_edits import CASES, available_photos, describe, load_photo, make_pair
 from rtd_edge.errors import InputError, RTDError
-from rtd_edge.evaluation import DEFAULT_PIXEL_THRESHOLD, contact_row, pixel_difference
-from rtd_edge.false_alarms import DEFAULT_MIN_AREA
-from rtd_edge.metrics import sample_iou
+from rtd_edge.evaluation.report import DEFAULT_PIXEL_THRESHOLD, contact_row, pixel_difference
+from rtd_edge.evaluation.false_alarms import DEFAULT_MIN_AREA
+from rtd_edge.evaluation.metrics import sample_iou
 from rtd_edge.runtime.regions import region_areas
 
 PIXEL_DIFFERENCE = "pixel difference"
@@ -153,7 +153,7 @@ def main(argv=None) -> int:
 
 
 def run(args: argparse.Namespace) -> None:
-    from rtd_edge.output_files import OutputSet, check_outputs, make_output_folder, save_image, write_text_atomic
+    from rtd_edge.files.outputs import OutputSet, check_outputs, make_output_folder, save_image, write_text_atomic
     from rtd_edge.runtime.backends import open_detector
     from rtd_edge.runtime.cpu import cpu_features, cpu_model
     from rtd_edge.runtime.detector import check_min_area

@@ -36,7 +36,7 @@ def main() -> None:
     from sensor_msgs.msg import CompressedImage, Image
     from std_msgs.msg import String
 
-    from rtd_edge.contract import reference_pair
+    from rtd_edge.model.contract import reference_pair
     from rtd_edge.runtime.cpu import cpu_features, cpu_model
     from rtd_edge.runtime.ros_node import GOAL_QOS, spinning
 

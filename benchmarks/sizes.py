@@ -34,11 +34,11 @@ def export_at(checkpoint: Path, data: Path, work: Path, size: int, layout: str, 
     ``float`` (``export --goal-cache``) skips the int8 calibration, most of a bundle's export time:
     it times ONNX Runtime in float32, not int8; OpenVINO and the accuracy on it are the same.
     """
-    from rtd_edge import contract
-    from rtd_edge.input_files import sha256_of
+    from rtd_edge.model import contract
+    from rtd_edge.files.inputs import sha256_of
     from rtd_edge.export.bundle import export_bundle
     from rtd_edge.export.onnx_export import export_onnx
-    from rtd_edge.onnx_protobuf import onnx_interface
+    from rtd_edge.model.protobuf import onnx_interface
 
     path = work / layout / str(size) / "model.onnx"
     if all(p.is_file() for p in (path, *contract.goal_cache_paths(path))):
@@ -56,7 +56,7 @@ def export_at(checkpoint: Path, data: Path, work: Path, size: int, layout: str, 
 
 def measure_accuracy(models: dict[int, Path], data: Path, threads: int | None, log) -> dict[int, dict]:
     from rtd_edge.runtime import open_detector
-    from rtd_edge.evaluation import evaluate
+    from rtd_edge.evaluation.report import evaluate
 
     rows = {}
     for size, path in models.items():
@@ -68,10 +68,10 @@ def measure_accuracy(models: dict[int, Path], data: Path, threads: int | None, l
 
 
 def measure_latency(models: dict[int, Path], threads: int | None, runs: int, log) -> list:
-    """Every size's configurations, timed in turns on the fixture pair (see rtd_edge.benchmarks.latency)."""
-    from rtd_edge import contract
-    from rtd_edge.benchmarks.configurations import model_configurations
-    from rtd_edge.benchmarks.latency import Result
+    """Every size's configurations, timed in turns on the fixture pair (see rtd_edge.runtime.bench.latency)."""
+    from rtd_edge.model import contract
+    from rtd_edge.runtime.bench.configurations import model_configurations
+    from rtd_edge.runtime.bench.latency import Result
     from rtd_edge.runtime.timing import time_interleaved
     from rtd_edge.runtime.images import load_image
 
@@ -126,7 +126,7 @@ def main(argv=None) -> int:
         print(f"sizes: {message}", file=sys.stderr)
 
     from rtd_edge.errors import RTDError
-    from rtd_edge.output_files import write_text_atomic
+    from rtd_edge.files.outputs import write_text_atomic
 
     try:
         if not (args.data / "test").is_dir():

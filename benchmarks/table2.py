@@ -101,7 +101,7 @@ def eval_args(data, out, threads) -> list[str]:
 
 def write_record(path: Path, data: Path, out: Path, network: str, seed: int) -> None:
     """The run's figures and how to make them again, without this machine's paths (DATA, RUN stand for them)."""
-    from rtd_edge.output_files import write_text_atomic
+    from rtd_edge.files.outputs import write_text_atomic
     from rtd_edge.runtime.cpu import cpu_features, cpu_model
     from rtd_edge.training.reporting import dataset_identity
 
@@ -130,7 +130,7 @@ def _run(command: list[str], log: Path, env: dict) -> None:
 
 
 def network(name: str):
-    from rtd_edge.config import RTDConfig
+    from rtd_edge.model.config import RTDConfig
     from rtd_edge.network import build_network
 
     return build_network(RTDConfig.for_variant(name, input_size=(SIZE, SIZE))).eval()
@@ -143,7 +143,7 @@ def starting_points(data: Path, records: Path, networks: tuple[str, ...], seeds:
     of the run's record under each init (REFERENCE_INIT's and ``records``'), where there is one."""
     import torch
 
-    from rtd_edge.losses import rtd_loss
+    from rtd_edge.training.losses import rtd_loss
     from rtd_edge.training.batches import split_dataset
     from rtd_edge.training.loop import build_model
     from rtd_edge.training.settings import TrainSettings
@@ -173,9 +173,9 @@ def measure_latency(networks: tuple[str, ...], path: Path) -> None:
     the CPU it was measured on (the table reads it from there: a measurement, kept like the runs' records)."""
     import tempfile
 
-    from rtd_edge.checkpoint import save_checkpoint
+    from rtd_edge.network.checkpoint import save_checkpoint
     from rtd_edge.network import settle_batch_norms
-    from rtd_edge.output_files import write_text_atomic
+    from rtd_edge.files.outputs import write_text_atomic
     from rtd_edge.runtime.cpu import cpu_features, cpu_model
 
     measured = {"cpu": cpu_model(), "cpu_features": cpu_features(), "date": date.today().isoformat(),
@@ -222,7 +222,7 @@ def _paper(figures: tuple) -> str:
 def table(records: Path, networks: tuple[str, ...], seeds: list[int]) -> str:
     import torch
 
-    from rtd_edge.complexity import count_macs, count_parameters
+    from rtd_edge.network.complexity import count_macs, count_parameters
 
     head = (f"| network | test F1 | test mIoU | seeds | the paper's F1 / mIoU | parameters | multiply-adds "
             f"({SIZE}x{SIZE}) | latency (auto, 2 threads) | compute per run (CPU hours) |\n"
@@ -313,7 +313,7 @@ def main(argv: list[str] | None = None) -> None:
         print(starting_points(args.data, args.records, tuple(args.networks), args.seeds))
         return
     if args.step == "page":
-        from rtd_edge.output_files import write_text_atomic
+        from rtd_edge.files.outputs import write_text_atomic
 
         write_text_atomic(PAGE, refresh_page(PAGE.read_text(), args.data))
         print(f"{PAGE}: generated blocks refreshed")

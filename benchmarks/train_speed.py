@@ -41,8 +41,8 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from rtd_edge.complexity import count_macs
-from rtd_edge.heap import M_MMAP_MAX, M_MMAP_THRESHOLD, M_TRIM_THRESHOLD, _apply, keep_freed_memory
+from rtd_edge.network.complexity import count_macs
+from rtd_edge.training.memory import M_MMAP_MAX, M_MMAP_THRESHOLD, M_TRIM_THRESHOLD, _apply, keep_freed_memory
 from rtd_edge.network.attention import DepthwiseConv2d
 from rtd_edge.training import TrainSettings, build_model, build_optimizer, training_step, use_bf16
 
@@ -209,7 +209,7 @@ def main(argv=None) -> int:
     rows = measure(args.sizes, args.configurations, args.batch, args.threads, args.blocks, args.steps)
     print(table(rows))
     if args.json:
-        from rtd_edge.output_files import write_text_atomic
+        from rtd_edge.files.outputs import write_text_atomic
 
         write_text_atomic(args.json, json.dumps({"results": rows}, indent=2) + "\n")
     return 0

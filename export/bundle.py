@@ -4,11 +4,11 @@
                       ``pair="float"``, the float pair graph in float16 storage: the small model,
                       whose int8 graph is no faster on CPUs without VNNI); it stores none of the
                       weights the two graphs below hold, only how each of its own is made from one
-                      of theirs (rtd_edge/shared_weights.py)
+                      of theirs (rtd_edge/model/shared_weights.py)
     NAME.goal.onnx    float goal lane          } float graphs with float16 storage: goal caching on both
     NAME.detect.onnx  float detect-from-goal   } backends, and OpenVINO's pair path (the two chained)
     NAME.weights.json the weight map: the checkpoint, rebuilt exactly from the two graphs' weights
-                      (rtd_edge/bundle_weights.py), so no .pt copy of them ships
+                      (rtd_edge/network/weight_map.py), so no .pt copy of them ships
 
 Each weight is stored once, in the goal-caching graphs. Float16 storage halves the float graphs'
 bytes; both backends cast the weights back to float32 once, when they load the graph, so inference
@@ -26,13 +26,13 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from rtd_edge import contract
-from rtd_edge.model_files import weight_map_path
+from rtd_edge.model import contract
+from rtd_edge.model.files import weight_map_path
 from rtd_edge.errors import RuntimeFailure
 from rtd_edge.export.verify import MAX_LOGIT_DIFF
-from rtd_edge.model_digest import verify_model, write_sealed
-from rtd_edge.onnx_protobuf import ELEMENT_TYPES, Initializer, onnx_initializers
-from rtd_edge.shared_weights import COPY, FLOAT32, KINDS, QUANTIZE, SHARED_KEY, complete_model, derive
+from rtd_edge.model.digest import verify_model, write_sealed
+from rtd_edge.model.protobuf import ELEMENT_TYPES, Initializer, onnx_initializers
+from rtd_edge.model.shared_weights import COPY, FLOAT32, KINDS, QUANTIZE, SHARED_KEY, complete_model, derive
 
 # Initializers smaller than this stay float32: scalars and shape-like constants are not worth a Cast node.
 MIN_FLOAT16_ELEMENTS = 16
@@ -88,7 +88,7 @@ def float16_storage(source: Path, target: Path) -> int:
 def share_weights(pair: Path, goal_cache: tuple[Path, Path]) -> int:
     """Rewrite the pair graph ``pair`` without the weights its goal-caching graphs hold: each one that one
     of theirs makes (the same bytes, cast to float32, or quantized with the pair graph's own scale and zero
-    point: rtd_edge/shared_weights.py) is left out and named in the recipe entry. The rewritten graph is
+    point: rtd_edge/model/shared_weights.py) is left out and named in the recipe entry. The rewritten graph is
     completed as a backend completes it and checked bit for bit against the original. Returns the bytes
     left out."""
     model = onnx.load(str(pair))
@@ -195,7 +195,7 @@ def export_bundle(checkpoint: Path, output: Path, calib: Path | None, calib_samp
     from rtd_edge.export.onnx_export import export_onnx
     from rtd_edge.export.quantize import quantize_int8
     from rtd_edge.export.verify import verification_pairs
-    from rtd_edge.output_files import OutputSet, atomic_path
+    from rtd_edge.files.outputs import OutputSet, atomic_path
     from rtd_edge.runtime import read_model_file
 
     # One set for all: the scratch float graphs too, so that a caller's open set cannot hold them back.
@@ -229,8 +229,8 @@ def export_bundle(checkpoint: Path, output: Path, calib: Path | None, calib_samp
 def write_weight_map_of(checkpoint: Path, graphs: tuple[Path, Path], target: Path) -> None:
     """``target``: the weight map of ``checkpoint`` over its goal-caching ``graphs``, written only once the
     checkpoint rebuilt from it is the same, bit for bit."""
-    from rtd_edge.bundle_weights import build_weight_map, rebuild, write_weight_map
-    from rtd_edge.checkpoint import build_model, load_checkpoint
+    from rtd_edge.network.weight_map import build_weight_map, rebuild, write_weight_map
+    from rtd_edge.network.checkpoint import build_model, load_checkpoint
 
     ckpt = load_checkpoint(checkpoint)
     weight_map = build_weight_map(build_model(ckpt, str(checkpoint)), ckpt.meta, *graphs)

@@ -18,15 +18,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from rtd_edge import contract
-from rtd_edge.contract import DEFAULT_OPSET, MIN_OPSET
-from rtd_edge.checkpoint import build_model, load_checkpoint
-from rtd_edge.input_files import sha256_of
-from rtd_edge.config import RTDConfig
+from rtd_edge.model import contract
+from rtd_edge.model.contract import DEFAULT_OPSET, MIN_OPSET
+from rtd_edge.network.checkpoint import build_model, load_checkpoint
+from rtd_edge.files.inputs import sha256_of
+from rtd_edge.model.config import RTDConfig
 from rtd_edge.errors import InputError, RuntimeFailure, first_line
-from rtd_edge.output_files import OutputSet, atomic_path, check_outputs
+from rtd_edge.files.outputs import OutputSet, atomic_path, check_outputs
 from rtd_edge.network import inference
-from rtd_edge.model_digest import write_sealed
+from rtd_edge.model.digest import write_sealed
 from rtd_edge.export.graph import PairAndGoalMapsGraph
 from rtd_edge.export.verify import (
     PairCheck, check_finite_weights, check_onnx_file, compare, logit_tolerance, run_onnxruntime, verification_pairs,

@@ -20,13 +20,13 @@ import numpy as np
 import onnx
 from onnxruntime.quantization import CalibrationDataReader
 
-from rtd_edge import contract
+from rtd_edge.model import contract
 from rtd_edge.data.layout import load_sample, sample_names
 from rtd_edge.errors import InputError, RuntimeFailure
-from rtd_edge.output_files import atomic_path
-from rtd_edge.model_digest import write_sealed
+from rtd_edge.files.outputs import atomic_path
+from rtd_edge.model.digest import write_sealed
 from rtd_edge.runtime.images import preprocess
-from rtd_edge.contract import ModelInfo
+from rtd_edge.model.contract import ModelInfo
 
 MIN_AGREEMENT = 0.99
 # Layers kept in float per round, most sensitive first (0: quantise everything that can be).

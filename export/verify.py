@@ -8,7 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rtd_edge import contract
+from rtd_edge.model import contract
 from rtd_edge.errors import InputError
 
 MAX_LOGIT_DIFF = 1e-4        # a network's own export_tolerance, where it declares one, replaces it

@@ -40,11 +40,11 @@ def __getattr__(name: str):
 
             # Still an ImportError, so that callers who catch one keep working.
             raise ModuleNotFoundError(needs_torch(f"rtd_edge.{name}"), name="torch") from None
-        from rtd_edge import checkpoint
+        from rtd_edge.network import checkpoint
 
         return getattr(checkpoint, name)
     if name == "RTDConfig":
-        from rtd_edge.config import RTDConfig
+        from rtd_edge.model.config import RTDConfig
 
         return RTDConfig
     raise AttributeError(f"module 'rtd_edge' has no attribute {name!r}")

@@ -24,7 +24,7 @@ _HOMES = {
     "rtd_edge.runtime.backends": ("BACKENDS", "open_detector"),
     "rtd_edge.runtime.detector": ("DetectionResult", "Detector", "GoalFeatures", "decide"),
     "rtd_edge.runtime.images": ("IMAGE_SUFFIXES", "MAX_PIXELS", "load_image", "preprocess", "read_image"),
-    "rtd_edge.contract": ("REFERENCE", "ModelInfo", "read_model_file", "read_model_info"),
+    "rtd_edge.model.contract": ("REFERENCE", "ModelInfo", "read_model_file", "read_model_info"),
     "rtd_edge.runtime.outputs": ("render_overlay", "save_image", "save_mask", "save_overlay", "save_probability",
                                  "save_report"),
     "rtd_edge.runtime.regions": ("Region", "find_regions"),

@@ -117,7 +117,7 @@ def cache_folder() -> Path:
 
 def candidates() -> list[tuple[str, str]]:
     """(backend, precision) of every installed ONNX backend, in each precision it computes natively here."""
-    from rtd_edge.model_files import ONNX
+    from rtd_edge.model.files import ONNX
     from rtd_edge.runtime.backends import BACKENDS, installed
 
     found = []
@@ -132,9 +132,9 @@ def cache_key(path: Path, threads: int | None) -> str:
     """What the measurement depends on: the CPU, the threads, the model's bytes, the backends' versions."""
     from importlib import metadata
 
-    from rtd_edge.contract import goal_cache_paths
-    from rtd_edge.input_files import sha256_of
-    from rtd_edge.model_files import ONNX
+    from rtd_edge.model.contract import goal_cache_paths
+    from rtd_edge.files.inputs import sha256_of
+    from rtd_edge.model.files import ONNX
     from rtd_edge.runtime.backends import BACKENDS
     from rtd_edge.runtime.cpu import cpu_features, cpu_model, physical_cores
 
@@ -312,7 +312,7 @@ def _measured_choice(path: Path, threads: int | None, options: list[tuple[str, s
 def announce(path: Path, file: Path, options: list[tuple[str, str]], seconds: float, provisional: AutoChoice | None,
              remeasure: bool) -> None:
     """The line on stderr before a measurement: a first run is seconds longer than the next, and says why."""
-    from rtd_edge.model_files import bundled_name
+    from rtd_edge.model.files import bundled_name
 
     name = bundled_name(path) or path.name
     when = ("again, as asked" if remeasure else

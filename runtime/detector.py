@@ -14,11 +14,11 @@ from typing import Callable
 import numpy as np
 
 import rtd_edge.runtime.align as registration
-from rtd_edge import contract
+from rtd_edge.model import contract
 from rtd_edge.errors import InputError, RuntimeFailure
-from rtd_edge.model_digest import verify_model
+from rtd_edge.model.digest import verify_model
 from rtd_edge.runtime.images import ImageSource, load_image, pixels, resize_nearest
-from rtd_edge.contract import ModelInfo
+from rtd_edge.model.contract import ModelInfo
 from rtd_edge.runtime.regions import Region, drop_specks, find_regions
 
 

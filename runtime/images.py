@@ -26,11 +26,11 @@ from typing import BinaryIO, Iterator, Union
 import cv2
 import numpy as np
 
-from rtd_edge.contract import normalize_pixels
+from rtd_edge.model.contract import normalize_pixels
 from rtd_edge.errors import InputError, first_line
-from rtd_edge.input_files import NotARegularFile, open_regular_file
+from rtd_edge.files.inputs import NotARegularFile, open_regular_file
 from rtd_edge.runtime.image_headers import UnreadableHeader, header_size, image_notes
-from rtd_edge.contract import ModelInfo
+from rtd_edge.model.contract import ModelInfo
 
 # Larger images are refused before decoding, so a malicious or mistaken file cannot exhaust the
 # robot's memory. 100 MP is a 12k x 8k photo.

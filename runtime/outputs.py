@@ -1,6 +1,6 @@
 """Saving a detection: mask, overlay, probabilities, report.
 
-Every file is encoded in memory first and then written with ``rtd_edge.output_files``, so a
+Every file is encoded in memory first and then written with ``rtd_edge.files.outputs``, so a
 failure leaves any existing file at that path as it was and never half a file.
 """
 
@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from rtd_edge.output_files import encode_png, save_image, write_output
+from rtd_edge.files.outputs import encode_png, save_image, write_output
 from rtd_edge.runtime.detector import DetectionResult
 
 # Each region is tinted and outlined in one of two colours, a bright and a dark one far apart in hue: the one
@@ -178,7 +178,7 @@ def save_probability(path: str | os.PathLike, probability: np.ndarray) -> None:
 def run_report(model: str, threshold: float | None, min_area: int) -> dict:
     """What ``infer --json`` and the ROS node's change_regions say of the run (docs/infer-json.md): the model file,
     its name, the decision (threshold: null on argmax) and the smallest region kept."""
-    from rtd_edge.model_files import model_label
+    from rtd_edge.model.files import model_label
 
     return {"model": model, "model_name": model_label(model),
             "decision": "argmax" if threshold is None else "threshold", "threshold": threshold, "min_area": min_area}

@@ -77,8 +77,8 @@ from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
 from rtd_edge.errors import InputError, RTDError, first_line
-from rtd_edge.model_files import model_label
-from rtd_edge.output_files import check_output_folder, make_output_folder, save_image
+from rtd_edge.model.files import model_label
+from rtd_edge.files.outputs import check_output_folder, make_output_folder, save_image
 from rtd_edge.runtime.detector import check_min_area, check_threads, check_threshold
 from rtd_edge.runtime.regions import SMALLEST_TARGET_PX
 from rtd_edge.runtime.images import MAX_PIXELS, decode_image, load_image

@@ -48,7 +48,7 @@ def main() -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from rtd_edge.output_files import atomic_path
+    from rtd_edge.files.outputs import atomic_path
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("runs", nargs="+", help="LABEL=RUN_FOLDER[,CONTINUATION_FOLDER...], in training order")

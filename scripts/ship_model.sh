@@ -6,7 +6,7 @@
 #   MAX_SHIFT=0.5 bash scripts/ship_model.sh ...         # the decision shift chosen among those up to 0.5:
 #                                                        # larger ones mark more regions where nothing moved
 # 1. the run's best checkpoint with its weights stored in float16 (runs/ship-NAME/NAME.pt, scratch), its
-#    decision threshold chosen on DATA's valid split and folded into its classifier (rtd_edge.decision;
+#    decision threshold chosen on DATA's valid split and folded into its classifier (rtd_edge.evaluation.decision;
 #    the table in runs/ship-NAME/decision.json and the checkpoint's meta)
 # 2. exported from those weights as a bundle: the pair graph, the float goal-caching graphs in float16
 #    storage and the weight map that rebuilds the checkpoint from them, bit for bit (no .pt ships)
@@ -28,8 +28,8 @@ mkdir -p "$out/bundle"
 .venv/bin/python - "$best" "$out/$name.pt" "$data/valid" "$out/decision.json" "${MAX_SHIFT:-}" <<'PY'
 import json, sys
 from pathlib import Path
-from rtd_edge.checkpoint import build_model, load_checkpoint, save_checkpoint
-from rtd_edge.decision import choose_shift, shift_changed_logit, shift_table
+from rtd_edge.network.checkpoint import build_model, load_checkpoint, save_checkpoint
+from rtd_edge.evaluation.decision import choose_shift, shift_changed_logit, shift_table
 ckpt = load_checkpoint(sys.argv[1])
 model = build_model(ckpt, sys.argv[1])
 table = shift_table(model, Path(sys.argv[3]))

@@ -84,7 +84,7 @@ def tiny_checkpoint(tmp_path_factory):
     """A checkpoint of the tiny paper-variant network (64 x 64, seed 0): quick to load and export."""
     import torch
 
-    from rtd_edge.checkpoint import save_checkpoint
+    from rtd_edge.network.checkpoint import save_checkpoint
     from rtd_edge.network import RTDNet
 
     torch.manual_seed(0)
@@ -98,7 +98,7 @@ def tiny_cscdnet_checkpoint(tmp_path_factory) -> Path:
     """A narrow CSCDNet (width 8, 64 x 64) as a trained one stands (settle_batch_norms)."""
     import torch
 
-    from rtd_edge.checkpoint import save_checkpoint
+    from rtd_edge.network.checkpoint import save_checkpoint
     from rtd_edge.network import build_network, settle_batch_norms
 
     torch.manual_seed(0)
@@ -123,8 +123,8 @@ def other_cached_model(cached_model, tmp_path_factory):
 
     import onnx
 
-    from rtd_edge import contract
-    from rtd_edge.model_digest import write_sealed
+    from rtd_edge.model import contract
+    from rtd_edge.model.digest import write_sealed
 
     folder = tmp_path_factory.mktemp("other_goal_cache")
     for suffix in (".onnx", ".goal.onnx", ".detect.onnx"):

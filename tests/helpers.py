@@ -1,5 +1,5 @@
 """Helpers the test modules and conftest.py share: tiny hand-built ONNX models that follow
-rtd_edge.contract, tiny network configurations, toy dataset splits. Fixtures live in conftest.py."""
+rtd_edge.model.contract, tiny network configurations, toy dataset splits. Fixtures live in conftest.py."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from rtd_edge import contract
-from rtd_edge.model_digest import write_sealed
+from rtd_edge.model import contract
+from rtd_edge.model.digest import write_sealed
 
 
 # A pixel is "changed" when goal and current differ by more than this (normalized units, mean over
@@ -203,7 +203,7 @@ def write_toy_split(split_dir: Path, n: int, seed: int) -> None:
 def tiny(variant: str):
     """A tiny configuration of ``variant``: the same code as the paper's network (or CSCDNet), a fraction of
     the time."""
-    from rtd_edge.config import RTDConfig
+    from rtd_edge.model.config import RTDConfig
 
     if variant == "cscdnet":
         return RTDConfig.for_variant(variant, input_size=(64, 64), cscdnet_width=8)
@@ -218,7 +218,7 @@ def export_goal_cached(folder: Path, name: str, seed: int) -> Path:
     import torch
 
     import rtd_edge.cli
-    from rtd_edge.checkpoint import save_checkpoint
+    from rtd_edge.network.checkpoint import save_checkpoint
     from rtd_edge.network import RTDNet
 
     torch.manual_seed(seed)

@@ -13,9 +13,9 @@ import cv2
 import numpy as np
 import torch
 
-from rtd_edge.checkpoint import authors_schema
+from rtd_edge.network.checkpoint import authors_schema
 
-from rtd_edge.contract import reference_pair
+from rtd_edge.model.contract import reference_pair
 
 GOAL, CURRENT = reference_pair()
 EXPECTED_LOGITS = Path(__file__).parent / "fixtures" / "reference" / "expected_logits.npy"

@@ -100,7 +100,7 @@ def test_configurations_are_timed_in_turns():
 
 
 def test_the_table_fits_110_columns_and_says_why_precisions_differ():
-    from rtd_edge.benchmarks.latency import Result, table
+    from rtd_edge.runtime.bench.latency import Result, table
     from rtd_edge.runtime.timing import Stats
 
     def row(model, backend, precision, p50, cached=False, default=False):

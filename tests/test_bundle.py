@@ -8,9 +8,10 @@ import pytest
 import torch
 
 import rtd_edge.cli
-from rtd_edge import contract, model_files
+from rtd_edge.model import contract
+from rtd_edge.model import files as model_files
 from rtd_edge.runtime import backends, open_detector
-from rtd_edge.checkpoint import save_checkpoint
+from rtd_edge.network.checkpoint import save_checkpoint
 from rtd_edge.errors import InputError
 from rtd_edge.network import RTDNet
 from helpers import tiny
@@ -72,8 +73,8 @@ def test_openvino_answers_pairs_through_the_float_graphs(bundle, scene):
 
 def test_openvino_bfloat16_refuses_a_lone_int8_graph(bundle, tmp_path):
     out, _ = bundle
-    from rtd_edge.model_digest import write_sealed
-    from rtd_edge.shared_weights import SHARED_KEY, complete_model
+    from rtd_edge.model.digest import write_sealed
+    from rtd_edge.model.shared_weights import SHARED_KEY, complete_model
 
     alone = tmp_path / "alone.onnx"   # the bundle's int8 graph with all its weights, no goal-caching graphs
     model = onnx.load_from_string(complete_model(out))
@@ -87,7 +88,7 @@ def test_openvino_bfloat16_refuses_a_lone_int8_graph(bundle, tmp_path):
 
 
 def test_the_pair_graph_stores_only_what_its_goal_caching_graphs_do_not_hold(bundle):
-    from rtd_edge.shared_weights import SHARED_KEY, complete_model
+    from rtd_edge.model.shared_weights import SHARED_KEY, complete_model
 
     out, _ = bundle
     stored = sum(len(t.raw_data) for t in onnx.load(str(out)).graph.initializer)
@@ -213,8 +214,8 @@ def test_size_table_exports_each_size_once_and_measures_both(cached_model, toy_d
 
 def test_the_weight_map_rebuilds_the_checkpoint_bit_for_bit(bundle):
     """No .pt beside a bundle: its weight map and goal-caching graphs give back the exported weights."""
-    from rtd_edge.bundle_weights import state_sha256
-    from rtd_edge.checkpoint import load_checkpoint
+    from rtd_edge.network.weight_map import state_sha256
+    from rtd_edge.network.checkpoint import load_checkpoint
 
     out, checkpoint = bundle
     source = load_checkpoint(checkpoint)
@@ -253,7 +254,7 @@ def test_a_weight_map_naming_other_tensors_is_refused_before_any_is_copied(bundl
     import json
     import shutil
 
-    import rtd_edge.bundle_weights as bundle_weights
+    import rtd_edge.network.weight_map as bundle_weights
 
     out, _ = bundle
     for path in (out, *contract.goal_cache_paths(out), out.with_suffix(".weights.json")):
@@ -289,7 +290,7 @@ def test_a_weight_map_naming_other_tensors_is_refused_before_any_is_copied(bundl
 @pytest.mark.parametrize("name", ["small", "paper"])
 def test_each_bundled_model_is_its_checkpoint(name):
     """The bundled weight map rebuilds a network that computes what the bundle's float graphs compute."""
-    from rtd_edge.checkpoint import load_model
+    from rtd_edge.network.checkpoint import load_model
     from rtd_edge.export.verify import MAX_LOGIT_DIFF, verification_pairs
     from rtd_edge.runtime.backends.onnxruntime import open_session, session_goal_cache
 

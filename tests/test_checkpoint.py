@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from reference_fixture import build_authors_state_dict
-from rtd_edge.checkpoint import load_checkpoint, load_model, save_checkpoint
-from rtd_edge.config import RTDConfig
+from rtd_edge.network.checkpoint import load_checkpoint, load_model, save_checkpoint
+from rtd_edge.model.config import RTDConfig
 from rtd_edge.errors import InputError
 from rtd_edge.network import RTDNet
 

@@ -19,11 +19,11 @@ import torch
 
 import rtd_edge.cli
 from helpers import build_goal_cache
-from rtd_edge import model_files
+from rtd_edge.model import files as model_files
 from rtd_edge.runtime import backends
 from rtd_edge.errors import InputError
-from rtd_edge.model_files import CHECKPOINT, ONNX, default_model_path, model_kind
-from rtd_edge.onnx_protobuf import onnx_opsets
+from rtd_edge.model.files import CHECKPOINT, ONNX, default_model_path, model_kind
+from rtd_edge.model.protobuf import onnx_opsets
 from rtd_edge.runtime import open_detector, render_overlay
 from rtd_edge.runtime.outputs import MIN_FONT_SCALE, LabelStyle, region_label
 

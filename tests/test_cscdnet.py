@@ -9,8 +9,8 @@ import pytest
 import torch
 
 import rtd_edge.cli
-from rtd_edge import contract
-from rtd_edge.config import VARIANTS, RTDConfig
+from rtd_edge.model import contract
+from rtd_edge.model.config import VARIANTS, RTDConfig
 from rtd_edge.network import CSCDNet, RTDNet, build_network
 from rtd_edge.network import correlation as correlation_module
 from rtd_edge.network.correlation import Correlation
@@ -72,7 +72,7 @@ def test_it_exports_and_runs_on_every_backend(tiny_cscdnet_checkpoint, tmp_path)
     assert rtd_edge.cli.main(["export", str(tiny_cscdnet_checkpoint), "-o", str(model), "--goal-cache"]) == 0
     goal, current = (cv2.imread(str(p), cv2.IMREAD_COLOR) for p in contract.reference_pair())
     with torch.inference_mode():
-        from rtd_edge.checkpoint import load_model
+        from rtd_edge.network.checkpoint import load_model
         from rtd_edge.runtime.images import preprocess
 
         net = load_model(tiny_cscdnet_checkpoint)

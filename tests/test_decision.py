@@ -1,4 +1,4 @@
-"""The decision threshold (rtd_edge.decision): a shift of the changed logit, folded into the classifier."""
+"""The decision threshold (rtd_edge.evaluation.decision): a shift of the changed logit, folded into the classifier."""
 
 import copy
 
@@ -19,7 +19,7 @@ def settled_tiny():
 
 @pytest.mark.parametrize("shift", [0.5, -0.25, 1.75])
 def test_a_shifted_model_calls_changed_where_the_margin_passes_minus_the_shift(settled_tiny, shift):
-    from rtd_edge.decision import shift_changed_logit
+    from rtd_edge.evaluation.decision import shift_changed_logit
 
     x = torch.rand(2, 6, 64, 64) * 2 - 1
     with torch.no_grad():
@@ -33,7 +33,7 @@ def test_a_shifted_model_calls_changed_where_the_margin_passes_minus_the_shift(s
 
 
 def test_the_table_row_of_a_shift_is_what_the_shifted_model_measures_at_the_argmax(settled_tiny, toy_dataset):
-    from rtd_edge.decision import SHIFTS, choose_shift, shift_changed_logit, shift_table
+    from rtd_edge.evaluation.decision import SHIFTS, choose_shift, shift_changed_logit, shift_table
 
     table = shift_table(settled_tiny, toy_dataset / "valid", progress=False)
     assert list(table) == list(SHIFTS) and 0.0 in table
@@ -46,14 +46,14 @@ def test_the_table_row_of_a_shift_is_what_the_shifted_model_measures_at_the_argm
 
 
 def test_of_equal_shifts_the_one_nearest_the_argmax_is_chosen():
-    from rtd_edge.decision import choose_shift
+    from rtd_edge.evaluation.decision import choose_shift
 
     assert choose_shift({-0.5: {"miou": 40.0}, 0.25: {"miou": 41.0}, 0.75: {"miou": 41.0}}) == 0.25
     assert choose_shift({-0.25: {"miou": 41.0}, 0.0: {"miou": 41.0}, 0.25: {"miou": 41.0}}) == 0.0
 
 
 def test_a_cap_keeps_the_choice_among_the_shifts_up_to_it():
-    from rtd_edge.decision import choose_shift
+    from rtd_edge.evaluation.decision import choose_shift
 
     table = {0.0: {"miou": 40.0}, 0.5: {"miou": 41.0}, 1.25: {"miou": 42.0}}
     assert choose_shift(table) == 1.25

@@ -8,12 +8,12 @@ import pytest
 import torch
 
 import rtd_edge.cli
-from rtd_edge.checkpoint import load_checkpoint
-from rtd_edge.config import RTDConfig
+from rtd_edge.network.checkpoint import load_checkpoint
+from rtd_edge.model.config import RTDConfig
 from rtd_edge.data import RTDDataset
-from rtd_edge.distill import LEVELS, open_soft_targets
+from rtd_edge.training.teacher import LEVELS, open_soft_targets
 from rtd_edge.errors import InputError
-from rtd_edge.losses import distillation_loss
+from rtd_edge.training.losses import distillation_loss
 
 
 @pytest.fixture(scope="module")

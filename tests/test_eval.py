@@ -8,8 +8,8 @@ import cv2
 
 import rtd_edge.cli
 from rtd_edge.data import load_sample, sample_names
-from rtd_edge.evaluation import DEFAULT_PIXEL_THRESHOLD, PIXEL_THRESHOLDS, pixel_difference
-from rtd_edge.metrics import Metrics
+from rtd_edge.evaluation.report import DEFAULT_PIXEL_THRESHOLD, PIXEL_THRESHOLDS, pixel_difference
+from rtd_edge.evaluation.metrics import Metrics
 from rtd_edge.runtime import open_detector
 
 

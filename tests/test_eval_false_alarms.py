@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import rtd_edge.cli
-from rtd_edge.evaluation import evaluate, evaluate_identical, markdown
+from rtd_edge.evaluation.report import evaluate, evaluate_identical, markdown
 
 SIZE = 256
 PIXELS = SIZE * SIZE

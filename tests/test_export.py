@@ -15,9 +15,9 @@ import torch
 
 import rtd_edge.cli
 from reference_fixture import CURRENT, EXPECTED_LOGITS, GOAL
-from rtd_edge import contract
-from rtd_edge.checkpoint import load_model
-from rtd_edge.input_files import sha256_of
+from rtd_edge.model import contract
+from rtd_edge.network.checkpoint import load_model
+from rtd_edge.files.inputs import sha256_of
 from rtd_edge.errors import InputError, RuntimeFailure
 from rtd_edge.export import onnx_export
 from rtd_edge.export.verify import MAX_LOGIT_DIFF

@@ -66,8 +66,8 @@ def test_goal_graphs_of_another_input_size_are_refused(cached_model, tmp_path):
     # their metadata says so (what the check reads), sealed again as an export seals it.
     import onnx
 
-    from rtd_edge import contract
-    from rtd_edge.model_digest import write_sealed
+    from rtd_edge.model import contract
+    from rtd_edge.model.digest import write_sealed
 
     smaller = tmp_path / "m.onnx"
     copy_model(cached_model, smaller)

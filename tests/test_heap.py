@@ -18,7 +18,7 @@ BIG = 64 * 2**20       # bytes: above any mmap threshold glibc's own rule picks 
 KEPT_AFTER_FREE = f"""
 import os, sys, torch
 if sys.argv[1] == "keep":
-    from rtd_edge.heap import keep_freed_memory as set_heap
+    from rtd_edge.training.memory import keep_freed_memory as set_heap
 else:
     from rtd_edge.benchmarks.train_speed import return_freed_memory as set_heap
 assert set_heap()

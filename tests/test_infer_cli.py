@@ -15,7 +15,7 @@ import numpy as np
 import onnxruntime
 import pytest
 
-from rtd_edge import model_files
+from rtd_edge.model import files as model_files
 from rtd_edge.runtime.detector import Detector, GoalFeatures
 
 from helpers import build_goal_cache

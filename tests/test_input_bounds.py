@@ -18,14 +18,14 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import rtd_edge.cli
-from rtd_edge import contract
-from rtd_edge.checkpoint import FORMAT, build_model, parse_checkpoint, read_checkpoint
-from rtd_edge.config import RTDConfig
+from rtd_edge.model import contract
+from rtd_edge.network.checkpoint import FORMAT, build_model, parse_checkpoint, read_checkpoint
+from rtd_edge.model.config import RTDConfig
 from rtd_edge.data.layout import load_meta, sample_names
 from rtd_edge.errors import InputError
 from rtd_edge.runtime import load_image, open_detector
 from rtd_edge.runtime.detector import available_cpus, check_threads
-from rtd_edge.contract import read_model_info
+from rtd_edge.model.contract import read_model_info
 from rtd_edge.training import dataset_identity
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from sklearn.metrics import f1_score, jaccard_score, precision_score, recall_score
 
-from rtd_edge.metrics import Metrics, change_scores, sample_f1, sample_iou
+from rtd_edge.evaluation.metrics import Metrics, change_scores, sample_f1, sample_iou
 
 
 def sklearn_per_sample(pred: np.ndarray, true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

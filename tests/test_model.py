@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from helpers import tiny
-from rtd_edge.config import VARIANTS, RTDConfig
-from rtd_edge.losses import rtd_loss, soft_dice_loss
+from rtd_edge.model.config import VARIANTS, RTDConfig
+from rtd_edge.training.losses import rtd_loss, soft_dice_loss
 from rtd_edge.network import RTDNet, build_network
 from rtd_edge.network.attention import DepthwiseConv2d
 from rtd_edge.network.correlation import Correlation

@@ -1,5 +1,5 @@
 """A model is the model it claims to be: every ONNX file rtd-edge writes carries a content digest,
-and every backend refuses a file whose bytes have changed since (rtd_edge/model_digest.py)."""
+and every backend refuses a file whose bytes have changed since (rtd_edge/model/digest.py)."""
 
 import json
 import shutil
@@ -9,10 +9,10 @@ import onnx
 import pytest
 
 import rtd_edge.cli
-from rtd_edge import contract
+from rtd_edge.model import contract
 from rtd_edge.errors import InputError
-from rtd_edge.model_digest import seal, verify_model, write_sealed
-from rtd_edge.model_files import bundled_models
+from rtd_edge.model.digest import seal, verify_model, write_sealed
+from rtd_edge.model.files import bundled_models
 from rtd_edge.runtime import open_detector
 from rtd_edge.runtime.backends import installed
 from helpers import build_goal_cache, build_model
@@ -92,8 +92,8 @@ def test_sealing_again_replaces_the_digest(tmp_path):
 
 
 def test_a_flipped_byte_in_a_checkpoint_is_refused(tmp_path, capsys):
-    from rtd_edge.checkpoint import load_model, save_checkpoint
-    from rtd_edge.model_files import checkpoint_path
+    from rtd_edge.network.checkpoint import load_model, save_checkpoint
+    from rtd_edge.model.files import checkpoint_path
 
     copy = tmp_path / "copy.pt"
     save_checkpoint(copy, load_model(checkpoint_path("small")), half=True)     # nearly all of its bytes are weights
@@ -119,8 +119,8 @@ def raw_goal_cache(path, size) -> dict[str, str]:
 def test_a_shared_weights_recipe_making_more_than_its_graphs_hold_is_refused_before_making_it(tmp_path, capsys):
     """1,200 copies of one weight from a 41 KB pair graph took 3.76 GB: a recipe makes at most one tensor per
     initializer of the graphs it takes them from (and at most twice their bytes)."""
-    from rtd_edge.onnx_protobuf import onnx_initializers
-    from rtd_edge.shared_weights import SHARED_KEY
+    from rtd_edge.model.protobuf import onnx_initializers
+    from rtd_edge.model.shared_weights import SHARED_KEY
     from helpers import contract_metadata
 
     model = build_model(tmp_path / "m.onnx", input_size=(64, 64))
@@ -148,7 +148,7 @@ def build_reading_model(path, secret_name: str, secret_size: int, stored: str = 
     Its goal-caching graphs beside it are the ones its entry names."""
     from onnx import TensorProto, helper
 
-    from rtd_edge.shared_weights import SHARED_KEY
+    from rtd_edge.model.shared_weights import SHARED_KEY
     from helpers import contract_metadata
 
     size = (64, 64)

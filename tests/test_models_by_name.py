@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 import rtd_edge.cli
-from rtd_edge import contract, model_files
+from rtd_edge.model import contract
+from rtd_edge.model import files as model_files
 from rtd_edge.errors import InputError
 from rtd_edge.runtime import auto, backends
 from rtd_edge.runtime.cpu import SPEED_FEATURES, cpu_features, physical_cores
@@ -349,8 +350,8 @@ def test_auto_imports_no_torch(tiny_model, torch_blocked_env, tmp_path):
 def test_a_checkpoint_runs_at_the_size_it_was_trained_at(tmp_path):
     import torch
 
-    from rtd_edge.checkpoint import save_checkpoint
-    from rtd_edge.config import RTDConfig
+    from rtd_edge.network.checkpoint import save_checkpoint
+    from rtd_edge.model.config import RTDConfig
     from rtd_edge.network import RTDNet
 
     torch.manual_seed(0)
@@ -365,8 +366,8 @@ def test_a_checkpoint_runs_at_the_size_it_was_trained_at(tmp_path):
 def test_export_without_o_never_replaces_a_file(tmp_path, capsys):
     import torch
 
-    from rtd_edge.checkpoint import save_checkpoint
-    from rtd_edge.config import RTDConfig
+    from rtd_edge.network.checkpoint import save_checkpoint
+    from rtd_edge.model.config import RTDConfig
     from rtd_edge.network import RTDNet
 
     torch.manual_seed(0)

@@ -1,6 +1,6 @@
 """One writer per folder: a second train, make-dataset or distill-targets on a folder another rtd-edge
 process is writing is refused at once, a killed writer leaves nothing stuck, and make-dataset's pool
-workers die with it (rtd_edge.output_files.one_writer): two writers would mix their files in one folder."""
+workers die with it (rtd_edge.files.outputs.one_writer): two writers would mix their files in one folder."""
 
 import os
 import signal
@@ -14,11 +14,11 @@ import pytest
 
 import rtd_edge.cli
 from rtd_edge.errors import InputError
-from rtd_edge.output_files import one_writer
+from rtd_edge.files.outputs import one_writer
 
 HOLD = textwrap.dedent("""
     import sys, time
-    from rtd_edge.output_files import one_writer
+    from rtd_edge.files.outputs import one_writer
 
     with one_writer(sys.argv[1], "folder"):
         print("held", flush=True)

@@ -113,7 +113,7 @@ def test_an_openvino_refusal_keeps_the_lines_that_say_why(tmp_path, capsys):
     import onnx
     from onnx import TensorProto, helper
 
-    from rtd_edge.model_digest import write_sealed
+    from rtd_edge.model.digest import write_sealed
 
     image = [helper.make_tensor_value_info(n, TensorProto.FLOAT, [1, 3, 8, 8]) for n in ("goal", "current")]
     graph = helper.make_graph([helper.make_node("FooBar", ["goal", "current"], ["logits"], domain="custom.x")], "g",

@@ -1,5 +1,5 @@
 """Outputs never replace special files or inputs, a failing command changes no output, and killed
-writes leave no temporary files behind (rtd_edge/output_files.py and every command's output checks)."""
+writes leave no temporary files behind (rtd_edge/files/outputs.py and every command's output checks)."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ import pytest
 
 import rtd_edge.cli
 from rtd_edge.errors import InputError, RuntimeFailure
-from rtd_edge.output_files import OutputSet, write_bytes_atomic, write_text_atomic
+from rtd_edge.files.outputs import OutputSet, write_bytes_atomic, write_text_atomic
 
 
 def run(capsys, *args):
@@ -181,8 +181,8 @@ def test_export_never_writes_over_its_checkpoint_through_the_goal_cache(capsys, 
 def weight_map(tmp_path):
     """A copy of the bundled small model: NAME.onnx, its goal-caching graphs and NAME.weights.json, the map that
     rebuilds its checkpoint from their weights (no .pt ships, so those graphs are the only copy of them)."""
-    from rtd_edge import contract
-    from rtd_edge.model_files import bundled_model_path, weight_map_path
+    from rtd_edge.model import contract
+    from rtd_edge.model.files import bundled_model_path, weight_map_path
 
     bundled = bundled_model_path("small")
     for source in (bundled, *contract.goal_cache_paths(bundled), weight_map_path(bundled)):
@@ -221,7 +221,7 @@ def test_make_dataset_refuses_an_unrelated_folder(capsys, tmp_path):
 
 
 def test_make_dataset_continues_its_own_folders(tmp_path):
-    from rtd_edge.output_files import temp_file_pattern
+    from rtd_edge.files.outputs import temp_file_pattern
     from rtd_edge.sim import make_dataset
 
     interrupted = tmp_path / "interrupted"   # killed before its first dataset.json
@@ -305,7 +305,7 @@ def test_an_output_set_commits_all_or_nothing(tmp_path):
 def test_export_checks_the_calibration_data_before_writing(capsys, tmp_path):
     import torch
 
-    from rtd_edge.checkpoint import save_checkpoint
+    from rtd_edge.network.checkpoint import save_checkpoint
     from rtd_edge.network import RTDNet
     from helpers import tiny
 
@@ -343,7 +343,7 @@ def test_sigterm_during_a_write_removes_its_temporary_file_and_exits_143(tmp_pat
         import os, signal, sys, time
         import rtd_edge.cli
         import rtd_edge.cli.infer as infer
-        from rtd_edge.output_files import atomic_path
+        from rtd_edge.files.outputs import atomic_path
 
         def slow_write(args):
             with atomic_path(args.json) as tmp:
@@ -403,7 +403,7 @@ def test_sigterm_ends_infer_and_info_while_the_backend_never_returns(pair, tmp_p
 
 
 def test_temporary_files_carry_the_pid_of_their_writer(tmp_path):
-    from rtd_edge.output_files import atomic_path
+    from rtd_edge.files.outputs import atomic_path
 
     with atomic_path(tmp_path / "r.json") as tmp:
         assert tmp.name.startswith(f".r.json.{os.getpid()}.") and tmp.name.endswith(".tmp.json")
@@ -411,7 +411,7 @@ def test_temporary_files_carry_the_pid_of_their_writer(tmp_path):
 
 def test_an_output_name_too_long_for_its_temporary_file_is_refused_before_the_work(tmp_path, capsys):
     import rtd_edge.cli
-    from rtd_edge.output_files import NAME_MAX, TEMP_NAME_OVERHEAD
+    from rtd_edge.files.outputs import NAME_MAX, TEMP_NAME_OVERHEAD
 
     longest = NAME_MAX - TEMP_NAME_OVERHEAD - len(".png")
     goal = tmp_path / "g.png"
@@ -435,7 +435,7 @@ def test_a_kill_between_the_renames_of_one_infer_never_mixes_two_runs(pair, tiny
     cv2.imwrite(str(tmp_path / "other.png"), np.full((64, 64, 3), 200, np.uint8))
     script = textwrap.dedent("""
         import os, signal, sys
-        import rtd_edge.cli, rtd_edge.output_files as output_files
+        import rtd_edge.cli, rtd_edge.files.outputs as output_files
         renames, rename = [], output_files._rename_into_place
 
         def killed_at_the_second(tmp, path):

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from reference_fixture import EXPECTED_LOGITS, build_authors_state_dict, fixture_input
-from rtd_edge.checkpoint import load_model
+from rtd_edge.network.checkpoint import load_model
 
 TOLERANCE = 1e-4
 

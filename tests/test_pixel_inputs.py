@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 from helpers import contract_metadata
-from rtd_edge import contract
-from rtd_edge.model_files import bundled_models
+from rtd_edge.model import contract
+from rtd_edge.model.files import bundled_models
 from rtd_edge.runtime import open_detector
 from rtd_edge.runtime.backends.onnxruntime import open_session
 from rtd_edge.runtime.images import pixels, preprocess
-from rtd_edge.contract import REFERENCE
+from rtd_edge.model.contract import REFERENCE
 
 GOAL, CURRENT = (cv2.imread(str(p), cv2.IMREAD_COLOR) for p in contract.reference_pair())
 
@@ -85,7 +85,7 @@ def test_pixels_are_resized_bytes_in_the_models_colour_order():
 def test_the_torch_backend_normalizes_the_pixels_as_the_contract_says(tiny_checkpoint):
     import torch
 
-    from rtd_edge.checkpoint import load_model
+    from rtd_edge.network.checkpoint import load_model
 
     detector = open_detector(tiny_checkpoint, threads=1, backend="torch")
     goal, current = preprocess(GOAL, detector.info), preprocess(CURRENT, detector.info)

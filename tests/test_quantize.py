@@ -9,7 +9,7 @@ import pytest
 import rtd_edge.cli
 from rtd_edge.errors import InputError, RuntimeFailure
 from rtd_edge.export import quantize
-from rtd_edge.contract import REFERENCE
+from rtd_edge.model.contract import REFERENCE
 
 
 def test_int8_model_is_calibrated_checked_and_labelled(cached_model, toy_dataset, tmp_path):

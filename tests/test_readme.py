@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from helpers import build_goal_cache, build_model
-from rtd_edge.model_files import checkpoint_path
+from rtd_edge.model.files import checkpoint_path
 
 ROOT = Path(__file__).resolve().parent.parent
 BLOCKS = re.findall(r"^```python\n(.*?)^```$", (ROOT / "README.md").read_text(), flags=re.S | re.M)

@@ -14,7 +14,7 @@ from rtd_edge.data import load_sample
 from rtd_edge.errors import InputError
 from rtd_edge.runtime import open_detector, outputs
 from rtd_edge.runtime.images import load_image, preprocess, read_image
-from rtd_edge.contract import REFERENCE, read_model_info
+from rtd_edge.model.contract import REFERENCE, read_model_info
 
 
 def random_pair(seed: int):

@@ -16,7 +16,7 @@ import pytest
 
 import rtd_edge.cli
 import rtd_edge.errors
-from rtd_edge.contract import reference_pair
+from rtd_edge.model.contract import reference_pair
 
 SCENARIO = Path(__file__).with_name("ros_scenario.py")
 # A fresh network namespace with loopback alone (multicast on, which DDS discovery uses), a private

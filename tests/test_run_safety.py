@@ -15,7 +15,7 @@ import torch
 import rtd_edge.cli
 from helpers import write_toy_split
 from reference_fixture import build_authors_state_dict
-from rtd_edge.checkpoint import load_model, save_checkpoint
+from rtd_edge.network.checkpoint import load_model, save_checkpoint
 from rtd_edge.errors import InputError, RuntimeFailure, first_line
 from rtd_edge.network import RTDNet
 from helpers import tiny
@@ -446,7 +446,7 @@ def test_openvino_inference_failure_gives_its_reason(openvino):
 @pytest.mark.parametrize("command", [["infer", "GOAL", "CUR", "-o", "/dev/shm/never.png"],
                                      ["export", "small", "-o", "/dev/shm/never.onnx"]])
 def test_a_deleted_working_directory_is_one_line(tmp_path, command):
-    from rtd_edge.contract import reference_pair
+    from rtd_edge.model.contract import reference_pair
 
     goal, cur = (str(p) for p in reference_pair())
     args = [goal if a == "GOAL" else cur if a == "CUR" else a for a in command]

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from helpers import DIFF_MARGIN
-from rtd_edge.contract import reference_pair
+from rtd_edge.model.contract import reference_pair
 from rtd_edge.errors import InputError, RuntimeFailure, WriteFailure
 from rtd_edge.runtime import (
     REFERENCE, decide, find_regions, open_detector, load_image, preprocess, render_overlay,
@@ -438,9 +438,9 @@ def test_a_failed_write_leaves_the_existing_file_untouched(detector, scene, tmp_
 # --- torch-free ----------------------------------------------------------------------------------
 
 # The torch backend is a module name in the registry, imported on use; OpenVINO is its backend's alone.
-ALLOWED_IMPORTS = {"cv2", "numpy", "onnxruntime", "rtd_edge.errors", "rtd_edge.contract", "rtd_edge.output_files",
-                   "rtd_edge.input_files", "rtd_edge.model_files", "rtd_edge.model_digest", "rtd_edge.runtime",
-                   "rtd_edge.onnx_protobuf", "rtd_edge.shared_weights",
+ALLOWED_IMPORTS = {"cv2", "numpy", "onnxruntime", "rtd_edge.errors", "rtd_edge.model.contract", "rtd_edge.files.outputs",
+                   "rtd_edge.files.inputs", "rtd_edge.model.files", "rtd_edge.model.digest", "rtd_edge.runtime",
+                   "rtd_edge.model.protobuf", "rtd_edge.model.shared_weights",
                    "__future__"}
 # The ROS node is the [ros] extra: rclpy, its message packages, and rcl_interfaces (its parameter types,
 # installed with rclpy and declared in the extra since the node imports it).
@@ -457,7 +457,7 @@ def test_runtime_imports_only_what_the_base_install_has():
         for node in ast.walk(ast.parse(source.read_text())):
             if isinstance(node, ast.Import):
                 names = [alias.name for alias in node.names]
-            elif isinstance(node, ast.ImportFrom):  # "from rtd_edge import contract" is rtd_edge.contract
+            elif isinstance(node, ast.ImportFrom):  # "from rtd_edge import contract" is rtd_edge.model.contract
                 names = [f"{node.module}.{alias.name}" for alias in node.names]
             else:
                 continue
@@ -506,7 +506,7 @@ def test_the_runtime_loads_each_piece_on_first_use(tiny_model):
         import rtd_edge.cli
         rtd_edge.cli.build_parser()
         print(sorted(m for m in ("numpy", "cv2", "onnxruntime") if m in sys.modules))
-        import rtd_edge.sim.writer, rtd_edge.evaluation
+        import rtd_edge.sim.writer, rtd_edge.evaluation.report
         print("onnxruntime" in sys.modules)
         from rtd_edge.runtime import Detector, open_detector
         print("onnxruntime" in sys.modules, Detector.__module__)
@@ -553,8 +553,8 @@ def test_a_detector_closes_and_is_a_context_manager(tiny_model, scene):
 def test_the_contract_is_read_without_a_session_as_onnxruntime_reads_it(cached_model, tmp_path):
     import onnxruntime as ort
 
-    from rtd_edge import contract
-    from rtd_edge.onnx_protobuf import onnx_interface
+    from rtd_edge.model import contract
+    from rtd_edge.model.protobuf import onnx_interface
     from rtd_edge.runtime import read_model_file
 
     for path in (cached_model, *contract.goal_cache_paths(cached_model)):

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from rtd_edge.benchmarks import train_speed
-from rtd_edge.complexity import count_macs
+from rtd_edge.network.complexity import count_macs
 from rtd_edge.network.attention import DepthwiseConv2d
 
 

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 import rtd_edge.cli
-from rtd_edge.checkpoint import load_checkpoint, load_model
+from rtd_edge.network.checkpoint import load_checkpoint, load_model
 
 
 def train(data, out, *extra):
@@ -135,7 +135,7 @@ def test_head_init_prior_starts_every_pixel_at_the_prior():
     reference's init leans by the seed (benchmarks/table2.md)."""
     from helpers import tiny
     from rtd_edge.network import build_network, start_at_prior
-    from rtd_edge.recipes import CHANGED_PRIOR
+    from rtd_edge.training.recipes import CHANGED_PRIOR
     from rtd_edge.training.loop import build_model
     from rtd_edge.training.settings import TrainSettings
 
@@ -205,7 +205,7 @@ def test_init_adds_a_detail_path_to_a_network_without_one(tmp_path, monkeypatch)
 
     import rtd_edge.training.loop
     from rtd_edge.network import RTDNet
-    from rtd_edge.checkpoint import save_checkpoint
+    from rtd_edge.network.checkpoint import save_checkpoint
     from rtd_edge.training import TrainSettings, build_model
     from helpers import tiny
 

@@ -18,7 +18,7 @@ import traceback
 import warnings
 
 from rtd_edge.errors import InputError, RTDError, first_line
-from rtd_edge.model_files import BUNDLED_MODELS, DEFAULT_MODEL_NAME
+from rtd_edge.model.files import BUNDLED_MODELS, DEFAULT_MODEL_NAME
 
 # How every --model's help begins: the bundled models by name first.
 MODEL_HELP = f"a bundled model by name ({', '.join(BUNDLED_MODELS)}), an .onnx model"
@@ -38,14 +38,14 @@ def progress(command: str, message: str, on_any_stderr: bool = False) -> None:
 
 def model_argument(value: str):
     """argparse type of --model: a bundled model's name (small, paper) or a path."""
-    from rtd_edge.model_files import model_path
+    from rtd_edge.model.files import model_path
 
     return _as_argument_error(model_path, value)
 
 
 def checkpoint_argument(value: str):
     """argparse type of a checkpoint argument: a bundled model's weights by name, or a path."""
-    from rtd_edge.model_files import checkpoint_path
+    from rtd_edge.model.files import checkpoint_path
 
     return _as_argument_error(checkpoint_path, value)
 

@@ -53,15 +53,15 @@ def run(args: argparse.Namespace) -> int:
     import cv2
     from tqdm import tqdm
 
-    from rtd_edge import contract
-    from rtd_edge.benchmarks.configurations import configurations
-    from rtd_edge.benchmarks.latency import PAPER_GPU_MS, Result, machine, table
+    from rtd_edge.model import contract
+    from rtd_edge.runtime.bench.configurations import configurations
+    from rtd_edge.runtime.bench.latency import PAPER_GPU_MS, Result, machine, table
     from rtd_edge.runtime.timing import time_interleaved
     from rtd_edge.cli import progress
-    from rtd_edge.model_files import CHECKPOINT, ONNX, files_read_by
+    from rtd_edge.model.files import CHECKPOINT, ONNX, files_read_by
     from rtd_edge.runtime.backends import BACKENDS
     from rtd_edge.errors import InputError, RuntimeFailure
-    from rtd_edge.output_files import check_outputs, write_text_atomic
+    from rtd_edge.files.outputs import check_outputs, write_text_atomic
     from rtd_edge.runtime.detector import check_threads
     from rtd_edge.runtime.images import load_image
     from rtd_edge.runtime import align as registration
@@ -144,7 +144,7 @@ def run(args: argparse.Namespace) -> int:
 
 def remeasure_auto(model: Path | None, threads: int | None) -> int:
     """``bench --auto``: --backend auto's choice for ``model`` (None: each bundled model) measured now and cached."""
-    from rtd_edge.model_files import ONNX, bundled_models, bundled_name, require_model
+    from rtd_edge.model.files import ONNX, bundled_models, bundled_name, require_model
     from rtd_edge.errors import InputError
     from rtd_edge.runtime.auto import auto_choice
 

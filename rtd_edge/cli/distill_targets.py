@@ -25,11 +25,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rtd_edge.input_files import sha256_of
-    from rtd_edge.distill import TARGETS_FILE, write_soft_targets
+    from rtd_edge.files.inputs import sha256_of
+    from rtd_edge.training.teacher import TARGETS_FILE, write_soft_targets
     from rtd_edge.errors import InputError
-    from rtd_edge.output_files import check_outputs
-    from rtd_edge.model_files import files_read_by
+    from rtd_edge.files.outputs import check_outputs
+    from rtd_edge.model.files import files_read_by
     from rtd_edge.runtime.backends import open_detector
 
     if not args.data.is_dir():

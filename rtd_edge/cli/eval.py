@@ -10,7 +10,7 @@ from rtd_edge.cli import DEFAULT_MODEL_HELP, MODEL_HELP, model_argument
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from rtd_edge.false_alarms import DEFAULT_MIN_AREA
+    from rtd_edge.evaluation.false_alarms import DEFAULT_MIN_AREA
     from rtd_edge.runtime.backends import add_arguments
 
     p = sub.add_parser("eval", help="mIoU and F1 on a dataset split, beside the pixel-difference baseline",
@@ -37,12 +37,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rtd_edge.model_files import files_read_by, model_label
+    from rtd_edge.model.files import files_read_by, model_label
     from rtd_edge.runtime.backends import open_detector
     from rtd_edge.errors import InputError
-    from rtd_edge.evaluation import evaluate, evaluate_identical, markdown, write_report
+    from rtd_edge.evaluation.report import evaluate, evaluate_identical, markdown, write_report
     from rtd_edge.runtime.detector import check_min_area
-    from rtd_edge.output_files import OutputSet, check_outputs, write_text_atomic
+    from rtd_edge.files.outputs import OutputSet, check_outputs, write_text_atomic
 
     if not args.data.is_dir():
         raise InputError(f"{args.data}: no such dataset folder")

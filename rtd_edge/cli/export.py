@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from rtd_edge.contract import DEFAULT_OPSET, MIN_OPSET
+from rtd_edge.model.contract import DEFAULT_OPSET, MIN_OPSET
 from rtd_edge.cli import checkpoint_argument
 
 
@@ -43,9 +43,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def default_output(checkpoint: Path, with_goal_cache: bool) -> Path:
     """Without -o: CKPT.onnx beside the checkpoint (a bundled model's: NAME.onnx here), never over a file."""
-    from rtd_edge.contract import goal_cache_paths
+    from rtd_edge.model.contract import goal_cache_paths
     from rtd_edge.errors import InputError
-    from rtd_edge.model_files import bundled_name
+    from rtd_edge.model.files import bundled_name
 
     name = bundled_name(checkpoint)
     output = Path(f"{name}.onnx") if name else checkpoint.with_suffix(".onnx")
@@ -60,11 +60,11 @@ def run(args: argparse.Namespace) -> int:
 
     require_torch("export")
     from rtd_edge.cli import progress
-    from rtd_edge.contract import goal_cache_paths
+    from rtd_edge.model.contract import goal_cache_paths
     from rtd_edge.errors import InputError
     from rtd_edge.export.onnx_export import export_onnx
-    from rtd_edge.model_files import files_read_by
-    from rtd_edge.output_files import OutputSet, check_outputs
+    from rtd_edge.model.files import files_read_by
+    from rtd_edge.files.outputs import OutputSet, check_outputs
 
     output = Path(args.out) if args.out else default_output(Path(args.checkpoint), args.bundle or args.goal_cache)
     int8_path = output.with_suffix(".int8.onnx")
@@ -105,11 +105,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run_bundle(args: argparse.Namespace, output: Path) -> int:
-    from rtd_edge.model_files import files_read_by, weight_map_path
+    from rtd_edge.model.files import files_read_by, weight_map_path
     from rtd_edge.cli import progress
-    from rtd_edge.contract import goal_cache_paths
+    from rtd_edge.model.contract import goal_cache_paths
     from rtd_edge.export.bundle import export_bundle
-    from rtd_edge.output_files import check_outputs
+    from rtd_edge.files.outputs import check_outputs
 
     goal_path, detect_path = goal_cache_paths(output)
     weight_map = weight_map_path(output)

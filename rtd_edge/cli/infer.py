@@ -28,7 +28,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Callable
 
-from rtd_edge.model_files import files_read_by
+from rtd_edge.model.files import files_read_by
 from rtd_edge.runtime.backends import add_arguments, open_detector
 from rtd_edge.errors import InputError, RuntimeFailure, WriteFailure
 from rtd_edge.cli import DEFAULT_MODEL_HELP, MODEL_HELP, model_argument, printable
@@ -238,7 +238,7 @@ def _detect_each(args: argparse.Namespace, detector, outputs: Outputs, current_d
     """
     from tqdm import tqdm
 
-    from rtd_edge.output_files import make_output_folder
+    from rtd_edge.files.outputs import make_output_folder
     from rtd_edge.runtime.images import load_image
     from rtd_edge.runtime.outputs import run_report
 
@@ -302,7 +302,7 @@ def _image_names(folder: Path) -> set[str]:
 
 def summary(result, model: str) -> str:
     """A pair's line: regions, % changed, time by stage, the model (a bundled one by name) and what ran it."""
-    from rtd_edge.model_files import model_label
+    from rtd_edge.model.files import model_label
 
     t = result.timings
     count = len(result.regions)
@@ -331,7 +331,7 @@ def saved_to(outputs: Outputs) -> str:
 
 def _save(paths: Outputs, current_image, result, **report_extra) -> None:
     """Write the outputs of one pair to ``paths``, all or none."""
-    from rtd_edge.output_files import OutputSet
+    from rtd_edge.files.outputs import OutputSet
     from rtd_edge.runtime import outputs
 
     with OutputSet():
@@ -350,7 +350,7 @@ def _save(paths: Outputs, current_image, result, **report_extra) -> None:
 
 def _check_output_files(outputs: Outputs, inputs: list[Path]) -> None:
     """Before any work: every output is writable, named for what it holds (PNG, .npy), and clobbers no input."""
-    from rtd_edge.output_files import check_outputs
+    from rtd_edge.files.outputs import check_outputs
 
     seen: dict[Path, str] = {}
     files = {kind: path for kind, path in outputs.given().items() if path != STDIO}
@@ -370,7 +370,7 @@ def _check_output_files(outputs: Outputs, inputs: list[Path]) -> None:
 def _check_output_folders(outputs: Outputs, input_dirs: tuple[Path, ...], names: list[str],
                           inputs: list[Path]) -> None:
     """Before any work: output folders are folders (or can be made), apart from the inputs, and names do not clash."""
-    from rtd_edge.output_files import check_outputs
+    from rtd_edge.files.outputs import check_outputs
     from rtd_edge.runtime.images import IMAGE_SUFFIXES
 
     for kind, folder in outputs.given().items():

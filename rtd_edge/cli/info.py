@@ -28,8 +28,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from rtd_edge.errors import InputError
-    from rtd_edge.model_files import ONNX, files_read_by, require_model
-    from rtd_edge.output_files import check_outputs, write_text_atomic
+    from rtd_edge.model.files import ONNX, files_read_by, require_model
+    from rtd_edge.files.outputs import check_outputs, write_text_atomic
 
     to_file = args.json not in (None, "-")
     if args.model is None and to_file and Path(args.json).suffix in MODEL_SUFFIXES:
@@ -54,8 +54,8 @@ def run(args: argparse.Namespace) -> int:
 def describe_bundled(json_flag: str | None) -> int:
     """Every bundled model, as ``info NAME`` describes each (the default first)."""
     from rtd_edge.errors import InputError
-    from rtd_edge.model_files import DEFAULT_MODEL_NAME, bundled_models
-    from rtd_edge.output_files import write_text_atomic
+    from rtd_edge.model.files import DEFAULT_MODEL_NAME, bundled_models
+    from rtd_edge.files.outputs import write_text_atomic
 
     models = bundled_models()
     if not models:
@@ -79,8 +79,8 @@ def describe_checkpoint(path: Path) -> tuple[dict, list[str]]:
     from rtd_edge.torch_support import require_torch
 
     require_torch("info")
-    from rtd_edge.checkpoint import build_model, load_checkpoint
-    from rtd_edge.complexity import count_macs, count_parameters
+    from rtd_edge.network.checkpoint import build_model, load_checkpoint
+    from rtd_edge.network.complexity import count_macs, count_parameters
 
     ckpt = load_checkpoint(path)
     model = build_model(ckpt, str(path))
@@ -110,8 +110,8 @@ def describe_checkpoint(path: Path) -> tuple[dict, list[str]]:
 
 
 def describe_onnx(path: Path) -> tuple[dict, list[str]]:
-    from rtd_edge import contract
-    from rtd_edge.onnx_protobuf import onnx_interface, onnx_opsets
+    from rtd_edge.model import contract
+    from rtd_edge.model.protobuf import onnx_interface, onnx_opsets
     from rtd_edge.runtime import read_model_info
     from rtd_edge.runtime.backends import auto_choice, open_detector
 

@@ -9,12 +9,12 @@ from rtd_edge.cli import checkpoint_argument
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from rtd_edge.config import VARIANTS
-    from rtd_edge.recipes import AUGMENTS, CHANGED_PRIOR, DICE_SCOPES, HEAD_INITS, RECIPES
+    from rtd_edge.model.config import VARIANTS
+    from rtd_edge.training.recipes import AUGMENTS, CHANGED_PRIOR, DICE_SCOPES, HEAD_INITS, RECIPES
 
     p = sub.add_parser("train", help="train the network (a recipe; resumable to the step)",
                        description="Train on a dataset folder. --recipe paper is the authors' released code; "
-                                   "--recipe cpu the small-budget recipe (rtd_edge/recipes.py). Options left "
+                                   "--recipe cpu the small-budget recipe (rtd_edge/training/recipes.py). Options left "
                                    "out take the recipe's value.")
     p.add_argument("--data", required=True, action="append",
                    help="dataset folder with train/ and valid/ splits; repeat it to train on a mix (e.g. the "
@@ -26,7 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the network: the paper's, its Table 2 ablations, or small (the edge network) "
                         "(default: paper)")
     p.add_argument("--recipe", choices=list(RECIPES),
-                   help="learning rate, schedule, dropout, size and selection (rtd_edge/recipes.py) (default: paper)")
+                   help="learning rate, schedule, dropout, size and selection (rtd_edge/training/recipes.py) (default: paper)")
     p.add_argument("--epochs", type=int, default=100, help="epochs in all (the cosine schedule spans them)")
     p.add_argument("--batch-size", type=int, help="global batch (split over torchrun processes) (default: 16)")
     p.add_argument("--val-batch-size", type=int, default=16, help="validation batch")
@@ -92,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
 
     require_torch("train")
     from rtd_edge.errors import InputError
-    from rtd_edge.heap import keep_freed_memory
+    from rtd_edge.training.memory import keep_freed_memory
     from rtd_edge.training import TrainSettings, train
 
     for name in POSITIVE:
@@ -144,7 +144,7 @@ def check_run_folder(args: argparse.Namespace) -> None:
     from pathlib import Path
 
     from rtd_edge.errors import InputError
-    from rtd_edge.output_files import check_outputs
+    from rtd_edge.files.outputs import check_outputs
 
     out = Path(args.out)
     check_outputs([out / name for name in RUN_FILES], folders=[out], inputs=[args.init],

@@ -14,9 +14,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rtd_edge.contract import INPUT_SIZE
+from rtd_edge.model.contract import INPUT_SIZE
 from rtd_edge.errors import InputError
-from rtd_edge.input_files import open_regular_file, regular_file
+from rtd_edge.files.inputs import open_regular_file, regular_file
 from rtd_edge.runtime.images import read_image
 
 FOLDERS = ("goal", "current", "mask")

@@ -9,16 +9,16 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from rtd_edge.contract import OFFSET, SCALE, normalize_pixels
+from rtd_edge.model.contract import OFFSET, SCALE, normalize_pixels
 from rtd_edge.data.layout import load_sample, sample_names
-from rtd_edge.distill import LEVELS
+from rtd_edge.training.teacher import LEVELS
 from rtd_edge.runtime import align as registration
 
 MAX_SHIFT_PX = 8
 BRIGHTNESS = 20.0  # +- levels of 255
 CONTRAST = (0.8, 1.2)
 
-# --augment robot (rtd_edge.recipes.AUGMENTS): what a robot's camera does between two photos, on top of the above.
+# --augment robot (rtd_edge.training.recipes.AUGMENTS): what a robot's camera does between two photos, on top of the above.
 IDENTICAL_SHARE = 0.05     # pairs made of one photo twice (each jittered alone), with an empty mask
 WARP_SHARE = 0.5           # pairs whose current (and mask) moves by a small homography
 WARP_DEG, WARP_SCALE, WARP_SHIFT_PX, WARP_PERSPECTIVE = 2.0, 0.02, 6.0, 2e-5
@@ -126,7 +126,7 @@ class RTDDataset(Dataset):
     """One split folder. ``augment`` turns on the training augmentations, drawn from
     (seed, epoch, index) so a run is repeatable; call ``set_epoch`` to vary them. ``size``
     resizes every sample to size x size (after augmenting) for training at another size.
-    ``soft_targets`` (rtd_edge.distill: uint8 [N, H, W], one map per sample) adds a third item,
+    ``soft_targets`` (rtd_edge.training.teacher: uint8 [N, H, W], one map per sample) adds a third item,
     the teacher's change probability [H, W] float32, augmented and resized with the mask."""
 
     def __init__(self, split_dir: str | Path, augment: bool = False, seed: int = 0, size: int | None = None,

@@ -5,7 +5,7 @@ import math
 
 import torch
 
-from rtd_edge.config import RTDConfig
+from rtd_edge.model.config import RTDConfig
 from rtd_edge.network.cscdnet import CSCDNet
 from rtd_edge.network.rtd import RTDNet
 

@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from rtd_edge.config import RTDConfig
+from rtd_edge.model.config import RTDConfig
 from rtd_edge.network.correlation import Correlation
 from rtd_edge.network.decoder import upsample   # bilinear, align_corners=True, as the authors' nn.Upsample
 from rtd_edge.network.rtd import init_weights

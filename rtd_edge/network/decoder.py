@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from rtd_edge.config import DETAIL_STRIDE, RTDConfig
+from rtd_edge.model.config import DETAIL_STRIDE, RTDConfig
 from rtd_edge.network.attention import ConvAttentionBlock, ConvPosEnc, ConvRelPosEnc, PatchEmbed, tokens_to_map
 from rtd_edge.network.fusion import FusedMaps, fused_channels
 

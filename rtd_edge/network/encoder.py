@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from rtd_edge.config import RTDConfig
+from rtd_edge.model.config import RTDConfig
 from rtd_edge.network.attention import (
     ConvAttentionBlock, ConvPosEnc, ConvRelPosEnc, PatchEmbed, tokens_to_map,
 )

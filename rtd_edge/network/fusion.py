@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from rtd_edge.config import RTDConfig
+from rtd_edge.model.config import RTDConfig
 from rtd_edge.network.attention import map_to_tokens, tokens_to_map
 
 FUSIONS = ("cross", "none", "cross+self")

@@ -1,6 +1,6 @@
 """``fuse``: exact rewrites of a trained network for inference, the same outputs from a cheaper graph;
 ``unfuse``: their inverse, the network as trained from its fused copy (a bundle's weights are the
-fused network's: rtd_edge/bundle_weights.py).
+fused network's: rtd_edge/network/weight_map.py).
 
 Each pass is checked end to end by the export's verification against the untouched network.
 """

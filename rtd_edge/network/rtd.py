@@ -13,7 +13,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from rtd_edge.config import RTDConfig
+from rtd_edge.model.config import RTDConfig
 from rtd_edge.network.correlation import Correlation
 from rtd_edge.network.decoder import Decoder, DetailRefine, upsample_by_products
 from rtd_edge.network.encoder import SerialEncoder

@@ -12,7 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rtd_edge.output_files import write_bytes_atomic, write_text_atomic
+from rtd_edge.files.outputs import write_bytes_atomic, write_text_atomic
 from rtd_edge.sim.textures import TextureSpec, render_texture
 
 

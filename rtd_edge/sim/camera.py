@@ -8,7 +8,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import pybullet as p
 
-from rtd_edge.contract import INPUT_SIZE
+from rtd_edge.model.contract import INPUT_SIZE
 
 NEAR, FAR = 0.05, 30.0
 

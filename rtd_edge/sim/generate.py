@@ -13,9 +13,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rtd_edge.contract import INPUT_SIZE
+from rtd_edge.model.contract import INPUT_SIZE
 from rtd_edge.errors import InputError, first_line
-from rtd_edge.output_files import (
+from rtd_edge.files.outputs import (
     check_output_folder, make_output_folder, one_writer, save_image, temp_file_pattern, write_text_atomic,
 )
 from rtd_edge.sim import GENERATOR_VERSION, PROFILES

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 import pybullet as p
 
-from rtd_edge.contract import INPUT_SIZE
+from rtd_edge.model.contract import INPUT_SIZE
 from rtd_edge.sim.camera import Camera
 
 LINK_SHIFT = 24  # pybullet packs a pixel's segmentation as uid + ((link + 1) << 24)

@@ -6,7 +6,7 @@ from collections import Counter
 
 import numpy as np
 
-from rtd_edge.contract import INPUT_SIZE
+from rtd_edge.model.contract import INPUT_SIZE
 
 KINDS = ("object", "drawer", "door", "room_door")
 SMALL_FRACTION = 0.01  # "small target": under 1 % of the image

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rtd_edge.output_files import save_image, write_text_atomic
+from rtd_edge.files.outputs import save_image, write_text_atomic
 from rtd_edge.sim.sample import Sample
 
 IMAGE_FOLDERS = ("goal", "current", "mask", "mask_goal", "mask_current")

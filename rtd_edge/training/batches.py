@@ -13,7 +13,7 @@ from torch.utils.data import ConcatDataset, DataLoader, Sampler, Subset
 from torch.utils.data.distributed import DistributedSampler
 
 from rtd_edge.data import RTDDataset
-from rtd_edge.distill import open_soft_targets
+from rtd_edge.training.teacher import open_soft_targets
 from rtd_edge.errors import InputError
 from rtd_edge.training.hardware import Distributed
 from rtd_edge.training.reporting import dataset_identity

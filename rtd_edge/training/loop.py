@@ -14,16 +14,16 @@ import torch
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
-from rtd_edge.checkpoint import load_model, save_checkpoint
-from rtd_edge.config import RTDConfig
-from rtd_edge.distill import teacher_identity
+from rtd_edge.network.checkpoint import load_model, save_checkpoint
+from rtd_edge.model.config import RTDConfig
+from rtd_edge.training.teacher import teacher_identity
 from rtd_edge.errors import InputError, first_line
-from rtd_edge.evaluation import bar_disabled
-from rtd_edge.output_files import make_output_folder, one_writer
-from rtd_edge.losses import distillation_loss, rtd_loss
-from rtd_edge.metrics import Metrics
+from rtd_edge.evaluation.report import bar_disabled
+from rtd_edge.files.outputs import make_output_folder, one_writer
+from rtd_edge.training.losses import distillation_loss, rtd_loss
+from rtd_edge.evaluation.metrics import Metrics
 from rtd_edge.network import Network, build_network, start_at_prior
-from rtd_edge.recipes import CHANGED_PRIOR, lr_factor
+from rtd_edge.training.recipes import CHANGED_PRIOR, lr_factor
 from rtd_edge.training.batches import Batches, make_batches
 from rtd_edge.training.hardware import Distributed, autocast, device_for, use_bf16
 from rtd_edge.training.reporting import dataset_identity, file_identity, report_epoch

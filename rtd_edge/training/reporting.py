@@ -8,8 +8,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from rtd_edge.output_files import atomic_path, write_text_atomic
-from rtd_edge.input_files import open_regular_file, sha256_of
+from rtd_edge.files.outputs import atomic_path, write_text_atomic
+from rtd_edge.files.inputs import open_regular_file, sha256_of
 
 
 def report_epoch(out: Path, history: list[dict]) -> None:

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import torch
 
-from rtd_edge.checkpoint import read_checkpoint, save_torch_file
-from rtd_edge.config import RTDConfig
+from rtd_edge.network.checkpoint import read_checkpoint, save_torch_file
+from rtd_edge.model.config import RTDConfig
 from rtd_edge.errors import InputError, RuntimeFailure, first_line
 from rtd_edge.training.settings import LATER_IDENTITY, RUN_IDENTITY, TrainSettings
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 from rtd_edge.errors import InputError
-from rtd_edge.recipes import AUGMENTS, DICE_SCOPES, HEAD_INITS, RECIPES
+from rtd_edge.training.recipes import AUGMENTS, DICE_SCOPES, HEAD_INITS, RECIPES
 
 # Settings a resumed run keeps from its state (the rest, such as --epochs, may change).
 # --lr on resume is applied after this, as a new base rate.
@@ -19,7 +19,7 @@ LATER_IDENTITY = {"teacher": None, "distill_weight": 1.0, "head_init": "referenc
 
 @dataclass
 class TrainSettings:
-    """One run. Fields left None take the recipe's value (rtd_edge/recipes.py)."""
+    """One run. Fields left None take the recipe's value (rtd_edge/training/recipes.py)."""
 
     data: str
     out: str

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from rtd_edge.errors import InputError
-from rtd_edge.model_files import CHECKPOINT, ONNX, default_model_path, model_path, require_model, weight_map_path
+from rtd_edge.model.files import CHECKPOINT, ONNX, default_model_path, model_path, require_model, weight_map_path
 
 
 @dataclass(frozen=True)
@@ -60,7 +60,7 @@ BACKENDS = {backend.name: backend for backend in (
             "--backend openvino needs the [openvino] extra (pip install 'rtd-edge[openvino]')", ONNX,
             ("float32", "bfloat16"), rank=1, environment={"OPENVINO_TELEMETRY_OPTOUT": "1"}),
     # Torch code lives in rtd_edge/, outside the torch-free runtime.
-    Backend("torch", "rtd_edge.torch_backend", "torch",
+    Backend("torch", "rtd_edge.runtime.backends.torch", "torch",
             "{model}: a PyTorch checkpoint needs the [train] extra (pip install 'rtd-edge[train]'); or export it "
             "to ONNX first (rtd-edge export) and pass the .onnx file", CHECKPOINT, ("float32",), rank=1),
 )}

@@ -14,12 +14,12 @@ import onnxruntime as ort
 from onnxruntime.capi.onnxruntime_pybind11_state import InvalidArgument, InvalidProtobuf
 
 from rtd_edge.errors import InputError, RuntimeFailure, first_line
-from rtd_edge.model_digest import refuse_damaged, verify_model
-from rtd_edge.model_files import ONNX, check_model_file, refuse_other_kind
+from rtd_edge.model.digest import refuse_damaged, verify_model
+from rtd_edge.model.files import ONNX, check_model_file, refuse_other_kind
 from rtd_edge.runtime.detector import Detector, GoalCache, check_threads, open_goal_cache
 from rtd_edge.runtime.images import normalized
-from rtd_edge.contract import ModelInfo, read_model_info
-from rtd_edge.shared_weights import complete_model
+from rtd_edge.model.contract import ModelInfo, read_model_info
+from rtd_edge.model.shared_weights import complete_model
 
 
 def native_precisions() -> tuple[str, ...]:

@@ -23,14 +23,14 @@ from pathlib import Path
 
 import numpy as np
 
-from rtd_edge import contract
+from rtd_edge.model import contract
 from rtd_edge.errors import InputError, RuntimeFailure, first_line
-from rtd_edge.model_digest import refuse_damaged, verify_model
-from rtd_edge.model_files import check_model_file
-from rtd_edge.onnx_protobuf import onnx_interface
+from rtd_edge.model.digest import refuse_damaged, verify_model
+from rtd_edge.model.files import check_model_file
+from rtd_edge.model.protobuf import onnx_interface
 from rtd_edge.runtime.detector import Detector, open_goal_cache
-from rtd_edge.contract import ModelInfo, read_model_info
-from rtd_edge.shared_weights import SHARED_KEY, check_sources, complete_model
+from rtd_edge.model.contract import ModelInfo, read_model_info
+from rtd_edge.model.shared_weights import SHARED_KEY, check_sources, complete_model
 
 HINTS = {"float32": "f32", "bfloat16": "bf16"}   # OpenVINO's own words for INFERENCE_PRECISION_HINT
 

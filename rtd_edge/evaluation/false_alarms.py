@@ -1,6 +1,6 @@
 """False alarms: what a detector marks where nothing was moved.
 
-The paper's mIoU scores a pair whose truth is empty 0 whatever is predicted (``rtd_edge.metrics``), so it
+The paper's mIoU scores a pair whose truth is empty 0 whatever is predicted (``rtd_edge.evaluation.metrics``), so it
 cannot tell a model that stays silent on an unchanged room from one that marks half of it; a robot that
 acts on every region needs that told. A *region* here is an 8-connected component of the predicted mask
 of at least ``min_area`` pixels, as ``runtime/regions.py`` finds them for ``infer --min-area``: smaller

@@ -33,7 +33,7 @@ from rtd_edge.errors import InputError
 
 PREFIX = "rtd_edge."
 FORMAT_VERSION = "1"
-# Written last into every ONNX file rtd-edge writes, checked by every backend (rtd_edge/model_digest.py).
+# Written last into every ONNX file rtd-edge writes, checked by every backend (rtd_edge/model/digest.py).
 DIGEST_KEY = PREFIX + "content_sha256"
 
 # The reference's contract (docs/parity-fixture.md): cv2.imread BGR uint8, x / 128 - 1.
@@ -134,7 +134,7 @@ def metadata_props(input_size, config_json: str, source_sha256: str, precision: 
 def set_metadata_props(model, props: dict[str, str]) -> None:
     """Make ``props`` the metadata_props of the ONNX ModelProto ``model`` (the one writer of them).
     A content digest among them is dropped: it belongs to the file it was read from, and writing
-    the model seals it anew (rtd_edge/model_digest.py)."""
+    the model seals it anew (rtd_edge/model/digest.py)."""
     del model.metadata_props[:]
     for key, value in props.items():
         if key != DIGEST_KEY:
@@ -279,8 +279,8 @@ def _shape_fits(shape: Sequence[int | str | None], expected: Sequence[int]) -> b
 def read_model_file(path) -> ModelInfo:
     """The contract of the ONNX model at ``path``, checked against its graph, without opening a session
     (for those that only describe or convert a model); its content digest is checked first."""
-    from rtd_edge.model_digest import verify_model
-    from rtd_edge.onnx_protobuf import onnx_interface
+    from rtd_edge.model.digest import verify_model
+    from rtd_edge.model.protobuf import onnx_interface
 
     verify_model(path)
     try:

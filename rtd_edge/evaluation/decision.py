@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from rtd_edge.metrics import Metrics
+from rtd_edge.evaluation.metrics import Metrics
 from rtd_edge.network import Network
 
 SHIFTS = tuple(float(s) for s in np.round(np.arange(-1.0, 2.01, 0.25), 2))   # logit units; 0 is the argmax
@@ -42,7 +42,7 @@ def shift_table(model: Network, split_dir: Path, limit: int | None = None, batch
     from tqdm import tqdm
 
     from rtd_edge.data import RTDDataset
-    from rtd_edge.evaluation import bar_disabled
+    from rtd_edge.evaluation.report import bar_disabled
 
     dataset = RTDDataset(split_dir, augment=False, seed=0, size=model.cfg.input_size[0])
     if limit is not None and limit < len(dataset):

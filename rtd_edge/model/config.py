@@ -7,7 +7,7 @@ import json
 import reprlib
 from dataclasses import dataclass
 
-from rtd_edge.contract import MAX_INPUT_SIDE
+from rtd_edge.model.contract import MAX_INPUT_SIDE
 
 # Bounds on a config, which a checkpoint file supplies: beyond them the network would take more
 # memory to build or run than any robot has (the paper's model is well inside them).

@@ -19,10 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-from rtd_edge import contract
+from rtd_edge.model import contract
 from rtd_edge.errors import InputError
-from rtd_edge.model_digest import verify_model
-from rtd_edge.onnx_protobuf import (ELEMENT_TYPES, GRAPH, GRAPH_INITIALIZER, TENSOR_DATA_TYPE, TENSOR_DIMS,
+from rtd_edge.model.digest import verify_model
+from rtd_edge.model.protobuf import (ELEMENT_TYPES, GRAPH, GRAPH_INITIALIZER, TENSOR_DATA_TYPE, TENSOR_DIMS,
                                     TENSOR_NAME, TENSOR_RAW_DATA, Initializer, external_tensor, length_delimited,
                                     onnx_initializers, onnx_interface, varint)
 

@@ -4,7 +4,7 @@ A user may pass an ONNX model where a checkpoint is expected (or the other way r
 file of neither kind under either suffix. Each loader asks ``model_kind`` first, so the one
 line it prints calls the file by what it is instead of by the way its own parser failed.
 Also the bundled models by name and the files beside a model. Torch-free: reads a few bytes, and for
-ONNX walks the top level of the protobuf (rtd_edge/onnx_protobuf.py).
+ONNX walks the top level of the protobuf (rtd_edge/model/protobuf.py).
 """
 
 from __future__ import annotations
@@ -15,15 +15,15 @@ from importlib import resources
 from pathlib import Path
 
 from rtd_edge.errors import InputError
-from rtd_edge.input_files import NotARegularFile, open_regular_file, regular_file
-from rtd_edge.onnx_protobuf import is_onnx
+from rtd_edge.files.inputs import NotARegularFile, open_regular_file, regular_file
+from rtd_edge.model.protobuf import is_onnx
 
 ONNX = "an ONNX model"
 CHECKPOINT = "a PyTorch checkpoint"
 
 _PICKLE_PROTOCOL = b"\x80"          # pickle protocol 2 and up: the legacy torch.save format
 _ZIP = b"PK\x03\x04"                 # torch.save's zip format holds ARCHIVE/data.pkl
-# A bundle's weight map (rtd_edge/bundle_weights.py): JSON whose first entry names this format.
+# A bundle's weight map (rtd_edge/network/weight_map.py): JSON whose first entry names this format.
 WEIGHT_MAP_FORMAT = "rtd-edge-weight-map/1"
 _WEIGHT_MAP_HEAD = f'"format": "{WEIGHT_MAP_FORMAT}"'.encode()
 WEIGHTS_SUFFIX = ".weights.json"
@@ -110,7 +110,7 @@ def files_read_by(model: Path | None) -> list[Path]:
     model, and a bundle's every file, whichever of them is named: its pair graph, its goal-caching
     graphs (ONNX Runtime and OpenVINO read them, and the weight map rebuilds the checkpoint from their
     weights, which are the only copy) and its weight map (what --backend torch reads for the pair graph)."""
-    from rtd_edge.contract import goal_cache_paths
+    from rtd_edge.model.contract import goal_cache_paths
 
     if model is None:
         try:

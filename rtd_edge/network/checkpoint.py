@@ -26,10 +26,10 @@ from typing import Any
 
 import torch
 
-from rtd_edge.config import RTDConfig
+from rtd_edge.model.config import RTDConfig
 from rtd_edge.errors import InputError, first_line
-from rtd_edge.output_files import atomic_path
-from rtd_edge.model_files import CHECKPOINT, check_model_file, is_weight_map, model_kind
+from rtd_edge.files.outputs import atomic_path
+from rtd_edge.model.files import CHECKPOINT, check_model_file, is_weight_map, model_kind
 from rtd_edge.network import Network, build_network
 
 FORMAT = "rtd-edge-checkpoint/1"
@@ -156,7 +156,7 @@ def read_checkpoint(path: str | os.PathLike) -> Any:
     if kind != CHECKPOINT:
         raise InputError(f"{path}: is {kind}, not {CHECKPOINT}")
     if is_weight_map(path):
-        from rtd_edge.bundle_weights import read_weight_map
+        from rtd_edge.network.weight_map import read_weight_map
 
         return read_weight_map(path)
     check_archive_crcs(path)

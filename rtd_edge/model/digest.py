@@ -16,10 +16,10 @@ import io
 import os
 from pathlib import Path
 
-from rtd_edge.contract import DIGEST_KEY
+from rtd_edge.model.contract import DIGEST_KEY
 from rtd_edge.errors import InputError
-from rtd_edge.input_files import open_regular_file
-from rtd_edge.onnx_protobuf import KEY, METADATA_PROPS, VALUE, length_delimited, message_fields, protobuf_fields
+from rtd_edge.files.inputs import open_regular_file
+from rtd_edge.model.protobuf import KEY, METADATA_PROPS, VALUE, length_delimited, message_fields, protobuf_fields
 
 
 def seal(serialized: bytes) -> bytes:

@@ -23,14 +23,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from rtd_edge.config import RTDConfig
-from rtd_edge.contract import GOAL_CACHE_ROLES, goal_cache_paths
+from rtd_edge.model.config import RTDConfig
+from rtd_edge.model.contract import GOAL_CACHE_ROLES, goal_cache_paths
 from rtd_edge.errors import InputError, first_line
 from rtd_edge.network import RTDNet
 from rtd_edge.network.inference import fuse, unfuse
-from rtd_edge.model_digest import verify_model
-from rtd_edge.model_files import WEIGHT_MAP_FORMAT, pair_graph_path
-from rtd_edge.onnx_protobuf import onnx_initializers
+from rtd_edge.model.digest import verify_model
+from rtd_edge.model.files import WEIGHT_MAP_FORMAT, pair_graph_path
+from rtd_edge.model.protobuf import onnx_initializers
 
 _FLOATS = {"float16": np.float16, "float": np.float32}   # the initializer types a weight is stored in
 
@@ -84,7 +84,7 @@ def build_weight_map(model: RTDNet, meta: dict, goal: Path, detect: Path) -> dic
 
 
 def write_weight_map(weight_map: dict, path: Path) -> None:
-    from rtd_edge.output_files import write_text_atomic
+    from rtd_edge.files.outputs import write_text_atomic
 
     write_text_atomic(path, json.dumps(weight_map, indent=0) + "\n")   # one entry a line: diffs stay readable
 
@@ -157,7 +157,7 @@ def rebuild(weight_map: dict, goal: Path, detect: Path, source: str) -> dict:
     plain = unfuse(fused).state_dict()
     if state_sha256(plain) != expected:
         raise InputError(f"{source}: the weights rebuilt from its graphs differ from the checkpoint it was made from")
-    from rtd_edge.checkpoint import FORMAT
+    from rtd_edge.network.checkpoint import FORMAT
 
     # parse_checkpoint checks the payload's entries as it checks a torch file's
     return {"format": FORMAT, "config": config.to_dict(), "state_dict": plain, "meta": weight_map.get("meta", {})}

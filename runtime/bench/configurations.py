@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from rtd_edge.errors import InputError
-from rtd_edge.model_files import CHECKPOINT, ONNX, bundled_models, bundled_name, require_model
+from rtd_edge.model.files import CHECKPOINT, ONNX, bundled_models, bundled_name, require_model
 from rtd_edge.runtime import backends
 
 
@@ -130,7 +130,7 @@ def model_rows(name: str, onnx_path: Path, checkpoint: Path | None, threads: int
 
 def export_float(checkpoint: Path, scratch: Path, log=print) -> Path:
     """The float ONNX graphs of ``checkpoint`` (pair and goal-caching), exported and verified into ``scratch``."""
-    from rtd_edge.checkpoint import load_checkpoint
+    from rtd_edge.network.checkpoint import load_checkpoint
     from rtd_edge.export.onnx_export import export_onnx
 
     onnx_path = scratch / "float.onnx"
@@ -142,7 +142,7 @@ def export_float(checkpoint: Path, scratch: Path, log=print) -> Path:
 
 def bundled_weights(onnx_model: Path) -> Path | None:
     """The weight map shipped beside the bundled ONNX model (its checkpoint, rebuilt from its graphs), if any."""
-    from rtd_edge.model_files import weight_map_path
+    from rtd_edge.model.files import weight_map_path
 
     weights = weight_map_path(onnx_model)
     return weights if weights.is_file() else None

@@ -12,7 +12,7 @@ from pathlib import Path
 from rtd_edge.errors import RuntimeFailure, first_line
 from rtd_edge.runtime.detector import Detector
 from rtd_edge.runtime.images import normalized
-from rtd_edge.contract import REFERENCE
+from rtd_edge.model.contract import REFERENCE
 
 
 def native_precisions() -> tuple[str, ...]:
@@ -34,7 +34,7 @@ class CheckpointLogits:
     def __init__(self, path: Path, threads: int | None = None):
         import torch   # runtime.backends.choose said so in one line where it is not installed
 
-        from rtd_edge.checkpoint import load_model
+        from rtd_edge.network.checkpoint import load_model
 
         if threads:
             torch.set_num_threads(threads)

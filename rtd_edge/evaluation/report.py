@@ -1,7 +1,7 @@
 """``rtd-edge eval``: the paper's metrics, its pixel-difference baseline and its error analysis.
 
 Works with any detector (ONNX in the torch-free base install, or a checkpoint), on any split
-in the dataset layout. Metrics are the paper's (``rtd_edge.metrics``), in percent.
+in the dataset layout. Metrics are the paper's (``rtd_edge.evaluation.metrics``), in percent.
 
 Pixel difference: a pixel is changed where the mean over channels of |goal - current| exceeds
 a threshold in grey levels. The threshold is the one with the best mIoU on the valid split
@@ -16,7 +16,7 @@ is below 10 %; one sample can count in several rows:
 - door_drawer / moved_object: the kinds of the targets in those samples.
 No-change pairs (an empty truth mask) are left out of it: they score IoU 0 whatever is predicted.
 
-False alarms (``rtd_edge.false_alarms``), for the model and for pixel difference: on no-change pairs the
+False alarms (``rtd_edge.evaluation.false_alarms``), for the model and for pixel difference: on no-change pairs the
 share with a region of at least ``min_area`` pixels and the mean changed fraction, on changed pairs the
 regions that touch no target. ``evaluate_identical``: each sample's goal against itself and its current
 against itself, where any region is a false alarm.
@@ -32,9 +32,9 @@ import numpy as np
 
 from rtd_edge.data.layout import load_meta, load_sample, sample_names
 from rtd_edge.errors import InputError
-from rtd_edge.false_alarms import DEFAULT_MIN_AREA, FalseAlarms, IdenticalPairs
-from rtd_edge.output_files import make_output_folder, save_image, write_text_atomic
-from rtd_edge.metrics import Metrics, sample_iou
+from rtd_edge.evaluation.false_alarms import DEFAULT_MIN_AREA, FalseAlarms, IdenticalPairs
+from rtd_edge.files.outputs import make_output_folder, save_image, write_text_atomic
+from rtd_edge.evaluation.metrics import Metrics, sample_iou
 from rtd_edge.runtime.images import read_image
 
 IOU_FAILURE = 10.0                 # percent, as the paper's analysis

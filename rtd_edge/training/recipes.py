@@ -25,7 +25,7 @@ from dataclasses import dataclass
 SCHEDULES = ("linear-decay", "warmup-cosine")
 SELECTIONS = ("val_loss", "val_miou")
 HEAD_INITS = ("reference", "prior")   # how a run from scratch starts its classifier (rtd_edge.network.start_at_prior)
-DICE_SCOPES = ("batch", "sample")    # what the loss's soft Dice sums over (rtd_edge.losses): the batch, or each sample
+DICE_SCOPES = ("batch", "sample")    # what the loss's soft Dice sums over (rtd_edge.training.losses): the batch, or each sample
 # The training augmentations: "paper" jitter, shift and flip; "robot" adds identical pairs and a small
 # homography of the current photo (rtd_edge.data.torch_dataset.robot_nuisance).
 AUGMENTS = ("paper", "robot")

@@ -27,7 +27,7 @@ def write_soft_targets(detector, data: Path, out: Path, splits: tuple[str, ...],
     from tqdm import tqdm
 
     from rtd_edge.data.layout import load_sample, sample_names
-    from rtd_edge.output_files import atomic_path, make_output_folder, one_writer, write_text_atomic
+    from rtd_edge.files.outputs import atomic_path, make_output_folder, one_writer, write_text_atomic
     from rtd_edge.runtime.detector import decide
     from rtd_edge.training import dataset_identity
 
@@ -76,7 +76,7 @@ def teacher_identity(folder: Path) -> dict:
 
 
 def read_record(folder: Path) -> dict:
-    from rtd_edge.input_files import open_regular_file
+    from rtd_edge.files.inputs import open_regular_file
 
     record_path = folder / TARGETS_FILE
     try:

@@ -1,0 +1,1 @@
+"""Scoring masks: metrics, the eval report, false alarms, the decision threshold."""

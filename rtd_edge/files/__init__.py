@@ -1,0 +1,1 @@
+"""Files in and out: regular-file inputs, atomic outputs that never replace an input."""

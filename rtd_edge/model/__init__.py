@@ -1,0 +1,1 @@
+"""The model file, torch-free: its contract, digest, protobuf reading, kinds and names, shared weights."""

@@ -1,0 +1,1 @@
+"""What `rtd-edge bench` runs: the configurations it times and the table it prints."""
