@@ -44,7 +44,9 @@ from tqdm import tqdm
 from rtd_edge.network.complexity import count_macs
 from rtd_edge.training.memory import M_MMAP_MAX, M_MMAP_THRESHOLD, M_TRIM_THRESHOLD, _apply, keep_freed_memory
 from rtd_edge.network.attention import DepthwiseConv2d
-from rtd_edge.training import TrainSettings, build_model, build_optimizer, training_step, use_bf16
+from rtd_edge.training.hardware import use_bf16
+from rtd_edge.training.loop import build_model, build_optimizer, training_step
+from rtd_edge.training.settings import TrainSettings
 
 # Where glibc's own dynamic rule settles under a training step: each freed mmapped chunk raises
 # the mmap threshold to its size up to 32 MiB, and the trim threshold to twice that, so every

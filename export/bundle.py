@@ -230,9 +230,9 @@ def write_weight_map_of(checkpoint: Path, graphs: tuple[Path, Path], target: Pat
     """``target``: the weight map of ``checkpoint`` over its goal-caching ``graphs``, written only once the
     checkpoint rebuilt from it is the same, bit for bit."""
     from rtd_edge.network.weight_map import build_weight_map, rebuild, write_weight_map
-    from rtd_edge.network.checkpoint import build_model, load_checkpoint
+    from rtd_edge.network.checkpoint import network_of, load_checkpoint
 
     ckpt = load_checkpoint(checkpoint)
-    weight_map = build_weight_map(build_model(ckpt, str(checkpoint)), ckpt.meta, *graphs)
+    weight_map = build_weight_map(network_of(ckpt, str(checkpoint)), ckpt.meta, *graphs)
     rebuild(weight_map, *graphs, source=str(target))
     write_weight_map(weight_map, target)

@@ -20,7 +20,7 @@ import torch
 
 from rtd_edge.model import contract
 from rtd_edge.model.contract import DEFAULT_OPSET, MIN_OPSET
-from rtd_edge.network.checkpoint import build_model, load_checkpoint
+from rtd_edge.network.checkpoint import network_of, load_checkpoint
 from rtd_edge.files.inputs import sha256_of
 from rtd_edge.model.config import RTDConfig
 from rtd_edge.errors import InputError, RuntimeFailure, first_line
@@ -168,7 +168,7 @@ def export_onnx(checkpoint: str | Path, output: str | Path, opset: int = DEFAULT
     check_outputs(written, inputs=[checkpoint])   # fail before the slow part
     ckpt = load_checkpoint(checkpoint)
     ckpt.config = at_size(ckpt.config, size)   # before building: a bad size fails before the slow part
-    model = build_model(ckpt, str(checkpoint))
+    model = network_of(ckpt, str(checkpoint))
     check_finite_weights(model.state_dict(), str(checkpoint))
     pairs = verification_pairs(model.cfg.input_size, random_pairs)
     with torch.no_grad():   # the reference outputs, before tracing touches the model
@@ -192,3 +192,14 @@ def export_onnx(checkpoint: str | Path, output: str | Path, opset: int = DEFAULT
             report.goal_cache_diff = export_goal_cache(graph_model, traced, output, props, pairs["fixture"],
                                                        expected["fixture"])
     return report
+
+
+def export_float(checkpoint: Path, scratch: Path, log=print) -> Path:
+    """The float ONNX graphs of ``checkpoint`` (pair and goal-caching), exported and verified into ``scratch``."""
+    from rtd_edge.network.checkpoint import load_checkpoint
+
+    onnx_path = scratch / "float.onnx"
+    load_checkpoint(checkpoint)   # a file it refuses is refused in its one line, before any progress line
+    log(f"exporting the float graphs of {checkpoint} (pair and goal-caching, verified against PyTorch)")
+    export_onnx(checkpoint, onnx_path, goal_cache=True)
+    return onnx_path

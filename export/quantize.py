@@ -1,6 +1,6 @@
 """Static int8 quantisation of an exported float model, calibrated on real image pairs.
 
-1. Calibrate (MinMax) on pairs of a dataset's calibration split and quantise every weight
+1. Calibrate (MinMax) on pairs of a dataset's calibration split and quantize every weight
    MatMul and Conv to QDQ int8 (per-channel weights, uint8 activations: the U8S8 kernels that
    VNNI and AMX run). Products of two activations (attention, correlation) stay float.
 2. Measure each quantised layer's sensitivity: the signal-to-quantisation-noise ratio of its
@@ -29,7 +29,7 @@ from rtd_edge.runtime.images import preprocess
 from rtd_edge.model.contract import ModelInfo
 
 MIN_AGREEMENT = 0.99
-# Layers kept in float per round, most sensitive first (0: quantise everything that can be).
+# Layers kept in float per round, most sensitive first (0: quantize everything that can be).
 EXCLUSION_ROUNDS = (0, 4, 8, 16, 32, 64)
 
 
@@ -92,7 +92,7 @@ def quantisable_nodes(model: onnx.ModelProto) -> list[str]:
             if n.op_type in ("MatMul", "Conv") and len(n.input) > 1 and n.input[1] in weights]
 
 
-def quantise(float_path: Path, out: Path, calib: list[dict], nodes: list[str]) -> None:
+def quantize_graph(float_path: Path, out: Path, calib: list[dict], nodes: list[str]) -> None:
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
     quantize_static(str(float_path), str(out), FeedReader(calib), quant_format=QuantFormat.QDQ,
@@ -152,7 +152,7 @@ def quantize_int8(float_path: Path, output: Path, data: Path, info: ModelInfo, c
         ranked: list[str] | None = None
         for keep in EXCLUSION_ROUNDS:
             kept = ranked[:keep] if ranked else []
-            quantise(float_path, candidate, calib, [n for n in nodes if n not in kept])
+            quantize_graph(float_path, candidate, calib, [n for n in nodes if n not in kept])
             agreement, worst = compare_models(float_path, candidate, check, info)
             report.rounds.append({"kept_float": keep, "agreement": agreement, "max_prob_diff": worst})
             log(f"int8: {len(nodes) - len(kept)} of {len(nodes)} layers int8 -> mask agreement "

@@ -36,7 +36,7 @@ def __getattr__(name: str):
         try:
             import torch  # noqa: F401
         except ImportError:
-            from rtd_edge.torch_support import needs_torch
+            from rtd_edge.errors import needs_torch
 
             # Still an ImportError, so that callers who catch one keep working.
             raise ModuleNotFoundError(needs_torch(f"rtd_edge.{name}"), name="torch") from None

@@ -4,6 +4,8 @@ Commands raise these with one line that names the file and the problem; the CLI 
 that line and exits with the code, never a traceback (``--debug`` shows one).
 """
 
+import numbers
+
 
 class RTDError(Exception):
     """Base class: a failure the user should read as one line."""
@@ -39,3 +41,22 @@ def first_line(error: BaseException | str, skip: tuple[str, ...] = ()) -> str:
     if shown:
         return shown[0]
     return type(error).__name__ if isinstance(error, BaseException) else ""
+
+
+# Where a command or function needs torch: a clear error instead of an ImportError traceback.
+def needs_torch(what: str) -> str:
+    """The one line that says ``what`` needs PyTorch and how to install it."""
+    return f"{what} needs PyTorch: install the [train] or [export] extra (pip install 'rtd-edge[train]')"
+
+
+def require_torch(command: str) -> None:
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        raise InputError(needs_torch(f"'{command}'")) from None
+
+
+def is_whole_number(value, low: float = float("-inf"), high: float = float("inf")) -> bool:
+    """An integer (Python's or numpy's; a bool is none) from ``low`` to ``high``: the one check behind every
+    "N must be a whole number" refusal, whether N came from the command line, a config or a model's metadata."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool) and low <= value <= high

@@ -37,6 +37,8 @@ from typing import Callable, Iterator
 
 import numpy as np
 
+from rtd_edge.runtime.backends import registry   # its names looked up at each call: tests pretend with them
+
 FORMAT = "rtd-edge-auto/2"   # 2: provisional choices; a cache of 1 may hold a busy start's choice, so is measured again
 # Enough runs, in blocks that each start with an untimed call, that the first call of a block does not pay
 # for the previous backend's threads and caches (benchmarks/results.md: what fewer runs chose).
@@ -118,11 +120,10 @@ def cache_folder() -> Path:
 def candidates() -> list[tuple[str, str]]:
     """(backend, precision) of every installed ONNX backend, in each precision it computes natively here."""
     from rtd_edge.model.files import ONNX
-    from rtd_edge.runtime.backends import BACKENDS, installed
 
     found = []
-    for backend in BACKENDS.values():
-        if backend.reads == ONNX and installed(backend.name):
+    for backend in registry.BACKENDS.values():
+        if backend.reads == ONNX and registry.installed(backend.name):
             native = backend.native_precisions()
             found += [(backend.name, p) for p in backend.precisions if p in native]
     return found
@@ -135,7 +136,6 @@ def cache_key(path: Path, threads: int | None) -> str:
     from rtd_edge.model.contract import goal_cache_paths
     from rtd_edge.files.inputs import sha256_of
     from rtd_edge.model.files import ONNX
-    from rtd_edge.runtime.backends import BACKENDS
     from rtd_edge.runtime.cpu import cpu_features, cpu_model, physical_cores
 
     digest = hashlib.sha256()
@@ -143,7 +143,7 @@ def cache_key(path: Path, threads: int | None) -> str:
         if file.is_file():
             digest.update(sha256_of(file).encode())
     versions = {}
-    for package in (b.library for b in BACKENDS.values() if b.reads == ONNX):
+    for package in (b.library for b in registry.BACKENDS.values() if b.reads == ONNX):
         try:
             versions[package] = metadata.version(package)
         except metadata.PackageNotFoundError:
@@ -234,10 +234,9 @@ def measure(path: Path, threads: int | None, options: list[tuple[str, str]],
     """Median ms of each candidate's pair and goal-cached path on a synthetic pair at the model's size, and how
     busy the CPUs were meanwhile. ``announce`` gets the seconds the timing will take, estimated from one call
     of each (an extra warm-up) once every candidate is open."""
-    from rtd_edge.runtime.backends import BACKENDS
     from rtd_edge.runtime.timing import others_share, read_cpu_times, time_interleaved
 
-    detectors = {f"{b} {p}": BACKENDS[b].open(path, threads, p) for b, p in options}
+    detectors = {f"{b} {p}": registry.BACKENDS[b].open(path, threads, p) for b, p in options}
     first = next(iter(detectors.values()))
     height, width = first.info.input_size
     rng = np.random.default_rng(0)
@@ -262,10 +261,9 @@ def measure(path: Path, threads: int | None, options: list[tuple[str, str]],
 def fixed_rule(options: list[tuple[str, str]] | None = None) -> tuple[str, str]:
     """backends.choose's rule among ``options`` (default: every candidate): the backend of the lowest rank
     (OpenVINO where installed, else ONNX Runtime), in its fastest native precision."""
-    from rtd_edge.runtime.backends import BACKENDS
 
     def order(option: tuple[str, str]) -> tuple[int, int]:
-        backend = BACKENDS[option[0]]
+        backend = registry.BACKENDS[option[0]]
         return backend.rank, backend.native_precisions().index(option[1])
     return min(options or candidates(), key=order)
 
@@ -273,7 +271,6 @@ def fixed_rule(options: list[tuple[str, str]] | None = None) -> tuple[str, str]:
 def auto_choice(path: Path, threads: int | None, remeasure: bool = False) -> AutoChoice:
     """What ``--backend auto`` runs the ONNX model ``path`` on (see the module's docstring); ``remeasure``: measured
     now whatever the cache holds (``rtd-edge bench --auto``)."""
-    from rtd_edge.runtime.backends import BACKENDS
 
     installed = candidates()
     if not installed:
@@ -282,7 +279,7 @@ def auto_choice(path: Path, threads: int | None, remeasure: bool = False) -> Aut
         raise InputError(f"{path}: no ONNX backend is installed (pip install rtd-edge)")
     # Not those that cannot run this graph (OpenVINO's bfloat16 an int8 graph alone); none left: the first
     # is chosen and says why when it opens.
-    options = [option for option in installed if BACKENDS[option[0]].cannot_run(path, option[1]) is None] or installed
+    options = [option for option in installed if registry.BACKENDS[option[0]].cannot_run(path, option[1]) is None] or installed
     if os.environ.get("RTD_EDGE_AUTO") == "rule" or len(installed) == 1:
         return AutoChoice(*fixed_rule(options), how="rule" if len(installed) > 1 else "only")
     file = cache_folder() / f"{cache_key(path, threads)}.json"

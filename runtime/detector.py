@@ -15,7 +15,7 @@ import numpy as np
 
 import rtd_edge.runtime.align as registration
 from rtd_edge.model import contract
-from rtd_edge.errors import InputError, RuntimeFailure
+from rtd_edge.errors import InputError, RuntimeFailure, is_whole_number
 from rtd_edge.model.digest import verify_model
 from rtd_edge.runtime.images import ImageSource, load_image, pixels, resize_nearest
 from rtd_edge.model.contract import ModelInfo
@@ -287,11 +287,6 @@ def decide(
     return probability, mask
 
 
-def _is_integer(value) -> bool:
-    """An int or a numpy integer; not a bool."""
-    return isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_))
-
-
 def check_threshold(threshold: float | None) -> None:
     is_number = isinstance(threshold, numbers.Real) and not isinstance(threshold, (bool, np.bool_))
     if threshold is not None and not (is_number and 0.0 <= threshold <= 1.0):
@@ -307,7 +302,7 @@ def available_cpus() -> int:
 
 
 def check_min_area(min_area: int) -> None:
-    if not _is_integer(min_area) or min_area < 0:
+    if not is_whole_number(min_area, 0):
         raise InputError(f"min_area must be a whole number of pixels, 0 or more, got {min_area!r}")
 
 
@@ -320,6 +315,6 @@ def check_threads(threads: int | None) -> None:
     if threads is None:
         return
     limit = available_cpus()
-    if not _is_integer(threads) or not 1 <= threads <= limit:
+    if not is_whole_number(threads, 1, limit):
         raise InputError(f"threads must be a positive integer up to {limit} (the CPUs this process may use), "
                          f"got {threads!r}")

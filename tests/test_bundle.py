@@ -11,6 +11,7 @@ import rtd_edge.cli
 from rtd_edge.model import contract
 from rtd_edge.model import files as model_files
 from rtd_edge.runtime import backends, open_detector
+from rtd_edge.runtime.backends import registry
 from rtd_edge.network.checkpoint import save_checkpoint
 from rtd_edge.errors import InputError
 from rtd_edge.network import RTDNet
@@ -133,8 +134,8 @@ def test_bundle_refuses_int8_and_goal_cache_flags_and_needs_calibration(bundle, 
 
 def pretend(monkeypatch, openvino_installed: bool, native_bfloat16: bool = False) -> None:
     """This machine as one with or without OpenVINO, with or without native bfloat16."""
-    real = backends.installed
-    monkeypatch.setattr(backends, "installed", lambda name: openvino_installed if name == "openvino" else real(name))
+    real = registry.installed
+    monkeypatch.setattr(registry, "installed", lambda name: openvino_installed if name == "openvino" else real(name))
     native = ("bfloat16", "float32") if native_bfloat16 else ("float32",)
     monkeypatch.setattr(backends.BACKENDS["openvino"].__class__, "native_precisions",
                         lambda self: native if self.name == "openvino" else ("float32",))

@@ -19,14 +19,14 @@ from hypothesis import strategies as st
 
 import rtd_edge.cli
 from rtd_edge.model import contract
-from rtd_edge.network.checkpoint import FORMAT, build_model, parse_checkpoint, read_checkpoint
+from rtd_edge.network.checkpoint import FORMAT, network_of, parse_checkpoint, read_checkpoint
 from rtd_edge.model.config import RTDConfig
 from rtd_edge.data.layout import load_meta, sample_names
 from rtd_edge.errors import InputError
 from rtd_edge.runtime import load_image, open_detector
 from rtd_edge.runtime.detector import available_cpus, check_threads
 from rtd_edge.model.contract import read_model_info
-from rtd_edge.training import dataset_identity
+from rtd_edge.training.reporting import dataset_identity
 
 
 def run(capsys, *args):
@@ -335,7 +335,7 @@ def test_fuzzed_checkpoint_config_builds_a_network_or_is_an_input_error(fields):
         return
     assert all(1 <= n <= contract.MAX_INPUT_SIDE for n in loaded.config.input_size)
     with torch.device("meta"), pytest.raises(InputError) as err:  # meta: shapes only, nothing allocated
-        build_model(loaded, "fuzz.pt")  # builds, then misses the weights (or names an unknown block kind)
+        network_of(loaded, "fuzz.pt")  # builds, then misses the weights (or names an unknown block kind)
     assert "missing key" in str(err.value) or "bad network config" in str(err.value)
 
 

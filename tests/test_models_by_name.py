@@ -28,7 +28,7 @@ def bundled_package(tmp_path, monkeypatch):
     """A package folder holding tiny 'paper' and 'small' models (with goal caches) in the bundled layout."""
     package = tmp_path / "package"
     (package / "bundled").mkdir(parents=True)
-    for stem in ("default", "small"):
+    for stem in ("paper", "small"):
         path = build_model(package / "bundled" / f"{stem}.onnx")
         build_goal_cache(path)
     monkeypatch.setattr(model_files.resources, "files", lambda name: package if name == "rtd_edge" else None)
@@ -43,7 +43,7 @@ def run(capsys, *args):
 
 def test_a_name_opens_the_bundled_model_and_a_path_opens_a_file(bundled_package, tmp_path, monkeypatch):
     assert backends.open_detector("small", 1).name == str(bundled_package / "small.onnx")
-    assert backends.open_detector("paper", 1).name == str(bundled_package / "default.onnx")
+    assert backends.open_detector("paper", 1).name == str(bundled_package / "paper.onnx")
     assert backends.open_detector(None, 1).name == str(model_files.default_model_path())
     # A file called like a bundled model is reached by its path.
     monkeypatch.chdir(tmp_path)

@@ -437,14 +437,14 @@ def test_a_failed_write_leaves_the_existing_file_untouched(detector, scene, tmp_
 
 # --- torch-free ----------------------------------------------------------------------------------
 
-# The torch backend is a module name in the registry, imported on use; OpenVINO is its backend's alone.
-ALLOWED_IMPORTS = {"cv2", "numpy", "onnxruntime", "rtd_edge.errors", "rtd_edge.model.contract", "rtd_edge.files.outputs",
-                   "rtd_edge.files.inputs", "rtd_edge.model.files", "rtd_edge.model.digest", "rtd_edge.runtime",
-                   "rtd_edge.model.protobuf", "rtd_edge.model.shared_weights",
-                   "__future__"}
+# OpenVINO is its backend's alone; torch the torch backend's, which opens checkpoints with rtd_edge.network and is
+# imported only when one is opened (the registry names its module).
+ALLOWED_IMPORTS = {"cv2", "numpy", "onnxruntime", "__future__", "rtd_edge.errors", "rtd_edge.files", "rtd_edge.model",
+                   "rtd_edge.runtime"}
 # The ROS node is the [ros] extra: rclpy, its message packages, and rcl_interfaces (its parameter types,
 # installed with rclpy and declared in the extra since the node imports it).
 EXTRA_IMPORTS = {"backends/openvino.py": {"openvino"},
+                 "backends/torch.py": {"torch", "rtd_edge.network"},
                  "ros_node.py": {"rclpy", "rcl_interfaces", "sensor_msgs", "std_msgs", "std_srvs", "diagnostic_msgs"}}
 STDLIB = set(sys.stdlib_module_names)
 
@@ -457,7 +457,7 @@ def test_runtime_imports_only_what_the_base_install_has():
         for node in ast.walk(ast.parse(source.read_text())):
             if isinstance(node, ast.Import):
                 names = [alias.name for alias in node.names]
-            elif isinstance(node, ast.ImportFrom):  # "from rtd_edge import contract" is rtd_edge.model.contract
+            elif isinstance(node, ast.ImportFrom):  # "from rtd_edge.model import contract": rtd_edge.model.contract
                 names = [f"{node.module}.{alias.name}" for alias in node.names]
             else:
                 continue

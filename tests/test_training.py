@@ -206,7 +206,8 @@ def test_init_adds_a_detail_path_to_a_network_without_one(tmp_path, monkeypatch)
     import rtd_edge.training.loop
     from rtd_edge.network import RTDNet
     from rtd_edge.network.checkpoint import save_checkpoint
-    from rtd_edge.training import TrainSettings, build_model
+    from rtd_edge.training.loop import build_model
+    from rtd_edge.training.settings import TrainSettings
     from helpers import tiny
 
     class TinyConfigs:

@@ -22,7 +22,7 @@ def test_base_install_from_the_wheel_runs_the_bundled_model(tmp_path):
     # float graphs) and their weight maps (each checkpoint rebuilt from its graphs, for a torch user),
     # no torch weights, each weight once (the pair graphs make theirs from the goal-caching graphs'):
     # the wheel within 60 MB
-    assert sorted(models) == ["default.detect.onnx", "default.goal.onnx", "default.onnx", "default.weights.json",
+    assert sorted(models) == ["paper.detect.onnx", "paper.goal.onnx", "paper.onnx", "paper.weights.json",
                               "small.detect.onnx", "small.goal.onnx", "small.onnx", "small.weights.json"]
     assert wheel.stat().st_size <= 60_000_000, wheel.stat().st_size
     env_dir = tmp_path / "robot"

@@ -85,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
     if args.auto:
         return remeasure_auto(args.model, args.threads)
     eager = args.eager or args.require_faster_than_eager or args.checkpoint is not None
-    with configurations(args.model, args.checkpoint, args.threads, eager, log=log) as configs:
+    with configurations(args.model, args.checkpoint, args.threads, eager, log=log, export=_export_float) as configs:
         calls = []
         for config in configs:
             detector = config.detector
@@ -153,3 +153,10 @@ def remeasure_auto(model: Path | None, threads: int | None) -> int:
     for name, path in (bundled_models() if model is None else {bundled_name(model) or model.name: model}).items():
         print(f"{name}: {auto_choice(path, threads, remeasure=True).reason()}")
     return 0
+
+
+def _export_float(checkpoint, folder, log):
+    """A checkpoint's float graphs for its rows (torch's side of the bench, imported only for a checkpoint)."""
+    from rtd_edge.export.onnx_export import export_float
+
+    return export_float(checkpoint, folder, log)

@@ -56,7 +56,7 @@ def default_output(checkpoint: Path, with_goal_cache: bool) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rtd_edge.torch_support import require_torch
+    from rtd_edge.errors import require_torch
 
     require_torch("export")
     from rtd_edge.cli import progress

@@ -76,14 +76,14 @@ def describe_bundled(json_flag: str | None) -> int:
 
 
 def describe_checkpoint(path: Path) -> tuple[dict, list[str]]:
-    from rtd_edge.torch_support import require_torch
+    from rtd_edge.errors import require_torch
 
     require_torch("info")
-    from rtd_edge.network.checkpoint import build_model, load_checkpoint
+    from rtd_edge.network.checkpoint import network_of, load_checkpoint
     from rtd_edge.network.complexity import count_macs, count_parameters
 
     ckpt = load_checkpoint(path)
-    model = build_model(ckpt, str(path))
+    model = network_of(ckpt, str(path))
     macs = count_macs(model, model.cfg.input_size)
     report = {
         "checkpoint": str(path),

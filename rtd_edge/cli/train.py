@@ -88,12 +88,13 @@ POSITIVE = ("epochs", "batch_size", "val_batch_size", "patience", "max_train_sam
 
 
 def run(args: argparse.Namespace) -> int:
-    from rtd_edge.torch_support import require_torch
+    from rtd_edge.errors import require_torch
 
     require_torch("train")
     from rtd_edge.errors import InputError
     from rtd_edge.training.memory import keep_freed_memory
-    from rtd_edge.training import TrainSettings, train
+    from rtd_edge.training.loop import train
+    from rtd_edge.training.settings import TrainSettings
 
     for name in POSITIVE:
         value = getattr(args, name)

@@ -7,6 +7,7 @@ import json
 import reprlib
 from dataclasses import dataclass
 
+from rtd_edge.errors import is_whole_number
 from rtd_edge.model.contract import MAX_INPUT_SIDE
 
 # Bounds on a config, which a checkpoint file supplies: beyond them the network would take more
@@ -210,7 +211,7 @@ def _short(value) -> str:
 
 
 def _int(name: str, value, low: int, high: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+    if not is_whole_number(value, low, high):
         raise ValueError(f"config {name} must be an integer from {low} to {high}, got {_short(value)}")
     return value
 

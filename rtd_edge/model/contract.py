@@ -29,7 +29,7 @@ import json
 from dataclasses import dataclass
 from typing import Mapping, Sequence
 
-from rtd_edge.errors import InputError
+from rtd_edge.errors import InputError, is_whole_number
 
 PREFIX = "rtd_edge."
 FORMAT_VERSION = "1"
@@ -212,7 +212,7 @@ def read_model_info(
     if not (isinstance(inputs, list) and len(inputs) == 2 and all(isinstance(n, str) for n in inputs)):
         raise fail(f"metadata {PREFIX}inputs must list two input names, got {value('inputs')[:80]!r}")
     size = json_value("input_size")
-    if not (isinstance(size, list) and len(size) == 2 and all(_is_int(n, 1, MAX_INPUT_SIDE) for n in size)):
+    if not (isinstance(size, list) and len(size) == 2 and all(is_whole_number(n, 1, MAX_INPUT_SIDE) for n in size)):
         raise fail(f"metadata {PREFIX}input_size must be [height, width] of 1 to {MAX_INPUT_SIDE} "
                    f"pixels, got {value('input_size')[:80]!r}")
     norm = json_value("normalization")
@@ -237,10 +237,6 @@ def read_model_info(
     )
     _check_graph(info, graph_inputs, graph_outputs, fail)
     return info
-
-
-def _is_int(n, low: int, high: int) -> bool:
-    return isinstance(n, int) and not isinstance(n, bool) and low <= n <= high
 
 
 def _is_number(x) -> bool:
@@ -274,17 +270,3 @@ def _check_graph(info: ModelInfo, graph_inputs, graph_outputs, fail) -> None:
 def _shape_fits(shape: Sequence[int | str | None], expected: Sequence[int]) -> bool:
     """Symbolic dimensions (strings or None) fit any size; fixed ones must be equal."""
     return len(shape) == len(expected) and all(not isinstance(d, int) or d == e for d, e in zip(shape, expected))
-
-
-def read_model_file(path) -> ModelInfo:
-    """The contract of the ONNX model at ``path``, checked against its graph, without opening a session
-    (for those that only describe or convert a model); its content digest is checked first."""
-    from rtd_edge.model.digest import verify_model
-    from rtd_edge.model.protobuf import onnx_interface
-
-    verify_model(path)
-    try:
-        metadata, inputs, outputs = onnx_interface(path)
-    except ValueError:
-        raise InputError(f"{path}: not an ONNX model (its bytes do not parse as one)") from None
-    return read_model_info(str(path), metadata, inputs, outputs)

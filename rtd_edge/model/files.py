@@ -16,7 +16,9 @@ from pathlib import Path
 
 from rtd_edge.errors import InputError
 from rtd_edge.files.inputs import NotARegularFile, open_regular_file, regular_file
-from rtd_edge.model.protobuf import is_onnx
+from rtd_edge.model.contract import ModelInfo, goal_cache_paths, read_model_info
+from rtd_edge.model.digest import verify_model
+from rtd_edge.model.protobuf import is_onnx, onnx_interface
 
 ONNX = "an ONNX model"
 CHECKPOINT = "a PyTorch checkpoint"
@@ -32,7 +34,7 @@ WEIGHTS_SUFFIX = ".weights.json"
 # goal-caching graphs; STEM.weights.json, the map that rebuilds its checkpoint from them). Every
 # --model and open_detector takes these names; DEFAULT_MODEL_NAME is what runs without one
 # (README: "Models").
-BUNDLED_MODELS = {"small": "bundled/small", "paper": "bundled/default"}
+BUNDLED_MODELS = {"small": "bundled/small", "paper": "bundled/paper"}
 DEFAULT_MODEL_NAME = "small"
 
 
@@ -110,7 +112,6 @@ def files_read_by(model: Path | None) -> list[Path]:
     model, and a bundle's every file, whichever of them is named: its pair graph, its goal-caching
     graphs (ONNX Runtime and OpenVINO read them, and the weight map rebuilds the checkpoint from their
     weights, which are the only copy) and its weight map (what --backend torch reads for the pair graph)."""
-    from rtd_edge.model.contract import goal_cache_paths
 
     if model is None:
         try:
@@ -189,3 +190,14 @@ def _is_torch_zip(path: str | os.PathLike) -> bool:
             return any(name.endswith("/data.pkl") or name == "data.pkl" for name in archive.namelist())
     except (zipfile.BadZipFile, OSError):
         return False
+
+
+def read_model_file(path) -> ModelInfo:
+    """The contract of the ONNX model at ``path``, checked against its graph, without opening a session
+    (for those that only describe or convert a model); its content digest is checked first."""
+    verify_model(path)
+    try:
+        metadata, inputs, outputs = onnx_interface(path)
+    except ValueError:
+        raise InputError(f"{path}: not an ONNX model (its bytes do not parse as one)") from None
+    return read_model_info(str(path), metadata, inputs, outputs)

@@ -158,7 +158,7 @@ def read_checkpoint(path: str | os.PathLike) -> Any:
     if is_weight_map(path):
         from rtd_edge.network.weight_map import read_weight_map
 
-        return read_weight_map(path)
+        return {"format": FORMAT, **read_weight_map(path)}
     check_archive_crcs(path)
     try:
         with warnings.catch_warnings():   # torch's warning about a pickle protocol: the line below says it
@@ -249,7 +249,7 @@ def parse_checkpoint(obj: Any, source: str) -> LoadedCheckpoint:
     raise InputError(f"{source}: neither an rtd-edge checkpoint nor an authors' state_dict")
 
 
-def build_model(ckpt: LoadedCheckpoint, source: str) -> Network:
+def network_of(ckpt: LoadedCheckpoint, source: str) -> Network:
     try:
         model = build_network(ckpt.config)
     except (ArithmeticError, TypeError, ValueError) as err:   # the config came from the file
@@ -278,7 +278,7 @@ def load_checkpoint(path: str | os.PathLike) -> LoadedCheckpoint:
 
 def load_model(path: str | os.PathLike) -> Network:
     """The network in eval mode from an authors' state_dict or an rtd-edge checkpoint."""
-    return build_model(load_checkpoint(path), str(path))
+    return network_of(load_checkpoint(path), str(path))
 
 
 def save_checkpoint(path: str | os.PathLike, model: Network, meta: dict | None = None,

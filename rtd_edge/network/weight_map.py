@@ -157,7 +157,5 @@ def rebuild(weight_map: dict, goal: Path, detect: Path, source: str) -> dict:
     plain = unfuse(fused).state_dict()
     if state_sha256(plain) != expected:
         raise InputError(f"{source}: the weights rebuilt from its graphs differ from the checkpoint it was made from")
-    from rtd_edge.network.checkpoint import FORMAT
-
-    # parse_checkpoint checks the payload's entries as it checks a torch file's
-    return {"format": FORMAT, "config": config.to_dict(), "state_dict": plain, "meta": weight_map.get("meta", {})}
+    # read_checkpoint marks it as our format; parse_checkpoint checks its entries as it checks a torch file's
+    return {"config": config.to_dict(), "state_dict": plain, "meta": weight_map.get("meta", {})}

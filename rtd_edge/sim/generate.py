@@ -18,7 +18,7 @@ from rtd_edge.errors import InputError, first_line
 from rtd_edge.files.outputs import (
     check_output_folder, make_output_folder, one_writer, save_image, temp_file_pattern, write_text_atomic,
 )
-from rtd_edge.sim import GENERATOR_VERSION, PROFILES
+from rtd_edge.sim.version import GENERATOR_VERSION, PROFILES
 from rtd_edge.sim.seeding import SPLITS
 from rtd_edge.sim.stats import split_statistics
 from rtd_edge.sim.writer import IMAGE_FOLDERS, is_finished, make_folders, meta_path

@@ -8,7 +8,7 @@ from functools import lru_cache
 import numpy as np
 
 from rtd_edge.errors import RuntimeFailure
-from rtd_edge.sim import GENERATOR_VERSION
+from rtd_edge.sim.version import GENERATOR_VERSION
 from rtd_edge.sim.bodies import Builder
 from rtd_edge.sim.placement import populate
 from rtd_edge.sim.rearrange import MIN_VISIBLE_PX, rearrange

@@ -19,17 +19,3 @@ Modules: settings.py (TrainSettings: one run), hardware.py (processes, device, b
 batches.py (datasets, the resumable sampler, loaders), run_state.py (state.pt), reporting.py
 (log.jsonl, curves.png, file identities) and loop.py (the network, one step, train()).
 """
-
-from rtd_edge.training.batches import ResumableSampler, split_dataset
-from rtd_edge.training.hardware import Distributed, autocast, cpu_has_bf16, device_for, use_bf16
-from rtd_edge.training.loop import build_model, build_optimizer, evaluate, train, training_step
-from rtd_edge.training.reporting import dataset_identity, file_identity, plot_curves
-from rtd_edge.training.run_state import STATE_ENTRIES, STATE_FORMAT, save_state
-from rtd_edge.training.settings import LATER_IDENTITY, RUN_IDENTITY, TrainSettings
-
-__all__ = [
-    "TrainSettings", "RUN_IDENTITY", "LATER_IDENTITY", "Distributed", "device_for", "autocast", "use_bf16",
-    "cpu_has_bf16", "split_dataset", "ResumableSampler", "STATE_FORMAT", "STATE_ENTRIES", "save_state",
-    "dataset_identity", "file_identity", "plot_curves", "build_model", "build_optimizer", "training_step",
-    "evaluate", "train",
-]

@@ -12,7 +12,7 @@ import torch
 from torch.utils.data import ConcatDataset, DataLoader, Sampler, Subset
 from torch.utils.data.distributed import DistributedSampler
 
-from rtd_edge.data import RTDDataset
+from rtd_edge.data.torch_dataset import RTDDataset
 from rtd_edge.training.teacher import open_soft_targets
 from rtd_edge.errors import InputError
 from rtd_edge.training.hardware import Distributed

@@ -91,7 +91,7 @@ def training_step(net, optimizer, x: torch.Tensor, y: torch.Tensor, device: torc
     return loss.detach()
 
 
-def evaluate(model, loader, device, bf16: bool, dice: str = "batch") -> dict:
+def validate(model, loader, device, bf16: bool, dice: str = "batch") -> dict:
     """Validation loss (the run's loss: ``dice`` its Dice term's scope), mIoU and F1 over ``loader``."""
     model.eval()
     metrics, loss_sum, n = Metrics(), 0.0, 0
@@ -304,7 +304,7 @@ def _end_epoch(run: Run, epoch: int, progress: dict) -> bool:
     if not run.d.main:
         return False
     row = {"epoch": epoch + 1, "train_loss": train_loss,
-           **evaluate(run.model, run.batches.val_loader, run.device, run.bf16, run.s.dice),
+           **validate(run.model, run.batches.val_loader, run.device, run.bf16, run.s.dice),
            "lr": run.optimizer.param_groups[0]["lr"], "samples_seen": progress["samples_seen"],
            "size": s.size, "wall_s": round(progress["wall_s"], 1), "cpu_s": round(progress["cpu_s"], 1)}
     progress["history"].append(row)

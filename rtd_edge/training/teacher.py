@@ -29,7 +29,7 @@ def write_soft_targets(detector, data: Path, out: Path, splits: tuple[str, ...],
     from rtd_edge.data.layout import load_sample, sample_names
     from rtd_edge.files.outputs import atomic_path, make_output_folder, one_writer, write_text_atomic
     from rtd_edge.runtime.detector import decide
-    from rtd_edge.training import dataset_identity
+    from rtd_edge.training.reporting import dataset_identity
 
     make_output_folder(out)
     with one_writer(out, "soft-targets folder"):

@@ -8,73 +8,21 @@ of its precisions:
     cannot_run(path, precision) -> str | None               # why not, read from the file (auto skips those)
 
 ``open_detector`` (the Python API), the CLI's ``--backend``/``--precision`` and ``rtd-edge bench``
-all read ``BACKENDS``; options are checked here, once, before a backend opens anything. Adding a
-backend is one module and one line below.
+all read ``BACKENDS`` (registry.py); options are checked here, once, before a backend opens anything.
+Adding a backend is one module and one line in registry.py.
 """
 
 from __future__ import annotations
 
-import importlib
-import os
-from dataclasses import dataclass, field
 from pathlib import Path
 
 from rtd_edge.errors import InputError
 from rtd_edge.model.files import CHECKPOINT, ONNX, default_model_path, model_path, require_model, weight_map_path
+from rtd_edge.runtime.backends import registry
+from rtd_edge.runtime.backends.registry import BACKENDS, CHOICES, PRECISION_CHOICES, Backend, installed
 
-
-@dataclass(frozen=True)
-class Backend:
-    name: str                     # what --backend calls it
-    module: str                   # the module with open_model and native_precisions, imported on first use
-    library: str                  # the package it needs
-    missing: str                  # the line to say where that package is not installed ({model}: the model)
-    reads: str                    # the kind of model file it opens (model_files.ONNX or CHECKPOINT)
-    precisions: tuple[str, ...]   # what --precision may ask of it, in the contract's words (float32, bfloat16)
-    rank: int                     # the fixed auto rule's preference among installed backends of one kind: lowest
-    # Set before its package is first imported (OpenVINO's import sends a telemetry event unless opted out).
-    environment: dict[str, str] = field(default_factory=dict)
-
-    def import_library(self):
-        """The backend's package, imported with its environment set first (nothing leaves the machine)."""
-        os.environ.update(self.environment)
-        return importlib.import_module(self.library)
-
-    def native_precisions(self) -> tuple[str, ...]:
-        return importlib.import_module(self.module).native_precisions()
-
-    def cannot_run(self, path: Path, precision: str) -> str | None:
-        """Why this backend cannot run the model ``path`` in ``precision`` (None: it can, as far as the file says)."""
-        check = getattr(importlib.import_module(self.module), "cannot_run", None)
-        return check(path, precision) if check else None
-
-    def open(self, path: Path, threads: int | None, precision: str):
-        return importlib.import_module(self.module).open_model(path, threads, precision)
-
-
-BACKENDS = {backend.name: backend for backend in (
-    # ONNX Runtime runs a graph in the precision it was exported in (float32, or int8 after quantization).
-    Backend("onnxruntime", "rtd_edge.runtime.backends.onnxruntime", "onnxruntime",
-            "--backend onnxruntime needs onnxruntime (pip install rtd-edge)", ONNX, ("float32",), rank=2),
-    Backend("openvino", "rtd_edge.runtime.backends.openvino", "openvino",
-            "--backend openvino needs the [openvino] extra (pip install 'rtd-edge[openvino]')", ONNX,
-            ("float32", "bfloat16"), rank=1, environment={"OPENVINO_TELEMETRY_OPTOUT": "1"}),
-    # Torch code lives in rtd_edge/, outside the torch-free runtime.
-    Backend("torch", "rtd_edge.runtime.backends.torch", "torch",
-            "{model}: a PyTorch checkpoint needs the [train] extra (pip install 'rtd-edge[train]'); or export it "
-            "to ONNX first (rtd-edge export) and pass the .onnx file", CHECKPOINT, ("float32",), rank=1),
-)}
-CHOICES = ("auto", *BACKENDS)                      # --backend
-PRECISION_CHOICES = ("auto", *dict.fromkeys(p for b in BACKENDS.values() for p in b.precisions))   # --precision
-
-
-def installed(name: str) -> bool:
-    """Whether the backend's package imports (imported, not looked up: a broken install is not one)."""
-    try:
-        BACKENDS[name].import_library()
-    except ImportError:
-        return False
-    return True
+__all__ = ["BACKENDS", "CHOICES", "PRECISION_CHOICES", "Backend", "add_arguments", "add_threads_argument", "choose",
+           "installed", "open_detector"]
 
 
 def choose(backend: str = "auto", precision: str = "auto", kind: str = ONNX,
@@ -94,12 +42,13 @@ def choose(backend: str = "auto", precision: str = "auto", kind: str = ONNX,
         raise InputError(f"--precision {precision!r}: choose from {', '.join(PRECISION_CHOICES)}")
     if backend == "auto":
         readers = sorted((b for b in BACKENDS.values() if b.reads == kind), key=lambda b: b.rank)
-        backend = next((b.name for b in readers if installed(b.name)), readers[0].name)   # none: say what to install
+        # none installed: the first, which then says what to install
+        backend = next((b.name for b in readers if registry.installed(b.name)), readers[0].name)
     chosen = BACKENDS[backend]
     if chosen.reads != kind:
         hint = "; export the checkpoint first (rtd-edge export)" if kind == CHECKPOINT else ""
         raise InputError(f"{model}: --backend {backend} cannot run {kind} ({chosen.reads} only){hint}")
-    if not installed(backend):
+    if not registry.installed(backend):
         raise InputError(chosen.missing.format(model=model))
     if precision == "auto":
         precision = chosen.native_precisions()[0]

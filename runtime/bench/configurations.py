@@ -10,6 +10,7 @@ import contextlib
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 from rtd_edge.errors import InputError
 from rtd_edge.model.files import CHECKPOINT, ONNX, bundled_models, bundled_name, require_model
@@ -88,11 +89,14 @@ def torch_configuration(checkpoint: Path, threads: int | None, prefix: str = "")
 
 
 @contextlib.contextmanager
-def configurations(model: Path | None, checkpoint: Path | None, threads: int | None, eager: bool = False, log=print):
+def configurations(model: Path | None, checkpoint: Path | None, threads: int | None, eager: bool = False, log=print,
+                   export: Callable[[Path, Path, Callable], Path] | None = None):
     """The configurations for ``--model`` / ``--checkpoint`` (temporary exports live as long as the block), each
     row named by its model (a bundled one by its name, whether it is the only one or one of all), backend and
     precision; ``eager``: with the PyTorch eager row of each model (its checkpoint: ``checkpoint``, a bundled
-    model's weight map, or the checkpoint ``model`` is).
+    model's weight map, or the checkpoint ``model`` is). ``export(checkpoint, folder, log)`` makes a checkpoint's
+    float ONNX graphs (rtd_edge.export.onnx_export.export_float, which needs torch: handed in, so that this
+    torch-free module imports none of it).
 
     ``log`` gets a line before each long step (an export on the fly takes about a minute) and one per
     configuration opened.
@@ -104,10 +108,9 @@ def configurations(model: Path | None, checkpoint: Path | None, threads: int | N
                    for config in model_rows(name, path, checkpoint or bundled_weights(path), threads, eager, log)]
             return
         if require_model(model) == CHECKPOINT:
-            if not backends.installed("torch"):
+            if export is None or not backends.installed("torch"):
                 raise InputError(f"{model}: benchmarking a checkpoint needs the [export] extra (torch, onnx)")
-            yield model_rows(model.name, export_float(model, Path(scratch), log), checkpoint or model, threads, eager,
-                             log)
+            yield model_rows(model.name, export(model, Path(scratch), log), checkpoint or model, threads, eager, log)
             return
         yield model_rows(model.name, model, checkpoint, threads, eager, log)
 
@@ -126,18 +129,6 @@ def model_rows(name: str, onnx_path: Path, checkpoint: Path | None, threads: int
         configs.append(torch_configuration(checkpoint, threads, f"{name} "))
         log(f"opened {name} pytorch eager")
     return named(name, configs)
-
-
-def export_float(checkpoint: Path, scratch: Path, log=print) -> Path:
-    """The float ONNX graphs of ``checkpoint`` (pair and goal-caching), exported and verified into ``scratch``."""
-    from rtd_edge.network.checkpoint import load_checkpoint
-    from rtd_edge.export.onnx_export import export_onnx
-
-    onnx_path = scratch / "float.onnx"
-    load_checkpoint(checkpoint)   # a file it refuses is refused in its one line, before any progress line
-    log(f"exporting the float graphs of {checkpoint} (pair and goal-caching, verified against PyTorch)")
-    export_onnx(checkpoint, onnx_path, goal_cache=True)
-    return onnx_path
 
 
 def bundled_weights(onnx_model: Path) -> Path | None:

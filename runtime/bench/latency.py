@@ -8,6 +8,7 @@ run, by their ratios.
 from __future__ import annotations
 
 import os
+from importlib import metadata
 import platform
 import textwrap
 from dataclasses import asdict, dataclass
@@ -46,11 +47,9 @@ def machine() -> dict:
             "logical_cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
             "platform": platform.platform(),
             "python": platform.python_version(), "onnxruntime": onnxruntime.__version__}
-    try:
-        import torch
-
-        info["torch"] = torch.__version__
-    except ImportError:
+    try:   # its version as installed: importing torch for it would cost seconds and a torch-free process
+        info["torch"] = metadata.version("torch")
+    except metadata.PackageNotFoundError:
         pass
     return info
 
