@@ -18,31 +18,15 @@ name=${1:?bundled model name (paper or small)}
 best=${2:?training checkpoint (best.pt)}
 data=${3:?dataset folder}
 case "$name" in
-    paper) stem=default; pair=(--calib "$data") ;;
+    paper) stem=paper; pair=(--calib "$data") ;;
     small) stem=small; pair=(--bundle-pair float) ;;
     *) echo "ship_model.sh: unknown model $name (paper or small)" >&2; exit 2 ;;
 esac
 out=runs/ship-$name
 rm -rf "$out/bundle"
 mkdir -p "$out/bundle"
-.venv/bin/python - "$best" "$out/$name.pt" "$data/valid" "$out/decision.json" "${MAX_SHIFT:-}" <<'PY'
-import json, sys
-from pathlib import Path
-from rtd_edge.network.checkpoint import build_model, load_checkpoint, save_checkpoint
-from rtd_edge.evaluation.decision import choose_shift, shift_changed_logit, shift_table
-ckpt = load_checkpoint(sys.argv[1])
-model = build_model(ckpt, sys.argv[1])
-table = shift_table(model, Path(sys.argv[3]))
-most = float(sys.argv[5]) if sys.argv[5] else None
-shift = choose_shift(table, most)
-for s, row in table.items():
-    print(f"decision shift {s:+.2f}: valid mIoU {row['miou']:.2f}  F1 {row['f1']:.2f}" + ("  <- chosen" if s == shift else ""))
-decision = {"shift": shift, "chosen_on": "valid", "at_most": most, "samples": table[shift]["samples"],
-            "table": [{"shift": s, **row} for s, row in table.items()]}
-Path(sys.argv[4]).write_text(json.dumps(decision, indent=1) + "\n")
-meta = {**ckpt.meta, "decision_shift": {k: decision[k] for k in ("shift", "chosen_on", "at_most", "samples")}}
-save_checkpoint(sys.argv[2], shift_changed_logit(model, shift), meta=meta, half=True)
-PY
+.venv/bin/python -m rtd_edge.evaluation.decision "$best" "$out/$name.pt" "$data/valid" "$out/decision.json" \
+    ${MAX_SHIFT:+--at-most "$MAX_SHIFT"}
 .venv/bin/rtd-edge export "$out/$name.pt" -o "$out/bundle/$stem.onnx" --bundle "${pair[@]}"
 cp "$out"/bundle/"$stem".{onnx,goal.onnx,detect.onnx,weights.json} rtd_edge/bundled/
 du -b rtd_edge/bundled/"$stem".*

@@ -60,3 +60,25 @@ def test_a_cap_keeps_the_choice_among_the_shifts_up_to_it():
     assert choose_shift(table, most=0.5) == 0.5
     with pytest.raises(ValueError, match="at most -1"):
         choose_shift(table, most=-1)
+
+
+def test_the_ship_command_folds_the_shift_chosen_on_valid_into_a_float16_checkpoint(settled_tiny, toy_dataset,
+                                                                                     tmp_path, capsys):
+    import json
+
+    from rtd_edge.evaluation.decision import main, shift_table
+    from rtd_edge.network.checkpoint import load_checkpoint, save_checkpoint
+
+    best = tmp_path / "best.pt"
+    save_checkpoint(best, settled_tiny, meta={"run": "toy"})
+    main([str(best), str(tmp_path / "ship.pt"), str(toy_dataset / "valid"), str(tmp_path / "decision.json"),
+          "--at-most", "0.5"])
+    decision = json.loads((tmp_path / "decision.json").read_text())
+    allowed = {row["shift"]: row["miou"] for row in decision["table"] if row["shift"] <= 0.5}
+    assert decision["shift"] == max(allowed, key=lambda s: (allowed[s], -abs(s))) and decision["at_most"] == 0.5
+    assert "<- chosen" in capsys.readouterr().out
+    shipped = load_checkpoint(tmp_path / "ship.pt")
+    assert shipped.meta["run"] == "toy" and shipped.meta["decision_shift"]["shift"] == decision["shift"]
+    assert shipped.state_dict["head.classifier.bias"].dtype == torch.float16
+    table = shift_table(settled_tiny, toy_dataset / "valid", progress=False)
+    assert decision["table"][0]["miou"] == pytest.approx(table[min(table)]["miou"])

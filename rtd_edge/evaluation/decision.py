@@ -12,6 +12,8 @@ the best, as ``rtd-edge eval`` chooses the pixel-difference threshold on valid.
 
 from __future__ import annotations
 
+import argparse
+import json
 from pathlib import Path
 
 import numpy as np
@@ -41,7 +43,7 @@ def shift_table(model: Network, split_dir: Path, limit: int | None = None, batch
     from torch.utils.data import DataLoader, Subset
     from tqdm import tqdm
 
-    from rtd_edge.data import RTDDataset
+    from rtd_edge.data.torch_dataset import RTDDataset
     from rtd_edge.evaluation.report import bar_disabled
 
     dataset = RTDDataset(split_dir, augment=False, seed=0, size=model.cfg.input_size[0])
@@ -70,3 +72,39 @@ def choose_shift(table: dict[float, dict], most: float | None = None) -> float:
     if not allowed:
         raise ValueError(f"no measured shift is at most {most}")
     return max(allowed, key=lambda s: (table[s]["miou"], -abs(s)))
+
+
+def ship(best: Path, out: Path, valid: Path, table_json: Path, most: float | None) -> float:
+    """The run's ``best`` checkpoint with its decision shift chosen on ``valid`` and folded into its classifier,
+    saved to ``out`` in float16 (what scripts/ship_model.sh exports); the table of shifts to ``table_json``."""
+    from rtd_edge.network.checkpoint import load_checkpoint, network_of, save_checkpoint
+
+    ckpt = load_checkpoint(best)
+    model = network_of(ckpt, str(best))
+    table = shift_table(model, valid)
+    shift = choose_shift(table, most)
+    for s, row in table.items():
+        print(f"decision shift {s:+.2f}: valid mIoU {row['miou']:.2f}  F1 {row['f1']:.2f}"
+              + ("  <- chosen" if s == shift else ""))
+    decision = {"shift": shift, "chosen_on": "valid", "at_most": most, "samples": table[shift]["samples"],
+                "table": [{"shift": s, **row} for s, row in table.items()]}
+    table_json.write_text(json.dumps(decision, indent=1) + "\n")
+    meta = {**ckpt.meta, "decision_shift": {k: decision[k] for k in ("shift", "chosen_on", "at_most", "samples")}}
+    save_checkpoint(out, shift_changed_logit(model, shift), meta=meta, half=True)
+    return shift
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m rtd_edge.evaluation.decision",
+                                     description="choose a checkpoint's decision shift on a valid split and fold it in")
+    parser.add_argument("best", type=Path, help="the training run's best.pt")
+    parser.add_argument("out", type=Path, help="the checkpoint to write (float16 weights, the shift folded in)")
+    parser.add_argument("valid", type=Path, help="the valid split the shift is chosen on")
+    parser.add_argument("table", type=Path, help="where the table of shifts and the choice go (JSON)")
+    parser.add_argument("--at-most", type=float, help="choose among shifts up to this one (default: any)")
+    args = parser.parse_args(argv)
+    ship(args.best, args.out, args.valid, args.table, args.at_most)
+
+
+if __name__ == "__main__":
+    main()
