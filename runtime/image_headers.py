@@ -48,27 +48,35 @@ class UnreadableHeader(Exception):
     """The header does not give the image's size with certainty."""
 
 
+def _format(data: bytes) -> str | None:
+    """The format the header's first bytes name (the decoder OpenCV would pick), None for any other."""
+    if data.startswith(_PNG_SIGNATURE):
+        return "png"
+    if data.startswith(b"\xff\xd8"):
+        return "jpeg"
+    if data[:4] == b"RIFF" and data[8:12] == b"WEBP":
+        return "webp"
+    if data.startswith(b"BM"):
+        return "bmp"
+    if data[:4] in _TIFF_SIGNATURES:
+        return "tiff"
+    if data[:1] == b"P" and data[1:2] in (b"1", b"2", b"3", b"4", b"5", b"6"):
+        return "pnm"
+    if data.startswith(_SUN_RASTER_SIGNATURE):
+        return "sun"
+    return None
+
+
 def header_size(data: bytes) -> tuple[int, int]:
     """(width, height) from the header of any format this module reads, without decoding.
 
     Raises ``UnreadableHeader`` for any other format, or where the header does not give the size
     with certainty.
     """
-    if data.startswith(_PNG_SIGNATURE):
-        return _png_size(data)
-    if data.startswith(b"\xff\xd8"):
-        return _jpeg_size(data)
-    if data[:4] == b"RIFF" and data[8:12] == b"WEBP":
-        return _webp_size(data)
-    if data.startswith(b"BM"):
-        return _bmp_size(data)
-    if data[:4] in _TIFF_SIGNATURES:
-        return _tiff_size(data)
-    if data[:1] == b"P" and data[1:2] in (b"1", b"2", b"3", b"4", b"5", b"6"):
-        return _pnm_size(data)
-    if data.startswith(_SUN_RASTER_SIGNATURE):
-        return _positive(*_unpack(">II", data, 4))
-    raise UnreadableHeader
+    size_of = _SIZES.get(_format(data))
+    if size_of is None:
+        raise UnreadableHeader
+    return size_of(data)
 
 
 def image_notes(data: bytes) -> list[str]:
@@ -78,18 +86,11 @@ def image_notes(data: bytes) -> list[str]:
     animated WebP's frames, a TIFF's pages. A TIFF's own Orientation tag is not noted: OpenCV's TIFF
     decoder applies it whatever the flags. Only headers are read; a header that cannot be read gives no note.
     """
+    notes_of = _NOTES.get(_format(data))
     try:
-        if data.startswith(_PNG_SIGNATURE):
-            return _png_notes(data)
-        if data.startswith(b"\xff\xd8"):
-            return _jpeg_notes(data)
-        if data[:4] == b"RIFF" and data[8:12] == b"WEBP":
-            return _webp_notes(data)
-        if data[:4] in _TIFF_SIGNATURES:
-            return _tiff_notes(data)
+        return notes_of(data) if notes_of else []
     except UnreadableHeader:
-        pass
-    return []
+        return []
 
 
 def _unpack(fmt: str, data: bytes, offset: int) -> tuple:
@@ -297,3 +298,13 @@ def _exif_notes(tiff: bytes) -> list[str]:
             meaning = _ORIENTATIONS.get(orientation)  # 1, or a value no viewer knows: nothing to say
             return [f"EXIF orientation {orientation} ({meaning}) is not applied"] if meaning else []
     return []
+
+
+def _sun_size(data: bytes) -> tuple[int, int]:
+    return _positive(*_unpack(">II", data, 4))
+
+
+# Each format's reader, by _format's name: its size, and what it holds beyond its first image's pixels.
+_SIZES = {"png": _png_size, "jpeg": _jpeg_size, "webp": _webp_size, "bmp": _bmp_size, "tiff": _tiff_size,
+          "pnm": _pnm_size, "sun": _sun_size}
+_NOTES = {"png": _png_notes, "jpeg": _jpeg_notes, "webp": _webp_notes, "tiff": _tiff_notes}
