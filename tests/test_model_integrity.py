@@ -3,6 +3,7 @@ and every backend refuses a file whose bytes have changed since (rtd_edge/model/
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import onnx
@@ -208,3 +209,31 @@ def test_a_model_handed_over_as_bytes_reads_no_file_by_the_names_it_holds(tmp_pa
     assert code == 2 and err.count("\n") == 1 and err.count(str(model)) == 1, err
     assert f"{model}: stores tensor 'secret' as external data" in err
     assert not any(out.iterdir()) and stdout == ""
+
+
+def test_opening_a_bundle_hashes_each_of_its_graphs_once(monkeypatch):
+    """A bundle's graphs are tens of MB: each is checked against its digest once, however many steps read it."""
+    from rtd_edge.model import digest
+    from rtd_edge.model.files import bundled_model_path
+    from rtd_edge.model.contract import goal_cache_paths
+    from rtd_edge.runtime import open_detector
+
+    hashed = []
+    real = digest._checked_digest
+    monkeypatch.setattr(digest, "_VERIFIED", {})
+    monkeypatch.setattr(digest, "_checked_digest", lambda data, path: hashed.append(Path(path).name) or real(data, path))
+    pair = bundled_model_path("small")
+    open_detector("small", 1, "onnxruntime")
+    assert sorted(hashed) == sorted(p.name for p in (pair, *goal_cache_paths(pair)))
+
+
+def test_a_file_changed_after_it_was_verified_is_verified_again(tmp_path, make_model):
+    from rtd_edge.model import digest
+
+    model = make_model()
+    digest.verify_model(model)
+    data = bytearray(model.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    model.write_bytes(bytes(data))
+    with pytest.raises(InputError, match="damaged model"):
+        digest.verify_model(model)

@@ -35,11 +35,31 @@ def write_sealed(model, path: str | os.PathLike) -> None:
     Path(path).write_bytes(seal(model.SerializeToString()))
 
 
+# Files verified in this process, by what identifies their bytes on disk: (device, inode, size, mtime, ctime)
+# -> digest. Opening a bundle checks each graph once, not at each step that reads it (each is tens of MB); any
+# write to the file changes its mtime and ctime, and so its key. Bounded: a long-running process forgets.
+_VERIFIED: dict[tuple[int, ...], str] = {}
+_VERIFIED_MAX = 64
+
+
 def verify_model(path: str | os.PathLike) -> str:
     """The sha256 of ``path``'s content after checking it against the digest the file carries;
     InputError naming the file where it carries none or its bytes have changed since it was written."""
     with open_regular_file(path, "model file") as f:
+        stat = os.fstat(f.fileno())
+        key = (stat.st_dev, stat.st_ino, stat.st_size, stat.st_mtime_ns, stat.st_ctime_ns)
+        if key in _VERIFIED:
+            return _VERIFIED[key]
         data = f.read()
+    digest = _checked_digest(data, path)
+    if len(_VERIFIED) >= _VERIFIED_MAX:
+        _VERIFIED.clear()
+    _VERIFIED[key] = digest
+    return digest
+
+
+def _checked_digest(data: bytes, path: str | os.PathLike) -> str:
+    """The digest of ``data`` (the file ``path``'s bytes) without its digest entry, checked against that entry."""
     try:
         entries = _digest_entries(data)
     except ValueError:
