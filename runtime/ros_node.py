@@ -172,7 +172,7 @@ class Settings:
     align: bool = False        # register each current image to the goal before detecting (infer --align)
     image_transport: str = "raw"   # a ROS parameter only: "compressed" subscribes <base>/compressed
     goals_folder: str = ""     # where goals are kept as NAME.png ("" : in memory only, none kept)
-    goal_name: str = "default"   # the goal compared (and the name a new one is kept under)
+    goal_name: str = "goal"   # the goal compared (and the name a new one is kept under)
     capture_timeout: float = 5.0   # a ROS parameter only: seconds capture_goal waits for a current image
 
 

@@ -373,7 +373,7 @@ def test_goal_parameters_are_checked(ros_node, name, value, line):
 
 def test_goal_names_are_file_names_of_letters_digits_underscore_and_dash(ros_node):
     for name in ("shelf", "Table_2", "cabinet-left", "x" * 64):
-        assert ros_node.setting("goal_name", name, "default") == name
+        assert ros_node.setting("goal_name", name, "goal") == name
     assert ros_node.setting("capture_timeout", 2, 5.0) == 2.0
 
 

@@ -32,9 +32,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--goals-folder", default="", metavar="FOLDER",
                    help="keep each goal as FOLDER/NAME.png and start with the one kept under --goal-name "
                         "(default: keep none)")
-    p.add_argument("--goal-name", default="default", metavar="NAME",
+    p.add_argument("--goal-name", default="goal", metavar="NAME",
                    help="the goal compared, and the name a new goal is kept under; set goal_name while it runs to "
-                        "switch viewpoints (default: default)")
+                        "switch viewpoints")
     p.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=[],
                    help="the rest of the command line goes to ROS (remappings, parameters, log levels)")
     p.set_defaults(func=run)
