@@ -397,6 +397,8 @@ def test_auto_skips_what_cannot_run_the_graph(monkeypatch, make_model, tmp_path,
     assert backends.open_detector(alone, 1).runs_on in ("openvino int8", "onnxruntime int8")
     assert rtd_edge.cli.main(["infer", *map(str, contract.reference_pair()), "--model", str(alone)]) == 0
     assert rtd_edge.cli.main(["info", str(alone)]) == 0
+    # OpenVINO named, its precision left to auto: the fastest that runs the graph
+    assert backends.open_detector(alone, 1, "openvino").runs_on == "openvino int8"
     with pytest.raises(InputError, match="cannot run an int8 graph"):   # asked for, it is refused
         backends.open_detector(alone, 1, "openvino", "bfloat16")
 

@@ -26,7 +26,7 @@ __all__ = ["BACKENDS", "CHOICES", "PRECISION_CHOICES", "Backend", "add_arguments
 
 
 def choose(backend: str = "auto", precision: str = "auto", kind: str = ONNX,
-           model: str = "the model") -> tuple[Backend, str]:
+           model: str = "the model", path: Path | None = None) -> tuple[Backend, str]:
     """The backend and the precision that ``backend`` and ``precision`` (possibly ``auto``) mean for a
     model of ``kind`` on this machine, checked.
 
@@ -34,7 +34,8 @@ def choose(backend: str = "auto", precision: str = "auto", kind: str = ONNX,
     the model's kind (a checkpoint: torch; an ONNX model: OpenVINO, else ONNX Runtime), in the precision
     it computes fastest on this CPU
     (bfloat16 only where it is native: emulated, it is slower than float32). ``open_detector``
-    measures instead where a model file is at hand (runtime/auto.py).
+    measures instead where a model file is at hand (runtime/auto.py). With the model's ``path``, an ``auto``
+    precision is the fastest one that can run it (not OpenVINO's bfloat16 for an int8 graph alone).
     """
     if backend not in CHOICES:
         raise InputError(f"--backend {backend!r}: choose from {', '.join(CHOICES)}")
@@ -51,7 +52,8 @@ def choose(backend: str = "auto", precision: str = "auto", kind: str = ONNX,
     if not registry.installed(backend):
         raise InputError(chosen.missing.format(model=model))
     if precision == "auto":
-        precision = chosen.native_precisions()[0]
+        native = chosen.native_precisions()
+        precision = next((p for p in native if path is None or chosen.cannot_run(path, p) is None), native[0])
     if precision not in chosen.precisions:
         others = [name for name, b in BACKENDS.items() if precision in b.precisions and b.reads == kind]
         need = f"--backend {' or '.join(others)}" if others else "an exported .onnx model (rtd-edge export)"
@@ -75,7 +77,7 @@ def open_detector(model: str | Path | None = None, threads: int | None = None, b
     if backend == "auto" and precision == "auto" and kind == ONNX:
         choice = auto_choice(path, threads)
         backend, precision = choice.backend, choice.precision
-    chosen, precision = choose(backend, precision, kind, str(path))
+    chosen, precision = choose(backend, precision, kind, str(path), path)
     return chosen.open(path, threads, precision)
 
 
