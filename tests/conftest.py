@@ -11,6 +11,22 @@ import pytest
 from helpers import build_model, contract_metadata, export_goal_cached, tiny, write_toy_split
 
 
+def pytest_addoption(parser):
+    parser.addoption("--slow", action="store_true",
+                     help="run the slow tier too (modules marked slow: training, exports, bundles, bench, the "
+                          "wheel, ROS graphs, a full disk); scripts/test.sh and CI always do")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Without --slow, the slow tier is left out of the run (and counted as deselected, never as passed)."""
+    if config.getoption("slow"):
+        return
+    slow = [item for item in items if item.get_closest_marker("slow")]
+    if slow:
+        config.hook.pytest_deselected(items=slow)
+        items[:] = [item for item in items if not item.get_closest_marker("slow")]
+
+
 def pytest_configure(config):
     """--backend auto by the fixed rule in the suite (tests of the measurement set RTD_EDGE_AUTO
     themselves), with any cache in a folder of the run's own, never the user's ~/.cache; exported

@@ -7,6 +7,8 @@ import pytest
 import rtd_edge.cli
 from rtd_edge.runtime import BACKENDS
 
+pytestmark = pytest.mark.slow   # the slow tier: pytest --slow, scripts/test.sh
+
 FIELDS = {"name", "backend", "precision", "threads", "p50_ms", "p90_ms", "p99_ms", "mean_ms", "pairs_per_s"}
 
 

@@ -18,6 +18,8 @@ from rtd_edge.network import RTDNet
 from helpers import tiny
 
 
+pytestmark = pytest.mark.slow   # the slow tier: pytest --slow, scripts/test.sh
+
 @pytest.fixture(scope="module")
 def bundle(tmp_path_factory, toy_dataset):
     """`rtd-edge export tiny.pt --bundle --calib DATA`: (its int8 pair graph, tiny.pt)."""

@@ -22,6 +22,8 @@ from rtd_edge.errors import InputError, RuntimeFailure
 from rtd_edge.export import onnx_export
 from rtd_edge.export.verify import MAX_LOGIT_DIFF
 
+pytestmark = pytest.mark.slow   # the slow tier: pytest --slow, scripts/test.sh
+
 # What a portable runtime (onnxruntime, OpenVINO, TensorRT) runs natively; nothing custom or contrib.
 PORTABLE_OPS = {
     "Add", "BatchNormalization", "Concat", "Conv", "Div", "Erf", "Expand", "Gather", "GatherElements",

@@ -14,8 +14,9 @@ import cv2
 import numpy as np
 import pytest
 
-pytestmark = pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("unshare"),
-                                reason="mounting a full tmpfs needs root and unshare")
+pytestmark = [pytest.mark.slow,   # the slow tier: pytest --slow, scripts/test.sh
+              pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("unshare"),
+                                 reason="mounting a full tmpfs needs root and unshare")]
 
 # A 2 MiB tmpfs on "$0", filled up to "$1" KiB of free space, then the command.
 FILL = ('mount -t tmpfs -o size=2m tmpfs "$0" && head -c $((2048 - $1))K /dev/zero > "$0/fill" 2>/dev/null; '

@@ -18,6 +18,8 @@ import rtd_edge.cli
 import rtd_edge.errors
 from rtd_edge.model.contract import reference_pair
 
+pytestmark = pytest.mark.slow   # the slow tier: pytest --slow, scripts/test.sh
+
 SCENARIO = Path(__file__).with_name("ros_scenario.py")
 # A fresh network namespace with loopback alone (multicast on, which DDS discovery uses), a private
 # /dev/shm, and a check that lo is the only interface before anything starts.

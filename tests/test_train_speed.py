@@ -12,6 +12,8 @@ from rtd_edge.network.complexity import count_macs
 from rtd_edge.network.attention import DepthwiseConv2d
 
 
+pytestmark = pytest.mark.slow   # the slow tier: pytest --slow, scripts/test.sh
+
 def test_the_benchmark_writes_one_row_per_size_and_configuration(tmp_path):
     out = tmp_path / "speed.json"
     assert train_speed.main(["--sizes", "32", "--batch", "2", "--blocks", "2", "--steps", "1",

@@ -12,6 +12,8 @@ import rtd_edge.cli
 from rtd_edge.network.checkpoint import load_checkpoint, load_model
 
 
+pytestmark = pytest.mark.slow   # the slow tier: pytest --slow, scripts/test.sh
+
 def train(data, out, *extra):
     """``rtd-edge train`` of the small network at 64x64 unless ``extra`` says otherwise: what these tests prove
     of the loop holds for any network at any size, and the small one trains three times as fast."""

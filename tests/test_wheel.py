@@ -7,6 +7,9 @@ import zipfile
 from pathlib import Path
 
 import cv2
+import pytest
+
+pytestmark = pytest.mark.slow   # the slow tier: pytest --slow, scripts/test.sh
 
 ROOT = Path(__file__).resolve().parents[1]
 
