@@ -8,8 +8,9 @@ Run it in a loopback-only network namespace (DDS discovery would otherwise reach
     unshare -n -m --propagation private sh -c 'ip link set lo up && ip link set lo multicast on &&
         mount -t tmpfs tmpfs /dev/shm && exec .venv/bin/python -m rtd_edge.benchmarks.ros_overhead --model small'
 
-Prints the CPU, the round trip, detect and the difference (ms, p50 and p90), one row per image size and
-transport.
+Prints the CPU, the round trip, detect and the difference (ms, p50 and p90), one row per image size,
+transport and current_image QoS (the sensor-data default, best effort; reliable by qos_overrides), with
+the images lost on the way.
 """
 
 from __future__ import annotations
@@ -28,6 +29,20 @@ import cv2
 
 SIDES = (256, 640, 1280)   # 4:3 images: 256x192, 640x480, 1280x960
 WARM_UP = 3
+# The node's current_image subscription: the sensor-data default, and reliable by its qos_overrides parameter
+# (the publisher here is reliable, so the subscription decides how each image travels).
+QOS = ("best_effort", "reliable")
+LOST_AFTER_S = 5.0   # a current image unanswered this long was lost on the way (best effort does not resend)
+
+
+def row(image: str, transport: str, reliability: str, lost: int, runs: int, trips: list, detects: list) -> str:
+    qos = "best effort (default)" if reliability == "best_effort" else "reliable (override)"
+    if not trips:
+        return f"| {image} | {transport} | {qos} | {lost} of {runs + WARM_UP} | - | - | - | - |"
+    added = sorted(t - d for t, d in zip(trips, detects))
+    return (f"| {image} | {transport} | {qos} | {lost} of {runs + WARM_UP} | {statistics.median(trips):.1f} | "
+            f"{statistics.median(detects):.1f} | {statistics.median(added):.1f} | "
+            f"{added[int(0.9 * (len(added) - 1))]:.1f} |")
 
 
 def main() -> None:
@@ -59,19 +74,19 @@ def main() -> None:
     with spinning(node):
         print(f"CPU: {cpu_model()}; features: {' '.join(cpu_features())}; model {args.model}, "
               f"threads {args.threads}, {args.runs} runs")
-        print("| image | transport | round trip p50 | detect p50 | ROS adds p50 | ROS adds p90 |")
-        print("|---|---|---|---|---|---|")
+        print("| image | transport | current_image QoS | lost | round trip p50 | detect p50 | ROS adds p50 | "
+              "ROS adds p90 |")
+        print("|---|---|---|---|---|---|---|---|")
         for transport, (goal_pub, current_pub) in publishers.items():
-            with rtd_node(args, transport, node, current_pub):
-                for side in SIDES:
-                    goal, current = (message(cv2.resize(image, (side, side * 3 // 4)), transport) for image in pair)
-                    goal_pub.publish(goal)
-                    time.sleep(1.0)   # encoded before the timed currents
-                    trips, detects = round_trips(current_pub, current, arrived, answers, args.runs)
-                    added = sorted(t - d for t, d in zip(trips, detects))
-                    print(f"| {side}x{side * 3 // 4} | {transport} | {statistics.median(trips):.1f} | "
-                          f"{statistics.median(detects):.1f} | {statistics.median(added):.1f} | "
-                          f"{added[int(0.9 * (len(added) - 1))]:.1f} |")
+            for reliability in QOS:
+                with rtd_node(args, transport, reliability, node, current_pub):
+                    for side in SIDES:
+                        goal, current = (message(cv2.resize(image, (side, side * 3 // 4)), transport)
+                                         for image in pair)
+                        goal_pub.publish(goal)
+                        time.sleep(1.0)   # encoded before the timed currents
+                        trips, detects, lost = round_trips(current_pub, current, arrived, answers, args.runs)
+                        print(row(f"{side}x{side * 3 // 4}", transport, reliability, lost, args.runs, trips, detects))
     node.destroy_node()
     rclpy.shutdown()
 
@@ -89,11 +104,14 @@ def message(image, transport: str):
 
 
 @contextlib.contextmanager
-def rtd_node(args, transport: str, node, current_pub):
-    """`rtd-edge ros` with ``image_transport`` ``transport`` for the block, once it is subscribed and its
-    change_mask seen (an answer sent before would be lost); stopped after it."""
+def rtd_node(args, transport: str, reliability: str, node, current_pub):
+    """`rtd-edge ros` with ``image_transport`` ``transport`` and its current image subscription's
+    ``reliability`` for the block, once it is subscribed and its change_mask seen (an answer sent before
+    would be lost); stopped after it."""
+    topic = "/current_image" + ("" if transport == "raw" else f"/{transport}")
     rtd = subprocess.Popen([sys.executable, "-m", "rtd_edge", "ros", "--model", args.model, "--threads",
-                            str(args.threads), "--ros-args", "-p", f"image_transport:={transport}"],
+                            str(args.threads), "--ros-args", "-p", f"image_transport:={transport}", "-p",
+                            f"qos_overrides.{topic}.subscription.reliability:={reliability}"],
                            stderr=subprocess.DEVNULL)
     try:
         while current_pub.get_subscription_count() == 0 or node.count_publishers("change_mask") == 0:
@@ -107,22 +125,24 @@ def rtd_node(args, transport: str, node, current_pub):
 
 
 def round_trips(current_pub, frame, arrived: threading.Event, answers: list, runs: int):
-    """Each run's round trip and the node's detect time (ms), after the warm-up runs."""
-    trips, detects = [], []
+    """Each answered run's round trip and the node's detect time (ms), after the warm-up runs, and how many
+    runs went unanswered (lost)."""
+    trips, detects, lost = [], [], 0
     for run in range(runs + WARM_UP):
         arrived.clear()
         before = len(answers)
         start = time.perf_counter()
         current_pub.publish(frame)
-        if not arrived.wait(30):
-            raise SystemExit("no change_mask within 30 s")
+        if not arrived.wait(LOST_AFTER_S):
+            lost += 1
+            continue
         trip = (time.perf_counter() - start) * 1e3
         while len(answers) == before:
             time.sleep(0.001)
         if run >= WARM_UP:
             trips.append(trip)
             detects.append(sum(answers[-1]["timings_ms"].values()))
-    return trips, detects
+    return trips, detects, lost
 
 
 if __name__ == "__main__":

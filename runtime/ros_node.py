@@ -66,9 +66,8 @@ import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.exceptions import ParameterException
-from rclpy.executors import MultiThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSPolicyKind, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rclpy.qos_overriding_options import QoSOverridingOptions
@@ -318,10 +317,11 @@ class RTDNode(Node):
         self.regions_pub = self.create_publisher(String, "change_regions", 10)
         self.overlay_pub = self.create_publisher(Image, "change_overlay", 10) if s.overlay else None
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        # Its own callback group: its callback waits for the worker while the subscriptions go on (spinning's
-        # executor has a thread for each).
-        self.create_service(Trigger, "capture_goal", self._capture_goal,
-                            callback_group=MutuallyExclusiveCallbackGroup())
+        # On a node of its own, spun by an executor of its own: its callback waits for the worker while this
+        # node's subscriptions go on. One multi-threaded executor for both added 90-380 ms to every answer
+        # (benchmarks/ros_overhead.py: rclpy's MultiThreadedExecutor against 3.5 ms single-threaded).
+        self.service_node = Node(f"{NODE_NAME}_capture", namespace=self.get_namespace(), context=self.context)
+        self.service_node.create_service(Trigger, "capture_goal", self._capture_goal)
         self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics)
         self.add_on_set_parameters_callback(self._set_parameters)
         self._worker = threading.Thread(target=self._work, name="rtd_edge-detect", daemon=True)
@@ -555,20 +555,22 @@ class RTDNode(Node):
 
 
 @contextlib.contextmanager
-def spinning(node: Node):
-    """``node``'s callbacks run by an executor on a thread of its own for the block; after it, the
-    executor is shut down and the thread joined, the first half of rclpy's shutdown order (executor,
-    spin thread, node, rclpy: the other way round aborts the process). Two threads: capture_goal's
-    callback waits for a current image, in a callback group of its own, while the other runs the rest."""
-    executor = MultiThreadedExecutor(num_threads=2)
-    executor.add_node(node)
-    spin = threading.Thread(target=executor.spin, name=f"{node.get_name()}-spin", daemon=True)
-    spin.start()
+def spinning(*nodes: Node):
+    """Each of ``nodes``' callbacks run by a single-threaded executor on a thread of its own for the block;
+    after it, the executors are shut down and the threads joined, the first half of rclpy's shutdown order
+    (executor, spin thread, node, rclpy: the other way round aborts the process)."""
+    executors = [SingleThreadedExecutor() for _ in nodes]
+    threads = []
+    for node, executor in zip(nodes, executors):
+        executor.add_node(node)
+        threads.append(threading.Thread(target=executor.spin, name=f"{node.get_name()}-spin", daemon=True))
+        threads[-1].start()
     try:
         yield
     finally:
-        executor.shutdown()
-        spin.join()
+        for executor, thread in zip(executors, threads):
+            executor.shutdown()
+            thread.join()
 
 
 def run_node(settings: Settings, ros_args: list[str], open_detector) -> None:
@@ -581,13 +583,14 @@ def run_node(settings: Settings, ros_args: list[str], open_detector) -> None:
     try:
         node = RTDNode(settings, open_detector)
         try:
-            with spinning(node):
+            with spinning(node, node.service_node):
                 try:
                     threading.Event().wait()   # until a signal raises here
                 finally:   # the executor waits for a capture_goal call to return before it shuts down
                     node.refuse_capture("the node is stopping; the goal is unchanged")
         finally:
             node.stop()
+            node.service_node.destroy_node()
             node.destroy_node()
     finally:
         rclpy.shutdown()
