@@ -19,7 +19,7 @@ from rtd_edge.errors import InputError, RuntimeFailure, is_whole_number
 from rtd_edge.model.digest import verify_model
 from rtd_edge.runtime.images import ImageSource, load_image, pixels, resize_nearest
 from rtd_edge.model.contract import ModelInfo
-from rtd_edge.runtime.regions import Region, drop_specks, find_regions
+from rtd_edge.runtime.regions import MIN_DIFFERENCE, Region, drop_alike_regions, drop_specks, find_regions
 
 
 @dataclass
@@ -196,13 +196,15 @@ class Detector:
         return logits
 
     def detect(self, goal: ImageSource | GoalFeatures, current: ImageSource,
-               threshold: float | None = None, min_area: int = 0, align: bool = False) -> DetectionResult:
+               threshold: float | None = None, min_area: int = 0, align: bool = False,
+               min_difference: float = MIN_DIFFERENCE) -> DetectionResult:
         """Mask of what was moved in ``current`` compared with ``goal`` (paths or arrays, any sizes).
 
         Pixels are changed where the changed class wins the argmax of the logits (a tie goes to
         the lower class index, as with ``numpy.argmax``), or, given ``threshold``, where the
-        change probability is above it. Regions of fewer than ``min_area`` pixels (of the
-        current image) are dropped from the mask and the regions.
+        change probability is above it. Regions in which the two images, as the network saw them, hardly
+        differ (by ``min_difference`` grey levels in too few pixels: ``regions.drop_alike_regions``; 0 keeps
+        them) are dropped, then regions of fewer than ``min_area`` pixels (of the current image).
 
         With ``align`` the current is first registered to the goal (runtime/align.py) and detected
         warped into the goal's frame; the mask and the probability come back in the current's pixels,
@@ -212,11 +214,13 @@ class Detector:
         """
         check_threshold(threshold)
         check_min_area(min_area)
+        check_min_difference(min_difference)
         start = time.perf_counter()
         current_image = load_image(current, "current image")
         cached = isinstance(goal, GoalFeatures)
         goal_image = None if cached else load_image(goal, "goal image")
         goal_x = goal if cached else pixels(goal_image, self.info)
+        goal_pixels = goal.pixels if cached else goal_x   # what the network sees of the goal, uint8 [1, h, w, 3]
         current_x = pixels(current_image, self.info)
         timings = {"preprocess": (time.perf_counter() - start) * 1e3}
         alignment = None
@@ -227,7 +231,6 @@ class Detector:
             if alignment.aligned:   # the two model grids: the current's resized, and the goal's
                 grid = registration.model_homography(alignment.homography, current_image.shape[:2], view.shape,
                                                      self.info.input_size)
-                goal_pixels = goal.pixels if cached else goal_x
                 current_x = registration.warp_into_goal(current_x[0], goal_pixels[0], grid)[None]
             timings["align"] = (time.perf_counter() - start) * 1e3
         start = time.perf_counter()
@@ -235,6 +238,7 @@ class Detector:
         timings["inference"] = (time.perf_counter() - start) * 1e3
         start = time.perf_counter()
         probability, model_mask = decide(logits, self.info.changed_class, threshold, self.name)
+        model_mask = drop_alike_regions(model_mask, goal_pixels[0], current_x[0], min_difference)
         valid = None
         if alignment is not None and alignment.aligned:
             # the mask and its probabilities by the same nearest mapping, as find_regions pairs them
@@ -304,6 +308,13 @@ def available_cpus() -> int:
 def check_min_area(min_area: int) -> None:
     if not is_whole_number(min_area, 0):
         raise InputError(f"min_area must be a whole number of pixels, 0 or more, got {min_area!r}")
+
+
+def check_min_difference(min_difference: float) -> None:
+    is_number = isinstance(min_difference, numbers.Real) and not isinstance(min_difference, (bool, np.bool_))
+    if not (is_number and 0.0 <= min_difference <= 255.0):
+        raise InputError(f"min_difference must be a number of grey levels from 0 to 255 (0: off), "
+                         f"got {min_difference!r}")
 
 
 def check_threads(threads: int | None) -> None:

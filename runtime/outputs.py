@@ -175,13 +175,15 @@ def save_probability(path: str | os.PathLike, probability: np.ndarray) -> None:
     write_output(path, buffer.getvalue())
 
 
-def run_report(model: str, threshold: float | None, min_area: int) -> dict:
+def run_report(model: str, threshold: float | None, min_area: int, min_difference: float) -> dict:
     """What ``infer --json`` and the ROS node's change_regions say of the run (docs/infer-json.md): the model file,
-    its name, the decision (threshold: null on argmax) and the smallest region kept."""
+    its name, the decision (threshold: null on argmax), the smallest region kept and the least difference a
+    region kept shows."""
     from rtd_edge.model.files import model_label
 
     return {"model": model, "model_name": model_label(model),
-            "decision": "argmax" if threshold is None else "threshold", "threshold": threshold, "min_area": min_area}
+            "decision": "argmax" if threshold is None else "threshold", "threshold": threshold, "min_area": min_area,
+            "min_difference": min_difference}
 
 
 def save_report(path: str | os.PathLike, result: DetectionResult, **extra) -> None:

@@ -15,6 +15,14 @@ from rtd_edge.runtime.images import resize_nearest
 # of its pixels on target.
 SMALLEST_TARGET_PX = 20
 
+# The default of --min-difference (grey levels, 0-255): a region of the network's mask is kept only where at least
+# SMALLEST_TARGET_PX of its pixels (all of them in a smaller region) differ by this much between goal and current, as
+# the network saw them (registered, at its input size), after a light blur. A moved object changes what the camera
+# sees; identical frames, or frames that differ by sensor noise alone, then give no region whatever the network
+# makes of them. Chosen on the valid splits (benchmarks/results.md, "Regions where nothing looks different"): from
+# 6 to 24 the changed pairs' mIoU moves by under 0.3 there and no identical pair keeps a region.
+MIN_DIFFERENCE = 12.0
+
 
 @dataclass(frozen=True)
 class Region:
@@ -66,6 +74,22 @@ def drop_specks(mask: np.ndarray, min_area: int) -> np.ndarray:
         return mask
     labels, areas = region_areas(mask)
     keep = areas >= min_area
+    keep[0] = False  # the background
+    return keep[labels]
+
+
+def drop_alike_regions(mask: np.ndarray, goal: np.ndarray, current: np.ndarray, min_difference: float) -> np.ndarray:
+    """``mask`` (H x W) without its 8-connected regions where fewer than SMALLEST_TARGET_PX pixels (fewer than all,
+    in a smaller region) differ by ``min_difference`` grey levels or more between ``goal`` and ``current`` (uint8
+    H x W x 3, the pixels the network saw): per pixel the largest difference over the channels, after a 5 x 5
+    Gaussian blur that takes sensor noise out. A count, not a mean: a large region around a small change stays."""
+    if min_difference <= 0 or not mask.any():
+        return mask
+    labels, areas = region_areas(mask)
+    blurred = [cv2.GaussianBlur(image, (5, 5), 1.0).astype(np.int16) for image in (goal, current)]
+    differs = np.abs(blurred[0] - blurred[1]).max(axis=2) >= min_difference
+    counts = np.bincount(labels[mask & differs], minlength=len(areas))
+    keep = counts >= np.minimum(areas, SMALLEST_TARGET_PX)
     keep[0] = False  # the background
     return keep[labels]
 

@@ -78,8 +78,8 @@ from std_srvs.srv import Trigger
 from rtd_edge.errors import InputError, RTDError, first_line
 from rtd_edge.model.files import model_label
 from rtd_edge.files.outputs import check_output_folder, make_output_folder, save_image
-from rtd_edge.runtime.detector import check_min_area, check_threads, check_threshold
-from rtd_edge.runtime.regions import SMALLEST_TARGET_PX
+from rtd_edge.runtime.detector import check_min_area, check_min_difference, check_threads, check_threshold
+from rtd_edge.runtime.regions import MIN_DIFFERENCE, SMALLEST_TARGET_PX
 from rtd_edge.runtime.images import MAX_PIXELS, decode_image, load_image
 from rtd_edge.runtime.outputs import render_overlay, run_report
 
@@ -167,6 +167,7 @@ class Settings:
     threads: int = 0           # 0: the backend's choice
     threshold: float = -1.0    # below 0: argmax
     min_area: int = SMALLEST_TARGET_PX   # as infer's --min-area
+    min_difference: float = MIN_DIFFERENCE   # as infer's --min-difference
     overlay: bool = False
     align: bool = False        # register each current image to the goal before detecting (infer --align)
     image_transport: str = "raw"   # a ROS parameter only: "compressed" subscribes <base>/compressed
@@ -178,7 +179,7 @@ class Settings:
 _KINDS = {str: "a string", int: "a whole number", float: "a number", bool: "true or false"}
 # What a parameter set while the node runs may change: it applies from the next current image. The others
 # choose the model and what runs it, opened once at start.
-LIVE = ("threshold", "min_area", "overlay", "goal_name", "capture_timeout")
+LIVE = ("threshold", "min_area", "min_difference", "overlay", "goal_name", "capture_timeout")
 
 
 def setting(name: str, value, default):
@@ -193,6 +194,8 @@ def setting(name: str, value, default):
         check_threshold(None if value < 0 else value)   # below 0: argmax (NaN is not below 0: refused)
     elif name == "min_area":
         check_min_area(value)
+    elif name == "min_difference":
+        check_min_difference(value)
     elif name == "threads":
         check_threads(value or None)
     elif name == "image_transport" and value not in TRANSPORTS:
@@ -523,13 +526,14 @@ class RTDNode(Node):
         s, goal, goal_header, goal_name = self.settings, self.goal, self.goal_header, self.goal_name
         threshold = s.threshold if s.threshold >= 0 else None
         current = image_of(msg, self.topics["current"])
-        result = self.detector.detect(goal, current, threshold=threshold, min_area=s.min_area, align=s.align)
+        result = self.detector.detect(goal, current, threshold=threshold, min_area=s.min_area, align=s.align,
+                                      min_difference=s.min_difference)
         if result.alignment is not None and not result.alignment.aligned:
             self.get_logger().warning(f"current image not aligned ({result.alignment.reason}): detected as it is",
                                       throttle_duration_sec=10.0)   # not one line per frame of a camera
         self.mask_pub.publish(image_msg(result.mask.view(np.uint8) * np.uint8(255), "mono8", msg.header))
-        report = {**run_report(self.detector.name, threshold, s.min_area), **result.to_dict(), "goal": goal_header,
-                  "goal_name": goal_name}
+        report = {**run_report(self.detector.name, threshold, s.min_area, s.min_difference), **result.to_dict(),
+                  "goal": goal_header, "goal_name": goal_name}
         self.regions_pub.publish(String(data=json.dumps(report)))
         if s.overlay:
             self.overlay_pub.publish(image_msg(render_overlay(current, result), "bgr8", msg.header))

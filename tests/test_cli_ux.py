@@ -465,3 +465,13 @@ def test_a_label_at_the_images_edge_stays_inside_it():
 
 def overlapping(a, b) -> bool:
     return a[0] < b[0] + b[2] and b[0] < a[0] + a[2] and a[1] < b[1] + b[3] and b[1] < a[1] + a[3]
+
+
+@pytest.mark.parametrize("command", ["infer", "eval", "ros"])
+def test_min_difference_help_says_the_defaults_the_code_uses(command, capsys):
+    from rtd_edge.runtime.regions import MIN_DIFFERENCE, SMALLEST_TARGET_PX
+
+    with pytest.raises(SystemExit):
+        rtd_edge.cli.main([command, "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert f"fewer than {SMALLEST_TARGET_PX} pixels" in text and f"(default: {MIN_DIFFERENCE:g};" in text

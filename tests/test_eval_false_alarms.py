@@ -29,7 +29,7 @@ class StubDetector:
     def __init__(self):
         self.masks = {}
 
-    def detect(self, goal, current, threshold=None, align=False):
+    def detect(self, goal, current, threshold=None, align=False, min_difference=0):
         return SimpleNamespace(mask=self.masks.get(current.tobytes(), empty()).copy())
 
 
@@ -121,14 +121,15 @@ def test_eval_cli_writes_false_alarms_and_identical(toy_dataset, tiny_model, tmp
     assert report["false_alarms"]["model"]["min_area"] == 50
     assert report["false_alarms"]["model"]["changed"]["pairs"] == report["samples"]
     assert report["identical"]["pairs"] == 2 * report["samples"] and report["identical"]["min_area"] == 50
+    assert report["min_difference"] == 12 and report["align"] is False
     printed = capsys.readouterr().out
     assert "## Identical pairs" in printed and "No no-change pairs" in printed
 
 
-def test_eval_refuses_a_negative_min_area(toy_dataset, tiny_model, capsys):
-    assert rtd_edge.cli.main(["eval", "--model", str(tiny_model), "--data", str(toy_dataset),
-                              "--min-area", "-1"]) == 2
-    assert "min_area" in capsys.readouterr().err
+@pytest.mark.parametrize("option, value", [("--min-area", "-1"), ("--min-difference", "300")])
+def test_eval_refuses_a_setting_out_of_range(toy_dataset, tiny_model, capsys, option, value):
+    assert rtd_edge.cli.main(["eval", "--model", str(tiny_model), "--data", str(toy_dataset), option, value]) == 2
+    assert option[2:].replace("-", "_") in capsys.readouterr().err
 
 
 def test_miou_over_changed_pairs_leaves_the_no_change_pairs_out(hand_made):

@@ -59,7 +59,9 @@ def test_every_output_is_written(cli, pair, tiny_model, tmp_path, scene):
 
 
 def test_threshold_changes_the_mask(cli, pair, tiny_model, tmp_path):
-    code, _, err = cli(*pair, "--model", tiny_model, "--threshold", 0.4, "-o", tmp_path / "all.png")
+    # every pixel over 0.4, kept where the images look alike as well
+    code, _, err = cli(*pair, "--model", tiny_model, "--threshold", 0.4, "--min-difference", 0,
+                       "-o", tmp_path / "all.png")
     assert code == 0, err
     assert (cv2.imread(str(tmp_path / "all.png"), cv2.IMREAD_UNCHANGED) == 255).all()
 
@@ -86,6 +88,7 @@ def test_a_bad_output_path_fails_before_touching_the_others(cli, pair, tiny_mode
 @pytest.mark.parametrize("args, fragments", [
     (["--threshold", "1.5"], ["threshold must be a number between 0 and 1"]),
     (["--threads", "0"], ["threads must be a positive integer"]),
+    (["--min-difference", "-1"], ["min_difference must be a number of grey levels from 0 to 255"]),
     (["-o", "mask.jpg"], ["give it a .png name"]),
     (["--probs", "p.png"], ["p.png: the probabilities are written as a numpy array (.npy); give it a .npy name"]),
 ])
@@ -384,7 +387,7 @@ def test_checkpoint_runs_through_the_shared_pipeline(cli, tmp_path):
 
     checkpoint = tmp_path / "authors.pth"
     torch.save(build_authors_state_dict(), checkpoint)
-    code, _, err = cli(GOAL, CURRENT, "--model", checkpoint, "--threads", 2, "--min-area", 0,
+    code, _, err = cli(GOAL, CURRENT, "--model", checkpoint, "--threads", 2, "--min-area", 0, "--min-difference", 0,
                        "--probs", tmp_path / "p.npy", "-o", tmp_path / "m.png")
     assert code == 0, err
     logits = np.load(EXPECTED_LOGITS)[0].astype(np.float64)

@@ -148,6 +148,7 @@ def start_node(*parameters: str) -> dict:
     ("threads:=-1", "threads must be a positive integer up to"),
     ("threshold:=abc", "parameter threshold must be a number, got 'abc'"),
     ("min_area:=2.5", "parameter min_area must be a whole number, got 2.5"),
+    ("min_difference:=-3.0", "min_difference must be a number of grey levels from 0 to 255 (0: off), got -3.0"),
     ("overlay:=3", "parameter overlay must be true or false, got 3"),
     ("image_transport:=theora", "parameter image_transport must be raw or compressed, got 'theora'"),
     ("goal_name:=../shelf", "parameter goal_name must be 1 to 64 letters, digits, _ or -, got '../shelf'"),

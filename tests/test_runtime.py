@@ -240,7 +240,8 @@ def test_colour_order_comes_from_the_metadata(make_model, order, changed):
     red = np.zeros((256, 256, 3), np.uint8)
     red[:, :, 2] = 255  # BGR: red is the last channel
     path = make_model(graph="channel0", meta={"color_order": order})
-    assert open_detector(path, threads=1, backend="onnxruntime").detect(red, red).mask.all() == changed
+    detector = open_detector(path, threads=1, backend="onnxruntime")
+    assert detector.detect(red, red, min_difference=0).mask.all() == changed
 
 
 # --- detection ---------------------------------------------------------------------------------
@@ -345,8 +346,8 @@ def test_argmax_ties_go_to_class_zero_and_threshold_is_strict():
 def test_threshold_differs_from_argmax_on_the_detector(detector, scene):
     goal, current, _ = scene
     argmax = detector.detect(goal, current).mask
-    # Background pixels have logit -0.1: probability 0.475.
-    assert detector.detect(goal, current, threshold=0.4).mask.all()
+    # Background pixels have logit -0.1: probability 0.475 (kept where goal and current look alike too).
+    assert detector.detect(goal, current, threshold=0.4, min_difference=0).mask.all()
     assert np.array_equal(detector.detect(goal, current, threshold=0.5).mask, argmax)
     assert not detector.detect(goal, current, threshold=0.999).mask.any()
 
@@ -359,6 +360,45 @@ def test_bad_settings_are_input_errors(tiny_model, detector, scene):
     for threads in (0, -2, 1.5):
         with pytest.raises(InputError, match="threads must be a positive integer"):
             open_detector(tiny_model, threads=threads, backend="onnxruntime")
+    for min_difference in (-1, 256, float("nan"), True):
+        with pytest.raises(InputError, match="min_difference must be a number of grey levels"):
+            detector.detect(goal, current, min_difference=min_difference)
+
+
+# --- regions where nothing looks different --------------------------------------------------------
+
+def test_identical_images_give_no_region_whatever_the_network_marks(make_model):
+    """The channel0 graph marks every pixel of a red image changed: the pair is identical, so nothing is."""
+    red = np.zeros((256, 256, 3), np.uint8)
+    red[:, :, 2] = 255
+    detector = open_detector(make_model(graph="channel0", meta={"color_order": "RGB"}), backend="onnxruntime")
+    assert detector.detect(red, red, min_difference=0).mask.all()   # the network's own answer
+    result = detector.detect(red, red)
+    assert not result.mask.any() and result.regions == []
+
+
+def test_a_region_is_kept_where_the_images_differ_and_dropped_where_they_look_alike():
+    from rtd_edge.runtime.regions import MIN_DIFFERENCE, drop_alike_regions
+
+    rng = np.random.default_rng(1)
+    goal = rng.integers(60, 120, size=(128, 128, 3), dtype=np.uint8)
+    # the current: the goal with sensor noise (sigma 4 grey levels) and one patch 40 levels brighter
+    current = np.clip(goal + rng.normal(0, 4, goal.shape), 0, 255).astype(np.uint8)
+    current[10:40, 10:40] = np.clip(current[10:40, 10:40].astype(int) + 40, 0, 255)
+    mask = np.zeros((128, 128), bool)
+    mask[5:45, 5:45] = True      # the patch and a rim around it: one region, kept whole
+    mask[80:110, 80:110] = True  # noise alone under it: dropped
+    kept = drop_alike_regions(mask, goal, current, MIN_DIFFERENCE)
+    assert kept[5:45, 5:45].all() and not kept[80:110, 80:110].any()
+    assert np.array_equal(drop_alike_regions(mask, goal, current, 0), mask)
+
+
+def test_a_large_region_around_a_small_change_stays(detector, scene):
+    goal, current, _ = scene
+    everything = detector.detect(goal, current, threshold=0.4, min_difference=0).mask
+    gated = detector.detect(goal, current, threshold=0.4).mask
+    # one region, the whole image: the two boxes (1 % of it) differ within it
+    assert everything.all() and np.array_equal(gated, everything)
 
 
 def test_a_network_that_outputs_nan_is_a_runtime_failure(make_model, scene):

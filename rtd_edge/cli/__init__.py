@@ -36,6 +36,17 @@ def progress(command: str, message: str, on_any_stderr: bool = False) -> None:
         print(f"rtd-edge {command}: {message}", file=sys.stderr)
 
 
+def add_min_difference_argument(parser) -> None:
+    """--min-difference, as infer, eval and the ROS node take it (its default, regions.MIN_DIFFERENCE, is set by
+    the command: the parser loads without OpenCV)."""
+    parser.add_argument("--min-difference", metavar="D", type=float,
+                        help="drop regions in which fewer than 20 pixels (fewer than all, in a smaller region) "
+                             "differ by D grey levels or more between GOAL and CUR as the network saw them "
+                             "(registered with --align, blurred lightly): a moved object changes what the camera "
+                             "sees, so identical frames or sensor noise alone give no region (default: 12; 0 keeps "
+                             "every region the network marks)")
+
+
 def model_argument(value: str):
     """argparse type of --model: a bundled model's name (small, paper) or a path."""
     from rtd_edge.model.files import model_path

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from rtd_edge.cli import DEFAULT_MODEL_HELP, MODEL_HELP, model_argument
+from rtd_edge.cli import DEFAULT_MODEL_HELP, MODEL_HELP, add_min_difference_argument, model_argument
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -27,6 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--min-area", metavar="N", type=int, default=DEFAULT_MIN_AREA,
                    help="false alarms: count regions of N pixels or more, as infer --min-area keeps them "
                         "(mIoU and F1 are of the whole mask)")
+    add_min_difference_argument(p)
     p.add_argument("--identical", action="store_true",
                    help="also run each sample's goal against itself and current against itself: every region "
                         "there is a false alarm")
@@ -41,30 +42,36 @@ def run(args: argparse.Namespace) -> int:
     from rtd_edge.runtime.backends import open_detector
     from rtd_edge.errors import InputError
     from rtd_edge.evaluation.report import evaluate, evaluate_identical, markdown, write_report
-    from rtd_edge.runtime.detector import check_min_area
+    from rtd_edge.runtime.detector import check_min_area, check_min_difference
+    from rtd_edge.runtime.regions import MIN_DIFFERENCE
     from rtd_edge.files.outputs import OutputSet, check_outputs, write_text_atomic
 
     if not args.data.is_dir():
         raise InputError(f"{args.data}: no such dataset folder")
     check_min_area(args.min_area)
+    if args.min_difference is None:
+        args.min_difference = MIN_DIFFERENCE
+    check_min_difference(args.min_difference)
     check_outputs([args.json] if args.json else [], folders=[args.report] if args.report else [],
                   inputs=files_read_by(args.model), input_dirs=[args.data])
     detector = open_detector(args.model, args.threads, args.backend, args.precision)
     model_name = model_label(detector.name)   # a bundled model by its name (small, paper), a file by its own
-    ev = evaluate(detector, args.data, args.split, args.threshold, min_area=args.min_area, align=args.align)
+    ev = evaluate(detector, args.data, args.split, args.threshold, min_area=args.min_area, align=args.align,
+                  min_difference=args.min_difference)
     if args.identical:
         ev.identical = evaluate_identical(detector, args.data / args.split, args.threshold, min_area=args.min_area,
-                                          align=args.align)
+                                          align=args.align, min_difference=args.min_difference)
     print(markdown(ev, model_name))
     print(f"ran on {detector.runs_on}")
     with OutputSet():   # the JSON and the report, both or neither
         if args.json:
             payload = {**ev.to_dict(), "model_path": detector.name, "model_name": model_name, "data": str(args.data),
-                       "threshold": args.threshold,
+                       "threshold": args.threshold, "min_difference": args.min_difference,
                        "align": args.align, "ran_on": detector.runs_on}
             write_text_atomic(args.json, json.dumps(payload, indent=2) + "\n")
         if args.report:
-            write_report(ev, detector, args.data, args.report, model_name, args.threshold)
+            write_report(ev, detector, args.data, args.report, model_name,
+                         {"threshold": args.threshold, "align": args.align, "min_difference": args.min_difference})
     if args.report:
         print(f"report in {args.report}")
     return 0

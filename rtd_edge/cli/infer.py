@@ -31,7 +31,7 @@ from typing import Callable
 from rtd_edge.model.files import files_read_by
 from rtd_edge.runtime.backends import add_arguments, open_detector
 from rtd_edge.errors import InputError, RuntimeFailure, WriteFailure
-from rtd_edge.cli import DEFAULT_MODEL_HELP, MODEL_HELP, model_argument, printable
+from rtd_edge.cli import DEFAULT_MODEL_HELP, MODEL_HELP, add_min_difference_argument, model_argument, printable
 
 STDIO = Path("-")   # GOAL or CUR from stdin, the mask (-o) to stdout
 
@@ -73,6 +73,7 @@ def register(subparsers) -> None:
                         help="drop regions of fewer than N pixels (of CUR) from the mask and the regions (default: 20, "
                              "the smallest target in view in the simulator's test split, 200 pairs at 256x256, which "
                              "drops half the specks off target there; 0 keeps every region)")
+    add_min_difference_argument(parser)
     parser.add_argument("--align", action="store_true",
                         help="register CUR to GOAL first (features and a homography) and detect on the aligned pair: "
                              "for a robot back at a viewpoint with some pose error, not needed for a fixed camera. "
@@ -103,14 +104,17 @@ class Outputs:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rtd_edge.runtime.detector import check_min_area, check_threads, check_threshold
-    from rtd_edge.runtime.regions import SMALLEST_TARGET_PX
+    from rtd_edge.runtime.detector import check_min_area, check_min_difference, check_threads, check_threshold
+    from rtd_edge.runtime.regions import MIN_DIFFERENCE, SMALLEST_TARGET_PX
 
     if args.min_area is None:
         args.min_area = SMALLEST_TARGET_PX
+    if args.min_difference is None:
+        args.min_difference = MIN_DIFFERENCE
     check_threshold(args.threshold)
     check_threads(args.threads)
     check_min_area(args.min_area)
+    check_min_difference(args.min_difference)
     outputs = Outputs(mask=args.out, probs=args.probs, overlay=args.overlay, json=args.json)
     _check_stdio(args, outputs)
     if args.goal.is_dir():
@@ -144,9 +148,10 @@ def _run_pair(args: argparse.Namespace, outputs: Outputs) -> int:
     goal = _load_image(args.goal, "goal image")
     current = _load_image(args.current, "current image")
     detector = open_detector(args.model, args.threads, args.backend, args.precision)
-    result = detector.detect(goal, current, threshold=args.threshold, min_area=args.min_area, align=args.align)
+    result = detector.detect(goal, current, threshold=args.threshold, min_area=args.min_area, align=args.align,
+                             min_difference=args.min_difference)
     _save(outputs, current, result, goal=str(args.goal), current=str(args.current),
-          **run_report(detector.name, args.threshold, args.min_area))
+          **run_report(detector.name, args.threshold, args.min_area, args.min_difference))
     if not args.quiet:
         # With the mask on stdout, the line goes where a person still sees it.
         print(summary(result, detector.name) + saved_to(outputs),
@@ -252,10 +257,10 @@ def _detect_each(args: argparse.Namespace, detector, outputs: Outputs, current_d
             goal_path, goal = goal_of(name)
             current = load_image(current_dir / name)
             result = detector.detect(goal, current, threshold=args.threshold, min_area=args.min_area,
-                                     align=args.align)
+                                     align=args.align, min_difference=args.min_difference)
             written = outputs.for_pair(Path(name).stem)
             _save(written, current, result, goal=str(goal_path), current=str(current_dir / name),
-                  **run_report(detector.name, args.threshold, args.min_area))
+                  **run_report(detector.name, args.threshold, args.min_area, args.min_difference))
             times.append(sum(result.timings.values()))
             if not args.quiet:
                 tqdm.write(f"{printable(name)}: {summary(result, detector.name)}{saved_to(written)}", file=sys.stdout)

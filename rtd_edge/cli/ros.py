@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from rtd_edge.cli import DEFAULT_MODEL_HELP, MODEL_HELP, model_argument
+from rtd_edge.cli import DEFAULT_MODEL_HELP, MODEL_HELP, add_min_difference_argument, model_argument
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -25,6 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--threshold", type=float, help="changed where the probability exceeds T (default: argmax)")
     p.add_argument("--min-area", type=int, help="drop regions of fewer pixels (of the current image) (default: 20, "
                                                 "as infer's)")
+    add_min_difference_argument(p)
     p.add_argument("--overlay", action="store_true", help="also publish change_overlay")
     p.add_argument("--align", action="store_true",
                    help="register each current image to the goal before detecting (as infer --align); pixels the "
@@ -42,14 +43,17 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from rtd_edge.errors import InputError
-    from rtd_edge.runtime.detector import check_min_area, check_threads, check_threshold
-    from rtd_edge.runtime.regions import SMALLEST_TARGET_PX
+    from rtd_edge.runtime.detector import check_min_area, check_min_difference, check_threads, check_threshold
+    from rtd_edge.runtime.regions import MIN_DIFFERENCE, SMALLEST_TARGET_PX
 
     if args.min_area is None:
         args.min_area = SMALLEST_TARGET_PX
+    if args.min_difference is None:
+        args.min_difference = MIN_DIFFERENCE
     check_threads(args.threads)
     check_threshold(args.threshold)
     check_min_area(args.min_area)
+    check_min_difference(args.min_difference)
     try:
         from rtd_edge.runtime.ros_node import Settings, run_node
     except ImportError:
@@ -59,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     settings = Settings(model=str(args.model or ""), backend=args.backend, precision=args.precision,
                         threads=args.threads or 0,
                         threshold=-1.0 if args.threshold is None else args.threshold, min_area=args.min_area,
-                        overlay=args.overlay, align=args.align, goals_folder=args.goals_folder,
+                        min_difference=args.min_difference, overlay=args.overlay, align=args.align, goals_folder=args.goals_folder,
                         goal_name=args.goal_name)
     run_node(settings, args.ros_args, open_detector)
     return 0

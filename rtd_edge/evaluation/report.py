@@ -36,6 +36,7 @@ from rtd_edge.evaluation.false_alarms import DEFAULT_MIN_AREA, FalseAlarms, Iden
 from rtd_edge.files.outputs import make_output_folder, save_image, write_text_atomic
 from rtd_edge.evaluation.metrics import Metrics, sample_iou
 from rtd_edge.runtime.images import read_image
+from rtd_edge.runtime.regions import MIN_DIFFERENCE
 
 IOU_FAILURE = 10.0                 # percent, as the paper's analysis
 SMALL_TARGET = 0.01                # fraction of the image
@@ -159,9 +160,10 @@ def summarise(metrics: Metrics) -> dict:
 
 
 def evaluate(detector, data: Path, split: str = "test", threshold: float | None = None,
-             progress: bool = True, min_area: int = DEFAULT_MIN_AREA, align: bool = False) -> Evaluation:
+             progress: bool = True, min_area: int = DEFAULT_MIN_AREA, align: bool = False,
+             min_difference: float = MIN_DIFFERENCE) -> Evaluation:
     """Run ``detector`` over ``data/split``; false alarms count regions of at least ``min_area`` pixels;
-    ``align``: each current registered to its goal first (``Detector.detect``'s align)."""
+    ``align`` and ``min_difference`` as ``Detector.detect``'s (align: each current registered to its goal first)."""
     from tqdm import tqdm
 
     split_dir = data / split
@@ -178,7 +180,7 @@ def evaluate(detector, data: Path, split: str = "test", threshold: float | None 
     model_alarms, diff_alarms = FalseAlarms(min_area), FalseAlarms(min_area)
     for name in tqdm(names, desc=f"evaluating {split}", disable=bar_disabled(progress)):
         goal, current, mask = load_sample(split_dir, name)
-        pred = detector.detect(goal, current, threshold, align=align).mask
+        pred = detector.detect(goal, current, threshold, align=align, min_difference=min_difference).mask
         diff_pred = pixel_difference(goal, current) > pixel_threshold
         no_change = not mask.any()
         model_metrics.update(pred[None], mask[None])
@@ -198,16 +200,18 @@ def evaluate(detector, data: Path, split: str = "test", threshold: float | None 
 
 
 def evaluate_identical(detector, split_dir: Path, threshold: float | None = None, progress: bool = True,
-                       min_area: int = DEFAULT_MIN_AREA, align: bool = False) -> dict:
+                       min_area: int = DEFAULT_MIN_AREA, align: bool = False,
+                       min_difference: float = MIN_DIFFERENCE) -> dict:
     """``IdenticalPairs.result()`` over each sample's goal against itself and current against itself
-    (``align`` as ``evaluate``'s)."""
+    (``align`` and ``min_difference`` as ``evaluate``'s)."""
     from tqdm import tqdm
 
     pairs = IdenticalPairs(min_area)
     for name in tqdm(sample_names(split_dir), desc="identical pairs", disable=bar_disabled(progress)):
         goal, current, _ = load_sample(split_dir, name)
         for role, image in (("goal", goal), ("current", current)):
-            pairs.update(detector.detect(image, image, threshold, align=align).mask, f"{name} {role}")
+            pairs.update(detector.detect(image, image, threshold, align=align, min_difference=min_difference).mask,
+                         f"{name} {role}")
     return pairs.result()
 
 
@@ -261,12 +265,13 @@ def identical_lines(identical: dict) -> list[str]:
             f"{identical['mean_changed_percent']:.2f} %."]
 
 
-def sample_grid(detector, split_dir: Path, records: list[SampleRecord], threshold: float | None) -> np.ndarray:
-    """Rows goal | current | ground truth | prediction, labelled with name and IoU."""
+def sample_grid(detector, split_dir: Path, records: list[SampleRecord], detect_options: dict) -> np.ndarray:
+    """Rows goal | current | ground truth | prediction (``detector.detect(goal, current, **detect_options)``, as
+    the figures were made), labelled with name and IoU."""
     rows = []
     for r in records:
         goal, current, mask = load_sample(split_dir, r.name)
-        pred = detector.detect(goal, current, threshold).mask
+        pred = detector.detect(goal, current, **detect_options).mask
         rows.append(contact_row([goal, current, mask, pred], f"{r.name}  IoU {r.iou:.1f}"))
     return np.concatenate(rows, axis=0)
 
@@ -284,8 +289,8 @@ def contact_row(tiles: list[np.ndarray], label: str) -> np.ndarray:
     return row
 
 
-def write_report(ev: Evaluation, detector, data: Path, out: Path, model_name: str,
-                 threshold: float | None, per_end: int = 4) -> None:
+def write_report(ev: Evaluation, detector, data: Path, out: Path, model_name: str, detect_options: dict,
+                 per_end: int = 4) -> None:
     """OUT/report.md (tables), OUT/samples.png (best and worst samples), OUT/per_sample.csv."""
     make_output_folder(out)
     write_text_atomic(out / "report.md", markdown(ev, model_name))
@@ -293,5 +298,5 @@ def write_report(ev: Evaluation, detector, data: Path, out: Path, model_name: st
         f"{r.name},{r.iou:.3f},{' '.join(r.errors)}\n" for r in ev.records))
     ranked = sorted(ev.records, key=lambda r: r.iou, reverse=True)
     chosen = ranked[:per_end] + [r for r in ranked[-per_end:] if r not in ranked[:per_end]]
-    grid = sample_grid(detector, data / ev.split, chosen, threshold)
+    grid = sample_grid(detector, data / ev.split, chosen, detect_options)
     save_image(out / "samples.png", grid)
