@@ -4,6 +4,7 @@ where unshare is refused, these tests fail saying so."""
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -132,6 +133,24 @@ def test_parameters_set_at_run_time_apply_or_are_refused_with_the_reason(scenari
     regions = after["regions"]   # the next answer, at threshold 0.999 without regions under a million pixels
     assert (regions["threshold"], regions["min_area"], regions["regions"]) == (0.999, 1_000_000, [])
     assert after["overlays"] == 0 and after["mask_changed"] == 0
+
+
+EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "ros_publish_pair.py"
+# README's ROS 2 quick start, both terminals in one shell: discovery kept on the machine as it says, the node
+# in the background, the example publisher until its answers, then Ctrl-C's SIGINT to the node.
+QUICK_START = ('export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST; '
+               '"$1" -m rtd_edge ros --model small --backend onnxruntime & node=$!; '
+               '"$1" "$2" --answers 2 --timeout 150; rc=$?; kill -INT $node; wait $node; '
+               'echo "node exit $?" >&2; exit $rc')
+
+
+def test_the_example_publisher_gets_answers_from_the_node():
+    result = in_loopback_namespace("sh", "-c", QUICK_START, "sh", sys.executable, str(EXAMPLE))
+    assert result.returncode == 0, result.stderr + result.stdout
+    answers = [line for line in result.stdout.splitlines() if line.startswith("answer ")]
+    assert len(answers) == 2 and re.fullmatch(r"answer 1: \d+ regions?, \d+\.\d% changed, \d+ ms in the detector "
+                                              r"\(goal 'goal'\)", answers[0]), result.stdout
+    assert "node exit 130" in result.stderr and "Traceback" not in result.stderr, result.stderr
 
 
 def start_node(*parameters: str) -> dict:
