@@ -86,8 +86,9 @@ def drop_alike_regions(mask: np.ndarray, goal: np.ndarray, current: np.ndarray, 
     if min_difference <= 0 or not mask.any():
         return mask
     labels, areas = region_areas(mask)
-    blurred = [cv2.GaussianBlur(image, (5, 5), 1.0).astype(np.int16) for image in (goal, current)]
-    differs = np.abs(blurred[0] - blurred[1]).max(axis=2) >= min_difference
+    difference = cv2.absdiff(cv2.GaussianBlur(goal, (5, 5), 1.0), cv2.GaussianBlur(current, (5, 5), 1.0))
+    # the channels' maximum pairwise: numpy's max over the last axis is ten times slower on H x W x 3
+    differs = np.maximum(np.maximum(difference[..., 0], difference[..., 1]), difference[..., 2]) >= min_difference
     counts = np.bincount(labels[mask & differs], minlength=len(areas))
     keep = counts >= np.minimum(areas, SMALLEST_TARGET_PX)
     keep[0] = False  # the background
