@@ -82,7 +82,7 @@ def header_size(data: bytes) -> tuple[int, int]:
 def image_notes(data: bytes) -> list[str]:
     """What the file holds beyond the stored pixels of its first image, as phrases for a warning.
 
-    An EXIF orientation in a JPEG or PNG (OpenCV applies none under ``IMREAD_UNCHANGED``), an APNG's or
+    An EXIF orientation in a JPEG, PNG or WebP (OpenCV applies none under ``IMREAD_UNCHANGED``), an APNG's or
     animated WebP's frames, a TIFF's pages. A TIFF's own Orientation tag is not noted: OpenCV's TIFF
     decoder applies it whatever the flags. Only headers are read; a header that cannot be read gives no note.
     """
@@ -279,7 +279,19 @@ def _jpeg_notes(data: bytes) -> list[str]:
 def _webp_notes(data: bytes) -> list[str]:
     if data[12:16] == b"VP8X" and data[20:21] and data[20] & _WEBP_ANIMATION:
         return ["animated; the first frame is read"]
+    for kind, chunk in islice(_riff_chunks(data), _NOTE_WALK_LIMIT):
+        if kind == b"EXIF":   # the TIFF structure, some writers putting JPEG's "Exif\0\0" before it
+            return _exif_notes(chunk[len(_EXIF_PREFIX):] if chunk.startswith(_EXIF_PREFIX) else chunk)
     return []
+
+
+def _riff_chunks(data: bytes) -> Iterator[tuple[bytes, bytes]]:
+    """(fourcc, data) of each chunk of a WebP's RIFF container (libwebp applies no EXIF orientation)."""
+    pos = 12   # RIFF, its size, WEBP
+    while pos + 8 <= len(data):
+        kind, length = _unpack("<4sI", data, pos)
+        yield kind, data[pos + 8:pos + 8 + length]
+        pos += 8 + length + (length & 1)   # chunks are padded to an even length
 
 
 def _tiff_notes(data: bytes) -> list[str]:

@@ -107,7 +107,8 @@ def _decode(data: bytes, name: str, flags: int, size: tuple[int, int] | None, fa
     except UnreadableHeader:
         raise fail("not an image, or corrupt") from None
     check_pixels(width, height, name)
-    if size is not None and (height, width) != tuple(size):
+    # Either way round on the header: a TIFF's Orientation 5-8, which OpenCV applies, turns the stored size.
+    if size is not None and tuple(size) not in ((height, width), (width, height)):
         raise InputError(f"{name}: is {width}x{height}, expected {size[1]}x{size[0]}")
     with _quiet_opencv():
         try:
@@ -116,6 +117,8 @@ def _decode(data: bytes, name: str, flags: int, size: tuple[int, int] | None, fa
             raise fail(f"the decoder refused it: {opencv_reason(err)}") from None
     if image is None:
         raise fail("not an image, or corrupt")
+    if size is not None and image.shape[:2] != tuple(size):
+        raise InputError(f"{name}: is {image.shape[1]}x{image.shape[0]} as decoded, expected {size[1]}x{size[0]}")
     for note in image_notes(data):
         warnings.warn(f"{name}: {note}", ImageNote)
     return image

@@ -97,6 +97,25 @@ def test_an_animated_webp_is_noted():
         ["animated; the first frame is read"]
 
 
+def webp_with_exif(tiff: bytes, prefix: bytes = b"") -> bytes:
+    """An extended WebP (VP8X with the EXIF flag) of the picture, its EXIF chunk after the image data."""
+    simple = cv2.imencode(".webp", picture())[1].tobytes()   # RIFF, size, WEBP, then the VP8 chunk
+    vp8x = b"VP8X" + struct.pack("<I", 10) + b"\x08\0\0\0" + (31).to_bytes(3, "little") + (23).to_bytes(3, "little")
+    payload = prefix + tiff
+    chunk = b"EXIF" + struct.pack("<I", len(payload)) + payload + b"\0" * (len(payload) & 1)
+    body = b"WEBP" + vp8x + simple[12:] + chunk
+    return b"RIFF" + struct.pack("<I", len(body)) + body
+
+
+@pytest.mark.parametrize("prefix", [b"", b"Exif\0\0"], ids=["bare", "jpeg-prefix"])
+def test_a_webp_exif_orientation_is_noted_as_opencv_does_not_apply_it(prefix):
+    webp = webp_with_exif(exif(6), prefix)
+    decoded = cv2.imdecode(np.frombuffer(webp, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert decoded.shape[:2] == (24, 32)          # as stored: not turned
+    assert image_notes(webp) == [ROTATE_90]
+    assert image_notes(webp_with_exif(exif(1))) == []
+
+
 def test_a_two_page_tiff_is_noted(tmp_path):
     assert cv2.imwritemulti(str(tmp_path / "two.tif"), [picture(), picture()])
     assert image_notes((tmp_path / "two.tif").read_bytes()) == ["more than one page; the first is read"]
@@ -107,6 +126,16 @@ def test_a_tiff_orientation_is_no_note_as_opencv_applies_it():
     tiff = gray_tiff(stored, 6)
     assert np.array_equal(cv2.imdecode(np.frombuffer(tiff, np.uint8), cv2.IMREAD_UNCHANGED), np.rot90(stored, -1))
     assert image_notes(tiff) == []
+
+
+def test_a_size_is_checked_on_the_image_as_decoded_for_a_turned_tiff(tmp_path):
+    from rtd_edge.errors import InputError
+
+    path = tmp_path / "turned.tif"
+    path.write_bytes(gray_tiff(picture()[:, :, 0], 6))     # stored 32 wide, 24 tall: decoded 24 wide, 32 tall
+    assert read_image(path, size=(32, 24)).shape == (32, 24)
+    with pytest.raises(InputError, match=r"is 24x32 as decoded, expected 32x24"):
+        read_image(path, size=(24, 32))
 
 
 @pytest.mark.parametrize("suffix", [".png", ".jpg", ".tif", ".webp"])
