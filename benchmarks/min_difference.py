@@ -91,7 +91,8 @@ def main(argv: list[str] | None = None) -> None:
         rows = sweep(detector, data, args.split, args.values, align)
         results[str(data)] = {"align": align, "rows": rows}
         print(f"\n{data} ({args.split}{', --align' if align else ''}), {args.model} on {detector.runs_on}\n")
-        print("| --min-difference | changed pairs mIoU / F1 | no-change pairs with a region | identical pairs with a region |")
+        print("| --min-difference | changed pairs mIoU / F1 | no-change pairs with a region "
+              "| identical pairs with a region |")
         print("|---:|---:|---:|---:|")
         for r in rows:
             print(f"| {r['min_difference']:g} | {r['changed_miou']:.2f} / {r['changed_f1']:.2f} | "

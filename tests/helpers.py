@@ -44,6 +44,8 @@ def build_model(
                       declared [1, 2, h, w]: logits 16 times what the contract allows, from a few hundred bytes.
     graph "outsized_late": the same with inputs of symbolic size: no backend knows the logits' shape before
                       it runs the graph.
+    graph "outsized_by_value": the same, fixed inputs, the zeros' size computed from the goal's values
+                      (0 x its maximum + 4h): only running the graph tells it.
     The change logit sits at index ``changed_class``.
     """
     import onnx
@@ -77,6 +79,23 @@ def build_model(
             helper.make_node("Shape", [goal_name], ["goal_shape"]),                    # [1, 3, h, w]
             helper.make_node("Mul", ["goal_shape", "times"], ["wide_shape"]),
             helper.make_node("Sub", ["wide_shape", "less"], ["big_shape"]),             # [1, 2, 4h, 4w]
+            helper.make_node("ConstantOfShape", ["big_shape"], ["zeros"]),
+            helper.make_node("Sub", [goal_name, current_name], ["d"]),
+            helper.make_node("ReduceMean", ["d"], ["md"], axes=[1, 2, 3], keepdims=1),
+            helper.make_node("Add", ["zeros", "md"], [output_name]),
+        ]
+    elif graph == "outsized_by_value":
+        initializers += [helper.make_tensor("nothing", TensorProto.FLOAT, [], [0.0]),
+                         helper.make_tensor("side", TensorProto.FLOAT, [], [4.0 * h]),
+                         helper.make_tensor("head", TensorProto.INT64, [2], [1, 2]),
+                         helper.make_tensor("one", TensorProto.INT64, [1], [1])]
+        nodes += [
+            helper.make_node("ReduceMax", [goal_name], ["top"], keepdims=0),
+            helper.make_node("Mul", ["top", "nothing"], ["zero_top"]),
+            helper.make_node("Add", ["zero_top", "side"], ["side_f"]),
+            helper.make_node("Cast", ["side_f"], ["side_i"], to=TensorProto.INT64),
+            helper.make_node("Reshape", ["side_i", "one"], ["side_1"]),
+            helper.make_node("Concat", ["head", "side_1", "side_1"], ["big_shape"], axis=0),   # [1, 2, 4h, 4h]
             helper.make_node("ConstantOfShape", ["big_shape"], ["zeros"]),
             helper.make_node("Sub", [goal_name, current_name], ["d"]),
             helper.make_node("ReduceMean", ["d"], ["md"], axes=[1, 2, 3], keepdims=1),

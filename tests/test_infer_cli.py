@@ -127,9 +127,13 @@ def test_a_failing_network_exits_1(cli, pair, make_model):
     # shapes known when the graph is read (both backends infer them): refused before anything is allocated
     ("outsized", "onnxruntime", 2, "output 'logits' has shape [1, 2, 1024, 1024], expected [1, 2, 256, 256]"),
     ("outsized", "openvino", 2, "output 'logits' has shape [1, 2, 1024, 1024], expected [1, 2, 256, 256]"),
-    # known only once it has run: refused then, before anything is made of them
-    ("outsized_late", "onnxruntime", 1, "produced logits of shape [1, 2, 1024, 1024], the contract says [1, 2, 256, 256]"),
-    ("outsized_late", "openvino", 1, "produced logits of shape [1, 2, 1024, 1024], the contract says [1, 2, 256, 256]"),
+    # inputs of symbolic size, the logits' shape known only once it has run: refused before running
+    ("outsized_late", "onnxruntime", 2, "input 'goal' has shape [1, 3, ?, ?], expected [1, 3, 256, 256], every "),
+    ("outsized_late", "openvino", 2, "input 'goal' has shape [1, 3, ?, ?], expected [1, 3, 256, 256], every "),
+    # the size computed from the pixels' values: OpenVINO says it cannot know it, refused before running;
+    # onnxruntime reports the declared shape and allocates the logits first (no bound before that yet), refused after
+    ("outsized_by_value", "openvino", 2, "output 'logits' has shape [?, ?, ?, ?], expected [1, 2, 256, 256] logits"),
+    ("outsized_by_value", "onnxruntime", 1, "produced logits of shape [1, 2, 1024, 1024], the contract says"),
 ])
 def test_logits_larger_than_the_contract_are_refused_and_nothing_is_written(cli, pair, make_model, tmp_path,
                                                                            graph, backend, code, line):

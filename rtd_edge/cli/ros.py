@@ -63,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     settings = Settings(model=str(args.model or ""), backend=args.backend, precision=args.precision,
                         threads=args.threads or 0,
                         threshold=-1.0 if args.threshold is None else args.threshold, min_area=args.min_area,
-                        min_difference=args.min_difference, overlay=args.overlay, align=args.align, goals_folder=args.goals_folder,
-                        goal_name=args.goal_name)
+                        min_difference=args.min_difference, overlay=args.overlay, align=args.align,
+                        goals_folder=args.goals_folder, goal_name=args.goal_name)
     run_node(settings, args.ros_args, open_detector)
     return 0

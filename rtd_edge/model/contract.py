@@ -246,7 +246,8 @@ def _is_number(x) -> bool:
 
 def _check_graph(info: ModelInfo, graph_inputs, graph_outputs, fail) -> None:
     """The metadata must describe this graph: same names, float inputs of [1, 3, H, W], 2-class [1, 2, H, W]
-    output."""
+    output, every dimension fixed. A symbolic one would let the graph decide the logits' size only when it
+    runs, after the backend has allocated them (a few hundred bytes of graph can ask for gigabytes)."""
     by_name = {spec.name: spec for spec in graph_inputs}
     if sorted(by_name) != sorted(info.inputs):
         raise fail(f"graph inputs {sorted(by_name)} do not match the metadata's {list(info.inputs)}")
@@ -256,17 +257,28 @@ def _check_graph(info: ModelInfo, graph_inputs, graph_outputs, fail) -> None:
             raise fail(f"input {name!r} is {spec.type}, expected tensor(float)")
         if not _shape_fits(spec.shape, (1, 3, *info.input_size)):
             height, width = info.input_size
-            raise fail(f"input {name!r} has shape {list(spec.shape)}, expected [1, 3, {height}, {width}]")
+            raise fail(f"input {name!r} has shape {_shown(spec.shape)}, expected [1, 3, {height}, {width}]"
+                       f"{_fixed(spec.shape)}")
     outputs = {spec.name: spec for spec in graph_outputs}
     if info.output not in outputs:
         raise fail(f"graph has no output {info.output!r} (it has {sorted(outputs)})")
     shape = outputs[info.output].shape
     height, width = info.input_size
-    if not _shape_fits(shape, (1, 2, height, width)):   # where the graph's shapes say so: OpenVINO infers them
-        raise fail(f"output {info.output!r} has shape {list(shape)}, expected [1, 2, {height}, {width}] logits "
-                   f"(two classes at the input size)")
+    if not _shape_fits(shape, (1, 2, height, width)):   # as the backend infers it from the inputs
+        raise fail(f"output {info.output!r} has shape {_shown(shape)}, expected [1, 2, {height}, {width}] logits "
+                   f"(two classes at the input size{_fixed(shape)})")
+
+
+def _shown(shape: Sequence[int | str | None]) -> str:
+    """A shape as the errors give it, a symbolic dimension as ? (onnxruntime names it, OpenVINO does not)."""
+    return "[" + ", ".join(str(d) if isinstance(d, int) else "?" for d in shape) + "]"
+
+
+def _fixed(shape: Sequence[int | str | None]) -> str:
+    """What an error adds for a shape with a symbolic dimension."""
+    return "" if all(isinstance(d, int) for d in shape) else ", every dimension fixed"
 
 
 def _shape_fits(shape: Sequence[int | str | None], expected: Sequence[int]) -> bool:
-    """Symbolic dimensions (strings or None) fit any size; fixed ones must be equal."""
-    return len(shape) == len(expected) and all(not isinstance(d, int) or d == e for d, e in zip(shape, expected))
+    """Every dimension fixed and equal: a symbolic one (a string or None) fits no size."""
+    return tuple(shape) == tuple(expected) and all(isinstance(d, int) for d in shape)
