@@ -251,7 +251,7 @@ def test_training_pairs_are_registered_as_detect_registers_them():
     mask[100:140, 90:130] = True                       # a label in the current's frame
     homography = homography_to_goal(goal, current)
     assert homography is not None and corner_error(homography, truth, shape) <= CORNER_TOLERANCE_PX
-    _, aligned, moved, _ = into_goal_frame(goal, current, mask, homography)
+    _, aligned, moved = into_goal_frame(goal, current, mask, homography)
     expected = cv2.warpPerspective(mask.astype(np.uint8), truth, shape[::-1], flags=cv2.INTER_NEAREST) > 0
     assert (moved != expected).sum() <= 0.05 * expected.sum()     # the label moved with the photo
     inside = cv2.erode(np.ones(shape, np.uint8), np.ones((15, 15), np.uint8)).astype(bool)

@@ -220,7 +220,7 @@ def test_threads_means_the_same_in_every_command():
     threads = {name: next(a for a in parser._actions if "--threads" in a.option_strings)
                for name, parser in subcommands().items()
                if any("--threads" in a.option_strings for a in parser._actions)}
-    assert set(threads) == {"bench", "distill-targets", "eval", "infer", "ros"}
+    assert set(threads) == {"bench", "eval", "infer", "ros"}
     assert len({(a.help, a.default, a.type) for a in threads.values()}) == 1
 
 

@@ -68,7 +68,7 @@ def test_infer_and_eval_take_a_name(bundled_package, tmp_path, capsys, toy_datas
     assert code == 0 and f"rtd-edge: {model_files.DEFAULT_MODEL_NAME}" in out, err
 
 
-@pytest.mark.parametrize("command", ["infer", "eval", "bench", "ros", "info", "distill-targets"])
+@pytest.mark.parametrize("command", ["infer", "eval", "bench", "ros", "info"])
 def test_every_model_option_names_the_bundled_models(command, capsys):
     with pytest.raises(SystemExit):
         rtd_edge.cli.main([command, "--help"])

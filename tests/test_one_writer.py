@@ -1,4 +1,4 @@
-"""One writer per folder: a second train, make-dataset or distill-targets on a folder another rtd-edge
+"""One writer per folder: a second train or make-dataset on a folder another rtd-edge
 process is writing is refused at once, a killed writer leaves nothing stuck, and make-dataset's pool
 workers die with it (rtd_edge.files.outputs.one_writer): two writers would mix their files in one folder."""
 
@@ -56,12 +56,6 @@ def test_a_second_train_on_a_run_folder_is_refused(capsys, held, toy_dataset):
 def test_a_second_make_dataset_into_a_folder_is_refused(capsys, held):
     folder, _ = held
     refused(capsys, "make-dataset", "-o", folder, "--train", "2", "--workers", "1")
-    assert list(folder.iterdir()) == []
-
-
-def test_a_second_distill_targets_into_a_folder_is_refused(capsys, held, toy_dataset, tiny_model):
-    folder, _ = held
-    refused(capsys, "distill-targets", "--model", tiny_model, "--data", toy_dataset, "--splits", "train", "-o", folder)
     assert list(folder.iterdir()) == []
 
 

@@ -178,6 +178,31 @@ def test_a_state_from_before_dice_and_epoch_samples_resumes_as_before(tmp_path):
     assert (resumed.dice, resumed.epoch_samples) == ("batch", None)
 
 
+def test_a_state_of_a_distilled_run_is_refused_in_one_line(toy_dataset, tmp_path, capsys):
+    """States from before distillation was removed (issue 46) hold teacher and distill_weight: None resumes as
+    before, a teacher is refused."""
+    from helpers import tiny
+    from rtd_edge.network import RTDNet
+    from rtd_edge.training.run_state import fresh_progress, read_state, resumed_settings, save_state
+    from rtd_edge.training.settings import TrainSettings
+
+    model = RTDNet(tiny("small"))
+    optimizer = torch.optim.Adam(model.parameters())
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: 1.0)
+    state_path = tmp_path / "run" / "state.pt"
+    state_path.parent.mkdir()
+    save_state(state_path, model, optimizer, scheduler, 1, fresh_progress(),
+               TrainSettings(data=str(toy_dataset), out=str(state_path.parent)))
+    state = read_state(state_path)
+    state["settings"].update(teacher=None, distill_weight=1.0)
+    assert resumed_settings(TrainSettings(data="d", out="o"), state, state_path) == TrainSettings(data="d", out="o")
+    state["settings"]["teacher"] = "soft/targets"
+    torch.save(state, state_path)
+    assert rtd_edge.cli.main(["train", "--data", str(toy_dataset), "--out", str(state_path.parent), "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{state_path}: a run distilled from soft/targets" in err, err
+
+
 def test_dice_per_sample_trains_and_is_kept_in_the_run(toy_dataset, tmp_path):
     from rtd_edge.errors import InputError
     from rtd_edge.training.settings import TrainSettings
@@ -343,7 +368,7 @@ def test_robot_augmentation_makes_identical_pairs_and_warps_the_current_with_its
     current[mask] = 255                               # the moved object: white where the mask is
     kinds = {"identical": 0, "warped": 0, "kept": 0}
     for seed in range(200):
-        g, c, m, _ = robot_nuisance(np.random.default_rng(seed), goal, current, mask)
+        g, c, m = robot_nuisance(np.random.default_rng(seed), goal, current, mask)
         if np.array_equal(g, c):
             assert not m.any()
             kinds["identical"] += 1

@@ -54,10 +54,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "datasets only: the paper profile's labels join the goal's and the current's frames")
     p.add_argument("--init", type=checkpoint_argument,
                    help="start from these weights (a checkpoint, or a bundled model by name), e.g. a run's best.pt")
-    p.add_argument("--teacher", help="distil from this soft-targets folder (rtd-edge distill-targets): the "
-                                     "teacher's change probabilities as a second target beside the masks")
-    p.add_argument("--distill-weight", type=float,
-                   help="weight of the distillation term (KL to the teacher) beside CE + Dice (default: 1.0)")
     p.add_argument("--seed", type=int, help="seed of the weights, the order and the augmentations (default: 0)")
     p.add_argument("--max-train-samples", type=int, help="use only the first N training samples")
     p.add_argument("--max-val-samples", type=int, help="use only the first N validation samples")
@@ -110,8 +106,6 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--dropout must be in [0, 1), got {args.drop_rate}")
     if args.warmup_steps is not None and args.warmup_steps < 0:
         raise InputError(f"--warmup-steps must be at least 0, got {args.warmup_steps}")
-    if args.distill_weight is not None and not (math.isfinite(args.distill_weight) and args.distill_weight >= 0):
-        raise InputError(f"--distill-weight must be a finite number >= 0, got {args.distill_weight}")
     if not args.checkpoint_minutes > 0:   # refuses NaN too
         raise InputError(f"--checkpoint-minutes must be positive, got {args.checkpoint_minutes}")
     check_run_folder(args)
@@ -121,8 +115,8 @@ def run(args: argparse.Namespace) -> int:
         "variant": args.variant, "recipe": args.recipe, "epochs": args.epochs, "batch_size": args.batch_size,
         "val_batch_size": args.val_batch_size, "lr": args.lr, "size": args.size, "drop_rate": args.drop_rate,
         "warmup_steps": args.warmup_steps, "patience": args.patience, "head_init": args.head_init,
-        "dice": args.dice, "init": None if args.init is None else str(args.init), "teacher": args.teacher,
-        "distill_weight": args.distill_weight, "seed": args.seed, "max_train_samples": args.max_train_samples,
+        "dice": args.dice, "init": None if args.init is None else str(args.init), "seed": args.seed,
+        "max_train_samples": args.max_train_samples,
         "max_val_samples": args.max_val_samples, "epoch_samples": args.epoch_samples, "bf16": args.bf16,
         "workers": args.workers, "checkpoint_every_s": 60 * args.checkpoint_minutes,
         "stop_after_steps": args.stop_after_steps,
@@ -149,7 +143,7 @@ def check_run_folder(args: argparse.Namespace) -> None:
 
     out = Path(args.out)
     check_outputs([out / name for name in RUN_FILES], folders=[out], inputs=[args.init],
-                  input_dirs=[*args.data, *([args.teacher] if args.teacher else [])])
+                  input_dirs=args.data)
     if args.resume or (out / "state.pt").exists():
         return
     for name in RUN_FILES:

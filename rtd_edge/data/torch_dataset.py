@@ -11,7 +11,6 @@ from torch.utils.data import Dataset
 
 from rtd_edge.model.contract import OFFSET, SCALE, normalize_pixels
 from rtd_edge.data.layout import load_sample, sample_names
-from rtd_edge.training.teacher import LEVELS
 from rtd_edge.runtime import align as registration
 
 MAX_SHIFT_PX = 8
@@ -59,40 +58,34 @@ def _small_homography(rng: np.random.Generator, size: tuple[int, int]) -> np.nda
     return matrix
 
 
-def robot_nuisance(rng: np.random.Generator, goal, current, mask, soft=None, warp: bool = True):
+def robot_nuisance(rng: np.random.Generator, goal, current, mask, warp: bool = True):
     """--augment robot: sometimes one photo twice with nothing changed (the false-alarm floor),
     sometimes (``warp``) the current photo and its label moved by a small homography (a robot's pose
     error: where the label is in the current photo's frame, it moves with it; the paper profile's
     label also marks the goal's pixels in the goal's frame, and is not warped)."""
-    if soft is None and rng.random() < IDENTICAL_SHARE:
+    if rng.random() < IDENTICAL_SHARE:
         photo = goal if rng.random() < 0.5 else current
-        return photo, photo.copy(), np.zeros_like(mask), soft
+        return photo, photo.copy(), np.zeros_like(mask)
     if rng.random() < WARP_SHARE and warp:
         h, w = mask.shape
         matrix = _small_homography(rng, (h, w))
         current = cv2.warpPerspective(current, matrix, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
         mask = cv2.warpPerspective(mask.astype(np.uint8), matrix, (w, h), flags=cv2.INTER_NEAREST,
                                    borderMode=cv2.BORDER_CONSTANT).astype(bool)
-        if soft is not None:
-            soft = cv2.warpPerspective(np.ascontiguousarray(soft), matrix, (w, h), flags=cv2.INTER_LINEAR,
-                                       borderMode=cv2.BORDER_CONSTANT)
-    return goal, current, mask, soft
+    return goal, current, mask
 
 
-def augment(rng: np.random.Generator, goal, current, mask, soft=None):
+def augment(rng: np.random.Generator, goal, current, mask):
     """Photometric jitter (each image its own), then one shift and maybe a horizontal flip for all
-    three, and for the teacher's soft targets ``soft`` (uint8, as stored) where given."""
+    three."""
     goal, current = _jitter(rng, goal), _jitter(rng, current)
     dx, dy = (int(v) for v in rng.integers(-MAX_SHIFT_PX, MAX_SHIFT_PX + 1, 2))
     goal = _shift(goal, dx, dy, cv2.BORDER_REFLECT)
     current = _shift(current, dx, dy, cv2.BORDER_REFLECT)
     mask = _shift(mask.astype(np.uint8), dx, dy, cv2.BORDER_CONSTANT).astype(bool)
-    if soft is not None:
-        soft = _shift(np.ascontiguousarray(soft), dx, dy, cv2.BORDER_CONSTANT)
     if rng.random() < 0.5:
         goal, current, mask = goal[:, ::-1], current[:, ::-1], mask[:, ::-1]
-        soft = soft[:, ::-1] if soft is not None else None
-    return goal, current, mask, soft
+    return goal, current, mask
 
 
 def homography_to_goal(goal: np.ndarray, current: np.ndarray) -> np.ndarray | None:
@@ -102,32 +95,29 @@ def homography_to_goal(goal: np.ndarray, current: np.ndarray) -> np.ndarray | No
     return alignment.homography if alignment.aligned else None
 
 
-def into_goal_frame(goal, current, mask, homography: np.ndarray, soft=None):
-    """The current, its mask and soft targets in the goal's frame, as ``detect(align=True)`` shows the pair to
+def into_goal_frame(goal, current, mask, homography: np.ndarray):
+    """The current and its mask in the goal's frame, as ``detect(align=True)`` shows the pair to
     the network (the goal's pixels where the current does not reach, where the mask is then empty)."""
     h, w = mask.shape
     current = registration.warp_into_goal(current, goal, homography)
-    move = lambda labels: cv2.warpPerspective(np.ascontiguousarray(labels), homography, (w, h),  # noqa: E731
-                                              flags=cv2.INTER_NEAREST, borderValue=0)
-    mask = move(mask.astype(np.uint8)).astype(bool)
-    return goal, current, mask, move(soft) if soft is not None else None
+    mask = cv2.warpPerspective(mask.astype(np.uint8), homography, (w, h), flags=cv2.INTER_NEAREST,
+                               borderValue=0).astype(bool)
+    return goal, current, mask
 
 
-def resize(goal, current, mask, size: int, soft=None):
-    """Images and soft targets by pixel-area averaging, the mask by nearest neighbour (it stays a set of labels)."""
+def resize(goal, current, mask, size: int):
+    """Images by pixel-area averaging, the mask by nearest neighbour (it stays a set of labels)."""
     if goal.shape[:2] == (size, size):
-        return goal, current, mask, soft
+        return goal, current, mask
     area = lambda image: cv2.resize(np.ascontiguousarray(image), (size, size), interpolation=cv2.INTER_AREA)  # noqa: E731
     mask = cv2.resize(np.ascontiguousarray(mask, dtype=np.uint8), (size, size), interpolation=cv2.INTER_NEAREST).astype(bool)
-    return area(goal), area(current), mask, area(soft) if soft is not None else None
+    return area(goal), area(current), mask
 
 
 class RTDDataset(Dataset):
     """One split folder. ``augment`` turns on the training augmentations, drawn from
     (seed, epoch, index) so a run is repeatable; call ``set_epoch`` to vary them. ``size``
-    resizes every sample to size x size (after augmenting) for training at another size.
-    ``soft_targets`` (rtd_edge.training.teacher: uint8 [N, H, W], one map per sample) adds a third item,
-    the teacher's change probability [H, W] float32, augmented and resized with the mask."""
+    resizes every sample to size x size (after augmenting) for training at another size."""
 
     def __init__(self, split_dir: str | Path, augment: bool = False, seed: int = 0, size: int | None = None,
                  nuisance: bool = False, align: bool = False, label_in_current_frame: bool = False):
@@ -142,7 +132,6 @@ class RTDDataset(Dataset):
         self.seed = seed
         self.size = size
         self.epoch = 0
-        self.soft_targets: np.ndarray | None = None
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -150,25 +139,22 @@ class RTDDataset(Dataset):
     def __len__(self) -> int:
         return len(self.names)
 
-    def __getitem__(self, index: int) -> tuple[torch.Tensor, ...]:
+    def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
         goal, current, mask = load_sample(self.split_dir, self.names[index])
-        soft = self.soft_targets[index] if self.soft_targets is not None else None
         if self.align:
             if index not in self.homographies:
                 self.homographies[index] = homography_to_goal(goal, current)
             if self.homographies[index] is not None:
-                goal, current, mask, soft = into_goal_frame(goal, current, mask, self.homographies[index], soft)
+                goal, current, mask = into_goal_frame(goal, current, mask, self.homographies[index])
         if self.augment:
             rng = np.random.default_rng([self.seed, self.epoch, index])
             if self.nuisance:   # its own stream: the paper augmentations draw as they always did
                 nuisance_rng = np.random.default_rng([self.seed, self.epoch, index, 1])
-                goal, current, mask, soft = robot_nuisance(nuisance_rng, goal, current, mask, soft,
-                                                           warp=self.label_in_current_frame)
-            goal, current, mask, soft = augment(rng, goal, current, mask, soft)
+                goal, current, mask = robot_nuisance(nuisance_rng, goal, current, mask,
+                                                     warp=self.label_in_current_frame)
+            goal, current, mask = augment(rng, goal, current, mask)
         if self.size is not None:
-            goal, current, mask, soft = resize(goal, current, mask, self.size, soft)
+            goal, current, mask = resize(goal, current, mask, self.size)
         x = torch.from_numpy(to_input(goal, current))
         y = torch.from_numpy(np.ascontiguousarray(mask).astype(np.int64))
-        if soft is None:
-            return x, y
-        return x, y, torch.from_numpy(np.ascontiguousarray(soft, dtype=np.float32) / LEVELS)
+        return x, y

@@ -1,8 +1,7 @@
 """``rtd-edge train``: a recipe (rtd_edge/training/recipes.py), resumable to the step, on a CPU, a GPU,
 or several processes.
 
-Loss: cross-entropy + soft Dice (with ``--teacher``, plus the KL divergence to a teacher's soft
-targets: rtd_edge/training/teacher.py); optimizer Adam; batch 16. ``--recipe paper`` is the authors'
+Loss: cross-entropy + soft Dice; optimizer Adam; batch 16. ``--recipe paper`` is the authors'
 released code (learning rate 1e-4 with its linear decay, dropout 0.1, 256x256, early stopping
 after 5 epochs without a lower validation loss); ``--recipe cpu`` is the small-budget recipe
 this project measured (warm-up plus cosine at 1e-3, no dropout, 128x128, best validation mIoU).

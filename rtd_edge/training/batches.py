@@ -13,7 +13,6 @@ from torch.utils.data import ConcatDataset, DataLoader, Sampler, Subset
 from torch.utils.data.distributed import DistributedSampler
 
 from rtd_edge.data.torch_dataset import RTDDataset
-from rtd_edge.training.teacher import open_soft_targets
 from rtd_edge.errors import InputError
 from rtd_edge.training.hardware import Distributed
 from rtd_edge.training.reporting import dataset_identity
@@ -30,9 +29,9 @@ class JoinedSplits(ConcatDataset):
 
 
 def split_dataset(data: Path | list[Path], split: str, limit: int | None, augment: bool, seed: int, size: int,
-                  teacher: str | None = None, nuisance: bool = False, align: bool = False):
-    """The split as a Dataset (its first ``limit`` samples), and the whole split's; with ``teacher``,
-    each sample also carries the teacher's soft targets. A list of datasets joins their splits."""
+                  nuisance: bool = False, align: bool = False):
+    """The split as a Dataset (its first ``limit`` samples), and the whole split's. A list of datasets
+    joins their splits."""
     parts = []
     for folder_of_data in data if isinstance(data, list) else [data]:
         folder = folder_of_data / split
@@ -44,8 +43,6 @@ def split_dataset(data: Path | list[Path], split: str, limit: int | None, augmen
         in_current_frame = dataset_identity(folder_of_data).get("profile") == "robot"
         part = RTDDataset(folder, augment=augment, seed=seed, size=size, nuisance=nuisance,
                           align=align and in_current_frame, label_in_current_frame=in_current_frame)
-        if teacher is not None:
-            part.soft_targets = open_soft_targets(Path(teacher), folder_of_data, split, part.names)
         parts.append(part)
     dataset = parts[0] if len(parts) == 1 else JoinedSplits(parts)
     if limit is not None and limit < len(dataset):
@@ -138,7 +135,7 @@ class Batches:
 def make_batches(s: TrainSettings, d: Distributed, data: Path) -> Batches:
     datasets = [data, *map(Path, s.more_data)]
     train_set, train_split = split_dataset(datasets, "train", s.max_train_samples, augment=True, seed=s.seed,
-                                           size=s.size, teacher=s.teacher, nuisance=s.augment == "robot",
+                                           size=s.size, nuisance=s.augment == "robot",
                                            align=s.align)
     # --max-val-samples caps each dataset's valid split: a mix is validated on every profile in it.
     val_parts = [split_dataset(folder, "valid", s.max_val_samples, augment=False, seed=s.seed, size=s.size,

@@ -16,11 +16,10 @@ from tqdm import tqdm
 
 from rtd_edge.network.checkpoint import load_model, save_checkpoint
 from rtd_edge.model.config import RTDConfig
-from rtd_edge.training.teacher import teacher_identity
 from rtd_edge.errors import InputError, first_line
 from rtd_edge.evaluation.report import bar_disabled
 from rtd_edge.files.outputs import make_output_folder, one_writer
-from rtd_edge.training.losses import distillation_loss, rtd_loss
+from rtd_edge.training.losses import rtd_loss
 from rtd_edge.evaluation.metrics import Metrics
 from rtd_edge.network import Network, build_network, start_at_prior
 from rtd_edge.training.recipes import CHANGED_PRIOR, lr_factor
@@ -77,14 +76,11 @@ def build_scheduler(optimizer: torch.optim.Optimizer, s: TrainSettings,
 
 
 def training_step(net, optimizer, x: torch.Tensor, y: torch.Tensor, device: torch.device, bf16: bool,
-                  soft: torch.Tensor | None = None, distill_weight: float = 1.0, dice: str = "batch") -> torch.Tensor:
-    """One optimizer step on a batch (with ``soft``, the teacher's probabilities, distilling; ``dice``: the
-    Dice term's scope); returns the (detached) loss."""
+                  dice: str = "batch") -> torch.Tensor:
+    """One optimizer step on a batch (``dice``: the Dice term's scope); returns the (detached) loss."""
     with autocast(device, bf16):
         logits = net(x)
     loss = rtd_loss(logits, y, dice)
-    if soft is not None:
-        loss = loss + distill_weight * distillation_loss(logits, soft)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     optimizer.step()
@@ -263,10 +259,8 @@ def _train_epoch(run: Run, epoch: int, progress: dict, steps_this_call: int) -> 
 def _step(run: Run, batch: list[torch.Tensor], epoch: int) -> float:
     """One training step on ``batch`` and the schedule's step after it; returns the loss, refused
     on every process where it is not finite on any."""
-    batch = [t.to(run.device) for t in batch]
-    x, y, soft = batch if len(batch) == 3 else (*batch, None)   # soft: the teacher's, with --teacher
-    loss = float(training_step(run.net, run.optimizer, x, y, run.device, run.bf16, soft, run.s.distill_weight,
-                               run.s.dice))
+    x, y = (t.to(run.device) for t in batch)
+    loss = float(training_step(run.net, run.optimizer, x, y, run.device, run.bf16, run.s.dice))
     # The weights are already updated from it: nothing is saved, so state.pt stays as it was.
     if run.d.any_flag(not math.isfinite(loss)):
         raise not_finite("the training loss is", run.state_path, run.scheduler.last_epoch + 1, epoch + 1)
@@ -331,9 +325,7 @@ def _best_meta(run: Run, epoch: int, row: dict, progress: dict) -> dict:
         **({"more_data": [dataset_identity(Path(p)) for p in s.more_data]} if s.more_data else {}),
         "augment": s.augment, "align": s.align,
         "metrics": {k: row[k] for k in ("val_loss", "val_miou", "val_f1")}, "select": s.select,
-        "dice": s.dice, "init": s.init and file_identity(Path(s.init)),
-        "teacher": s.teacher and teacher_identity(Path(s.teacher)),
-        "distill_weight": s.distill_weight if s.teacher else None, "samples_seen": progress["samples_seen"],
+        "dice": s.dice, "init": s.init and file_identity(Path(s.init)), "samples_seen": progress["samples_seen"],
         "train_wall_s": round(progress["wall_s"], 1), "train_cpu_s": round(progress["cpu_s"], 1),
         "hardware": torch.cuda.get_device_name() if run.device.type == "cuda" else "cpu",
         "processes": run.d.world, "lr": s.lr, "bf16": run.bf16}

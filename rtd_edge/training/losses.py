@@ -1,5 +1,4 @@
-"""The reference's training loss (cross-entropy plus soft Dice, weights 1 and 1), and the
-distillation term that trains a small network on a teacher's soft change probabilities.
+"""The reference's training loss (cross-entropy plus soft Dice, weights 1 and 1).
 
 The reference sums its Dice over the whole batch, so a sample counts by its pixels, and a small
 target next to a large one in the batch counts for little; the paper's mIoU is a mean over
@@ -27,11 +26,3 @@ def soft_dice_loss(logits: torch.Tensor, target: torch.Tensor, scope: str = "bat
 def rtd_loss(logits: torch.Tensor, target: torch.Tensor, dice: str = "batch") -> torch.Tensor:
     """logits [B, 2, H, W], target [B, H, W] int64 in {0, 1}; ``dice``: the Dice term's scope (recipes.DICE_SCOPES)."""
     return F.cross_entropy(logits.float(), target) + soft_dice_loss(logits, target, dice)
-
-
-def distillation_loss(logits: torch.Tensor, soft: torch.Tensor) -> torch.Tensor:
-    """Mean per-pixel KL(teacher || student) over the two classes; ``soft`` [B, H, W] is the teacher's
-    probability of class 1 (change). Zero where the student's probabilities equal the teacher's."""
-    log_q = F.log_softmax(logits.float(), dim=1)                           # [B, 2, H, W]
-    p = torch.stack([1 - soft, soft], dim=1).clamp_min(0)                  # [B, 2, H, W]
-    return (p * (torch.log(p.clamp_min(DICE_EPS)) - log_q)).sum(1).mean()

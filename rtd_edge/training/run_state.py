@@ -70,6 +70,10 @@ def resumed_settings(s: TrainSettings, state: dict, state_path: Path, given: Col
     settings this call was given explicitly (not left to their defaults); any of them that contradicts
     the run is refused, naming it, rather than silently replaced by the stored value."""
     stored = {**LATER_IDENTITY, **state["settings"]}
+    # An earlier rtd-edge's states hold "teacher" (None unless the run distilled, which was removed: issue 46).
+    if stored.get("teacher") is not None:
+        raise InputError(f"{state_path}: a run distilled from {stored['teacher']} (train --teacher, since removed); "
+                         "this rtd-edge cannot continue it, start a new run")
     missing = [k for k in RUN_IDENTITY if k not in stored]
     if missing:
         raise InputError(f"{state_path}: written by an older rtd-edge (no {', '.join(missing)}); start a new run")
@@ -94,7 +98,7 @@ def _comparable(name: str, value):
     """Files by the paths they resolve to ("data/sim/" is "./data/sim"); a stored list as a tuple."""
     if name == "data":
         return [Path(folder).resolve() for folder in value]
-    if name in ("init", "teacher") and value is not None:
+    if name == "init" and value is not None:
         return Path(value).resolve()
     return tuple(value) if isinstance(value, list) else value
 

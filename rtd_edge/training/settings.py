@@ -10,11 +10,11 @@ from rtd_edge.training.recipes import AUGMENTS, DICE_SCOPES, HEAD_INITS, RECIPES
 # Settings a resumed run keeps from its state (the rest, such as --epochs, may change).
 # --lr on resume is applied after this, as a new base rate.
 RUN_IDENTITY = ("variant", "recipe", "batch_size", "lr", "size", "drop_rate", "patience", "warmup_steps",
-                "schedule", "select", "betas", "seed", "max_train_samples", "init", "bf16", "teacher",
-                "distill_weight", "head_init", "epoch_samples", "dice", "augment", "align")
+                "schedule", "select", "betas", "seed", "max_train_samples", "init", "bf16", "head_init",
+                "epoch_samples", "dice", "augment", "align")
 # Identity settings with a default: a state that lacks one was trained at that default.
-LATER_IDENTITY = {"teacher": None, "distill_weight": 1.0, "head_init": "reference", "epoch_samples": None,
-                  "dice": "batch", "augment": "paper", "align": False}
+LATER_IDENTITY = {"head_init": "reference", "epoch_samples": None, "dice": "batch", "augment": "paper",
+                  "align": False}
 
 
 @dataclass
@@ -46,8 +46,6 @@ class TrainSettings:
     max_val_samples: int | None = None
     epoch_samples: int | None = None      # an epoch of this many samples, walking the split (batches.EpochSlices)
     init: str | None = None               # weights to start from, e.g. a 128x128 run's best.pt
-    teacher: str | None = None            # soft-targets folder (rtd-edge distill-targets) to distill from
-    distill_weight: float = 1.0           # the distillation term's weight beside CE + Dice
     bf16: bool = True
     workers: int = 1
     checkpoint_every_s: float = 600.0     # state.pt inside an epoch at least this often
@@ -68,5 +66,3 @@ class TrainSettings:
         if self.augment not in AUGMENTS:
             raise InputError(f"unknown augmentation {self.augment!r}; choose from {', '.join(AUGMENTS)}")
         self.more_data = tuple(self.more_data)
-        if self.more_data and self.teacher:
-            raise InputError("--teacher's soft targets belong to one dataset: give one --data with it")
