@@ -11,7 +11,7 @@ the robot profile (the paper profile's labels join two frames: its pairs are det
 default, ``runtime/regions.py: MIN_DIFFERENCE``, is a value inside the flat stretch on every split.
 
 ``--cost`` times what the check adds to a pair, side by side (``rtd_edge.runtime.timing``): on the reference
-fixture's pair at 256 x 256, ``drop_alike_regions`` on the mask the model marks there, beside ``drop_specks``
+fixture's pair at 256 x 256, ``drop_alike_regions`` on the mask the model marks there and on a mask of every pixel, beside ``drop_specks``
 on the same mask and beside ``detect`` with the check off and on (the goal encoded once where the model has
 goal-caching graphs).
 """
@@ -23,6 +23,7 @@ import json
 from pathlib import Path
 
 import cv2
+import numpy as np
 
 from rtd_edge.evaluation.report import evaluate, evaluate_identical
 from rtd_edge.model.contract import reference_pair
@@ -51,9 +52,12 @@ def cost(detector, runs: int) -> None:
     cached = detector.caches_goals
     features = detector.encode_goal(goal) if cached else goal   # a robot's way where the model has the graphs
     mask = detector.detect(goal, current, min_difference=0).mask
+    everything = np.ones_like(mask)
     how = "goal cached" if cached else "pair"
     calls = {
         "drop_alike_regions": lambda: drop_alike_regions(mask, goal, current, MIN_DIFFERENCE),
+        "drop_alike_regions, every pixel marked (the worst case)": lambda: drop_alike_regions(
+            everything, goal, current, MIN_DIFFERENCE),
         "drop_specks (beside it)": lambda: drop_specks(mask, SMALLEST_TARGET_PX),
         f"detect, {how}, check off": lambda: detector.detect(features, current, min_difference=0),
         f"detect, {how}, check on": lambda: detector.detect(features, current),
@@ -64,7 +68,7 @@ def cost(detector, runs: int) -> None:
     print("| call | median ms |\n|---|---:|")
     for name, stat in zip(calls, stats):
         print(f"| {name} | {stat.p50_ms:.3f} |")
-    print(f"\ncheck on / off: {stats[3].p50_ms / stats[2].p50_ms:.3f}")
+    print(f"\ncheck on / off: {stats[4].p50_ms / stats[3].p50_ms:.3f}")
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -22,6 +22,7 @@ SMALLEST_TARGET_PX = 20
 # makes of them. Chosen on the valid splits (benchmarks/results.md, "Regions where nothing looks different"): from
 # 6 to 24 the changed pairs' mIoU moves by under 0.3 there and no identical pair keeps a region.
 MIN_DIFFERENCE = 12.0
+_BLUR_REACH = 2   # pixels a 5 x 5 blur reads beside each one
 
 
 @dataclass(frozen=True)
@@ -86,11 +87,20 @@ def drop_alike_regions(mask: np.ndarray, goal: np.ndarray, current: np.ndarray, 
     if min_difference <= 0 or not mask.any():
         return mask
     labels, areas = region_areas(mask)
-    difference = cv2.absdiff(cv2.GaussianBlur(goal, (5, 5), 1.0), cv2.GaussianBlur(current, (5, 5), 1.0))
+    # Only around the mask's bounding box, with the blur's reach beside it: the same values, a fraction of the work.
+    x, y, width, height = cv2.boundingRect(mask.view(np.uint8))
+    top, left = max(y - _BLUR_REACH, 0), max(x - _BLUR_REACH, 0)
+    window = np.s_[top:y + height + _BLUR_REACH, left:x + width + _BLUR_REACH]
+    box = np.s_[y - top:y - top + height, x - left:x - left + width]
+    difference = cv2.absdiff(*(cv2.GaussianBlur(np.ascontiguousarray(image[window]), (5, 5), 1.0)[box]
+                               for image in (goal, current)))
     # the channels' maximum pairwise: numpy's max over the last axis is ten times slower on H x W x 3
     differs = np.maximum(np.maximum(difference[..., 0], difference[..., 1]), difference[..., 2]) >= min_difference
-    counts = np.bincount(labels[mask & differs], minlength=len(areas))
+    inside = np.s_[y:y + height, x:x + width]
+    counts = np.bincount(labels[inside][mask[inside] & differs], minlength=len(areas))
     keep = counts >= np.minimum(areas, SMALLEST_TARGET_PX)
+    if keep[1:].all():   # a real change: every region stays, the mask as it was
+        return mask
     keep[0] = False  # the background
     return keep[labels]
 

@@ -393,6 +393,33 @@ def test_a_region_is_kept_where_the_images_differ_and_dropped_where_they_look_al
     assert np.array_equal(drop_alike_regions(mask, goal, current, 0), mask)
 
 
+def test_the_check_around_the_mask_alone_is_the_check_over_the_whole_image():
+    """drop_alike_regions blurs only a window around the mask: the same answer as over the whole image, the
+    windows at the image's edges included."""
+    from rtd_edge.runtime.regions import SMALLEST_TARGET_PX, drop_alike_regions, region_areas
+
+    def whole_image(mask, goal, current, min_difference):
+        labels, areas = region_areas(mask)
+        blurred = [cv2.GaussianBlur(image, (5, 5), 1.0).astype(int) for image in (goal, current)]
+        differs = np.abs(blurred[0] - blurred[1]).max(axis=2) >= min_difference
+        keep = np.bincount(labels[mask & differs], minlength=len(areas)) >= np.minimum(areas, SMALLEST_TARGET_PX)
+        keep[0] = False
+        return keep[labels]
+
+    rng = np.random.default_rng(0)
+    for case in range(150):
+        height, width = rng.integers(8, 80, 2)
+        goal = rng.integers(0, 255, (height, width, 3), dtype=np.uint8)
+        current = goal.copy()
+        y, x = rng.integers(0, height), rng.integers(0, width)
+        current[y:y + rng.integers(1, 20), x:x + rng.integers(1, 20)] = rng.integers(0, 255, 3)
+        current = np.clip(current + rng.normal(0, rng.uniform(0, 15), current.shape), 0, 255).astype(np.uint8)
+        mask = rng.random((height, width)) < rng.uniform(0.001, 0.3)
+        for min_difference in (1, 12, 40):
+            assert np.array_equal(drop_alike_regions(mask, goal, current, min_difference),
+                                  whole_image(mask, goal, current, min_difference)), (case, min_difference)
+
+
 def test_a_large_region_around_a_small_change_stays(detector, scene):
     goal, current, _ = scene
     everything = detector.detect(goal, current, threshold=0.4, min_difference=0).mask
