@@ -102,7 +102,8 @@ def test_runtime_without_torch_reproduces_the_reference(exported, tmp_path, torc
     probs, mask = tmp_path / "p.npy", tmp_path / "mask.png"
     # On ONNX Runtime: auto may run OpenVINO in bfloat16 on an AMX CPU, which is not exact by design.
     done = subprocess.run([sys.executable, "-m", "rtd_edge", "infer", str(GOAL), str(CURRENT), "--model", str(path),
-                           "--probs", str(probs), "-o", str(mask), "--backend", "onnxruntime", "--min-area", "0"],
+                           "--probs", str(probs), "-o", str(mask), "--backend", "onnxruntime", "--min-area", "0",
+                           "--min-difference", "0"],   # the network's own argmax, every region kept
                           env=torch_blocked_env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     logits = np.load(EXPECTED_LOGITS)[0].astype(np.float64)
