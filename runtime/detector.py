@@ -291,9 +291,13 @@ def decide(
     return probability, mask
 
 
+def _is_real(value) -> bool:
+    """A real number, not a bool (True is an int to Python, not a threshold to a user)."""
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
+
+
 def check_threshold(threshold: float | None) -> None:
-    is_number = isinstance(threshold, numbers.Real) and not isinstance(threshold, (bool, np.bool_))
-    if threshold is not None and not (is_number and 0.0 <= threshold <= 1.0):
+    if threshold is not None and not (_is_real(threshold) and 0.0 <= threshold <= 1.0):
         raise InputError(f"threshold must be a number between 0 and 1 (None: argmax), got {threshold!r}")
 
 
@@ -311,8 +315,7 @@ def check_min_area(min_area: int) -> None:
 
 
 def check_min_difference(min_difference: float) -> None:
-    is_number = isinstance(min_difference, numbers.Real) and not isinstance(min_difference, (bool, np.bool_))
-    if not (is_number and 0.0 <= min_difference <= 255.0):
+    if not (_is_real(min_difference) and 0.0 <= min_difference <= 255.0):
         raise InputError(f"min_difference must be a number of grey levels from 0 to 255 (0: off), "
                          f"got {min_difference!r}")
 

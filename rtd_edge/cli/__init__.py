@@ -47,6 +47,16 @@ def add_min_difference_argument(parser) -> None:
                              "every region the network marks)")
 
 
+def settle_min_difference(args: argparse.Namespace) -> None:
+    """--min-difference's default where it was not given, then its one check (runtime.detector's)."""
+    from rtd_edge.runtime.detector import check_min_difference
+    from rtd_edge.runtime.regions import MIN_DIFFERENCE
+
+    if args.min_difference is None:
+        args.min_difference = MIN_DIFFERENCE
+    check_min_difference(args.min_difference)
+
+
 def model_argument(value: str):
     """argparse type of --model: a bundled model's name (small, paper) or a path."""
     from rtd_edge.model.files import model_path

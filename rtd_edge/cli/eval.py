@@ -6,7 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
-from rtd_edge.cli import DEFAULT_MODEL_HELP, MODEL_HELP, add_min_difference_argument, model_argument
+from rtd_edge.cli import (DEFAULT_MODEL_HELP, MODEL_HELP, add_min_difference_argument, model_argument,
+                          settle_min_difference)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -42,16 +43,13 @@ def run(args: argparse.Namespace) -> int:
     from rtd_edge.runtime.backends import open_detector
     from rtd_edge.errors import InputError
     from rtd_edge.evaluation.report import evaluate, evaluate_identical, markdown, write_report
-    from rtd_edge.runtime.detector import check_min_area, check_min_difference
-    from rtd_edge.runtime.regions import MIN_DIFFERENCE
+    from rtd_edge.runtime.detector import check_min_area
     from rtd_edge.files.outputs import OutputSet, check_outputs, write_text_atomic
 
     if not args.data.is_dir():
         raise InputError(f"{args.data}: no such dataset folder")
     check_min_area(args.min_area)
-    if args.min_difference is None:
-        args.min_difference = MIN_DIFFERENCE
-    check_min_difference(args.min_difference)
+    settle_min_difference(args)
     check_outputs([args.json] if args.json else [], folders=[args.report] if args.report else [],
                   inputs=files_read_by(args.model), input_dirs=[args.data])
     detector = open_detector(args.model, args.threads, args.backend, args.precision)

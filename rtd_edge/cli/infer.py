@@ -31,7 +31,8 @@ from typing import Callable
 from rtd_edge.model.files import files_read_by
 from rtd_edge.runtime.backends import add_arguments, open_detector
 from rtd_edge.errors import InputError, RuntimeFailure, WriteFailure
-from rtd_edge.cli import DEFAULT_MODEL_HELP, MODEL_HELP, add_min_difference_argument, model_argument, printable
+from rtd_edge.cli import (DEFAULT_MODEL_HELP, MODEL_HELP, add_min_difference_argument, model_argument, printable,
+                          settle_min_difference)
 
 STDIO = Path("-")   # GOAL or CUR from stdin, the mask (-o) to stdout
 
@@ -104,17 +105,15 @@ class Outputs:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rtd_edge.runtime.detector import check_min_area, check_min_difference, check_threads, check_threshold
-    from rtd_edge.runtime.regions import MIN_DIFFERENCE, SMALLEST_TARGET_PX
+    from rtd_edge.runtime.detector import check_min_area, check_threads, check_threshold
+    from rtd_edge.runtime.regions import SMALLEST_TARGET_PX
 
     if args.min_area is None:
         args.min_area = SMALLEST_TARGET_PX
-    if args.min_difference is None:
-        args.min_difference = MIN_DIFFERENCE
     check_threshold(args.threshold)
     check_threads(args.threads)
     check_min_area(args.min_area)
-    check_min_difference(args.min_difference)
+    settle_min_difference(args)
     outputs = Outputs(mask=args.out, probs=args.probs, overlay=args.overlay, json=args.json)
     _check_stdio(args, outputs)
     if args.goal.is_dir():

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from rtd_edge.cli import DEFAULT_MODEL_HELP, MODEL_HELP, add_min_difference_argument, model_argument
+from rtd_edge.cli import (DEFAULT_MODEL_HELP, MODEL_HELP, add_min_difference_argument, model_argument,
+                          settle_min_difference)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -43,17 +44,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from rtd_edge.errors import InputError
-    from rtd_edge.runtime.detector import check_min_area, check_min_difference, check_threads, check_threshold
-    from rtd_edge.runtime.regions import MIN_DIFFERENCE, SMALLEST_TARGET_PX
+    from rtd_edge.runtime.detector import check_min_area, check_threads, check_threshold
+    from rtd_edge.runtime.regions import SMALLEST_TARGET_PX
 
     if args.min_area is None:
         args.min_area = SMALLEST_TARGET_PX
-    if args.min_difference is None:
-        args.min_difference = MIN_DIFFERENCE
     check_threads(args.threads)
     check_threshold(args.threshold)
     check_min_area(args.min_area)
-    check_min_difference(args.min_difference)
+    settle_min_difference(args)
     try:
         from rtd_edge.runtime.ros_node import Settings, run_node
     except ImportError:
