@@ -56,6 +56,10 @@ CANDIDATES = {
     "small-detail24": {**VARIANTS["small"], "detail_dim": 24, "detail_depth": 0},        # a narrower path
     "small-head1": {**VARIANTS["small"], "head_stride": 1},   # as shipped 2026-12-21: the head at full size
     "small": VARIANTS["small"],
+    # issue 46's design step: depth where tokens are few (stages 3 and 4: 8x8 and 4x4 at 256x256)
+    "small-d1122": {**VARIANTS["small"], "serial_depths": (1, 1, 2, 2)},
+    "small-d1222": {**VARIANTS["small"], "serial_depths": (1, 2, 2, 2)},
+    "small-d2222": {**VARIANTS["small"], "serial_depths": (2, 2, 2, 2)},
 }
 
 

@@ -256,6 +256,47 @@ def test_init_adds_a_detail_path_to_a_network_without_one(tmp_path, monkeypatch)
     assert not grown.decoder.refine.out.weight.any()                         # the path starts silent
 
 
+def test_init_grows_the_encoder_to_more_blocks_a_stage(tmp_path, monkeypatch):
+    import dataclasses
+
+    import rtd_edge.training.loop
+    from rtd_edge.network import RTDNet
+    from rtd_edge.network.checkpoint import save_checkpoint
+    from rtd_edge.training.loop import build_model
+    from rtd_edge.training.settings import TrainSettings
+    from helpers import tiny
+
+    from rtd_edge.errors import InputError
+    from rtd_edge.model.config import VARIANTS
+
+    class TinyConfigs:   # tiny widths, the variant's depths
+        @staticmethod
+        def for_variant(variant, **overrides):
+            depths = VARIANTS[variant].get("serial_depths", (1, 1, 1, 1))
+            return dataclasses.replace(tiny(variant), serial_depths=depths, **overrides)
+
+    monkeypatch.setattr(rtd_edge.training.loop, "RTDConfig", TinyConfigs)
+    torch.manual_seed(0)
+    start = RTDNet(dataclasses.replace(tiny("small"), drop_rate=0.0)).eval()   # one block a stage
+    save_checkpoint(tmp_path / "small.pt", start)
+    grown = build_model(TrainSettings(data="-", out="-", variant="small-deep", size=64, drop_rate=0.0,
+                                      init=str(tmp_path / "small.pt"))).eval()
+    ours, theirs = grown.state_dict(), start.state_dict()
+    assert all(torch.equal(ours[k], v) for k, v in theirs.items())          # every weight it had
+    new = sorted(set(ours) - set(theirs))
+    assert new and all(".blocks.1." in k for k in new)
+    for lane in (grown.encoder_goal, grown.encoder_current):
+        for stage in lane.stages:
+            added = stage.blocks[1]
+            assert added.cpe is stage.blocks[0].cpe                          # the stage's shared cpe, trained
+            tokens, size = torch.rand(2, 1 + 4 * 4, added.norm1.normalized_shape[0]), (4, 4)   # CLS + 4x4
+            with torch.no_grad():   # the added block is the cpe's step alone: the start's network plus that
+                assert torch.equal(added(tokens, size), added.cpe(tokens, size))
+    with pytest.raises(InputError, match="serial_depths differ"):               # shrinking is not growing
+        save_checkpoint(tmp_path / "deep.pt", grown)
+        build_model(TrainSettings(data="-", out="-", variant="small", size=64, init=str(tmp_path / "deep.pt")))
+
+
 def test_a_second_run_into_the_same_folder_is_refused(toy_dataset, tmp_path, capsys):
     out = tmp_path / "run"
     assert train(toy_dataset, out, "--epochs", "1") == 0

@@ -44,6 +44,7 @@ VARIANTS = {
     "no-ca": {"fusion": "none"},                  # (ii) no cross-attention
     "ca-sa": {"fusion": "cross+self"},            # (iii) cross-attention then self-attention
     "small": SMALL,                               # the edge network
+    "small-deep": {**SMALL, "serial_depths": (2, 2, 2, 2)},   # issue 46's design step: two blocks a stage
     "cscdnet": {"architecture": "cscdnet"},       # the paper's comparison (rtd_edge/network/cscdnet.py)
 }
 # The networks the fields below can describe: the paper's architecture, and CSCDNet, whose widths are

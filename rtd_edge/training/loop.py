@@ -53,11 +53,34 @@ def build_model(s: TrainSettings) -> Network:
             # (whose zero last conv leaves the outputs nearly as they were).
             missing, unexpected = model.load_state_dict(start.state_dict(), strict=False)
             assert not unexpected and all(".detail." in k or k.startswith("decoder.refine.") for k in missing)
+        elif differ == ["serial_depths"] and all(a >= b for a, b in zip(ours["serial_depths"], theirs["serial_depths"])):
+            grow_encoder_depth(model, start)
         elif differ:
             raise InputError(f"{s.init}: another network ({', '.join(differ)} differ from --variant {s.variant})")
         else:
             model.load_state_dict(start.state_dict())
     return model
+
+
+def grow_encoder_depth(model: Network, start: Network) -> None:
+    """``start``'s weights in a network with more blocks per encoder stage. Each added block's attention
+    and MLP end in zero projections, so it adds only the stage's shared cpe step (whose weights it already
+    has): the grown network starts near where ``start`` ends, and training gives the new blocks their use."""
+    missing, unexpected = model.load_state_dict(start.state_dict(), strict=False)
+    depths = start.cfg.serial_depths
+
+    def added(key: str) -> bool:   # encoder_LANE.stages.S.blocks.B.*, B past the start's depth
+        parts = key.split(".")
+        return parts[0].startswith("encoder_") and parts[1:4:2] == ["stages", "blocks"] \
+            and int(parts[4]) >= depths[int(parts[2])]
+    assert not unexpected and all(added(k) for k in missing), (unexpected, missing)
+    with torch.no_grad():
+        for lane in (model.encoder_goal, model.encoder_current):
+            for stage, depth in zip(lane.stages, depths):
+                for block in stage.blocks[depth:]:
+                    for layer in (block.attn.proj, block.mlp.fc2):
+                        layer.weight.zero_()
+                        layer.bias.zero_()
 
 
 def build_optimizer(model: torch.nn.Module, s: TrainSettings) -> torch.optim.Optimizer:
