@@ -187,8 +187,9 @@ class Detector:
         return self._checked(self._goal_cache.detect(goal.maps, self.info.inputs[1], current))
 
     def _checked(self, logits: np.ndarray) -> np.ndarray:
-        """The contract's [1, 2, H, W] at the input size, before anything is made of them: a graph whose
-        declared output shape lies (onnxruntime runs it as it computes) writes no outsized probabilities."""
+        """The contract's [1, 2, H, W] at the input size, before anything is made of them. An ONNX graph whose
+        computed output shape is not the declared one is refused when it is opened (rtd_edge/model/shapes.py); this
+        is the second line against one that a shape rule got wrong, and the only one for torch's networks."""
         expected = (1, 2, *self.info.input_size)
         if logits.shape != expected:
             raise RuntimeFailure(f"{self.name}: produced logits of shape {list(logits.shape)}, "

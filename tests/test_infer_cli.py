@@ -123,25 +123,27 @@ def test_a_failing_network_exits_1(cli, pair, make_model):
     assert_one_line_error(err, "non-finite logits")
 
 
-@pytest.mark.parametrize("graph, backend, code, line", [
-    # shapes known when the graph is read (both backends infer them): refused before anything is allocated
-    ("outsized", "onnxruntime", 2, "output 'logits' has shape [1, 2, 1024, 1024], expected [1, 2, 256, 256]"),
-    ("outsized", "openvino", 2, "output 'logits' has shape [1, 2, 1024, 1024], expected [1, 2, 256, 256]"),
-    # inputs of symbolic size, the logits' shape known only once it has run: refused before running
-    ("outsized_late", "onnxruntime", 2, "input 'goal' has shape [1, 3, ?, ?], expected [1, 3, 256, 256], every "),
-    ("outsized_late", "openvino", 2, "input 'goal' has shape [1, 3, ?, ?], expected [1, 3, 256, 256], every "),
-    # the size computed from the pixels' values: OpenVINO says it cannot know it, refused before running;
-    # onnxruntime reports the declared shape and allocates the logits first (no bound before that yet), refused after
-    ("outsized_by_value", "openvino", 2, "output 'logits' has shape [?, ?, ?, ?], expected [1, 2, 256, 256] logits"),
-    ("outsized_by_value", "onnxruntime", 1, "produced logits of shape [1, 2, 1024, 1024], the contract says"),
+COMPUTED_SHAPE = "the ConstantOfShape node that outputs 'zeros': its shape input 'big_shape' is computed when the graph"
+
+
+@pytest.mark.parametrize("graph, backend, line", [
+    # every backend reads each tensor's shape from the graph before it opens it (rtd_edge/model/shapes.py), so each
+    # is refused before anything is allocated: the zeros' size computed from the goal's shape, or from its values
+    ("outsized", "onnxruntime", COMPUTED_SHAPE),
+    ("outsized", "openvino", COMPUTED_SHAPE),
+    ("outsized_by_value", "onnxruntime", COMPUTED_SHAPE),
+    ("outsized_by_value", "openvino", COMPUTED_SHAPE),
+    # inputs of symbolic size: no tensor's shape is known before the graph runs
+    ("outsized_late", "onnxruntime", "input 'goal' has shape [1, 3, ?, ?]: a model's inputs must have fixed shapes"),
+    ("outsized_late", "openvino", "input 'goal' has shape [1, 3, ?, ?]: a model's inputs must have fixed shapes"),
 ])
 def test_logits_larger_than_the_contract_are_refused_and_nothing_is_written(cli, pair, make_model, tmp_path,
-                                                                           graph, backend, code, line):
+                                                                           graph, backend, line):
     model = make_model(graph=graph)
     outputs = [tmp_path / "mask.png", tmp_path / "p.npy", tmp_path / "r.json", tmp_path / "overlay.png"]
     got, _, err = cli(*pair, "--model", model, "--backend", backend, "-o", outputs[0], "--probs", outputs[1],
                       "--json", outputs[2], "--overlay", outputs[3])
-    assert got == code
+    assert got == 2
     assert_one_line_error(err, line)
     assert not any(p.exists() for p in outputs)
 

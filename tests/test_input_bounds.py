@@ -26,6 +26,12 @@ from rtd_edge.errors import InputError
 from rtd_edge.runtime import load_image, open_detector
 from rtd_edge.runtime.detector import available_cpus, check_threads
 from rtd_edge.model.contract import read_model_info
+from rtd_edge.model.digest import write_sealed
+from rtd_edge.model.files import BUNDLED_MODELS, bundled_model_path
+from rtd_edge.model.protobuf import onnx_interface
+from rtd_edge.model.shapes import check_shapes
+from rtd_edge.model.shared_weights import complete_model
+from rtd_edge.runtime.backends import installed
 from rtd_edge.training.reporting import dataset_identity
 
 
@@ -253,7 +259,8 @@ def test_contract_values_are_bounded(key, value, problem):
 
 
 def test_a_model_declaring_a_huge_input_is_refused_on_opening(make_model):
-    with pytest.raises(InputError, match="input_size must be"):
+    with pytest.raises(InputError, match=r"input 'goal' has shape \[1, 3, 30000, 30000\] \(2,700,000,000 elements\), "
+                                         "more than the 67,108,864 a model may compute"):
         open_detector(make_model(input_size=(30000, 30000)), backend="onnxruntime")
 
 
@@ -394,3 +401,95 @@ def test_a_link_to_a_regular_file_is_an_input_like_the_file(tmp_path):
     (tmp_path / "real.png").write_bytes(encoded(".png"))
     (tmp_path / "link.png").symlink_to(tmp_path / "real.png")
     assert load_image(tmp_path / "link.png").shape == (30, 40, 3)
+
+
+# --- what a model's graph computes, bounded before a backend opens it (rtd_edge/model/shapes.py) -----------------
+
+BACKENDS = ["onnxruntime", *(["openvino"] if installed("openvino") else [])]
+
+
+@pytest.mark.parametrize("name", sorted(BUNDLED_MODELS))
+def test_every_bundled_graph_computes_the_shapes_it_declares(name):
+    pair = bundled_model_path(name)
+    for path in (pair, *contract.goal_cache_paths(pair)):
+        declared = {arg.name: arg.shape for arg in onnx_interface(path)[2]}
+        assert check_shapes(complete_model(path), str(path)) == declared, path
+
+
+def sealed_graph(path: Path, nodes: list, initializers: list) -> Path:
+    """A sealed rtd-edge model of ``nodes`` on the contract's inputs, 256 x 256, and its [1, 2, 256, 256] logits."""
+    from onnx import TensorProto, helper
+
+    from helpers import contract_metadata
+
+    inputs = [helper.make_tensor_value_info(n, TensorProto.FLOAT, [1, 3, 256, 256]) for n in contract.INPUT_NAMES]
+    logits = helper.make_tensor_value_info(contract.OUTPUT_NAME, TensorProto.FLOAT, [1, 2, 256, 256])
+    model = helper.make_model(helper.make_graph(nodes, "crafted", inputs, [logits], initializers),
+                              opset_imports=[helper.make_opsetid("", 17), helper.make_opsetid("custom.x", 1)])
+    model.ir_version = 8
+    helper.set_model_props(model, contract_metadata())
+    write_sealed(model, path)
+    return path
+
+
+def crafted(graph: str) -> tuple[list, list]:
+    """(nodes, initializers) of a graph that computes more than any model may, or something no rule bounds."""
+    from onnx import TensorProto, helper
+
+    def ints(name, values):
+        return helper.make_tensor(name, TensorProto.INT64, [len(values)], values)
+
+    side = 3 * 256 * 256
+    to_logits = [helper.make_node("ReduceMean", ["huge"], ["mean"], keepdims=1),
+                 helper.make_node("Expand", ["mean", "logits_shape"], [contract.OUTPUT_NAME])]
+    if graph == "constant":   # under a kilobyte asking for 1.15 GB of zeros
+        return ([helper.make_node("ConstantOfShape", ["big_shape"], ["huge"], name="cos"), *to_logits],
+                [ints("big_shape", [1, 2, 12000, 12000]), ints("logits_shape", [1, 2, 256, 256])])
+    if graph == "outer product":   # each image's pixels as a column, and as a row: their product is N x N
+        return ([helper.make_node("Reshape", ["goal", "column"], ["goal_column"]),
+                 helper.make_node("Reshape", ["current", "row"], ["current_row"]),
+                 helper.make_node("MatMul", ["goal_column", "current_row"], ["huge"]), *to_logits],
+                [ints("column", [side, 1]), ints("row", [1, side]), ints("logits_shape", [1, 2, 256, 256])])
+    return [helper.make_node("FooBar", ["goal", "current"], [contract.OUTPUT_NAME], domain="custom.x")], []
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("graph, problem", [
+    ("constant", "node 'cos' (ConstantOfShape) makes a tensor of shape [1, 2, 12000, 12000] (288,000,000 elements), "
+                 "more than the 67,108,864 a model may compute"),
+    ("outer product", "the MatMul node that outputs 'huge' makes a tensor of shape [196608, 196608] "
+                      "(38,654,705,664 elements), more than the 67,108,864 a model may compute"),
+])
+def test_a_graph_computing_more_than_any_model_may_is_refused_before_a_backend_opens_it(tmp_path, monkeypatch, capsys,
+                                                                                        backend, graph, problem):
+    import onnxruntime
+
+    model = sealed_graph(tmp_path / "m.onnx", *crafted(graph))
+    monkeypatch.setattr(onnxruntime, "InferenceSession", lambda *a, **k: pytest.fail("a session was opened"))
+    if backend == "openvino":
+        from rtd_edge.runtime.backends.openvino import shared_core
+
+        monkeypatch.setattr(type(shared_core()), "compile_model", lambda *a, **k: pytest.fail("it was compiled"))
+    code, err = run(capsys, "infer", *contract.reference_pair(), "--model", model, "--backend", backend,
+                    "--precision", "float32")
+    assert code == 2 and err == [f"rtd-edge infer: error: {model}: {problem}"]
+
+
+def test_a_graph_sizing_its_logits_by_the_pixels_values_is_refused_before_any_session(make_model, monkeypatch):
+    import onnxruntime
+
+    model = make_model(graph="outsized_by_value")
+    monkeypatch.setattr(onnxruntime, "InferenceSession", lambda *a, **k: pytest.fail("a session was opened"))
+    with pytest.raises(InputError) as refused:
+        open_detector(model, backend="onnxruntime")
+    assert str(refused.value) == (f"{model}: the ConstantOfShape node that outputs 'zeros': its shape input "
+                                  "'big_shape' is computed when the graph runs, not a constant the model file holds; "
+                                  "a model's tensors must have fixed shapes")
+
+
+def test_an_op_without_a_shape_rule_is_refused_naming_it(tmp_path):
+    model = sealed_graph(tmp_path / "m.onnx", *crafted("unknown op"))
+    with pytest.raises(InputError) as refused:
+        open_detector(model, backend="onnxruntime")
+    assert str(refused.value) == (f"{model}: the custom.x.FooBar node that outputs 'logits': no rule here gives its "
+                                  "op's output shapes, so what it allocates cannot be bounded before it runs")

@@ -257,7 +257,7 @@ def _check_graph(info: ModelInfo, graph_inputs, graph_outputs, fail) -> None:
             raise fail(f"input {name!r} is {spec.type}, expected tensor(float)")
         if not _shape_fits(spec.shape, (1, 3, *info.input_size)):
             height, width = info.input_size
-            raise fail(f"input {name!r} has shape {_shown(spec.shape)}, expected [1, 3, {height}, {width}]"
+            raise fail(f"input {name!r} has shape {shown_shape(spec.shape)}, expected [1, 3, {height}, {width}]"
                        f"{_fixed(spec.shape)}")
     outputs = {spec.name: spec for spec in graph_outputs}
     if info.output not in outputs:
@@ -265,11 +265,11 @@ def _check_graph(info: ModelInfo, graph_inputs, graph_outputs, fail) -> None:
     shape = outputs[info.output].shape
     height, width = info.input_size
     if not _shape_fits(shape, (1, 2, height, width)):   # as the backend infers it from the inputs
-        raise fail(f"output {info.output!r} has shape {_shown(shape)}, expected [1, 2, {height}, {width}] logits "
+        raise fail(f"output {info.output!r} has shape {shown_shape(shape)}, expected [1, 2, {height}, {width}] logits "
                    f"(two classes at the input size{_fixed(shape)})")
 
 
-def _shown(shape: Sequence[int | str | None]) -> str:
+def shown_shape(shape: Sequence[int | str | None]) -> str:
     """A shape as the errors give it, a symbolic dimension as ? (onnxruntime names it, OpenVINO does not)."""
     return "[" + ", ".join(str(d) if isinstance(d, int) else "?" for d in shape) + "]"
 

@@ -22,6 +22,14 @@ DIM, DIM_VALUE, DIM_PARAM = 1, 1, 2            # TensorShapeProto.dim: Dimension
 GRAPH_INITIALIZER = 5                          # GraphProto.initializer: TensorProto
 TENSOR_DIMS, TENSOR_DATA_TYPE, TENSOR_NAME, TENSOR_RAW_DATA = 1, 2, 8, 9
 TENSOR_EXTERNAL_DATA, TENSOR_DATA_LOCATION, EXTERNAL = 13, 14, 1   # TensorProto: data in a file it names
+# TensorProto's typed value fields, packed, for tensors stored without raw_data (the values of each type in one)
+TENSOR_FLOAT_DATA, TENSOR_INT32_DATA, TENSOR_INT64_DATA, TENSOR_DOUBLE_DATA = 4, 5, 7, 10
+GRAPH_NODE, GRAPH_SPARSE_INITIALIZER = 1, 15   # GraphProto.node: NodeProto; .sparse_initializer: SparseTensorProto
+SPARSE_VALUES, SPARSE_DIMS = 1, 3              # SparseTensorProto: its values (a TensorProto, named), its dense dims
+NODE_INPUT, NODE_OUTPUT, NODE_NAME, NODE_OP_TYPE, NODE_ATTRIBUTE, NODE_DOMAIN = 1, 2, 3, 4, 5, 7   # NodeProto
+# AttributeProto's fields (i, s, t, g: one int, string, tensor, graph), and its AttributeType's values
+ATTR_NAME, ATTR_I, ATTR_S, ATTR_T, ATTR_G, ATTR_FLOATS, ATTR_INTS, ATTR_TYPE = 1, 3, 4, 5, 6, 7, 8, 20
+INT_ATTR, STRING_ATTR, TENSOR_ATTR, GRAPH_ATTR, FLOATS_ATTR, INTS_ATTR = 2, 3, 4, 5, 6, 7
 ELEMENT_TYPES = {1: "float", 2: "uint8", 3: "int8", 6: "int32", 7: "int64", 9: "bool", 10: "float16",
                  11: "double", 16: "bfloat16"}   # TensorProto.DataType, as onnxruntime names them
 VARINT, FIXED64, LENGTH_DELIMITED, FIXED32 = 0, 1, 2, 5   # wire types
@@ -60,7 +68,7 @@ def onnx_interface(path: str | os.PathLike) -> tuple[dict[str, str], list[GraphA
             elif field == GRAPH:
                 for graph_field, value in _graph_fields(f, start, read=(GRAPH_INPUT, GRAPH_OUTPUT)):
                     if graph_field in (GRAPH_INPUT, GRAPH_OUTPUT):
-                        (inputs if graph_field == GRAPH_INPUT else outputs).append(_graph_arg(value))
+                        (inputs if graph_field == GRAPH_INPUT else outputs).append(graph_arg(value))
     return metadata, inputs, outputs
 
 
@@ -106,7 +114,7 @@ def _initializer(payload: bytes) -> Initializer:
     for field, value, _ in protobuf_fields(io.BytesIO(payload), len(payload),
                                            read=(TENSOR_DIMS, TENSOR_NAME, TENSOR_RAW_DATA)):
         if field == TENSOR_DIMS:
-            dims.extend([value] if isinstance(value, int) else _packed_varints(value))
+            dims.extend([value] if isinstance(value, int) else packed_varints(value))
         else:
             fields[field] = value
     name = (fields.get(TENSOR_NAME) or b"").decode()
@@ -122,10 +130,10 @@ _TENSOR_HOLDERS = {
     "model": {GRAPH: "graph", 20: "training", 25: "function"},   # training_info, functions
     "training": {1: "graph", 2: "graph"},                        # initialization, algorithm
     "function": {7: "node"},
-    "graph": {1: "node", GRAPH_INITIALIZER: "tensor", 15: "sparse"},   # node, initializer, sparse_initializer
-    "node": {5: "attribute"},
-    "attribute": {5: "tensor", 6: "graph", 10: "tensor", 11: "graph", 22: "sparse", 23: "sparse"},
-    "sparse": {1: "tensor", 2: "tensor"},                        # values, indices
+    "graph": {GRAPH_NODE: "node", GRAPH_INITIALIZER: "tensor", GRAPH_SPARSE_INITIALIZER: "sparse"},
+    "node": {NODE_ATTRIBUTE: "attribute"},
+    "attribute": {ATTR_T: "tensor", ATTR_G: "graph", 10: "tensor", 11: "graph", 22: "sparse", 23: "sparse"},
+    "sparse": {SPARSE_VALUES: "tensor", 2: "tensor"},            # values, indices
 }
 
 
@@ -162,7 +170,12 @@ def _payload_span(f, tag_at: int) -> tuple[int, int]:
     return start, start + length
 
 
-def _packed_varints(payload: bytes) -> list[int]:
+def int64(value: int) -> int:
+    """An int64 field's value: protobuf writes a negative one as its two's complement in 64 bits."""
+    return value - (1 << 64) if value >= 1 << 63 else value
+
+
+def packed_varints(payload: bytes) -> list[int]:
     stream, values = io.BytesIO(payload), []
     while stream.tell() < len(payload):
         values.append(_read_varint(stream))
@@ -175,7 +188,7 @@ def message_fields(payload: bytes, read: tuple[int, ...] = ()) -> dict[int, int 
     return {k: v for k, v, _ in protobuf_fields(io.BytesIO(payload), len(payload), read=read)}
 
 
-def _graph_arg(payload: bytes) -> GraphArg:
+def graph_arg(payload: bytes) -> GraphArg:
     """A ValueInfoProto: name, and the element type and shape of a tensor type."""
     fields = message_fields(payload, (NAME, TYPE))
     tensor = message_fields(message_fields(fields.get(TYPE) or b"", (TENSOR_TYPE,)).get(TENSOR_TYPE) or b"",
@@ -228,6 +241,51 @@ def protobuf_fields(f, size: int, read: tuple[int, ...] = ()):
             raise ValueError(f"wire type {wire_type}")
     if f.tell() != size:
         raise ValueError("fields run past the end")
+
+
+def view_fields(view: memoryview) -> list[tuple[int, int | memoryview]]:
+    """(field number, value) of each field of the protobuf message ``view``: varints as int, every other field as
+    a memoryview of its payload (a fixed one's 4 or 8 bytes), sliced, not copied. Over a mapped file, so a weight's
+    bytes are read from the disk only where a caller reads them; and about twice as fast as protobuf_fields on the
+    thousands of small messages of a graph's nodes. ValueError where the bytes are not protobuf."""
+    fields, at, end = [], 0, len(view)
+    try:
+        while at < end:
+            tag, at = _varint_at(view, at)
+            number, wire_type = tag >> 3, tag & 7
+            if number == 0:
+                raise ValueError("field number 0")
+            if wire_type == VARINT:
+                value, at = _varint_at(view, at)
+            else:
+                if wire_type == LENGTH_DELIMITED:
+                    length, at = _varint_at(view, at)
+                elif wire_type in (FIXED64, FIXED32):
+                    length = 8 if wire_type == FIXED64 else 4
+                else:
+                    raise ValueError(f"wire type {wire_type}")
+                if at + length > end:
+                    raise ValueError("field runs past the end")
+                value, at = view[at:at + length], at + length
+            fields.append((number, value))
+    except IndexError:
+        raise ValueError("truncated varint") from None
+    return fields
+
+
+def _varint_at(view: memoryview, at: int) -> tuple[int, int]:
+    """(the varint at offset ``at`` of ``view``, the offset after it); IndexError where it runs past the end."""
+    byte = view[at]
+    if byte < 0x80:   # most are: field tags, lengths, small numbers
+        return byte, at + 1
+    value = 0
+    for shift in range(0, 64, 7):
+        byte = view[at]
+        at += 1
+        value |= (byte & 0x7F) << shift
+        if byte < 0x80:
+            return value, at
+    raise ValueError("varint longer than 64 bits")
 
 
 def _read_varint(f) -> int:

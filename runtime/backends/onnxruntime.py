@@ -20,6 +20,7 @@ from rtd_edge.runtime.detector import Detector, GoalCache, check_threads, open_g
 from rtd_edge.runtime.images import normalized
 from rtd_edge.model.contract import ModelInfo, read_model_info
 from rtd_edge.model.shared_weights import complete_model
+from rtd_edge.model.shapes import check_shapes
 
 
 def native_precisions() -> tuple[str, ...]:
@@ -81,7 +82,8 @@ def _runner(session: ort.InferenceSession, outputs: list[str], name: str, pixels
 
 def open_session(path: Path, threads: int | None = None, profile_prefix: str | None = None) -> ort.InferenceSession:
     """``path`` in an onnxruntime session on the CPU, nodes one after another on ``threads`` threads
-    (None: one per physical core), refused in one line when it is no ONNX model onnxruntime can run.
+    (None: one per physical core), refused in one line when it is no ONNX model onnxruntime can run, or one whose
+    tensors' shapes are not all known and bounded before it runs (rtd_edge/model/shapes.py).
     ``profile_prefix``: write onnxruntime's per-node profile to files named so."""
     if check_model_file(path).stat().st_size == 0:
         raise InputError(f"{path}: not an ONNX model (empty file)")
@@ -95,6 +97,11 @@ def open_session(path: Path, threads: int | None = None, profile_prefix: str | N
         options.enable_profiling = True
         options.profile_file_prefix = profile_prefix
     model = complete_model(path)   # its own refusals are already one line naming the file
+    try:   # before the session: while onnxruntime opens a graph it folds its constant nodes into new weights
+        check_shapes(model, str(path))
+    except InputError:
+        refuse_damaged(path)   # one of ours, damaged, is named so
+        raise
     try:
         return ort.InferenceSession(model, sess_options=options, providers=["CPUExecutionProvider"])
     except (InvalidProtobuf, InvalidArgument) as err:

@@ -31,6 +31,7 @@ from rtd_edge.model.protobuf import onnx_interface
 from rtd_edge.runtime.detector import Detector, open_goal_cache
 from rtd_edge.model.contract import ModelInfo, read_model_info
 from rtd_edge.model.shared_weights import SHARED_KEY, check_sources, complete_model
+from rtd_edge.model.shapes import check_shapes
 
 HINTS = {"float32": "f32", "bfloat16": "bf16"}   # OpenVINO's own words for INFERENCE_PRECISION_HINT
 
@@ -124,16 +125,19 @@ def _taking_pixels(model, info: ModelInfo):
 
 
 def _read(core, path: Path, verified: bool = True):
-    """(OpenVINO model, the ONNX metadata_props) of an ONNX file; ``verified``: its content digest was
-    checked before (else it is checked here, after OpenVINO has said whether it is ONNX at all and
-    before the metadata, which damage may have made undecodable, is read)."""
+    """(OpenVINO model, the ONNX metadata_props) of an ONNX file whose tensors' shapes are all known and bounded
+    (rtd_edge/model/shapes.py, as onnxruntime's); ``verified``: its content digest was checked before (else it is
+    checked here, after OpenVINO has said whether it is ONNX at all and before the metadata, which damage may have
+    made undecodable, is read)."""
+    source = complete_model(path)
     try:
-        model = core.read_model(complete_model(path))
+        model = core.read_model(source)
     except RuntimeError as err:
         refuse_damaged(path)   # one of ours, damaged, is named so
         raise InputError(f"{path}: not an ONNX model OpenVINO can read ({_openvino_reason(err)})") from None
     if not verified:
         verify_model(path)
+    check_shapes(source, str(path))   # before it is compiled, which folds its constant nodes into new weights
     framework = model.get_rt_info()["framework"] if "framework" in model.get_rt_info() else {}
     return model, {key: str(value.astype(str)) for key, value in framework.items()}
 
