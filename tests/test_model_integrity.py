@@ -69,6 +69,27 @@ def test_info_names_a_damaged_model(tmp_path, capsys):
     assert "damaged model" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("command", ["info", "infer"])
+@pytest.mark.parametrize("entry", ["type as a number", "dimension as bytes"])
+def test_a_graph_input_of_the_wrong_wire_types_is_refused_in_one_line(tmp_path, capsys, command, entry):
+    """A crafted value info: each field where onnx.proto has it, of another wire type (info read it with a
+    traceback)."""
+    from rtd_edge.model.protobuf import length_delimited, varint
+    if entry == "type as a number":
+        value_info = length_delimited(1, b"x") + bytes([2 << 3]) + varint(5)
+    else:
+        dim = length_delimited(1, b"a")                                   # dim_value (a varint) as bytes
+        value_info = length_delimited(1, b"x") + length_delimited(2, length_delimited(1, length_delimited(
+            2, length_delimited(1, dim))))
+    model = tmp_path / "m.onnx"
+    model.write_bytes(bytes([1 << 3]) + varint(8) + length_delimited(7, length_delimited(11, value_info)))
+    goal, current = map(str, contract.reference_pair())
+    args = ["info", str(model)] if command == "info" else ["infer", goal, current, "--model", str(model)]
+    assert rtd_edge.cli.main(args) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{model}: not an ONNX model" in err, err
+
+
 def test_a_model_without_a_digest_is_refused(tmp_path):
     model = build_model(tmp_path / "m.onnx")
     proto = onnx.load(str(model))

@@ -189,18 +189,34 @@ def message_fields(payload: bytes, read: tuple[int, ...] = ()) -> dict[int, int 
 
 
 def graph_arg(payload: bytes) -> GraphArg:
-    """A ValueInfoProto: name, and the element type and shape of a tensor type."""
+    """A ValueInfoProto: name, and the element type and shape of a tensor type. ValueError where a field has
+    another wire type than onnx.proto's (a crafted file: every reader of it then refuses it in one line)."""
     fields = message_fields(payload, (NAME, TYPE))
-    tensor = message_fields(message_fields(fields.get(TYPE) or b"", (TENSOR_TYPE,)).get(TENSOR_TYPE) or b"",
-                      (SHAPE,))
-    shape, dims = [], tensor.get(SHAPE) or b""
+    tensor = message_fields(_message(message_fields(_message(fields.get(TYPE)), (TENSOR_TYPE,)).get(TENSOR_TYPE)),
+                            (SHAPE,))
+    shape, dims = [], _message(tensor.get(SHAPE))
     for field, dim, _ in protobuf_fields(io.BytesIO(dims), len(dims), read=(DIM,)):
         if field == DIM:
-            value = message_fields(dim, (DIM_PARAM,))
-            shape.append(value[DIM_VALUE] if DIM_VALUE in value else
-                         value[DIM_PARAM].decode() if DIM_PARAM in value else None)
+            value = message_fields(_message(dim), (DIM_PARAM,))
+            shape.append(_number(value[DIM_VALUE]) if DIM_VALUE in value else
+                         _message(value[DIM_PARAM]).decode("utf-8", "replace") if DIM_PARAM in value else None)
     element = ELEMENT_TYPES.get(tensor.get(ELEM_TYPE), "unknown")
-    return GraphArg((fields.get(NAME) or b"").decode(), f"tensor({element})", tuple(shape))
+    return GraphArg(_message(fields.get(NAME)).decode("utf-8", "replace"), f"tensor({element})", tuple(shape))
+
+
+def _message(value) -> bytes:
+    """A length-delimited field's bytes (b"" where it is absent)."""
+    if value is None:
+        return b""
+    if not isinstance(value, bytes):
+        raise ValueError("a value info's field has the wrong wire type")
+    return value
+
+
+def _number(value) -> int:
+    if not isinstance(value, int):
+        raise ValueError("a value info's dimension has the wrong wire type")
+    return value
 
 
 def is_onnx(f, size: int) -> bool:
