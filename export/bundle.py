@@ -152,7 +152,7 @@ def check_goal_cache_pair(reference: tuple[Path, Path], candidate: tuple[Path, P
         return session_goal_cache(*(open_session(p) for p in graphs))
 
     def logits(cache, goal: np.ndarray, current: np.ndarray) -> np.ndarray:
-        return cache.detect(cache.goal_lane({contract.INPUT_NAMES[0]: goal}), contract.INPUT_NAMES[1], current)
+        return cache.logits(cache.goal_lane({contract.INPUT_NAMES[0]: goal}), contract.INPUT_NAMES[1], current)
 
     reference, candidate = sessions(reference), sessions(candidate)   # opened once, for every pair
     return within_tolerance(max(float(np.abs(logits(reference, g, c) - logits(candidate, g, c)).max())

@@ -23,4 +23,4 @@ class PairAndGoalMapsGraph(nn.Module):
 
     def forward(self, goal: torch.Tensor, current: torch.Tensor) -> tuple[torch.Tensor, ...]:
         goal_maps = self.model.encode_goal(goal)
-        return (self.model.detect(goal_maps, current), *goal_maps)
+        return (self.model.from_goal_maps(goal_maps, current), *goal_maps)

@@ -129,7 +129,7 @@ def export_goal_cache(model, traced: TracedGraphs, output: Path, props: dict[str
         write_graph(traced.detect_from_goal(), detect_tmp, {**props, contract.PREFIX + "role": "detect_from_goal"})
         cache = session_goal_cache(open_session(goal_tmp), open_session(detect_tmp))
         goal_maps = cache.goal_lane({contract.INPUT_NAMES[0]: fixture[0]})
-        diff = float(np.abs(cache.detect(goal_maps, contract.INPUT_NAMES[1], fixture[1]) - expected).max())
+        diff = float(np.abs(cache.logits(goal_maps, contract.INPUT_NAMES[1], fixture[1]) - expected).max())
         if diff > logit_tolerance(model):
             raise RuntimeFailure(f"{output}: goal-cached graphs disagree with PyTorch by {diff:.2e}; nothing written")
     return diff

@@ -80,7 +80,7 @@ class GoalCache:
     features: tuple[str, ...]    # the maps' names, in order (contract.goal_features)
     precision: str = "float32"   # what the two compute in (the bundle's are float beside an int8 pair graph)
 
-    def detect(self, maps: tuple[np.ndarray, ...], current_name: str, current: np.ndarray) -> np.ndarray:
+    def logits(self, maps: tuple[np.ndarray, ...], current_name: str, current: np.ndarray) -> np.ndarray:
         """Logits from the goal lane's maps and the current image's pixels (``Detector.prepare``)."""
         return self.detect_from_goal({**dict(zip(self.features, maps)), current_name: current})[0]
 
@@ -184,7 +184,7 @@ class Detector:
         if self._goal_cache is None or goal.identity != self._goal_cache.identity:
             raise InputError(f"{self.name}: goal features from {goal.model} do not fit this model "
                              f"(encoded by another goal-lane graph)")
-        return self._checked(self._goal_cache.detect(goal.maps, self.info.inputs[1], current))
+        return self._checked(self._goal_cache.logits(goal.maps, self.info.inputs[1], current))
 
     def _checked(self, logits: np.ndarray) -> np.ndarray:
         """The contract's [1, 2, H, W] at the input size, before anything is made of them. An ONNX graph whose

@@ -303,7 +303,7 @@ def test_each_bundled_model_is_its_checkpoint(name):
         expected = model(torch.from_numpy(np.concatenate([goal, current], 1))).numpy()
     graphs = contract.goal_cache_paths(model_files.bundled_model_path(name))
     cache = session_goal_cache(*(open_session(p) for p in graphs))
-    logits = cache.detect(cache.goal_lane({contract.INPUT_NAMES[0]: goal}), contract.INPUT_NAMES[1], current)
+    logits = cache.logits(cache.goal_lane({contract.INPUT_NAMES[0]: goal}), contract.INPUT_NAMES[1], current)
     assert np.abs(logits - expected).max() <= MAX_LOGIT_DIFF
 
 

@@ -189,15 +189,8 @@ def _graph(views: list[memoryview]) -> Graph:
             elif number == GRAPH_SPARSE_INITIALIZER:   # a backend makes it dense: its dims are what it allocates
                 graph.constants.update([_sparse_tensor(value)])
             elif number in (GRAPH_INPUT, GRAPH_OUTPUT):
-                (graph.inputs if number == GRAPH_INPUT else graph.outputs).append(_graph_arg(value))
+                (graph.inputs if number == GRAPH_INPUT else graph.outputs).append(graph_arg(bytes(_message(value))))
     return graph
-
-
-def _graph_arg(value) -> GraphArg:
-    try:
-        return graph_arg(bytes(_message(value)))
-    except (TypeError, AttributeError):   # one of its fields of another wire type than ValueInfoProto's
-        raise ValueError("a malformed graph input or output") from None
 
 
 def _message(value) -> memoryview:

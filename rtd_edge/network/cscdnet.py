@@ -144,11 +144,11 @@ class CSCDNet(nn.Module):
         """The goal lane alone: f1..f6 of the goal image."""
         return self.encoder_goal(goal)
 
-    def detect(self, goal_maps: list[torch.Tensor], current: torch.Tensor) -> torch.Tensor:
+    def from_goal_maps(self, goal_maps: list[torch.Tensor], current: torch.Tensor) -> torch.Tensor:
         """Logits [B, 2, H, W] from the goal lane's maps and the current image [B, 3, H, W]."""
         return self.decoder(goal_maps, self.encoder_current(current))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x [B, 6, H, W]: goal channels first, then current -> logits [B, 2, H, W]."""
         c = self.cfg.in_chans
-        return self.detect(self.encode_goal(x[:, :c]), x[:, c:])
+        return self.from_goal_maps(self.encode_goal(x[:, :c]), x[:, c:])

@@ -56,7 +56,7 @@ class RTDNet(nn.Module):
         """The goal lane alone: a robot that knows its goal view can compute this once."""
         return self.encoder_goal(goal)
 
-    def detect(self, goal_maps: list[torch.Tensor], current: torch.Tensor) -> torch.Tensor:
+    def from_goal_maps(self, goal_maps: list[torch.Tensor], current: torch.Tensor) -> torch.Tensor:
         """Logits [B, 2, H, W] from the goal lane's maps and the current image [B, 3, H, W]."""
         cur_maps = self.encoder_current(current)
         corr4 = self.correlation(goal_maps[3], cur_maps[3])   # [B, 441, 8, 8]
@@ -68,7 +68,7 @@ class RTDNet(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x [B, 6, H, W]: goal channels first, then current (BGR, /128 - 1) -> logits [B, 2, H, W]."""
         c = self.cfg.in_chans
-        return self.detect(self.encode_goal(x[:, :c]), x[:, c:])
+        return self.from_goal_maps(self.encode_goal(x[:, :c]), x[:, c:])
 
 
 def init_weights(model: nn.Module) -> None:

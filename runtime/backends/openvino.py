@@ -209,7 +209,7 @@ def open_model(path: Path, threads: int | None, precision: str = "float32") -> D
     if chained:   # the bundle: the float graphs, chained
         def pair_logits(goal, current):
             maps = goal_cache.goal_lane({goal_name: goal})
-            return goal_cache.detect(maps, current_name, current)
+            return goal_cache.logits(maps, current_name, current)
     else:
         pair = compile_graph(model, [info.output], path)
         if info.precision == "int8":   # a lone int8 graph: OpenVINO runs its quantized layers in int8
