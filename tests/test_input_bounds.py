@@ -450,6 +450,12 @@ def crafted(graph: str) -> tuple[list, list]:
                  helper.make_node("Reshape", ["current", "row"], ["current_row"]),
                  helper.make_node("MatMul", ["goal_column", "current_row"], ["huge"]), *to_logits],
                 [ints("column", [side, 1]), ints("row", [1, side]), ints("logits_shape", [1, 2, 256, 256])])
+    if graph == "many at once":   # nine blocks of zeros, each under the bound, all made before the first is summed
+        blocks = [f"zeros{i}" for i in range(9)]
+        sums = [helper.make_node("Add", [a, b], [out]) for a, b, out in
+                zip(["zeros0", *[f"sum{i}" for i in range(1, 8)]], blocks[1:], [f"sum{i}" for i in range(1, 8)] + ["huge"])]
+        return ([helper.make_node("ConstantOfShape", ["block"], [name]) for name in blocks] + sums + to_logits,
+                [ints("block", [2 ** 25]), ints("logits_shape", [1, 2, 256, 256])])
     return [helper.make_node("FooBar", ["goal", "current"], [contract.OUTPUT_NAME], domain="custom.x")], []
 
 
@@ -459,6 +465,8 @@ def crafted(graph: str) -> tuple[list, list]:
                  "more than the 67,108,864 a model may compute"),
     ("outer product", "the MatMul node that outputs 'huge' makes a tensor of shape [196608, 196608] "
                       "(38,654,705,664 elements), more than the 67,108,864 a model may compute"),
+    ("many at once", "the ConstantOfShape node that outputs 'zeros8': with it the graph holds 301,989,888 elements "
+                     "at once, more than the 268,435,456 a model may"),
 ])
 def test_a_graph_computing_more_than_any_model_may_is_refused_before_a_backend_opens_it(tmp_path, monkeypatch, capsys,
                                                                                         backend, graph, problem):

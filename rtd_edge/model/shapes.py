@@ -40,6 +40,12 @@ from rtd_edge.model.protobuf import (
 # ([1, 4097, 512], 2,097,664), and twice what the same network computes at the largest input the contract allows
 # (1024 x 1024 pixels, 16 times as many: 33.6 million). 256 MiB of float32.
 MAX_ELEMENTS = 2 ** 26
+# The most elements a graph's tensors may hold at once, its nodes run in the order it stores them (ONNX's
+# topological one, which onnxruntime's sequential executor follows), each tensor kept from the node that makes it to
+# the last that takes it: many tensors each under MAX_ELEMENTS add up. 8 times the bundled paper pair graph's
+# 32.5 million at 256 x 256 (its int8 weights' float copies among them), and above what the same network would hold
+# at 1024 x 1024 (an estimate, its activations 16 times as large: about 145 million). 1 GiB of float32.
+MAX_LIVE_ELEMENTS = 2 ** 28
 # The constants whose values are read: a shape, axes, pads or scales input holds one or two numbers a dimension.
 MAX_VALUE_ELEMENTS = 64
 # The element types such an input may have (TensorProto.DataType), and the typed field holding them without raw_data.
@@ -107,6 +113,7 @@ def _output_shapes(graph: Graph) -> dict[str, tuple[int, ...]]:
         known[arg.name] = Tensor(arg.shape)
         _check_size(arg.shape, f"input {arg.name!r} has")
     known = _walk(graph, known)
+    _check_live(graph, known)
     computed = {}
     for arg in graph.outputs:
         if arg.name not in known:
@@ -145,6 +152,24 @@ def _walk(graph: Graph, known) -> dict[str, Tensor]:
                 _check_size(tensor.shape, f"{node} makes a tensor of")
                 known[name] = tensor
     return known
+
+
+def _check_live(graph: Graph, known: dict[str, Tensor]) -> None:
+    """At most MAX_LIVE_ELEMENTS in the tensors the graph's inputs and nodes make that are alive at once."""
+    last_use = {name: i for i, node in enumerate(graph.nodes) for name in node.inputs if name}
+    last_use.update((arg.name, len(graph.nodes)) for arg in graph.outputs)
+    alive = {arg.name for arg in graph.inputs if arg.name not in graph.constants}
+    live = sum(math.prod(known[name].shape) for name in alive)
+    for i, node in enumerate(graph.nodes):
+        made = [name for name in node.outputs if name and name not in alive and name not in graph.constants]
+        alive.update(made)
+        live += sum(math.prod(known[name].shape) for name in made)
+        if live > MAX_LIVE_ELEMENTS:
+            raise _Refusal(f"{node}: with it the graph holds {live:,} elements at once, more than the "
+                           f"{MAX_LIVE_ELEMENTS:,} a model may")
+        done = [name for name in alive if last_use.get(name, -1) <= i]
+        alive.difference_update(done)
+        live -= sum(math.prod(known[name].shape) for name in done)
 
 
 def _tensor(known, name: str, node: Node) -> Tensor:
