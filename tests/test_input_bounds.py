@@ -416,6 +416,22 @@ def test_every_bundled_graph_computes_the_shapes_it_declares(name):
         assert check_shapes(complete_model(path), str(path)) == declared, path
 
 
+def test_a_graph_is_walked_once_until_its_file_changes(make_model, monkeypatch):
+    from rtd_edge.model import shapes
+
+    walked = []
+    real = shapes._output_shapes
+    monkeypatch.setattr(shapes, "_PASSED", {})
+    monkeypatch.setattr(shapes, "_output_shapes", lambda graph: walked.append(1) or real(graph))
+    model = make_model()
+    first = check_shapes(model, str(model))
+    assert check_shapes(model, str(model)) == first and check_shapes(model.read_bytes(), str(model)) == first
+    assert len(walked) == 2                                    # the file once, its bytes handed over once
+    model.write_bytes(model.read_bytes())                      # rewritten: another file as far as anyone knows
+    check_shapes(model, str(model))
+    assert len(walked) == 3
+
+
 def sealed_graph(path: Path, nodes: list, initializers: list) -> Path:
     """A sealed rtd-edge model of ``nodes`` on the contract's inputs, 256 x 256, and its [1, 2, 256, 256] logits."""
     from onnx import TensorProto, helper

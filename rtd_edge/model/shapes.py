@@ -19,6 +19,7 @@ of small constants only. Torch- and onnx-free.
 from __future__ import annotations
 
 import collections
+import hashlib
 import math
 import mmap
 import os
@@ -90,6 +91,9 @@ class Graph:
 def check_shapes(model: str | os.PathLike | bytes, name: str) -> dict[str, tuple[int, ...]]:
     """The shapes ``model``'s graph outputs compute (``model``: a path, or a model's bytes as complete_model gives
     them), once every tensor it computes is known and at most MAX_ELEMENTS; InputError naming ``name`` otherwise."""
+    key = _file_identity(model)
+    if key in _PASSED:
+        return dict(_PASSED[key])
     try:
         graph = _read_graph(model)
     except ValueError:
@@ -97,9 +101,28 @@ def check_shapes(model: str | os.PathLike | bytes, name: str) -> dict[str, tuple
     except RecursionError:
         raise InputError(f"{name}: its graphs nest too deeply to be checked") from None
     try:
-        return _output_shapes(graph)
+        shapes = _output_shapes(graph)
     except _Refusal as refusal:
         raise InputError(f"{name}: {refusal}") from None
+    if len(_PASSED) >= _PASSED_MAX:
+        _PASSED.clear()
+    _PASSED[key] = shapes
+    return dict(shapes)
+
+
+# Graphs that passed in this process, by what identifies their bytes: a file's (device, inode, size, mtime, ctime),
+# as digest.py keys what it verified, or the sha256 of bytes handed over. A process opens one model several times
+# (--backend auto measures three configurations; each graph of a bundle is opened by each), and the walk takes tens
+# of milliseconds a graph; any write to a file changes its key. Bounded: a long-running process forgets.
+_PASSED: dict[object, dict[str, tuple[int, ...]]] = {}
+_PASSED_MAX = 64
+
+
+def _file_identity(model: str | os.PathLike | bytes) -> object:
+    if isinstance(model, bytes):
+        return hashlib.sha256(model).digest()
+    stat = os.stat(model)
+    return (stat.st_dev, stat.st_ino, stat.st_size, stat.st_mtime_ns, stat.st_ctime_ns)
 
 
 def _output_shapes(graph: Graph) -> dict[str, tuple[int, ...]]:
