@@ -74,6 +74,12 @@ def _check_mode(path: Path, mode: int) -> None:
     raise NotARegularFile(path, next((words for test, words in _KINDS if test(mode)), "is not a regular file"))
 
 
+def content_key(stat: os.stat_result) -> tuple[int, ...]:
+    """What identifies a file's bytes on disk, for a cache of what was checked of them in this process: (device,
+    inode, size, mtime, ctime); any write to the file changes its mtime and ctime, and so its key."""
+    return (stat.st_dev, stat.st_ino, stat.st_size, stat.st_mtime_ns, stat.st_ctime_ns)
+
+
 def sha256_of(path: str | os.PathLike) -> str:
     """The SHA-256 of a file's bytes, read in 1 MiB chunks (memory stays flat whatever the file's size)."""
     digest = hashlib.sha256()

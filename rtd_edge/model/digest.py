@@ -18,7 +18,7 @@ from pathlib import Path
 
 from rtd_edge.model.contract import DIGEST_KEY
 from rtd_edge.errors import InputError
-from rtd_edge.files.inputs import open_regular_file
+from rtd_edge.files.inputs import content_key, open_regular_file
 from rtd_edge.model.protobuf import KEY, METADATA_PROPS, VALUE, length_delimited, message_fields, protobuf_fields
 
 
@@ -46,8 +46,7 @@ def verify_model(path: str | os.PathLike) -> str:
     """The sha256 of ``path``'s content after checking it against the digest the file carries;
     InputError naming the file where it carries none or its bytes have changed since it was written."""
     with open_regular_file(path, "model file") as f:
-        stat = os.fstat(f.fileno())
-        key = (stat.st_dev, stat.st_ino, stat.st_size, stat.st_mtime_ns, stat.st_ctime_ns)
+        key = content_key(os.fstat(f.fileno()))
         if key in _VERIFIED:
             return _VERIFIED[key]
         data = f.read()

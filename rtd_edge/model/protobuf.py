@@ -191,31 +191,34 @@ def message_fields(payload: bytes, read: tuple[int, ...] = ()) -> dict[int, int 
 def graph_arg(payload: bytes) -> GraphArg:
     """A ValueInfoProto: name, and the element type and shape of a tensor type. ValueError where a field has
     another wire type than onnx.proto's (a crafted file: every reader of it then refuses it in one line)."""
+    embedded = length_delimited_value
     fields = message_fields(payload, (NAME, TYPE))
-    tensor = message_fields(_message(message_fields(_message(fields.get(TYPE)), (TENSOR_TYPE,)).get(TENSOR_TYPE)),
+    tensor = message_fields(embedded(message_fields(embedded(fields.get(TYPE)), (TENSOR_TYPE,)).get(TENSOR_TYPE)),
                             (SHAPE,))
-    shape, dims = [], _message(tensor.get(SHAPE))
+    shape, dims = [], embedded(tensor.get(SHAPE))
     for field, dim, _ in protobuf_fields(io.BytesIO(dims), len(dims), read=(DIM,)):
         if field == DIM:
-            value = message_fields(_message(dim), (DIM_PARAM,))
-            shape.append(_number(value[DIM_VALUE]) if DIM_VALUE in value else
-                         _message(value[DIM_PARAM]).decode("utf-8", "replace") if DIM_PARAM in value else None)
+            value = message_fields(embedded(dim), (DIM_PARAM,))
+            shape.append(varint_value(value[DIM_VALUE]) if DIM_VALUE in value else
+                         embedded(value[DIM_PARAM]).decode("utf-8", "replace") if DIM_PARAM in value else None)
     element = ELEMENT_TYPES.get(tensor.get(ELEM_TYPE), "unknown")
-    return GraphArg(_message(fields.get(NAME)).decode("utf-8", "replace"), f"tensor({element})", tuple(shape))
+    return GraphArg(embedded(fields.get(NAME)).decode("utf-8", "replace"), f"tensor({element})", tuple(shape))
 
 
-def _message(value) -> bytes:
-    """A length-delimited field's bytes (b"" where it is absent)."""
+def length_delimited_value(value: bytes | memoryview | None) -> bytes | memoryview:
+    """A field that must be length-delimited (a message, bytes or a string), as a reader gave it; b"" where it is
+    absent. ValueError where it was a number: a crafted file, which every reader then refuses in one line."""
     if value is None:
         return b""
-    if not isinstance(value, bytes):
-        raise ValueError("a value info's field has the wrong wire type")
+    if not isinstance(value, (bytes, memoryview)):
+        raise ValueError("a message or string field of another wire type")
     return value
 
 
-def _number(value) -> int:
+def varint_value(value) -> int:
+    """A field that must be a varint; ValueError where it was length-delimited or fixed."""
     if not isinstance(value, int):
-        raise ValueError("a value info's dimension has the wrong wire type")
+        raise ValueError("a number field of another wire type")
     return value
 
 

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from rtd_edge.errors import InputError
+from rtd_edge.files.inputs import content_key
 from rtd_edge.model.contract import shown_shape
 from rtd_edge.model.protobuf import (
     ATTR_FLOATS, ATTR_G, ATTR_I, ATTR_INTS, ATTR_NAME, ATTR_S, ATTR_T, ATTR_TYPE, EXTERNAL, FLOATS_ATTR, GRAPH,
@@ -35,7 +36,7 @@ from rtd_edge.model.protobuf import (
     INTS_ATTR, NODE_ATTRIBUTE, NODE_DOMAIN, NODE_INPUT, NODE_NAME, NODE_OP_TYPE, NODE_OUTPUT, SPARSE_DIMS,
     SPARSE_VALUES, STRING_ATTR, TENSOR_ATTR, TENSOR_DATA_LOCATION, TENSOR_DATA_TYPE, TENSOR_DIMS, TENSOR_DOUBLE_DATA,
     TENSOR_FLOAT_DATA, TENSOR_INT32_DATA, TENSOR_INT64_DATA, TENSOR_NAME, TENSOR_RAW_DATA, GraphArg, graph_arg,
-    int64, packed_varints, view_fields)
+    int64, length_delimited_value, packed_varints, varint_value, view_fields)
 
 # The most elements one tensor of a model may have: 32 times the most the bundled paper model computes in one
 # ([1, 4097, 512], 2,097,664), and twice what the same network computes at the largest input the contract allows
@@ -110,19 +111,16 @@ def check_shapes(model: str | os.PathLike | bytes, name: str) -> dict[str, tuple
     return dict(shapes)
 
 
-# Graphs that passed in this process, by what identifies their bytes: a file's (device, inode, size, mtime, ctime),
-# as digest.py keys what it verified, or the sha256 of bytes handed over. A process opens one model several times
+# Graphs that passed in this process, by what identifies their bytes: a file's content_key, as digest.py keys what
+# it verified, or the sha256 of bytes handed over. A process opens one model several times
 # (--backend auto measures three configurations; each graph of a bundle is opened by each), and the walk takes tens
-# of milliseconds a graph; any write to a file changes its key. Bounded: a long-running process forgets.
+# of milliseconds a graph. Bounded: a long-running process forgets.
 _PASSED: dict[object, dict[str, tuple[int, ...]]] = {}
 _PASSED_MAX = 64
 
 
 def _file_identity(model: str | os.PathLike | bytes) -> object:
-    if isinstance(model, bytes):
-        return hashlib.sha256(model).digest()
-    stat = os.stat(model)
-    return (stat.st_dev, stat.st_ino, stat.st_size, stat.st_mtime_ns, stat.st_ctime_ns)
+    return hashlib.sha256(model).digest() if isinstance(model, bytes) else content_key(os.stat(model))
 
 
 def _output_shapes(graph: Graph) -> dict[str, tuple[int, ...]]:
@@ -229,7 +227,7 @@ def _read_graph(model: str | os.PathLike | bytes) -> Graph:
 def _graph(views: list[memoryview]) -> Graph:
     graph = Graph()
     for view in views:
-        for number, value in view_fields(_message(view)):
+        for number, value in view_fields(length_delimited_value(view)):
             if number == GRAPH_NODE:
                 graph.nodes.append(_node(value))
             elif number == GRAPH_INITIALIZER:
@@ -237,24 +235,18 @@ def _graph(views: list[memoryview]) -> Graph:
             elif number == GRAPH_SPARSE_INITIALIZER:   # a backend makes it dense: its dims are what it allocates
                 graph.constants.update([_sparse_tensor(value)])
             elif number in (GRAPH_INPUT, GRAPH_OUTPUT):
-                (graph.inputs if number == GRAPH_INPUT else graph.outputs).append(graph_arg(bytes(_message(value))))
+                arg = graph_arg(bytes(length_delimited_value(value)))
+                (graph.inputs if number == GRAPH_INPUT else graph.outputs).append(arg)
     return graph
 
 
-def _message(value) -> memoryview:
-    """A field that must be an embedded message, bytes or a string (a varint there is no ONNX model)."""
-    if not isinstance(value, memoryview):
-        raise ValueError("a message of another wire type")
-    return value
-
-
 def _text(value) -> str:
-    return str(_message(value), "utf-8", "replace")
+    return str(length_delimited_value(value), "utf-8", "replace")
 
 
 def _node(view: memoryview) -> Node:
     node, domain = Node("", "", [], []), ""
-    for number, value in view_fields(_message(view)):
+    for number, value in view_fields(length_delimited_value(view)):
         if number == NODE_INPUT:
             node.inputs.append(_text(value))
         elif number == NODE_OUTPUT:
@@ -276,16 +268,16 @@ def _attribute(view: memoryview) -> tuple[str, object]:
     """(name, value) of an AttributeProto: an int, ints, a string, a Tensor or a Graph; floats as their count
     (no rule needs their values); None for the other kinds."""
     ints, fields, floats = [], {}, 0
-    for number, value in view_fields(_message(view)):
+    for number, value in view_fields(length_delimited_value(view)):
         if number == ATTR_INTS:   # repeated varints, or packed
             ints.extend(_int64s(value))
         elif number == ATTR_FLOATS:   # repeated fixed32, or packed
-            floats += len(_message(value)) // 4
+            floats += len(length_delimited_value(value)) // 4
         else:
             fields[number] = value
     kind = fields.get(ATTR_TYPE)
     if kind == INT_ATTR:
-        value = int64(_varint(fields.get(ATTR_I, 0)))
+        value = int64(varint_value(fields.get(ATTR_I, 0)))
     elif kind == STRING_ATTR:
         value = _text(fields.get(ATTR_S, memoryview(b"")))
     elif kind == TENSOR_ATTR and ATTR_T in fields:
@@ -302,21 +294,14 @@ def _int64s(value) -> list[int]:
     return [int64(v) for v in ([value] if isinstance(value, int) else packed_varints(bytes(value)))]
 
 
-def _varint(value) -> int:
-    """A field that must be a varint (bytes there is no ONNX model)."""
-    if not isinstance(value, int):
-        raise ValueError("a number of another wire type")
-    return value
-
-
 def _tensor_proto(view: memoryview) -> tuple[str, Tensor]:
     """(name, Tensor) of a TensorProto: its dims, and its values where it is small enough to set a shape."""
     dims, fields, data = [], {}, {}
-    for number, value in view_fields(_message(view)):
+    for number, value in view_fields(length_delimited_value(view)):
         if number == TENSOR_DIMS:
             dims.extend(_int64s(value))
         elif number in _DATA_FIELDS:
-            data[number] = _message(value)
+            data[number] = length_delimited_value(value)
         else:
             fields[number] = value
     if any(d < 0 for d in dims):
@@ -350,7 +335,7 @@ def _values(data_type: int | None, dims: list[int], data: dict[int, memoryview])
 
 def _sparse_tensor(view: memoryview) -> tuple[str, Tensor]:
     dims, name = [], ""
-    for number, value in view_fields(_message(view)):
+    for number, value in view_fields(length_delimited_value(view)):
         if number == SPARSE_DIMS:
             dims.extend(_int64s(value))
         elif number == SPARSE_VALUES:
