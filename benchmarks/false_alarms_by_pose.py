@@ -31,32 +31,28 @@ def translation_cm(meta: dict) -> float:
     return 100.0 * math.dist(goal, current)
 
 
-def row_of(meta: dict) -> str:
-    """The table row a no-change pair counts in."""
+def row_of(meta: dict) -> tuple[tuple, str]:
+    """(the row's place in the table, the row) a no-change pair counts in."""
     if meta["pair"]["kind"] == "identical":
-        return "identical renders"
+        return (0, 0.0, False), "identical renders"
     cm = translation_cm(meta)
     low, high = next((lo, hi) for lo, hi in zip(TRANSLATION_BINS_CM, TRANSLATION_BINS_CM[1:]) if cm < hi)
-    moved = ", a distractor moved" if meta["distractors"] else ""
-    return f"return pose {low:g}-{high:g} cm{moved}" if high != math.inf else f"return pose {low:g} cm and more{moved}"
+    moved = bool(meta["distractors"])
+    pose = f"return pose {low:g}-{high:g} cm" if high != math.inf else f"return pose {low:g} cm and more"
+    return (1, low, moved), pose + (", a distractor moved" if moved else "")
 
 
 def count(detector, split_dir: Path, align: bool) -> dict[str, dict]:
-    alarms: dict[str, FalseAlarms] = {}
+    alarms: dict[tuple, tuple[str, FalseAlarms]] = {}
     for name in sample_names(split_dir):
         goal, current, mask = load_sample(split_dir, name)
         if mask.any():
             continue
         meta = json.loads((split_dir / "meta" / f"{name}.json").read_text())
         pred = detector.detect(goal, current, align=align).mask
-        alarms.setdefault(row_of(meta), FalseAlarms(DEFAULT_MIN_AREA)).update(pred, mask)
-    return {row: a.result()["no_change"] for row, a in sorted(alarms.items(), key=lambda kv: _order(kv[0]))}
-
-
-def _order(row: str) -> tuple:
-    if row.startswith("identical"):
-        return (0, 0.0, row)
-    return (1, float(row.split()[2].split("-")[0]), row)
+        place, row = row_of(meta)
+        alarms.setdefault(place, (row, FalseAlarms(DEFAULT_MIN_AREA)))[1].update(pred, mask)
+    return {row: a.result()["no_change"] for _, (row, a) in sorted(alarms.items())}
 
 
 def main(argv: list[str] | None = None) -> None:
