@@ -226,3 +226,37 @@ def test_resuming_with_another_profile_is_refused(robot, tmp_path):
     shutil.copytree(robot, copy)
     with pytest.raises(InputError, match="profile 'robot' there, 'paper' now"):
         make_dataset(copy, ROBOT_COUNTS, seed=ROBOT_SEED, workers=1, profile="paper")
+
+
+def test_no_change_share_makes_pairs_with_nothing_moved(robot, tmp_path):
+    out = tmp_path / "still"
+    info = make_dataset(out, {"train": 6}, seed=ROBOT_SEED, workers=1, profile="robot", no_change_share=1.0)
+    assert info["no_change_share"] == 1.0
+    for i in range(6):
+        meta = json.loads((out / "train" / "meta" / f"{i:06d}.json").read_text())
+        mask = cv2.imread(str(out / "train" / "mask" / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
+        assert meta["pair"]["kind"] in ("identical", "nuisance") and not meta["targets"] and not mask.any()
+    # the default share is the one recorded, and the one a record from before the option implies
+    assert json.loads((robot / "dataset.json").read_text())["no_change_share"] == 0.1
+    with pytest.raises(InputError, match="no_change_share 1.0 there, 0.1 now"):
+        make_dataset(out, {"train": 6}, seed=ROBOT_SEED, workers=1, profile="robot")
+    old = tmp_path / "old"
+    shutil.copytree(robot, old)
+    record = json.loads((old / "dataset.json").read_text())
+    del record["no_change_share"]
+    (old / "dataset.json").write_text(json.dumps(record))
+    with pytest.raises(InputError, match="no_change_share 0.1 there, 0.5 now"):
+        make_dataset(old, ROBOT_COUNTS, seed=ROBOT_SEED, workers=1, profile="robot", no_change_share=0.5)
+    before = hashes(old)
+    make_dataset(old, ROBOT_COUNTS, seed=ROBOT_SEED, workers=1, profile="robot")   # nothing to render
+    assert {k: v for k, v in hashes(old).items() if k != "dataset.json"} == \
+        {k: v for k, v in before.items() if k != "dataset.json"}
+
+
+@pytest.mark.parametrize("profile, share, message", [
+    ("paper", 0.5, "the robot profile's"), ("robot", 0.01, "from 0.05"), ("robot", float("nan"), "from 0.05"),
+    ("robot", True, "from 0.05")])
+def test_bad_no_change_share_is_refused(tmp_path, profile, share, message):
+    with pytest.raises(InputError, match=message):
+        make_dataset(tmp_path / "x", {"train": 1}, profile=profile, no_change_share=share)
+    assert not (tmp_path / "x").exists()

@@ -28,6 +28,9 @@ def register(subparsers) -> None:
                         help="paper: the pair differs by the paper's +-2 degree yaw alone; robot: a robot's "
                              "return pose (yaw +-5, pitch and roll +-2 degrees, +-10 cm, +-3 cm high), a change "
                              "of light, camera effects on each photo, and 10 %% pairs with nothing moved")
+    parser.add_argument("--no-change-share", type=float, default=None, metavar="S",
+                        help="robot profile: the share of pairs with nothing moved (default 0.10; 0.05 are one "
+                             "photo twice whatever S, the rest nuisance only): a set of false alarms to train on")
     parser.add_argument("--workers", type=int, default=2, help="worker processes")
     parser.add_argument("--preview", action="store_true", help="also write OUT/preview.png, a contact sheet")
     parser.set_defaults(func=run)
@@ -42,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
 
     counts = {split: getattr(args, split) for split in DEFAULT_COUNTS}
     stats = make_dataset(args.out, counts, seed=args.seed, workers=args.workers, preview=args.preview,
-                         profile=args.profile)
+                         profile=args.profile, no_change_share=args.no_change_share)
     print(f"{args.out}: {sum(counts.values())} samples; statistics in {args.out / 'dataset.json'}")
     all_stats = stats["statistics"]["all"]
     print(f"targets per kind: {all_stats['targets_per_kind']}; mean mask cover {all_stats['mask_cover']['mean']:.4f}")

@@ -18,28 +18,28 @@ from rtd_edge.errors import InputError, first_line
 from rtd_edge.files.outputs import (
     check_output_folder, make_output_folder, one_writer, save_image, temp_file_pattern, write_text_atomic,
 )
-from rtd_edge.sim.version import GENERATOR_VERSION, PROFILES
+from rtd_edge.sim.version import GENERATOR_VERSION, IDENTICAL_SHARE, NO_CHANGE_SHARE, PROFILES
 from rtd_edge.sim.seeding import SPLITS
 from rtd_edge.sim.stats import split_statistics
 from rtd_edge.sim.writer import IMAGE_FOLDERS, is_finished, make_folders, meta_path
 
 PREVIEW_ROWS_PER_SPLIT = 4
 
-# Per worker process: (builder, output folder, seed, profile), set by _init_worker.
+# Per worker process: (builder, output folder, seed, profile, no-change share), set by _init_worker.
 _worker = None
 
 
-def _init_worker(cache: str, out: str, seed: int, profile: str) -> None:
+def _init_worker(cache: str, out: str, seed: int, profile: str, share: float) -> None:
     global _worker
     import pybullet as p
 
     from rtd_edge.sim.assets import AssetCache
     from rtd_edge.sim.bodies import Builder
 
-    _worker = (Builder(p.connect(p.DIRECT), AssetCache(Path(cache))), Path(out), seed, profile)
+    _worker = (Builder(p.connect(p.DIRECT), AssetCache(Path(cache))), Path(out), seed, profile, share)
 
 
-def _init_pool_worker(cache: str, out: str, seed: int, profile: str) -> None:
+def _init_pool_worker(cache: str, out: str, seed: int, profile: str, share: float) -> None:
     """A pool worker that dies with its parent: killed, the parent leaves no worker writing on into the
     folder beside the writer started after it (Linux: PR_SET_PDEATHSIG; elsewhere workers end at their
     next task, when the parent's pipe is gone)."""
@@ -51,7 +51,7 @@ def _init_pool_worker(cache: str, out: str, seed: int, profile: str) -> None:
         ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
         if os.getppid() != multiprocessing.parent_process().pid:   # it died before prctl: no signal will come
             os._exit(1)
-    _init_worker(cache, out, seed, profile)
+    _init_worker(cache, out, seed, profile, share)
 
 
 def _make_one(task: tuple[str, int]) -> str:
@@ -59,12 +59,12 @@ def _make_one(task: tuple[str, int]) -> str:
     from rtd_edge.sim.writer import write_sample
 
     split, index = task
-    builder, out, seed, profile = _worker
-    write_sample(out / split, sample_name(index), make_sample(builder, seed, split, index, profile))
+    builder, out, seed, profile, share = _worker
+    write_sample(out / split, sample_name(index), make_sample(builder, seed, split, index, profile, share))
     return split
 
 
-def _check(out: Path, counts: dict[str, int], workers: int, seed: int, profile: str) -> None:
+def _check(out: Path, counts: dict[str, int], workers: int, seed: int, profile: str, share: float | None) -> None:
     unknown = set(counts) - set(SPLITS)
     if unknown:
         raise InputError(f"{out}: unknown split(s) {sorted(unknown)}; expected {list(SPLITS)}")
@@ -73,6 +73,13 @@ def _check(out: Path, counts: dict[str, int], workers: int, seed: int, profile: 
             raise InputError(f"{out}: --{split} must be a count >= 0, got {n!r}")
     if profile not in PROFILES:
         raise InputError(f"{out}: --profile must be one of {', '.join(PROFILES)}, got {profile!r}")
+    if share is not None and profile != "robot":
+        raise InputError(f"{out}: --no-change-share is the robot profile's; the {profile} profile moves a target "
+                         "in every pair")
+    if share is not None and not (isinstance(share, float | int) and not isinstance(share, bool)
+                                  and IDENTICAL_SHARE <= share <= 1):
+        raise InputError(f"{out}: --no-change-share must be a number from {IDENTICAL_SHARE} (the identical pairs "
+                         f"alone) to 1, got {share!r}")
     if workers < 1:
         raise InputError(f"{out}: --workers must be >= 1, got {workers}")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:   # numpy's SeedSequence takes no other
@@ -104,10 +111,11 @@ def _is_our_dataset(out: Path) -> bool:
                for p in out.iterdir())
 
 
-def _identity(seed: int, profile: str) -> dict:
+def _identity(seed: int, profile: str, share: float | None) -> dict:
     """What makes a sample's bytes besides its split and index: a resumed run must share it."""
     return {"generator_version": GENERATOR_VERSION, "profile": profile, "seed": seed,
-            "image_size": list(INPUT_SIZE)}
+            "image_size": list(INPUT_SIZE),
+            **({"no_change_share": NO_CHANGE_SHARE if share is None else float(share)} if profile == "robot" else {})}
 
 
 def _read_json(path: Path) -> dict:
@@ -121,16 +129,19 @@ def _read_json(path: Path) -> dict:
 
 
 def _differences(record: dict, wanted: dict) -> list[str]:
-    return [f"{key} {record[key]!r} there, {value!r} now" for key, value in wanted.items()
-            if key in record and record[key] != value]
+    # a robot-profile record from before --no-change-share has the default share
+    implied = {"no_change_share": NO_CHANGE_SHARE} if record.get("profile") == "robot" else {}
+    there = {**implied, **record}
+    return [f"{key} {there[key]!r} there, {value!r} now" for key, value in wanted.items()
+            if key in there and there[key] != value]
 
 
-def _check_resume(out: Path, counts: dict[str, int], seed: int, profile: str) -> None:
+def _check_resume(out: Path, counts: dict[str, int], seed: int, profile: str, share: float | None) -> None:
     """Refuse to complete a folder made with another seed, profile, generator version or image size,
     or holding samples beyond the counts asked for: the result would mix two datasets."""
     from rtd_edge.sim.sample import sample_name
 
-    wanted = _identity(seed, profile)
+    wanted = _identity(seed, profile, share)
     records = [out / "dataset.json"] if (out / "dataset.json").is_file() else []
     for split, n in counts.items():
         metas = sorted((out / split / "meta").glob("*.json"))
@@ -148,14 +159,14 @@ def _check_resume(out: Path, counts: dict[str, int], seed: int, profile: str) ->
                              f"or resume with what made it")
 
 
-def _run_tasks(tasks: list[tuple[str, int]], out: Path, seed: int, workers: int, profile: str) -> None:
+def _run_tasks(tasks: list[tuple[str, int]], out: Path, seed: int, workers: int, profile: str, share: float) -> None:
     global _worker
     from tqdm import tqdm
 
     with tempfile.TemporaryDirectory(prefix="rtd-sim-assets-") as cache, \
             tqdm(total=len(tasks), unit="sample", desc="make-dataset", disable=None) as bar:  # a terminal only
         if workers == 1 or len(tasks) < 2:
-            _init_worker(cache, str(out), seed, profile)
+            _init_worker(cache, str(out), seed, profile, share)
             try:
                 for task in tasks:
                     _make_one(task)
@@ -168,7 +179,7 @@ def _run_tasks(tasks: list[tuple[str, int]], out: Path, seed: int, workers: int,
             return
         # spawn, not fork: workers start clean whatever threads the parent runs (tqdm has one).
         ctx = multiprocessing.get_context("spawn")
-        with ctx.Pool(workers, initializer=_init_pool_worker, initargs=(cache, str(out), seed, profile)) as pool:
+        with ctx.Pool(workers, initializer=_init_pool_worker, initargs=(cache, str(out), seed, profile, share)) as pool:
             for _ in pool.imap_unordered(_make_one, tasks, chunksize=4):
                 bar.update()
 
@@ -201,16 +212,18 @@ def _preview(out: Path, counts: dict[str, int]) -> Path:
 
 
 def make_dataset(out: Path, counts: dict[str, int], seed: int = 0, workers: int = 2,
-                 preview: bool = False, profile: str = "paper") -> dict:
+                 preview: bool = False, profile: str = "paper", no_change_share: float | None = None) -> dict:
     counts = {split: counts.get(split, 0) for split in SPLITS}
-    _check(out, counts, workers, seed, profile)
+    _check(out, counts, workers, seed, profile, no_change_share)
     make_output_folder(out)
     with one_writer(out, "dataset folder"):
-        _check_resume(out, counts, seed, profile)   # under the lock: no second writer slips in after the check
-        return _make(out, counts, seed, workers, preview, profile)
+        # under the lock: no second writer slips in after the check
+        _check_resume(out, counts, seed, profile, no_change_share)
+        return _make(out, counts, seed, workers, preview, profile, no_change_share)
 
 
-def _make(out: Path, counts: dict[str, int], seed: int, workers: int, preview: bool, profile: str) -> dict:
+def _make(out: Path, counts: dict[str, int], seed: int, workers: int, preview: bool, profile: str,
+          share: float | None) -> dict:
     from rtd_edge.sim.sample import sample_name
 
     tasks = []
@@ -219,11 +232,11 @@ def _make(out: Path, counts: dict[str, int], seed: int, workers: int, preview: b
             make_folders(out / split)
         tasks += [(split, i) for i in range(n) if not is_finished(out / split, sample_name(i))]
     start = time.perf_counter()
-    _run_tasks(tasks, out, seed, workers, profile)
+    _run_tasks(tasks, out, seed, workers, profile, NO_CHANGE_SHARE if share is None else float(share))
     elapsed = time.perf_counter() - start
     metas = {split: _metas(out, split, n) for split, n in counts.items()}
     dataset = {
-        **_identity(seed, profile),
+        **_identity(seed, profile, share),
         "counts": counts,
         "layout": "SPLIT/{goal,current,mask,mask_goal,mask_current}/NAME.png, SPLIT/meta/NAME.json",
         "statistics": {**{s: split_statistics(m) for s, m in metas.items() if m},

@@ -19,6 +19,7 @@ import numpy as np
 
 from rtd_edge.sim.camera import Camera
 from rtd_edge.sim.render import Light
+from rtd_edge.sim.version import IDENTICAL_SHARE, NO_CHANGE_SHARE
 
 # The return pose of a robot (the issue's bounds): uniform in each.
 YAW_DEG = 5.0
@@ -26,7 +27,6 @@ PITCH_DEG = ROLL_DEG = 2.0
 TRANSLATION_M = 0.10     # in the floor plane, any direction
 HEIGHT_M = 0.03
 
-NO_CHANGE_SHARE = 0.10   # pairs with an empty mask: half identical renders, half nuisance only
 JPEG_QUALITY = (40, 95)
 
 
@@ -149,14 +149,15 @@ class PairNuisance:
                 "current_effects": self.current_effects.as_dict() if self.current_effects else None}
 
 
-def draw_nuisance(rng: np.random.Generator, camera: Camera, light: Light) -> PairNuisance:
-    """A pair's nuisances: mostly a change under every nuisance; NO_CHANGE_SHARE of pairs have no
-    target, half of them one photo twice (the false-alarm floor), half only nuisances (pose, light,
-    camera, and distractors as in any pair)."""
+def draw_nuisance(rng: np.random.Generator, camera: Camera, light: Light,
+                  no_change_share: float = NO_CHANGE_SHARE) -> PairNuisance:
+    """A pair's nuisances: mostly a change under every nuisance; ``no_change_share`` of pairs have no
+    target: IDENTICAL_SHARE of all pairs one photo twice, the rest only nuisances (pose, light, camera,
+    and distractors as in any pair). A dataset of nuisance-only pairs teaches what is not a change."""
     u = rng.random()
-    if u < NO_CHANGE_SHARE / 2:
+    if u < IDENTICAL_SHARE:
         return PairNuisance("identical", camera, light, CameraEffects.sample(rng), None)
-    kind = "nuisance" if u < NO_CHANGE_SHARE else "change"
+    kind = "nuisance" if u < no_change_share else "change"
     current_camera = return_pose(rng, camera)
     current_light = changed_light(rng, light) if rng.random() < 0.8 else light
     return PairNuisance(kind, current_camera, current_light, CameraEffects.sample(rng), CameraEffects.sample(rng))

@@ -8,7 +8,7 @@ from functools import lru_cache
 import numpy as np
 
 from rtd_edge.errors import RuntimeFailure
-from rtd_edge.sim.version import GENERATOR_VERSION
+from rtd_edge.sim.version import GENERATOR_VERSION, NO_CHANGE_SHARE
 from rtd_edge.sim.bodies import Builder
 from rtd_edge.sim.placement import populate
 from rtd_edge.sim.rearrange import MIN_VISIBLE_PX, rearrange
@@ -41,15 +41,17 @@ def sample_name(index: int) -> str:
     return f"{index:06d}"
 
 
-def make_sample(b: Builder, seed: int, split: str, index: int, profile: str = "paper") -> Sample:
-    """The sample (seed, split, index) of a profile; a function of those four alone."""
+def make_sample(b: Builder, seed: int, split: str, index: int, profile: str = "paper",
+                no_change_share: float = NO_CHANGE_SHARE) -> Sample:
+    """The sample (seed, split, index) of a profile (the robot profile's with its share of pairs
+    where nothing moved); a function of those alone."""
     env_index = index % ENVIRONMENTS[split]
     for attempt in range(ATTEMPTS):
         rng = rng_for(seed, split, TAG_SAMPLE, index, attempt)
         # The robot profile's nuisances come from a stream of their own: the room, the targets and
         # the goal view are drawn as in the paper profile.
         nuisance_rng = rng_for(seed, split, TAG_NUISANCE, index, attempt) if profile == "robot" else None
-        sample = _attempt(b, rng, nuisance_rng, seed, split, index, env_index, attempt)
+        sample = _attempt(b, rng, nuisance_rng, seed, split, index, env_index, attempt, no_change_share)
         if sample is not None:
             return sample
     raise RuntimeFailure(f"{split}/{sample_name(index)}: no visible target after {ATTEMPTS} attempts")
@@ -64,7 +66,8 @@ def _areas(seg: np.ndarray, scene) -> dict:
     return areas
 
 
-def _attempt(b: Builder, rng, nuisance_rng, seed, split, index, env_index, attempt) -> Sample | None:
+def _attempt(b: Builder, rng, nuisance_rng, seed, split, index, env_index, attempt,
+             no_change_share) -> Sample | None:
     b.reset()
     env = _environment(seed, split, env_index)
     scene = build(b, env)
@@ -75,7 +78,7 @@ def _attempt(b: Builder, rng, nuisance_rng, seed, split, index, env_index, attem
         turn = YAW_NOISE_DEG if rng.random() < 0.5 else -YAW_NOISE_DEG
         nuisance = PairNuisance("change", camera.turned(turn), light, None, None)
     else:
-        nuisance = draw_nuisance(nuisance_rng, camera, light)
+        nuisance = draw_nuisance(nuisance_rng, camera, light, no_change_share)
     goal, goal_seg = render(b.client, camera, light)
     # The label lives in the current photo's frame: where the targets stood, seen by the current
     # camera before they moved (the paper profile's cameras differ by 2 degrees, and its label

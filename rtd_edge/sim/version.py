@@ -7,3 +7,7 @@ GENERATOR_VERSION = "1.2.0"
 # What differs between a pair's two photos: "paper" the paper's +-2 degree yaw alone, "robot" a
 # robot's return pose, the light and the camera as well (rtd_edge/sim/robot.py).
 PROFILES = ("paper", "robot")
+# The robot profile's share of pairs with nothing moved, unless make-dataset --no-change-share says
+# otherwise (a dataset records its share; datasets made before the option have this one).
+NO_CHANGE_SHARE = 0.10
+IDENTICAL_SHARE = 0.05   # of all pairs, one photo twice (the false-alarm floor), whatever the no-change share
