@@ -194,3 +194,28 @@ def test_unfuse_gives_back_the_network_as_trained(variant, monkeypatch):
     x = torch.randn(1, 6, 64, 64)
     with torch.no_grad():
         assert torch.equal(plain(x), model(x))
+
+
+def test_alarm_dice_speaks_against_a_false_region_on_a_pair_where_nothing_changed():
+    """Per sample, an empty target's change-class Dice is 0 however much is marked: no gradient but the
+    background class's, which a 100-pixel region of 65,536 hardly moves. "alarm" scores it
+    ALARM_PX / (marked + ALARM_PX), and leaves a sample with a target as "sample" has it."""
+    from rtd_edge.training.losses import ALARM_PX
+
+    empty = torch.zeros(1, 256, 256, dtype=torch.long)
+    marked = torch.zeros(1, 256, 256)
+    marked[0, :10, :10] = 1                                     # a false region of 100 pixels, p = 0.98
+    margin = torch.where(marked > 0, 2.0, -10.0)                # elsewhere p = 2e-9
+    logits = torch.stack([-margin, margin], 1).requires_grad_()
+    loss = soft_dice_loss(logits, empty, "alarm")
+    p = logits.detach().softmax(1)[0]
+    background = float(2 * p[0].sum() / (p[0].sum() + 256**2))
+    assert loss.item() == pytest.approx(1 - (background + ALARM_PX / (float(p[1].sum()) + ALARM_PX)) / 2, abs=1e-5)
+    loss.backward()
+    flat = logits.detach().clone().requires_grad_()
+    soft_dice_loss(flat, empty, "sample").backward()
+    alarm_pull, sample_pull = (g[0, 1, :10, :10].abs().sum() for g in (logits.grad, flat.grad))
+    assert alarm_pull > 100 * sample_pull
+    target = torch.zeros(1, 256, 256, dtype=torch.long)
+    target[0, :4, :4] = 1
+    assert soft_dice_loss(logits, target, "alarm").item() == soft_dice_loss(logits, target, "sample").item()

@@ -43,7 +43,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "(default: the recipe's)")
     p.add_argument("--dice", choices=DICE_SCOPES,
                    help="the loss's soft Dice term summed over the whole batch (the reference's) or per sample "
-                        "and averaged, as the paper's mIoU averages over samples (default: the recipe's)")
+                        "and averaged, as the paper's mIoU averages over samples; alarm: per sample, and a pair "
+                        "where nothing changed scored by the pixels it marks changed (a 100-pixel false region "
+                        "costs it half) (default: the recipe's)")
     p.add_argument("--augment", choices=AUGMENTS,
                    help="paper: photometric jitter, a shift and a flip of the whole pair; robot: also pairs of "
                         "one photo twice with an empty mask, and the current photo with its mask moved by a "

@@ -25,7 +25,9 @@ from dataclasses import dataclass
 SCHEDULES = ("linear-decay", "warmup-cosine")
 SELECTIONS = ("val_loss", "val_miou")
 HEAD_INITS = ("reference", "prior")   # how a run from scratch starts its classifier (rtd_edge.network.start_at_prior)
-DICE_SCOPES = ("batch", "sample")    # what the loss's soft Dice sums over (rtd_edge.training.losses): the batch, or each sample
+# What the loss's soft Dice sums over (rtd_edge.training.losses): the batch, each sample, or each sample with a
+# pair where nothing changed scored by the change it marks
+DICE_SCOPES = ("batch", "sample", "alarm")
 # The training augmentations: "paper" jitter, shift and flip; "robot" adds identical pairs and a small
 # homography of the current photo (rtd_edge.data.torch_dataset.robot_nuisance).
 AUGMENTS = ("paper", "robot")
