@@ -47,7 +47,7 @@ def profile_openvino(model: str, threads: int = 2, runs: int = 10) -> tuple[dict
     from rtd_edge.model.shared_weights import complete_model
 
     core = shared_core()
-    graph = core.read_model(complete_model(model))
+    graph = core.read_model(complete_model(model).source)
     compiled = core.compile_model(graph, "CPU", {"INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY",
                                                  "INFERENCE_NUM_THREADS": threads, "PERF_COUNT": True})
     request = compiled.create_infer_request()

@@ -38,11 +38,11 @@ def export_at(checkpoint: Path, data: Path, work: Path, size: int, layout: str, 
     from rtd_edge.files.inputs import sha256_of
     from rtd_edge.export.bundle import export_bundle
     from rtd_edge.export.onnx_export import export_onnx
-    from rtd_edge.model.protobuf import onnx_interface
+    from rtd_edge.model.protobuf import read_onnx
 
     path = work / layout / str(size) / "model.onnx"
     if all(p.is_file() for p in (path, *contract.goal_cache_paths(path))):
-        metadata = onnx_interface(path)[0]
+        metadata = read_onnx(path).metadata
         if metadata.get(contract.PREFIX + "source_sha256") == sha256_of(checkpoint):
             return path
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -31,7 +31,7 @@ from rtd_edge.model.files import weight_map_path
 from rtd_edge.errors import RuntimeFailure
 from rtd_edge.export.verify import MAX_LOGIT_DIFF
 from rtd_edge.model.digest import verify_model, write_sealed
-from rtd_edge.model.protobuf import ELEMENT_TYPES, Initializer, onnx_initializers
+from rtd_edge.model.protobuf import ELEMENT_TYPES, Initializer, read_onnx
 from rtd_edge.model.shared_weights import COPY, FLOAT32, KINDS, QUANTIZE, SHARED_KEY, complete_model, derive
 
 # Initializers smaller than this stay float32: scalars and shape-like constants are not worth a Cast node.
@@ -97,7 +97,7 @@ def share_weights(pair: Path, goal_cache: tuple[Path, Path]) -> int:
     own = {init.name: numpy_helper.from_array(numpy_helper.to_array(init), init.name) for init in graph.initializer}
     readable = {name: Initializer(name, ELEMENT_TYPES[t.data_type], tuple(t.dims), t.raw_data)
                 for name, t in own.items() if ELEMENT_TYPES.get(t.data_type) in KINDS}
-    graphs = {role: onnx_initializers(path) for role, path in zip(contract.GOAL_CACHE_ROLES, goal_cache)}
+    graphs = {role: read_onnx(path).initializers for role, path in zip(contract.GOAL_CACHE_ROLES, goal_cache)}
     by_shape: dict[tuple, list] = {}
     for role, tensors in graphs.items():
         for tensor in (t for t in tensors.values() if t.dtype in KINDS):
@@ -125,7 +125,8 @@ def share_weights(pair: Path, goal_cache: tuple[Path, Path]) -> int:
     def contents(tensors) -> dict:
         return {t.name: (t.data_type, tuple(t.dims), numpy_helper.to_array(t).tobytes()) for t in tensors}
 
-    if contents(onnx.load_from_string(complete_model(pair, goal_cache)).graph.initializer) != contents(own.values()):
+    completed = onnx.load_from_string(complete_model(pair, goal_cache).source)
+    if contents(completed.graph.initializer) != contents(own.values()):
         raise RuntimeFailure(f"{pair}: the pair graph completed from its goal-caching graphs is not the one exported; "
                              "nothing written")
     return left_out

@@ -134,14 +134,13 @@ def cache_key(path: Path, threads: int | None) -> str:
     from importlib import metadata
 
     from rtd_edge.model.contract import goal_cache_paths
-    from rtd_edge.files.inputs import sha256_of
     from rtd_edge.model.files import ONNX
     from rtd_edge.runtime.cpu import cpu_features, cpu_model, physical_cores
 
     digest = hashlib.sha256()
     for file in (path, *goal_cache_paths(path)):
         if file.is_file():
-            digest.update(sha256_of(file).encode())
+            digest.update(_content_digest(file).encode())
     versions = {}
     for package in (b.library for b in registry.BACKENDS.values() if b.reads == ONNX):
         try:
@@ -151,6 +150,19 @@ def cache_key(path: Path, threads: int | None) -> str:
     identity = {"cpu": cpu_model(), "features": cpu_features(), "cores": physical_cores(), "threads": threads,
                 "model": digest.hexdigest(), "versions": versions, "format": FORMAT}
     return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:32]
+
+
+def _content_digest(file: Path) -> str:
+    """What identifies a model file's content: the digest opening it checks (once a process, so its bytes are hashed
+    once), else, where it carries none or no longer matches it, the sha256 of its bytes (opening it refuses it)."""
+    from rtd_edge.errors import InputError
+    from rtd_edge.files.inputs import sha256_of
+    from rtd_edge.model.digest import verify_model
+
+    try:
+        return verify_model(file)
+    except InputError:
+        return sha256_of(file)
 
 
 def read_cached(file: Path, allowed: list[tuple[str, str]]) -> AutoChoice | None:

@@ -80,7 +80,7 @@ def test_openvino_bfloat16_refuses_a_lone_int8_graph(bundle, tmp_path):
     from rtd_edge.model.shared_weights import SHARED_KEY, complete_model
 
     alone = tmp_path / "alone.onnx"   # the bundle's int8 graph with all its weights, no goal-caching graphs
-    model = onnx.load_from_string(complete_model(out))
+    model = onnx.load_from_string(complete_model(out).source)
     kept = [p for p in model.metadata_props if p.key != SHARED_KEY]
     del model.metadata_props[:]
     model.metadata_props.extend(kept)
@@ -95,7 +95,7 @@ def test_the_pair_graph_stores_only_what_its_goal_caching_graphs_do_not_hold(bun
 
     out, _ = bundle
     stored = sum(len(t.raw_data) for t in onnx.load(str(out)).graph.initializer)
-    completed = onnx.load_from_string(complete_model(out))
+    completed = onnx.load_from_string(complete_model(out).source)
     onnx.checker.check_model(completed)
     made = sum(len(t.raw_data) for t in completed.graph.initializer)
     assert stored < 0.2 * made, (stored, made)

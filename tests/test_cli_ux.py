@@ -23,7 +23,7 @@ from rtd_edge.model import files as model_files
 from rtd_edge.runtime import backends
 from rtd_edge.errors import InputError
 from rtd_edge.model.files import CHECKPOINT, ONNX, default_model_path, model_kind
-from rtd_edge.model.protobuf import onnx_opsets
+from rtd_edge.model.protobuf import read_onnx
 from rtd_edge.runtime import open_detector, render_overlay
 from rtd_edge.runtime.outputs import MIN_FONT_SCALE, LabelStyle, region_label
 
@@ -83,7 +83,7 @@ def test_folder_mode_prints_one_line_per_pair_with_its_files(cli, folders, tiny_
 def test_make_dataset_prints_the_preview_path(capsys, tmp_path, monkeypatch):
     import rtd_edge.sim
 
-    def fake_make_dataset(out, counts, seed, workers, preview, profile):
+    def fake_make_dataset(out, counts, seed, workers, preview, profile, no_change_share):
         (out / "preview.png").parent.mkdir(parents=True, exist_ok=True)
         (out / "preview.png").write_bytes(b"png")
         return {"statistics": {"all": {"targets_per_kind": {}, "mask_cover": {"mean": 0.0}}}}
@@ -173,7 +173,7 @@ def test_info_lists_the_goal_cache_graphs_as_json(capsys, tmp_path, tiny_model):
     assert code == 0, err
     report = json.loads(out)
     assert report["goal_cache"] == [str(goal_lane), str(detect)]
-    assert report["opsets"] == onnx_opsets(model) == {"": 17}
+    assert report["opsets"] == read_onnx(model).opsets == {"": 17}
     assert report["precision"] == "float32" and report["size_bytes"] == model.stat().st_size
 
 

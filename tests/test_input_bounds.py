@@ -28,7 +28,7 @@ from rtd_edge.runtime.detector import available_cpus, check_threads
 from rtd_edge.model.contract import read_model_info
 from rtd_edge.model.digest import write_sealed
 from rtd_edge.model.files import BUNDLED_MODELS, bundled_model_path
-from rtd_edge.model.protobuf import onnx_interface
+from rtd_edge.model.protobuf import read_onnx
 from rtd_edge.model.shapes import check_shapes
 from rtd_edge.model.shared_weights import complete_model
 from rtd_edge.runtime.backends import installed
@@ -412,7 +412,7 @@ BACKENDS = ["onnxruntime", *(["openvino"] if installed("openvino") else [])]
 def test_every_bundled_graph_computes_the_shapes_it_declares(name):
     pair = bundled_model_path(name)
     for path in (pair, *contract.goal_cache_paths(pair)):
-        declared = {arg.name: arg.shape for arg in onnx_interface(path)[2]}
+        declared = {arg.name: arg.shape for arg in read_onnx(path).interface[2]}
         assert check_shapes(complete_model(path), str(path)) == declared, path
 
 
@@ -424,12 +424,12 @@ def test_a_graph_is_walked_once_until_its_file_changes(make_model, monkeypatch):
     monkeypatch.setattr(shapes, "_PASSED", {})
     monkeypatch.setattr(shapes, "_output_shapes", lambda graph: walked.append(1) or real(graph))
     model = make_model()
-    first = check_shapes(model, str(model))
-    assert check_shapes(model, str(model)) == first and check_shapes(model.read_bytes(), str(model)) == first
-    assert len(walked) == 2                                    # the file once, its bytes handed over once
+    first = check_shapes(complete_model(model), str(model))
+    assert check_shapes(complete_model(model), str(model)) == first
+    assert len(walked) == 1
     model.write_bytes(model.read_bytes())                      # rewritten: another file as far as anyone knows
-    check_shapes(model, str(model))
-    assert len(walked) == 3
+    check_shapes(complete_model(model), str(model))
+    assert len(walked) == 2
 
 
 def sealed_graph(path: Path, nodes: list, initializers: list) -> Path:

@@ -3,6 +3,7 @@ and every backend refuses a file whose bytes have changed since (rtd_edge/model/
 
 import json
 import shutil
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -141,13 +142,14 @@ def raw_goal_cache(path, size) -> dict[str, str]:
 def test_a_shared_weights_recipe_making_more_than_its_graphs_hold_is_refused_before_making_it(tmp_path, capsys):
     """1,200 copies of one weight from a 41 KB pair graph took 3.76 GB: a recipe makes at most one tensor per
     initializer of the graphs it takes them from (and at most twice their bytes)."""
-    from rtd_edge.model.protobuf import onnx_initializers
+    from rtd_edge.model.protobuf import read_onnx
     from rtd_edge.model.shared_weights import SHARED_KEY
     from helpers import contract_metadata
 
     model = build_model(tmp_path / "m.onnx", input_size=(64, 64))
     digests = raw_goal_cache(model, (64, 64))
-    sources = dict(zip(contract.GOAL_CACHE_ROLES, map(onnx_initializers, contract.goal_cache_paths(model))))
+    sources = {role: read_onnx(path).initializers for role, path in zip(contract.GOAL_CACHE_ROLES,
+                                                                       contract.goal_cache_paths(model))}
     role, name = next((role, name) for role, graph in sources.items() for name in graph)
     entries = [[f"copy{i}", role, name, "copy"] for i in range(1200)]
     proto = onnx.load(str(model))
@@ -232,20 +234,42 @@ def test_a_model_handed_over_as_bytes_reads_no_file_by_the_names_it_holds(tmp_pa
     assert not any(out.iterdir()) and stdout == ""
 
 
-def test_opening_a_bundle_hashes_each_of_its_graphs_once(monkeypatch):
-    """A bundle's graphs are tens of MB: each is checked against its digest once, however many steps read it."""
-    from rtd_edge.model import digest
+@pytest.mark.parametrize("backend", [*BACKENDS, "auto"])
+def test_opening_a_bundle_hashes_and_parses_each_of_its_files_once(monkeypatch, tmp_path, backend):
+    """A bundle's graphs are tens of MB, read at each step of opening it (its kind, its digest, its contract, the
+    shared weights, the shape screen, the goal-caching graphs, --backend auto's cache): each is hashed once, and its
+    bytes and every message in them are walked once."""
+    from rtd_edge.files import inputs
+    from rtd_edge.model import digest, protobuf, shapes
     from rtd_edge.model.files import bundled_model_path
-    from rtd_edge.model.contract import goal_cache_paths
-    from rtd_edge.runtime import open_detector
+    from rtd_edge.runtime import auto
 
-    hashed = []
-    real = digest._checked_digest
-    monkeypatch.setattr(digest, "_VERIFIED", {})
-    monkeypatch.setattr(digest, "_checked_digest", lambda data, path: hashed.append(Path(path).name) or real(data, path))
     pair = bundled_model_path("small")
-    open_detector("small", 1, "onnxruntime")
-    assert sorted(hashed) == sorted(p.name for p in (pair, *goal_cache_paths(pair)))
+    files = {path.name: path.read_bytes() for path in (pair, *contract.goal_cache_paths(pair))}
+    hashed, parsed, walks = [], [], Counter()
+    real_digest, real_sha256, real_walk = digest._checked_digest, inputs.sha256_of, protobuf.view_fields
+
+    def walk(view):
+        if len(view) == len(getattr(view, "obj", view)):   # a buffer from its start: a file, or bytes made from one
+            parsed.extend(name for name, data in files.items() if view[:len(data)] == data)
+        if len(view):   # each message by where it lies: walked twice, the same bytes at the same address
+            walks[np.frombuffer(view, np.uint8).ctypes.data, len(view)] += 1
+        return real_walk(view)
+
+    for module, cache in ((digest, "_VERIFIED"), (shapes, "_PASSED")):
+        monkeypatch.setattr(module, cache, {})   # nothing checked before
+    monkeypatch.setattr(digest, "_checked_digest",
+                        lambda model, path: hashed.append(Path(path).name) or real_digest(model, path))
+    monkeypatch.setattr(inputs, "sha256_of", lambda path: hashed.append(Path(path).name) or real_sha256(path))
+    monkeypatch.setenv("RTD_EDGE_AUTO", "measure")   # its cache read, its measurement pretended
+    monkeypatch.setenv("RTD_EDGE_CACHE", str(tmp_path))
+    monkeypatch.setattr(auto, "measure", lambda *args: auto.Measurement({"onnxruntime float32": [1.0, 1.0]}, 0.0, 1.0))
+    for module in (protobuf, shapes):   # the one walker, by each name it is called by
+        monkeypatch.setattr(module, "view_fields", walk)
+    detector = open_detector("small", 1, backend)
+    detector.encode_goal(str(contract.reference_pair()[0]))
+    assert sorted(hashed) == sorted(parsed) == sorted(files)
+    assert max(walks.values()) == 1, [where for where, count in walks.items() if count > 1][:5]
 
 
 def test_a_file_changed_after_it_was_verified_is_verified_again(tmp_path, make_model):

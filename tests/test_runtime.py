@@ -621,11 +621,11 @@ def test_the_contract_is_read_without_a_session_as_onnxruntime_reads_it(cached_m
     import onnxruntime as ort
 
     from rtd_edge.model import contract
-    from rtd_edge.model.protobuf import onnx_interface
+    from rtd_edge.model.protobuf import read_onnx
     from rtd_edge.runtime import read_model_file
 
     for path in (cached_model, *contract.goal_cache_paths(cached_model)):
-        metadata, inputs, outputs = onnx_interface(path)
+        metadata, inputs, outputs = read_onnx(path).interface
         session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
         assert metadata == session.get_modelmeta().custom_metadata_map
         for ours, theirs in ((inputs, session.get_inputs()), (outputs, session.get_outputs())):

@@ -111,7 +111,7 @@ def describe_checkpoint(path: Path) -> tuple[dict, list[str]]:
 
 def describe_onnx(path: Path) -> tuple[dict, list[str]]:
     from rtd_edge.model import contract
-    from rtd_edge.model.protobuf import onnx_interface, onnx_opsets
+    from rtd_edge.model.protobuf import read_onnx
     from rtd_edge.runtime import read_model_info
     from rtd_edge.runtime.backends import auto_choice, open_detector
 
@@ -119,14 +119,15 @@ def describe_onnx(path: Path) -> tuple[dict, list[str]]:
     # graphs' source; the file's own contract (its precision, not the backend's) is then read once.
     choice = auto_choice(path, None)
     detector = open_detector(path, None, choice.backend, choice.precision)
-    metadata, inputs, outputs = onnx_interface(path)
+    model = read_onnx(path)
+    metadata, inputs, outputs = model.interface
     info = read_model_info(str(path), metadata, inputs, outputs)
     siblings = [p for p in contract.goal_cache_paths(path) if p.is_file()]
     report = {
         "model": str(path),
         "size_bytes": path.stat().st_size,
         "precision": info.precision,
-        "opsets": onnx_opsets(path),
+        "opsets": model.opsets,
         "inputs": {arg.name: list(arg.shape) for arg in inputs},
         "outputs": {arg.name: list(arg.shape) for arg in outputs},
         "input_size": list(info.input_size),

@@ -12,19 +12,20 @@ Torch-free.
 from __future__ import annotations
 
 import hashlib
-import io
 import os
 from pathlib import Path
 
 from rtd_edge.model.contract import DIGEST_KEY
 from rtd_edge.errors import InputError
 from rtd_edge.files.inputs import content_key, open_regular_file
-from rtd_edge.model.protobuf import KEY, METADATA_PROPS, VALUE, length_delimited, message_fields, protobuf_fields
+from rtd_edge.model.protobuf import (KEY, METADATA_PROPS, VALUE, OnnxFile, length_delimited, metadata_entries,
+                                    read_onnx, view_fields)
 
 
 def seal(serialized: bytes) -> bytes:
     """A serialised ModelProto with its digest entry (any older one dropped) appended."""
-    body = b"".join(_pieces_without(serialized, _digest_entries(serialized)))
+    entries = _digest_entries(metadata_entries(view_fields(memoryview(serialized)), len(serialized)))
+    body = b"".join(_pieces_without(serialized, entries))
     digest = hashlib.sha256(body).hexdigest().encode("ascii")
     entry = length_delimited(KEY, DIGEST_KEY.encode("ascii")) + length_delimited(VALUE, digest)
     return body + length_delimited(METADATA_PROPS, entry)
@@ -47,27 +48,30 @@ def verify_model(path: str | os.PathLike) -> str:
     InputError naming the file where it carries none or its bytes have changed since it was written."""
     with open_regular_file(path, "model file") as f:
         key = content_key(os.fstat(f.fileno()))
-        if key in _VERIFIED:
-            return _VERIFIED[key]
-        data = f.read()
-    digest = _checked_digest(data, path)
+    if key in _VERIFIED:
+        return _VERIFIED[key]
+    try:
+        model = read_onnx(path)   # the reading every other step takes the file's fields from
+    except ValueError:
+        raise InputError(f"{path}: damaged model: not a complete ONNX file") from None
+    digest = _checked_digest(model, path)
     if len(_VERIFIED) >= _VERIFIED_MAX:
         _VERIFIED.clear()
-    _VERIFIED[key] = digest
+    _VERIFIED[model.key] = digest
     return digest
 
 
-def _checked_digest(data: bytes, path: str | os.PathLike) -> str:
-    """The digest of ``data`` (the file ``path``'s bytes) without its digest entry, checked against that entry."""
+def _checked_digest(model: OnnxFile, path: str | os.PathLike) -> str:
+    """The digest of ``model``'s bytes (the file ``path``'s) without its digest entry, checked against that entry."""
     try:
-        entries = _digest_entries(data)
+        entries = _digest_entries(model.metadata_entries)
     except ValueError:
         raise InputError(f"{path}: damaged model: not a complete ONNX file") from None
     if not entries:
         raise InputError(f"{path}: carries no content digest ({DIGEST_KEY}): not written by this rtd-edge, "
                          f"or damaged; re-export it (rtd-edge export)")
     digest = hashlib.sha256()
-    for piece in _pieces_without(data, entries):
+    for piece in _pieces_without(model.view, entries):
         digest.update(piece)
     if len(entries) > 1 or entries[0][2] != digest.hexdigest().encode("ascii"):
         raise InputError(f"{path}: damaged model: its bytes differ from the content digest written with it; "
@@ -78,29 +82,20 @@ def _checked_digest(data: bytes, path: str | os.PathLike) -> str:
 def refuse_damaged(path: str | os.PathLike) -> None:
     """InputError where ``path`` carries a content digest that its bytes no longer match; a file carrying
     none, or no ONNX file at all, passes (for the caller to say why it cannot load it)."""
-    with open_regular_file(path, "model file") as f:
-        data = f.read()
     try:
-        sealed = bool(_digest_entries(data))
+        sealed = bool(_digest_entries(read_onnx(path).metadata_entries))
     except ValueError:
         return
     if sealed:
         verify_model(path)
 
 
-def _digest_entries(data: bytes) -> list[tuple[int, int, bytes]]:
-    """(start, end, value) of each top-level metadata_props entry keyed DIGEST_KEY."""
-    f = io.BytesIO(data)
-    found = []
-    for field, payload, start in protobuf_fields(f, len(data), read=(METADATA_PROPS,)):
-        if field == METADATA_PROPS and payload is not None:
-            entry = message_fields(payload, (KEY, VALUE))
-            if entry.get(KEY) == DIGEST_KEY.encode("ascii"):
-                found.append((start, f.tell(), entry.get(VALUE, b"")))   # f is at the field's end here
-    return found
+def _digest_entries(entries: list[tuple]) -> list[tuple[int, int, bytes]]:
+    """(start, end, value) of each metadata_props entry (protobuf.metadata_entries') keyed DIGEST_KEY."""
+    return [(start, end, value) for key, value, start, end in entries if key == DIGEST_KEY.encode("ascii")]
 
 
-def _pieces_without(data: bytes, spans: list[tuple[int, int, bytes]]) -> list[memoryview]:
+def _pieces_without(data: bytes | memoryview, spans: list[tuple[int, int, bytes]]) -> list[memoryview]:
     view, pieces, at = memoryview(data), [], 0
     for start, end, _ in spans:
         pieces.append(view[at:start])

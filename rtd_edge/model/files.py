@@ -18,7 +18,7 @@ from rtd_edge.errors import InputError
 from rtd_edge.files.inputs import NotARegularFile, open_regular_file, regular_file
 from rtd_edge.model.contract import ModelInfo, goal_cache_paths, read_model_info
 from rtd_edge.model.digest import verify_model
-from rtd_edge.model.protobuf import is_onnx, onnx_interface
+from rtd_edge.model.protobuf import read_onnx
 
 ONNX = "an ONNX model"
 CHECKPOINT = "a PyTorch checkpoint"
@@ -138,9 +138,8 @@ def model_kind(path: str | os.PathLike) -> str | None:
                 return CHECKPOINT if _WEIGHT_MAP_HEAD in f.read(64) else None
             if head == _ZIP:
                 return CHECKPOINT if _is_torch_zip(path) else None
-            f.seek(0)
-            return ONNX if is_onnx(f, os.fstat(f.fileno()).st_size) else None
-    except (OSError, InputError):   # missing, unreadable or not a regular file: no kind
+        return ONNX if read_onnx(path).is_onnx else None   # the reading every later step takes its fields from
+    except (OSError, InputError, ValueError):   # missing, unreadable, not a regular file, or not protobuf: no kind
         return None
 
 
@@ -197,7 +196,7 @@ def read_model_file(path) -> ModelInfo:
     (for those that only describe or convert a model); its content digest is checked first."""
     verify_model(path)
     try:
-        metadata, inputs, outputs = onnx_interface(path)
+        metadata, inputs, outputs = read_onnx(path).interface
     except ValueError:
         raise InputError(f"{path}: not an ONNX model (its bytes do not parse as one)") from None
     return read_model_info(str(path), metadata, inputs, outputs)

@@ -12,31 +12,27 @@ whose outputs' shapes depend on their inputs' values among them: NonZero, If, ..
 computed shape is not the one it declares. Both backends call it before they open a graph (OpenVINO once it has
 read it, so that its own reasons for refusing a file stay its own).
 
-Read with rtd-edge's own protobuf reader (rtd_edge/model/protobuf.py): a weight's dims, never its bytes; the values
-of small constants only. Torch- and onnx-free.
+Read from the file's one reading (rtd_edge/model/protobuf.py), as complete_model hands it over with the weights it
+makes: a weight's dims, never its bytes; the values of small constants only. Torch- and onnx-free.
 """
 
 from __future__ import annotations
 
 import collections
-import hashlib
 import math
-import mmap
-import os
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from rtd_edge.errors import InputError
-from rtd_edge.files.inputs import content_key
 from rtd_edge.model.contract import shown_shape
 from rtd_edge.model.protobuf import (
-    ATTR_FLOATS, ATTR_G, ATTR_I, ATTR_INTS, ATTR_NAME, ATTR_S, ATTR_T, ATTR_TYPE, EXTERNAL, FLOATS_ATTR, GRAPH,
-    GRAPH_ATTR, GRAPH_INITIALIZER, GRAPH_INPUT, GRAPH_NODE, GRAPH_OUTPUT, GRAPH_SPARSE_INITIALIZER, INT_ATTR,
-    INTS_ATTR, NODE_ATTRIBUTE, NODE_DOMAIN, NODE_INPUT, NODE_NAME, NODE_OP_TYPE, NODE_OUTPUT, SPARSE_DIMS,
-    SPARSE_VALUES, STRING_ATTR, TENSOR_ATTR, TENSOR_DATA_LOCATION, TENSOR_DATA_TYPE, TENSOR_DIMS, TENSOR_DOUBLE_DATA,
-    TENSOR_FLOAT_DATA, TENSOR_INT32_DATA, TENSOR_INT64_DATA, TENSOR_NAME, TENSOR_RAW_DATA, GraphArg, graph_arg,
-    int64, length_delimited_value, packed_varints, varint_value, view_fields)
+    ATTR_FLOATS, ATTR_G, ATTR_I, ATTR_INTS, ATTR_NAME, ATTR_S, ATTR_T, ATTR_TYPE, EXTERNAL, FLOATS_ATTR, GRAPH_ATTR,
+    GRAPH_INITIALIZER, INT_ATTR, INTS_ATTR, NODE_DOMAIN, NODE_INPUT, NODE_NAME, NODE_OP_TYPE, NODE_OUTPUT, SPARSE_DIMS,
+    SPARSE_VALUES, STRING_ATTR, TENSOR_ATTR, TENSOR_DATA_LOCATION, TENSOR_DATA_TYPE, TENSOR_DOUBLE_DATA,
+    TENSOR_FLOAT_DATA, TENSOR_INT32_DATA, TENSOR_INT64_DATA, TENSOR_NAME, TENSOR_RAW_DATA, Fields, GraphArg,
+    GraphFields, int64, length_delimited_value, packed_varints, tensor_fields, varint_value, view_fields)
+from rtd_edge.model.shared_weights import CompleteModel
 
 # The most elements one tensor of a model may have: 32 times the most the bundled paper model computes in one
 # ([1, 4097, 512], 2,097,664), and twice what the same network computes at the largest input the contract allows
@@ -89,10 +85,12 @@ class Graph:
     outputs: list[GraphArg] = field(default_factory=list)
 
 
-def check_shapes(model: str | os.PathLike | bytes, name: str) -> dict[str, tuple[int, ...]]:
-    """The shapes ``model``'s graph outputs compute (``model``: a path, or a model's bytes as complete_model gives
-    them), once every tensor it computes is known and at most MAX_ELEMENTS; InputError naming ``name`` otherwise."""
-    key = _file_identity(model)
+def check_shapes(model: CompleteModel, name: str) -> dict[str, tuple[int, ...]]:
+    """The shapes the graph outputs of ``model`` (what a backend loads: complete_model's) compute, once every tensor
+    it computes is known and at most MAX_ELEMENTS; InputError naming ``name`` otherwise."""
+    if model.file is None:
+        raise InputError(f"{name}: not an ONNX model (its bytes do not parse as one)")
+    key = model.file.key   # the weights made for it are fixed by its bytes, which name their sources' digests
     if key in _PASSED:
         return dict(_PASSED[key])
     try:
@@ -111,16 +109,11 @@ def check_shapes(model: str | os.PathLike | bytes, name: str) -> dict[str, tuple
     return dict(shapes)
 
 
-# Graphs that passed in this process, by what identifies their bytes: a file's content_key, as digest.py keys what
-# it verified, or the sha256 of bytes handed over. A process opens one model several times
-# (--backend auto measures three configurations; each graph of a bundle is opened by each), and the walk takes tens
-# of milliseconds a graph. Bounded: a long-running process forgets.
+# Graphs that passed in this process, by their file's content_key, as digest.py keys what it verified. A process opens
+# one model several times (--backend auto measures three configurations; each graph of a bundle is opened by each),
+# and the walk takes tens of milliseconds a graph. Bounded: a long-running process forgets.
 _PASSED: dict[object, dict[str, tuple[int, ...]]] = {}
 _PASSED_MAX = 64
-
-
-def _file_identity(model: str | os.PathLike | bytes) -> object:
-    return hashlib.sha256(model).digest() if isinstance(model, bytes) else content_key(os.stat(model))
 
 
 def _output_shapes(graph: Graph) -> dict[str, tuple[int, ...]]:
@@ -213,30 +206,22 @@ def _check_size(shape: tuple[int, ...], what: str) -> None:
 
 # --- reading: the graph's nodes, inputs, outputs and the weights' dims ---------------------------------------------
 
-def _read_graph(model: str | os.PathLike | bytes) -> Graph:
-    """The main graph of an ONNX model (a path, or its bytes); every GraphProto field it holds, merged as protobuf
-    merges them (complete_model appends one of made weights). ValueError where the bytes are not protobuf."""
-    if isinstance(model, bytes):
-        view = memoryview(model)
-    else:   # mapped, not read: of a weight only the pages its dims lie in are read from the disk
-        with open(model, "rb") as file:
-            view = memoryview(mmap.mmap(file.fileno(), 0, access=mmap.ACCESS_READ))   # open while viewed
-    return _graph([value for number, value in view_fields(view) if number == GRAPH])
+def _read_graph(model: CompleteModel) -> Graph:
+    """The main graph of what a backend loads: the file's, as its reading has it, merged with the weights
+    complete_model makes (as protobuf merges the GraphProto it appends). ValueError where the bytes are not
+    protobuf."""
+    made = [] if model.made is None else [GraphFields([memoryview(model.made)])]
+    return _graph([model.file.graph, *made])
 
 
-def _graph(views: list[memoryview]) -> Graph:
+def _graph(parts: list[GraphFields]) -> Graph:
     graph = Graph()
-    for view in views:
-        for number, value in view_fields(length_delimited_value(view)):
-            if number == GRAPH_NODE:
-                graph.nodes.append(_node(value))
-            elif number == GRAPH_INITIALIZER:
-                graph.constants.update([_tensor_proto(value)])
-            elif number == GRAPH_SPARSE_INITIALIZER:   # a backend makes it dense: its dims are what it allocates
-                graph.constants.update([_sparse_tensor(value)])
-            elif number in (GRAPH_INPUT, GRAPH_OUTPUT):
-                arg = graph_arg(bytes(length_delimited_value(value)))
-                (graph.inputs if number == GRAPH_INPUT else graph.outputs).append(arg)
+    for part in parts:
+        graph.nodes += [_node(*node) for node in part.nodes]
+        for number, fields in part.constants:   # a sparse one made dense by a backend: its dims are what it allocates
+            graph.constants.update([_tensor_proto(fields) if number == GRAPH_INITIALIZER else _sparse_tensor(fields)])
+        graph.inputs += part.inputs
+        graph.outputs += part.outputs
     return graph
 
 
@@ -244,9 +229,9 @@ def _text(value) -> str:
     return str(length_delimited_value(value), "utf-8", "replace")
 
 
-def _node(view: memoryview) -> Node:
+def _node(fields: Fields, attributes: list[Fields]) -> Node:
     node, domain = Node("", "", [], []), ""
-    for number, value in view_fields(length_delimited_value(view)):
+    for number, value, _ in fields:
         if number == NODE_INPUT:
             node.inputs.append(_text(value))
         elif number == NODE_OUTPUT:
@@ -257,18 +242,17 @@ def _node(view: memoryview) -> Node:
             node.name = _text(value)
         elif number == NODE_DOMAIN:
             domain = _text(value)
-        elif number == NODE_ATTRIBUTE:
-            node.attributes.update([_attribute(value)])
+    node.attributes.update(map(_attribute, attributes))
     if domain not in ("", "ai.onnx"):
         node.op = f"{domain}.{node.op}"
     return node
 
 
-def _attribute(view: memoryview) -> tuple[str, object]:
+def _attribute(attribute: Fields) -> tuple[str, object]:
     """(name, value) of an AttributeProto: an int, ints, a string, a Tensor or a Graph; floats as their count
     (no rule needs their values); None for the other kinds."""
     ints, fields, floats = [], {}, 0
-    for number, value in view_fields(length_delimited_value(view)):
+    for number, value, _ in attribute:
         if number == ATTR_INTS:   # repeated varints, or packed
             ints.extend(_int64s(value))
         elif number == ATTR_FLOATS:   # repeated fixed32, or packed
@@ -281,9 +265,9 @@ def _attribute(view: memoryview) -> tuple[str, object]:
     elif kind == STRING_ATTR:
         value = _text(fields.get(ATTR_S, memoryview(b"")))
     elif kind == TENSOR_ATTR and ATTR_T in fields:
-        value = _tensor_proto(fields[ATTR_T])[1]
+        value = _tensor_proto(view_fields(length_delimited_value(fields[ATTR_T])))[1]
     elif kind == GRAPH_ATTR and ATTR_G in fields:
-        value = _graph([fields[ATTR_G]])
+        value = _graph([GraphFields([fields[ATTR_G]])])
     else:
         value = ints if kind == INTS_ATTR else floats if kind == FLOATS_ATTR else None
     return _text(fields.get(ATTR_NAME, memoryview(b""))), value
@@ -291,21 +275,16 @@ def _attribute(view: memoryview) -> tuple[str, object]:
 
 def _int64s(value) -> list[int]:
     """A repeated int64 field's one varint, or its packed varints."""
-    return [int64(v) for v in ([value] if isinstance(value, int) else packed_varints(bytes(value)))]
+    return [int64(v) for v in ([value] if isinstance(value, int) else packed_varints(value))]
 
 
-def _tensor_proto(view: memoryview) -> tuple[str, Tensor]:
+def _tensor_proto(tensor: Fields) -> tuple[str, Tensor]:
     """(name, Tensor) of a TensorProto: its dims, and its values where it is small enough to set a shape."""
-    dims, fields, data = [], {}, {}
-    for number, value in view_fields(length_delimited_value(view)):
-        if number == TENSOR_DIMS:
-            dims.extend(_int64s(value))
-        elif number in _DATA_FIELDS:
-            data[number] = length_delimited_value(value)
-        else:
-            fields[number] = value
+    stored, fields = tensor_fields(tensor)
+    dims = [int64(d) for d in stored]
     if any(d < 0 for d in dims):
         raise ValueError("a negative dimension")
+    data = {number: length_delimited_value(fields[number]) for number in _DATA_FIELDS if number in fields}
     stored_here = fields.get(TENSOR_DATA_LOCATION) != EXTERNAL
     values = _values(fields.get(TENSOR_DATA_TYPE), dims, data) if stored_here else None
     return _text(fields.get(TENSOR_NAME, memoryview(b""))), Tensor(tuple(dims), values)
@@ -324,7 +303,7 @@ def _values(data_type: int | None, dims: list[int], data: dict[int, memoryview])
         packed = data.get(typed, memoryview(b""))
         if len(packed) > 10 * count:
             return None
-        values = np.array([int64(v) for v in packed_varints(bytes(packed))], dtype)
+        values = np.array([int64(v) for v in packed_varints(packed)], dtype)
     else:   # raw_data, float_data and double_data: little-endian
         payload = raw if raw is not None else data.get(typed, memoryview(b""))
         if len(payload) != count * little.itemsize:
@@ -333,13 +312,13 @@ def _values(data_type: int | None, dims: list[int], data: dict[int, memoryview])
     return values.astype(dtype).reshape(dims) if values.size == count else None
 
 
-def _sparse_tensor(view: memoryview) -> tuple[str, Tensor]:
+def _sparse_tensor(sparse: Fields) -> tuple[str, Tensor]:
     dims, name = [], ""
-    for number, value in view_fields(length_delimited_value(view)):
+    for number, value, _ in sparse:
         if number == SPARSE_DIMS:
             dims.extend(_int64s(value))
         elif number == SPARSE_VALUES:
-            name = _tensor_proto(value)[0]
+            name = _tensor_proto(view_fields(length_delimited_value(value)))[0]
     if any(d < 0 for d in dims):
         raise ValueError("a negative dimension")
     return name, Tensor(tuple(dims))

@@ -7,14 +7,16 @@ pair graph and records in one metadata entry (``SHARED_KEY``) where each lies an
 beside the content digests of the two graphs it takes them from. ``complete_model`` gives a backend
 the graph's full bytes: the file's own, then one more GraphProto holding the made initializers
 (protobuf merges a second occurrence of a message field into the first, so appending them is the same
-as having stored them). Every made tensor was checked bit for bit against the one it replaces before
-the file was written (``derive`` is that check's code too). Torch-free.
+as having stored them); the shape screen reads the file's reading and those. Every made tensor was
+checked bit for bit against the one it replaces before the file was written (``derive`` is that
+check's code too). Torch-free.
 """
 
 from __future__ import annotations
 
 import json
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -23,51 +25,69 @@ from rtd_edge.model import contract
 from rtd_edge.errors import InputError
 from rtd_edge.model.digest import verify_model
 from rtd_edge.model.protobuf import (ELEMENT_TYPES, GRAPH, GRAPH_INITIALIZER, TENSOR_DATA_TYPE, TENSOR_DIMS,
-                                    TENSOR_NAME, TENSOR_RAW_DATA, Initializer, external_tensor, length_delimited,
-                                    onnx_initializers, onnx_interface, varint)
+                                    TENSOR_NAME, TENSOR_RAW_DATA, Initializer, OnnxFile, external_tensor,
+                                    length_delimited, read_onnx, varint)
 
 SHARED_KEY = contract.PREFIX + "shared_weights"
 # How a tensor is made from its source: the same bytes; cast to float32; quantized (DequantizeLinear's
 # inverse: round(x / scale) + zero_point, saturated, with the pair graph's scale and zero point).
 COPY, FLOAT32, QUANTIZE = "copy", "float32", "quantize"
-# The element types a shared weight may have, as onnx_protobuf names them (index tables are int64 or bool).
+# The element types a shared weight may have, as protobuf.ELEMENT_TYPES names them (index tables are int64 or bool).
 KINDS = {"float": np.float32, "float16": np.float16, "int8": np.int8, "uint8": np.uint8, "int32": np.int32,
          "int64": np.int64, "bool": np.bool_}
 _ONNX_TYPE = {name: code for code, name in ELEMENT_TYPES.items()}   # TensorProto.DataType
 _SATURATION = {"int8": (-127, 127), "uint8": (0, 255)}   # the quantizer's symmetric int8 range
 
 
-def complete_model(path: str | os.PathLike, sources: tuple[Path, Path] | None = None) -> str | bytes:
-    """What a backend loads for the ONNX file ``path``: its path where it holds all its weights, else its bytes
-    with the shared ones made from the goal-caching graphs beside it (``sources``: from these instead), once
+@dataclass(frozen=True)
+class CompleteModel:
+    """What a backend loads for an ONNX file (``source``), and what the shape screen reads of it: the file's one
+    reading (None where it is no protobuf: the backend says what it is) and the weights made for it."""
+
+    path: str
+    file: OnnxFile | None
+    made: bytes | None = None   # GraphProto fields: the initializers made from the goal-caching graphs, if any
+
+    @property
+    def source(self) -> str | bytes:
+        """Its path where it holds all its weights, else its bytes with the made ones appended as one more GraphProto
+        (a backend given its path would load it without them)."""
+        return self.path if self.made is None else b"".join((self.file.view, length_delimited(GRAPH, self.made)))
+
+
+def complete_model(path: str | os.PathLike, sources: tuple[Path, Path] | None = None) -> CompleteModel:
+    """What a backend loads for the ONNX file ``path``: the file where it holds all its weights, else the file with
+    the shared ones made from the goal-caching graphs beside it (``sources``: from these instead), once
     ``check_sources`` has passed."""
     try:
-        metadata, _, _ = onnx_interface(path)
+        file = read_onnx(path)
     except (OSError, ValueError):   # no ONNX file: the backend says what it is
-        return str(path)
+        return CompleteModel(str(path), None)
+    try:
+        metadata = file.interface[0]
+    except ValueError:   # the backend and the shape screen say what is wrong with it
+        metadata = {}
     if SHARED_KEY not in metadata:
-        return str(path)
+        return CompleteModel(str(path), file)
     sources = sources or contract.goal_cache_paths(path)
     entries = check_sources(path, metadata, sources)
-    data = Path(path).read_bytes()
-    refuse_external_data(path, data)
+    refuse_external_data(path, file)
     try:
-        graphs = {role: onnx_initializers(sibling) for role, sibling in zip(contract.GOAL_CACHE_ROLES, sources)}
+        graphs = {role: read_onnx(sibling).initializers for role, sibling in zip(contract.GOAL_CACHE_ROLES, sources)}
         check_recipe_size(path, entries, graphs)
-        own = onnx_initializers(path)
-        made = b"".join(tensor_proto(derive(entry, graphs, own)) for entry in entries)
+        made = b"".join(tensor_proto(derive(entry, graphs, file.initializers)) for entry in entries)
     except (ValueError, KeyError, TypeError, IndexError):
         raise InputError(f"{path}: its shared weights do not fit the graphs beside it; re-export the bundle") from None
-    return data + length_delimited(GRAPH, made)
+    return CompleteModel(str(path), file, made)
 
 
-def refuse_external_data(path: str | os.PathLike, data: bytes) -> None:
-    """InputError where the model ``data`` (``path``'s bytes) stores a tensor as external data. A backend given
-    a model's bytes finds no folder to resolve a location against but the working directory, and would read
+def refuse_external_data(path: str | os.PathLike, model: OnnxFile) -> None:
+    """InputError where ``model`` (``path``'s reading) stores a tensor as external data. A backend given a
+    model's bytes finds no folder to resolve a location against but the working directory, and would read
     whatever file there the model names into its weights (and so into the outputs); rtd-edge's exports hold
     every weight themselves."""
     try:
-        name = external_tensor(data)
+        name = external_tensor(model)
     except ValueError:   # sealed, so not damaged: written so
         raise InputError(f"{path}: not an ONNX model (a malformed message inside it)") from None
     if name is not None:

@@ -30,7 +30,7 @@ from rtd_edge.network import RTDNet
 from rtd_edge.network.inference import fuse, unfuse
 from rtd_edge.model.digest import verify_model
 from rtd_edge.model.files import WEIGHT_MAP_FORMAT, pair_graph_path
-from rtd_edge.model.protobuf import onnx_initializers
+from rtd_edge.model.protobuf import read_onnx
 
 _FLOATS = {"float16": np.float16, "float": np.float32}   # the initializer types a weight is stored in
 
@@ -61,7 +61,7 @@ def build_weight_map(model: RTDNet, meta: dict, goal: Path, detect: Path) -> dic
     digests = {}
     for role, path in zip(GOAL_CACHE_ROLES, (goal, detect)):
         digests[role] = verify_model(path)
-        for init in onnx_initializers(path).values():
+        for init in read_onnx(path).initializers.values():
             values = _float32_view(init)
             if values is None:
                 continue
@@ -140,7 +140,7 @@ def rebuild(weight_map: dict, goal: Path, detect: Path, source: str) -> dict:
     state = {}
     key = None
     try:
-        initializers = {role: onnx_initializers(graph) for role, graph in zip(GOAL_CACHE_ROLES, (goal, detect))}
+        initializers = {role: read_onnx(graph).initializers for role, graph in zip(GOAL_CACHE_ROLES, (goal, detect))}
         for key, (role, name, transposed) in located.items():
             values = _float32_view(initializers[role][name])
             state[key] = torch.from_numpy(np.ascontiguousarray(values.T if transposed else values))

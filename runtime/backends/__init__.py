@@ -18,6 +18,7 @@ from pathlib import Path
 
 from rtd_edge.errors import InputError
 from rtd_edge.model.files import CHECKPOINT, ONNX, default_model_path, model_path, require_model, weight_map_path
+from rtd_edge.model.protobuf import files_read_once
 from rtd_edge.runtime.backends import registry
 from rtd_edge.runtime.backends.registry import BACKENDS, CHOICES, PRECISION_CHOICES, Backend, installed
 
@@ -69,16 +70,17 @@ def open_detector(model: str | Path | None = None, threads: int | None = None, b
     from rtd_edge.runtime.detector import check_threads
 
     check_threads(threads)
-    path = model_path(model) if model is not None else default_model_path()
-    kind = require_model(path) if model is not None else ONNX
-    reads_checkpoints = backend in BACKENDS and BACKENDS[backend].reads == CHECKPOINT
-    if reads_checkpoints and kind == ONNX and weight_map_path(path).is_file():
-        path, kind = weight_map_path(path), CHECKPOINT   # a bundle: the checkpoint its weight map rebuilds
-    if backend == "auto" and precision == "auto" and kind == ONNX:
-        choice = auto_choice(path, threads)
-        backend, precision = choice.backend, choice.precision
-    chosen, precision = choose(backend, precision, kind, str(path), path)
-    return chosen.open(path, threads, precision)
+    with files_read_once():   # each step below reads the model's files: its kind, auto's cache, the backend's checks
+        path = model_path(model) if model is not None else default_model_path()
+        kind = require_model(path) if model is not None else ONNX
+        reads_checkpoints = backend in BACKENDS and BACKENDS[backend].reads == CHECKPOINT
+        if reads_checkpoints and kind == ONNX and weight_map_path(path).is_file():
+            path, kind = weight_map_path(path), CHECKPOINT   # a bundle: the checkpoint its weight map rebuilds
+        if backend == "auto" and precision == "auto" and kind == ONNX:
+            choice = auto_choice(path, threads)
+            backend, precision = choice.backend, choice.precision
+        chosen, precision = choose(backend, precision, kind, str(path), path)
+        return chosen.open(path, threads, precision)
 
 
 def auto_choice(path: Path, threads: int | None):

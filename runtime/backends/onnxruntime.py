@@ -103,7 +103,7 @@ def open_session(path: Path, threads: int | None = None, profile_prefix: str | N
         refuse_damaged(path)   # one of ours, damaged, is named so
         raise
     try:
-        return ort.InferenceSession(model, sess_options=options, providers=["CPUExecutionProvider"])
+        return ort.InferenceSession(model.source, sess_options=options, providers=["CPUExecutionProvider"])
     except (InvalidProtobuf, InvalidArgument) as err:
         raise InputError(f"{path}: not an ONNX model ({_ort_reason(err)})") from None
     except MemoryError:

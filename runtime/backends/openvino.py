@@ -27,7 +27,7 @@ from rtd_edge.model import contract
 from rtd_edge.errors import InputError, RuntimeFailure, first_line
 from rtd_edge.model.digest import refuse_damaged, verify_model
 from rtd_edge.model.files import check_model_file
-from rtd_edge.model.protobuf import onnx_interface
+from rtd_edge.model.protobuf import read_onnx
 from rtd_edge.runtime.detector import Detector, open_goal_cache
 from rtd_edge.model.contract import ModelInfo, read_model_info
 from rtd_edge.model.shared_weights import SHARED_KEY, check_sources, complete_model
@@ -129,15 +129,15 @@ def _read(core, path: Path, verified: bool = True):
     (rtd_edge/model/shapes.py, as onnxruntime's); ``verified``: its content digest was checked before (else it is
     checked here, after OpenVINO has said whether it is ONNX at all and before the metadata, which damage may have
     made undecodable, is read)."""
-    source = complete_model(path)
+    completed = complete_model(path)
     try:
-        model = core.read_model(source)
+        model = core.read_model(completed.source)
     except RuntimeError as err:
         refuse_damaged(path)   # one of ours, damaged, is named so
         raise InputError(f"{path}: not an ONNX model OpenVINO can read ({_openvino_reason(err)})") from None
     if not verified:
         verify_model(path)
-    check_shapes(source, str(path))   # before it is compiled, which folds its constant nodes into new weights
+    check_shapes(completed, str(path))   # before it is compiled, which folds its constant nodes into new weights
     framework = model.get_rt_info()["framework"] if "framework" in model.get_rt_info() else {}
     return model, {key: str(value.astype(str)) for key, value in framework.items()}
 
@@ -147,7 +147,7 @@ def _chained_interface(path: Path):
     beside it: OpenVINO then runs those two, chained, in float (its bfloat16 mode cannot compile the int8
     graph). None for any other file."""
     try:
-        interface = onnx_interface(path)
+        interface = read_onnx(path).interface
     except (OSError, ValueError):   # no ONNX file: _read says what it is
         return None
     chained = (interface[0].get(contract.PREFIX + "precision") == "int8"
@@ -162,7 +162,7 @@ def cannot_run(path: Path, precision: str) -> str | None:
     if precision != "bfloat16" or _chained_interface(path) is not None:
         return None
     try:
-        metadata = onnx_interface(path)[0]
+        metadata = read_onnx(path).interface[0]
     except (OSError, ValueError):
         return None
     # a bundle's pair graph without its goal-caching graphs: opening it says they are missing, the real fault
