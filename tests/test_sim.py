@@ -200,7 +200,7 @@ def test_robot_profile_pairs_and_labels(robot):
         mask = cv2.imread(str(split_dir / "mask" / f"{name}.png"), cv2.IMREAD_UNCHANGED) > 0
         kind = meta["pair"]["kind"]
         kinds.add(kind)
-        assert meta["profile"] == "robot" and "yaw_perturbation_deg" not in meta
+        assert meta["profile"] == "robot" and "yaw_perturbation_deg" not in meta and "no_change_share" not in meta
         assert meta["mask_cover"] == pytest.approx(mask.mean(), abs=1e-6)
         if kind == "identical":
             assert np.array_equal(goal, current) and not mask.any() and not meta["targets"]
@@ -236,6 +236,10 @@ def test_no_change_share_makes_pairs_with_nothing_moved(robot, tmp_path):
         meta = json.loads((out / "train" / "meta" / f"{i:06d}.json").read_text())
         mask = cv2.imread(str(out / "train" / "mask" / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
         assert meta["pair"]["kind"] in ("identical", "nuisance") and not meta["targets"] and not mask.any()
+        assert meta["no_change_share"] == 1.0
+    made = hashes(out)
+    make_dataset(out, {"train": 6}, seed=ROBOT_SEED, workers=1, profile="robot", no_change_share=1.0)   # resumed
+    assert hashes(out) == made
     # the default share is the one recorded, and the one a record from before the option implies
     assert json.loads((robot / "dataset.json").read_text())["no_change_share"] == 0.1
     with pytest.raises(InputError, match="no_change_share 1.0 there, 0.1 now"):

@@ -131,6 +131,8 @@ def _attempt(b: Builder, rng, nuisance_rng, seed, split, index, env_index, attem
         goal = nuisance.goal_effects.apply(nuisance_rng, goal)
         current = goal if nuisance.kind == "identical" else nuisance.current_effects.apply(nuisance_rng, current)
         meta.update(pair=nuisance.as_dict(), light_current=nuisance.current_light.as_dict())
+        if no_change_share != NO_CHANGE_SHARE:   # recorded where it is not the default: a default sample's bytes
+            meta["no_change_share"] = no_change_share   # are those from before the option
     for r in records:
         del r["role"]
     return Sample(goal, current, mask_goal, mask_current, mask, meta)
