@@ -8,8 +8,9 @@ effects ("identical"), or the room seen again from the robot's return pose under
 a distractor moved ("nuisance"; ``rtd_edge/sim/robot.py``). Each is run through ``detect`` as ``rtd-edge eval``
 runs it, and counted as ``eval`` counts false alarms (``rtd_edge.evaluation.false_alarms``: a region of 100
 pixels or more), in rows by the camera's translation between the two visits (from each sample's meta), and
-by whether a distractor moved. The robot's return pose, not the light, is what the rows tell apart: a
-translation moves near things against far ones (parallax), which no homography registers away.
+by whether a distractor moved; then the nuisance pairs with no distractor moved again, by how far the light
+turned. A translation moves near things against far ones (parallax), which no homography registers away, and
+a turned light moves shading and shadows.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from rtd_edge.evaluation.false_alarms import DEFAULT_MIN_AREA, FalseAlarms
 from rtd_edge.runtime import open_detector
 
 TRANSLATION_BINS_CM = (0.0, 3.0, 6.0, math.inf)   # the profile's return pose: up to 10 cm each way
+LIGHT_BINS_DEG = (0.0, 1.0, 30.0, math.inf)        # the profile turns the light by up to 60 degrees, or not at all
 
 
 def translation_cm(meta: dict) -> float:
@@ -31,15 +33,30 @@ def translation_cm(meta: dict) -> float:
     return 100.0 * math.dist(goal, current)
 
 
-def row_of(meta: dict) -> tuple[tuple, str]:
-    """(the row's place in the table, the row) a no-change pair counts in."""
+def light_turn_deg(meta: dict) -> float:
+    """The angle between the light's directions at the two visits."""
+    cosine = sum(a * b for a, b in zip(meta["light"]["direction"], meta["light_current"]["direction"]))
+    return math.degrees(math.acos(max(-1.0, min(1.0, cosine))))
+
+
+def _bin(value: float, bins: tuple[float, ...]) -> tuple[float, float]:
+    return next((low, high) for low, high in zip(bins, bins[1:]) if value < high)
+
+
+def rows_of(meta: dict) -> list[tuple[tuple, str]]:
+    """(the row's place in the tables, the row) of each row a no-change pair counts in."""
     if meta["pair"]["kind"] == "identical":
-        return (0, 0.0, False), "identical renders"
-    cm = translation_cm(meta)
-    low, high = next((lo, hi) for lo, hi in zip(TRANSLATION_BINS_CM, TRANSLATION_BINS_CM[1:]) if cm < hi)
+        return [((0, 0.0, False), "identical renders")]
+    low, high = _bin(translation_cm(meta), TRANSLATION_BINS_CM)
     moved = bool(meta["distractors"])
     pose = f"return pose {low:g}-{high:g} cm" if high != math.inf else f"return pose {low:g} cm and more"
-    return (1, low, moved), pose + (", a distractor moved" if moved else "")
+    rows = [((1, low, moved), pose + (", a distractor moved" if moved else ""))]
+    if not moved:
+        low, high = _bin(light_turn_deg(meta), LIGHT_BINS_DEG)
+        light = ("the light as it was" if low == 0 else f"the light turned {low:g}-{high:g} degrees"
+                 if high != math.inf else f"the light turned {low:g} degrees or more")
+        rows.append(((2, low, False), f"no distractor moved, {light}"))
+    return rows
 
 
 def count(detector, split_dir: Path, align: bool) -> dict[str, dict]:
@@ -50,8 +67,8 @@ def count(detector, split_dir: Path, align: bool) -> dict[str, dict]:
             continue
         meta = json.loads((split_dir / "meta" / f"{name}.json").read_text())
         pred = detector.detect(goal, current, align=align).mask
-        place, row = row_of(meta)
-        alarms.setdefault(place, (row, FalseAlarms(DEFAULT_MIN_AREA)))[1].update(pred, mask)
+        for place, row in rows_of(meta):
+            alarms.setdefault(place, (row, FalseAlarms(DEFAULT_MIN_AREA)))[1].update(pred, mask)
     return {row: a.result()["no_change"] for _, (row, a) in sorted(alarms.items())}
 
 
@@ -68,10 +85,12 @@ def main(argv: list[str] | None = None) -> None:
     rows = count(detector, args.data / args.split, args.align)
     print(f"\n{args.data} ({args.split}{', --align' if args.align else ''}), {args.model} on {detector.runs_on}: "
           f"no-change pairs with a region of {DEFAULT_MIN_AREA} px or more\n")
-    print("| no-change pairs | pairs | with a region | mean changed fraction |\n|---|---:|---:|---:|")
-    for row, r in rows.items():
-        print(f"| {row} | {r['pairs']} | {r['with_region']} ({r['with_region_percent']:.0f} %) | "
-              f"{r['mean_changed_percent']:.2f} % |")
+    for title, light in (("no-change pairs", False), ("nuisance pairs, by the light", True)):
+        print(f"\n| {title} | pairs | with a region | mean changed fraction |\n|---|---:|---:|---:|")
+        for row, r in rows.items():
+            if row.startswith("no distractor moved, ") == light:
+                print(f"| {row} | {r['pairs']} | {r['with_region']} ({r['with_region_percent']:.0f} %) | "
+                      f"{r['mean_changed_percent']:.2f} % |")
     if args.json:
         args.json.write_text(json.dumps({"model": args.model, "split": args.split, "align": args.align,
                                          "rows": rows}, indent=1))
