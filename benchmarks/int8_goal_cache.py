@@ -26,6 +26,7 @@ def main() -> None:
     from rtd_edge.data.layout import load_sample, sample_names
     from rtd_edge.model.files import read_model_file
     from rtd_edge.runtime.cpu import cpu_features, cpu_model
+    from rtd_edge.runtime.detector import decide
     from rtd_edge.runtime.images import preprocess
     from rtd_edge.runtime.timing import time_interleaved
 
@@ -62,8 +63,7 @@ def main() -> None:
     check = feeds("valid", args.check_samples)
 
     def changed(model, feed) -> np.ndarray:
-        logits = model(feed)[0][0]
-        return logits[info.changed_class] > logits[1 - info.changed_class]
+        return decide(model(feed)[0], info.changed_class)[1]
 
     reference = [changed(compiled["float32"], feed) for feed in check]
     agreement = {name: np.mean([(changed(model, feed) == ref).mean() for feed, ref in zip(check, reference)])

@@ -111,11 +111,10 @@ def _is_our_dataset(out: Path) -> bool:
                for p in out.iterdir())
 
 
-def _identity(seed: int, profile: str, share: float | None) -> dict:
+def _identity(seed: int, profile: str, share: float) -> dict:
     """What makes a sample's bytes besides its split and index: a resumed run must share it."""
     return {"generator_version": GENERATOR_VERSION, "profile": profile, "seed": seed,
-            "image_size": list(INPUT_SIZE),
-            **({"no_change_share": NO_CHANGE_SHARE if share is None else float(share)} if profile == "robot" else {})}
+            "image_size": list(INPUT_SIZE), **({"no_change_share": share} if profile == "robot" else {})}
 
 
 def _read_json(path: Path) -> dict:
@@ -136,7 +135,7 @@ def _differences(record: dict, wanted: dict) -> list[str]:
             if key in there and there[key] != value]
 
 
-def _check_resume(out: Path, counts: dict[str, int], seed: int, profile: str, share: float | None) -> None:
+def _check_resume(out: Path, counts: dict[str, int], seed: int, profile: str, share: float) -> None:
     """Refuse to complete a folder made with another seed, profile, generator version or image size,
     or holding samples beyond the counts asked for: the result would mix two datasets."""
     from rtd_edge.sim.sample import sample_name
@@ -215,15 +214,16 @@ def make_dataset(out: Path, counts: dict[str, int], seed: int = 0, workers: int 
                  preview: bool = False, profile: str = "paper", no_change_share: float | None = None) -> dict:
     counts = {split: counts.get(split, 0) for split in SPLITS}
     _check(out, counts, workers, seed, profile, no_change_share)
+    share = NO_CHANGE_SHARE if no_change_share is None else float(no_change_share)   # the paper profile's: unused
     make_output_folder(out)
     with one_writer(out, "dataset folder"):
         # under the lock: no second writer slips in after the check
-        _check_resume(out, counts, seed, profile, no_change_share)
-        return _make(out, counts, seed, workers, preview, profile, no_change_share)
+        _check_resume(out, counts, seed, profile, share)
+        return _make(out, counts, seed, workers, preview, profile, share)
 
 
 def _make(out: Path, counts: dict[str, int], seed: int, workers: int, preview: bool, profile: str,
-          share: float | None) -> dict:
+          share: float) -> dict:
     from rtd_edge.sim.sample import sample_name
 
     tasks = []
@@ -232,7 +232,7 @@ def _make(out: Path, counts: dict[str, int], seed: int, workers: int, preview: b
             make_folders(out / split)
         tasks += [(split, i) for i in range(n) if not is_finished(out / split, sample_name(i))]
     start = time.perf_counter()
-    _run_tasks(tasks, out, seed, workers, profile, NO_CHANGE_SHARE if share is None else float(share))
+    _run_tasks(tasks, out, seed, workers, profile, share)
     elapsed = time.perf_counter() - start
     metas = {split: _metas(out, split, n) for split, n in counts.items()}
     dataset = {
