@@ -65,6 +65,7 @@ def test_equal_weights_by_default_and_a_network_averaged_with_itself_is_itself(t
     ("weights count", "--weights: 1 given for 2 checkpoints"),
     ("negative weight", "--weights: each must be a positive finite number, got -1.0"),
     ("nan weight", "--weights: each must be a positive finite number, got nan"),
+    ("huge weights", "--weights: their sum is not a finite number (inf)"),
     ("onto an input", "is an input"),
 ])
 def test_bad_averages_are_refused_in_one_line_and_write_nothing(tmp_path, capsys, case, message):
@@ -74,6 +75,7 @@ def test_bad_averages_are_refused_in_one_line_and_write_nothing(tmp_path, capsys
     out = tmp_path / "soup.pt"
     args = {"one": ["a.pt"], "other network": ["a.pt", "c.pt"], "weights count": ["a.pt", "b.pt", "--weights", 1],
             "negative weight": ["a.pt", "b.pt", "--weights", 1, -1], "nan weight": ["a.pt", "b.pt", "--weights", 1, "nan"],
+            "huge weights": ["a.pt", "b.pt", "--weights", "1e308", "1e308"],
             "onto an input": ["a.pt", "b.pt"]}[case]
     if case == "onto an input":
         out = tmp_path / "b.pt"

@@ -36,6 +36,8 @@ def shares_of(weights: list[float] | None, count: int) -> list[float]:
         if not (math.isfinite(w) and w > 0):
             raise InputError(f"--weights: each must be a positive finite number, got {w}")
     total = sum(weights)
+    if not math.isfinite(total):
+        raise InputError(f"--weights: their sum is not a finite number ({total}); scale them down")
     return [w / total for w in weights]
 
 
