@@ -67,6 +67,7 @@ def test_equal_weights_by_default_and_a_network_averaged_with_itself_is_itself(t
     ("nan weight", "--weights: each must be a positive finite number, got nan"),
     ("huge weights", "--weights: their sum is not a finite number (inf)"),
     ("onto an input", "is an input"),
+    ("extra tensor", "its tensors are not"),
 ])
 def test_bad_averages_are_refused_in_one_line_and_write_nothing(tmp_path, capsys, case, message):
     _tiny_checkpoint(tmp_path / "a.pt", 0)
@@ -76,9 +77,13 @@ def test_bad_averages_are_refused_in_one_line_and_write_nothing(tmp_path, capsys
     args = {"one": ["a.pt"], "other network": ["a.pt", "c.pt"], "weights count": ["a.pt", "b.pt", "--weights", 1],
             "negative weight": ["a.pt", "b.pt", "--weights", 1, -1], "nan weight": ["a.pt", "b.pt", "--weights", 1, "nan"],
             "huge weights": ["a.pt", "b.pt", "--weights", "1e308", "1e308"],
-            "onto an input": ["a.pt", "b.pt"]}[case]
+            "onto an input": ["a.pt", "b.pt"], "extra tensor": ["a.pt", "b.pt"]}[case]
     if case == "onto an input":
         out = tmp_path / "b.pt"
+    if case == "extra tensor":   # the same config, one tensor more than the network has
+        payload = torch.load(tmp_path / "b.pt", weights_only=True)
+        payload["state_dict"]["extra.weight"] = torch.zeros(2)
+        torch.save(payload, tmp_path / "b.pt")
     before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
     code = _run(*[tmp_path / a if str(a).endswith(".pt") else a for a in args], "-o", out)
     err = capsys.readouterr().err

@@ -49,9 +49,12 @@ def _check_alike(first: LoadedCheckpoint, other: LoadedCheckpoint, first_path: P
         key = differing[0]
         raise InputError(f"{other_path}: another network than {first_path} ({key}: {b.get(key)!r} against "
                          f"{a.get(key)!r}); only checkpoints of one network average")
+    # load_checkpoint checks no names against the config (network_of does, for the first one only)
+    odd = sorted(first.state_dict.keys() ^ other.state_dict.keys())
+    if odd:
+        raise InputError(f"{other_path}: its tensors are not {first_path}'s (one holds {odd[0]!r}, the other not)")
     for key, value in first.state_dict.items():
-        theirs = other.state_dict.get(key)
-        if theirs is None or theirs.shape != value.shape:   # a loaded checkpoint is complete for its config
+        if other.state_dict[key].shape != value.shape:
             raise InputError(f"{other_path}: its {key!r} does not match {first_path}'s")
 
 
