@@ -120,6 +120,29 @@ def test_meta_follows_the_paper_definitions(built):
     assert door_or_drawer > 0 and distractors > 0
 
 
+def _pixels_and_record(split_dir: Path, name: str) -> tuple[str, str]:
+    """sha256 of a sample's decoded goal, current and mask, and of its record less the generator version."""
+    pixels = b"".join(cv2.imread(str(split_dir / f / f"{name}.png"), cv2.IMREAD_UNCHANGED).tobytes()
+                      for f in ("goal", "current", "mask"))
+    record = json.loads((split_dir / "meta" / f"{name}.json").read_text())
+    record.pop("generator_version")
+    return (hashlib.sha256(pixels).hexdigest(),
+            hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest())
+
+
+# Generator 1.2.0's pixels of seed 11's paper-profile samples: every figure measured on the paper profile
+# holds only while they do (decoded pixels, so a PNG encoder's choices do not count).
+PAPER_PIXELS_1_2_0 = {
+    ("train", "000000"): "686a632ef737d894bb2e356ebf2e215cd91cb621ed40035f905b080a0865ce2c",
+    ("test", "000001"): "3cecf4e25a715a5864e00bd63e1ad2c256b58bfb178897b57501164005cf2e05",
+}
+
+
+def test_paper_profile_pixels_are_those_of_1_2_0(built):
+    for (split, name), digest in PAPER_PIXELS_1_2_0.items():
+        assert _pixels_and_record(built / split, name)[0] == digest
+
+
 def test_dataset_json(built):
     info = json.loads((built / "dataset.json").read_text())
     assert info["seed"] == SEED and info["counts"] == COUNTS
@@ -219,6 +242,14 @@ def test_robot_profile_pairs_and_labels(robot):
     assert kinds == {"change", "nuisance", "identical"}
     info = json.loads((robot / "dataset.json").read_text())
     assert info["profile"] == "robot"
+
+
+def test_robot_profile_varies_textures_not_rooms(robot):
+    # Generator 1.3.0 changed the robot profile's textures only: sample 1's record (room, poses,
+    # targets) is 1.2.0's, its pixels are not.
+    pixels, record = _pixels_and_record(robot / "train", "000001")
+    assert record == "8dec98f3ff4d909287665292cb97302ceccbff3f2ebd3bdfbc4164384c36f259"
+    assert pixels != "efd180b42c65888801067895d112670dd8e5cfadf8616030d0c0fb7db4930648"
 
 
 def test_resuming_with_another_profile_is_refused(robot, tmp_path):

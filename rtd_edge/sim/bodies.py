@@ -6,6 +6,7 @@ exactly, which is faster and keeps the renders deterministic.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -51,11 +52,16 @@ class Part:
 
 
 class Builder:
-    """Creates bodies in one pybullet client; textures are loaded once per scene."""
+    """Creates bodies in one pybullet client; textures are loaded once per scene.
 
-    def __init__(self, client: int, assets: AssetCache):
+    ``restyle`` maps each texture a room or an object asks for to the one it gets (the robot
+    profile's ``with_variety``); None keeps them all."""
+
+    def __init__(self, client: int, assets: AssetCache,
+                 restyle: Callable[[TextureSpec], TextureSpec] | None = None):
         self.client = client
         self.assets = assets
+        self.restyle = restyle
         self._textures: dict[str, int] = {}
 
     def reset(self) -> None:
@@ -75,6 +81,8 @@ class Builder:
         return p.createVisualShapeArray(**args, physicsClientId=self.client)
 
     def texture(self, spec: TextureSpec) -> int:
+        if self.restyle is not None:
+            spec = self.restyle(spec)
         if spec.key not in self._textures:
             path = self.assets.texture_file(spec)
             self._textures[spec.key] = p.loadTexture(str(path), physicsClientId=self.client)

@@ -35,8 +35,10 @@ def _init_worker(cache: str, out: str, seed: int, profile: str, share: float) ->
 
     from rtd_edge.sim.assets import AssetCache
     from rtd_edge.sim.bodies import Builder
+    from rtd_edge.sim.textures import with_variety
 
-    _worker = (Builder(p.connect(p.DIRECT), AssetCache(Path(cache))), Path(out), seed, profile, share)
+    restyle = with_variety if profile == "robot" else None   # the robot profile's texture families
+    _worker = (Builder(p.connect(p.DIRECT), AssetCache(Path(cache)), restyle), Path(out), seed, profile, share)
 
 
 def _init_pool_worker(cache: str, out: str, seed: int, profile: str, share: float) -> None:
