@@ -180,8 +180,24 @@ CASES: dict[str, tuple[str, Callable[[np.ndarray], Pair]]] = {
 }
 
 
+MOVED_CASES = ("moved_patch", "moved_patch_camera", "swapped")   # the cases with a truth
+
+
 def make_pair(photo: np.ndarray, case: str) -> Pair:
     return CASES[case][1](photo)
+
+
+def moved_places(photo: np.ndarray, case: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """A moved case's two places in the current's frame, (where the square was cut out and inpainted, where it
+    was pasted), whichever image holds which (swapped: the goal); their union is the truth. None where nothing
+    was moved."""
+    if case not in MOVED_CASES:
+        return None
+    move = choose_move(photo)
+    cut, pasted = _square(photo.shape, move.source), _square(photo.shape, move.target)
+    if case == "moved_patch_camera":
+        return camera_motion(cut, nearest=True), camera_motion(pasted, nearest=True)
+    return cut, pasted
 
 
 def describe(photos: dict[str, np.ndarray]) -> dict:

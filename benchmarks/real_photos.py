@@ -7,9 +7,11 @@ was moved. A check of behaviour, not a training set; the pairs and their edits: 
 For each photo, case and method (each model through ``open_detector``; pixel difference, eval's baseline, at
 its default threshold): the regions of at least ``--min-area`` pixels of the 640-wide current (as
 ``infer --min-area`` keeps them), the changed fraction of the whole mask and, where something was moved, the
-IoU against the truth (the paper's, ``rtd_edge.evaluation.metrics``). ``--align`` passes ``align=True`` to each model's
+IoU against the truth (the paper's, ``rtd_edge.evaluation.metrics``) and the share of each of its two places
+marked (where the square was cut out and inpainted, where it was pasted). ``--align`` passes ``align=True`` to each model's
 ``detect``; pixel difference is never aligned. ``--out`` writes a contact sheet per photo, PHOTO.png: a row per
-case, goal | current | truth | each method's mask. Prints a summary over the photos, then each photo's rows.
+case, goal | current | truth | each method's mask. Prints a summary over the photos, the moved square's two
+places, then each photo's rows.
 """
 
 from __future__ import annotations
@@ -26,7 +28,8 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from rtd_edge.benchmarks.photo_edits import CASES, available_photos, describe, load_photo, make_pair
+from rtd_edge.benchmarks.photo_edits import (CASES, MOVED_CASES, available_photos, describe, load_photo, make_pair,
+                                             moved_places)
 from rtd_edge.errors import InputError, RTDError
 from rtd_edge.evaluation.report import DEFAULT_PIXEL_THRESHOLD, contact_row, pixel_difference
 from rtd_edge.evaluation.false_alarms import DEFAULT_MIN_AREA
@@ -35,7 +38,6 @@ from rtd_edge.runtime.regions import region_areas
 
 PIXEL_DIFFERENCE = "pixel difference"
 SHEET_TILE_WIDTH = 320           # pixels: a contact sheet's tile, half the photos' width
-MOVED = tuple(case for case in CASES if case.startswith(("moved", "swapped")))   # the cases with a truth
 
 MaskOf = Callable[[np.ndarray, np.ndarray], np.ndarray]   # (goal, current) -> bool mask at the current's size
 
@@ -49,6 +51,10 @@ class Row:
     largest_region_px: int       # of any size; 0: nothing marked
     changed_percent: float
     iou: float | None            # against the truth, 0 to 1; None where nothing was moved
+    # the share of each of the truth's two places marked: where the square was cut out (and inpainted), where
+    # it was pasted
+    found_where_cut: float | None
+    found_where_pasted: float | None
 
 
 def model_masks(detector, align: bool) -> MaskOf:
@@ -63,11 +69,13 @@ def pixel_difference_mask(goal: np.ndarray, current: np.ndarray) -> np.ndarray:
     return pixel_difference(goal, current) > DEFAULT_PIXEL_THRESHOLD
 
 
-def measure(mask: np.ndarray, truth: np.ndarray | None, min_area: int, photo: str, case: str, method: str) -> Row:
+def measure(mask: np.ndarray, truth: np.ndarray | None, places: tuple[np.ndarray, np.ndarray] | None,
+            min_area: int, photo: str, case: str, method: str) -> Row:
     areas = region_areas(mask)[1][1:]    # the background's left out
     iou = None if truth is None else round(float(sample_iou(mask, truth)[0]), 3)
+    cut, pasted = (None, None) if places is None else (round(float(mask[place].mean()), 3) for place in places)
     return Row(photo, case, method, int((areas >= min_area).sum()), int(areas.max(initial=0)),
-               round(100.0 * float(mask.mean()), 3), iou)
+               round(100.0 * float(mask.mean()), 3), iou, cut, pasted)
 
 
 def _tile(image: np.ndarray) -> np.ndarray:
@@ -84,8 +92,9 @@ def check_photo(name: str, photo: np.ndarray, methods: dict[str, MaskOf], min_ar
     rows, sheet_rows = [], []
     for case in CASES:
         goal, current, truth = make_pair(photo, case)
+        places = moved_places(photo, case)
         masks = {method: mask_of(goal, current) for method, mask_of in methods.items()}
-        rows += [measure(mask, truth, min_area, name, case, method) for method, mask in masks.items()]
+        rows += [measure(mask, truth, places, min_area, name, case, method) for method, mask in masks.items()]
         if sheet:
             shown = truth if truth is not None else np.zeros(current.shape[:2], bool)
             tiles = [_tile(t) for t in (goal, current, shown, *masks.values())]
@@ -109,9 +118,24 @@ def summary_table(rows: list[Row], methods: list[str], min_area: int) -> str:
             of = [r for r in rows if r.case == case and r.method == method]
             marked = sum(r.regions > 0 for r in of)
             changed = [r.changed_percent for r in of]
-            iou = f"{_mean([r.iou for r in of]):.2f}" if case in MOVED else ""
+            iou = f"{_mean([r.iou for r in of]):.2f}" if case in MOVED_CASES else ""
             cells += [f"{marked}/{len(of)} ({sum(r.regions for r in of)})",
                       f"{_mean(changed):.2f} / {max(changed):.2f}", iou]
+        lines.append(f"| {case} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def places_table(rows: list[Row], methods: list[str]) -> str:
+    """A row per moved case over the photos: per method, the mean share of each of the truth's two places
+    marked (where the square was cut out and inpainted, where it was pasted), which the IoU alone does not tell
+    apart."""
+    lines = ["| moved square: share of each place marked |" + "".join(f" {m}: where cut / where pasted |" for m in methods),
+             "|---|" + "---:|" * len(methods)]
+    for case in MOVED_CASES:
+        cells = []
+        for method in methods:
+            of = [r for r in rows if r.case == case and r.method == method]
+            cells.append(f"{_mean([r.found_where_cut for r in of]):.2f} / {_mean([r.found_where_pasted for r in of]):.2f}")
         lines.append(f"| {case} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -178,6 +202,7 @@ def run(args: argparse.Namespace) -> None:
           f"models on {', '.join(f'{m}: {r}' for m, r in ran_on.items())}{', aligned' if args.align else ''}; "
           f"pixel difference > {DEFAULT_PIXEL_THRESHOLD} grey levels\n")
     print(summary_table(rows, list(methods), args.min_area) + "\n")
+    print(places_table(rows, list(methods)) + "\n")
     print(detail_table(rows, list(methods), args.min_area))
     with OutputSet():   # the JSON and the sheets, all or none
         if args.json:

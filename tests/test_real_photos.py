@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from rtd_edge.benchmarks import real_photos
-from rtd_edge.benchmarks.photo_edits import CASES, PATCH_SIDE, WIDTH, load_photo, make_pair
+from rtd_edge.benchmarks.photo_edits import (CASES, MOVED_CASES, PATCH_SIDE, WIDTH, camera_motion, load_photo,
+                                             make_pair, moved_places)
 from rtd_edge.errors import InputError
 
 
@@ -31,7 +32,15 @@ def test_one_photo_with_the_small_model(tmp_path, capsys):
     identical = rows["identical", "small"]   # computed: its figures are the model's, not checked here
     assert identical["regions"] >= 0 and 0 <= identical["changed_percent"] <= 100 and identical["iou"] is None
     assert rows["identical", "pixel difference"]["changed_percent"] == 0     # the same image: no difference
-    assert all((r["iou"] is not None) == (r["case"] in real_photos.MOVED) for r in report["rows"])
+    assert all((r["iou"] is not None) == (r["case"] in MOVED_CASES) for r in report["rows"])
+    assert all((r["found_where_cut"] is not None) == (r["found_where_pasted"] is not None) == (r["case"] in MOVED_CASES)
+               for r in report["rows"])
+    # the pasted square differs from what it covers (choose_move's pick): pixel difference sees it there
+    assert rows["moved_patch", "pixel difference"]["found_where_pasted"] > 0.5
+    places = printed.split("\n\n")[2].splitlines()
+    assert places[0] == "| moved square: share of each place marked | small: where cut / where pasted |" \
+        " pixel difference: where cut / where pasted |"
+    assert [line.split(" | ")[0][2:] for line in places[2:]] == list(MOVED_CASES)
 
     sheet = cv2.imread(str(sheets / "china.png"))
     photo = load_photo("china")
@@ -75,3 +84,17 @@ def test_align_is_passed_where_detect_takes_it():
     assert not real_photos.model_masks(WithAlign(), align=False)(image, image).any()
     with pytest.raises(InputError, match="takes no align"):
         real_photos.model_masks(WithoutAlign(), align=True)
+
+
+@pytest.mark.parametrize("case", MOVED_CASES)
+def test_the_two_places_make_the_truth(case):
+    photo = load_photo("china")
+    cut, pasted = moved_places(photo, case)
+    goal, current, truth = make_pair(photo, case)
+    assert np.array_equal(cut | pasted, truth) and not (cut & pasted).any()
+    if case == "moved_patch_camera":
+        assert np.array_equal((cut, pasted), [camera_motion(m, nearest=True) for m in moved_places(photo, "moved_patch")])
+    else:   # the pasted square is the photo's own pixels from where it was cut, in whichever image was edited
+        edited = current if case == "moved_patch" else goal
+        assert np.array_equal(edited[pasted], photo[cut])
+    assert moved_places(photo, "identical") is None
