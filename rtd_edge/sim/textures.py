@@ -51,11 +51,16 @@ def _smooth_noise(rng: np.random.Generator, octaves=(4, 8, 16, 32)) -> np.ndarra
     return total / max(float(total.max()), 1e-6)
 
 
+def _bgr(rgb: np.ndarray) -> np.ndarray:
+    """RGB in [0, 1] (last axis) to BGR in [0, 255], still float."""
+    return np.clip(rgb[..., ::-1] * 255, 0, 255)
+
+
 def _mix(a, b, t: np.ndarray) -> np.ndarray:
     """Blend colours a and b (RGB in [0, 1]) by t in [0, 1]; returns BGR uint8."""
     a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
     rgb = a[None, None] * (1 - t[..., None]) + b[None, None] * t[..., None]
-    return np.clip(rgb[..., ::-1] * 255, 0, 255).astype(np.uint8)
+    return _bgr(rgb).astype(np.uint8)
 
 
 def _darker(colour, factor):
@@ -150,7 +155,7 @@ def _ramp(t: np.ndarray, colours: np.ndarray) -> np.ndarray:
     """t in [0, 1] through a piecewise-linear ramp of RGB colours; returns BGR uint8."""
     stops = np.linspace(0, 1, len(colours), dtype=np.float32)
     rgb = np.stack([np.interp(t, stops, colours[:, c]) for c in range(3)], axis=-1)
-    return np.clip(rgb[..., ::-1] * 255, 0, 255).astype(np.uint8)
+    return _bgr(rgb).astype(np.uint8)
 
 
 def _grain(rng, img: np.ndarray, amount: float) -> np.ndarray:
@@ -164,13 +169,13 @@ def dead_leaves(rng):
     # whose edge and size statistics are those of natural photographs.
     colours = _palette(rng, int(rng.integers(3, 7)))
     img = np.empty((SIZE, SIZE, 3), np.uint8)
-    img[:] = np.clip(colours[0][::-1] * 255, 0, 255)
+    img[:] = _bgr(colours[0])
     r_min, r_max = 2.0, rng.uniform(25, 70)
     for _ in range(int(rng.integers(600, 1500))):
         u = rng.random()
         r = (r_min ** -2 - u * (r_min ** -2 - r_max ** -2)) ** -0.5
         rgb = colours[rng.integers(len(colours))] * rng.uniform(0.8, 1.2, 3)
-        colour = tuple(float(c) for c in np.clip(rgb[::-1] * 255, 0, 255))
+        colour = tuple(float(c) for c in _bgr(rgb))
         x, y = (int(v) for v in rng.integers(0, SIZE, 2))
         if rng.random() < 0.6:
             cv2.circle(img, (x, y), int(r), colour, -1, cv2.LINE_AA)
@@ -200,7 +205,7 @@ def brick(rng):
     base = random_colour(rng, (0.2, 0.7), (0.25, 0.8))
     jitter = rng.uniform(0.75, 1.2, (rows, per_row, 3)).astype(np.float32)
     rgb = np.asarray(base, np.float32) * jitter[row, col]
-    img = np.clip(rgb[..., ::-1] * 255, 0, 255)
+    img = _bgr(rgb)
     mortar = max(1.0, height * rng.uniform(0.06, 0.15))
     joint = ((y % height) < mortar) | ((shifted % length) < mortar)
     img[joint] = np.asarray(random_colour(rng, (0.0, 0.15), (0.5, 0.9))[::-1], np.float32) * 255
@@ -215,7 +220,7 @@ def weave(rng):
     shade = 0.65 + 0.35 * np.sin(np.pi * (across + 0.5) / period)   # each thread rounded
     warp, weft = _palette(rng, 2)
     rgb = np.where(over[..., None], warp, weft) * shade[..., None]
-    return _grain(rng, np.clip(rgb[..., ::-1] * 255, 0, 255), 0.2)
+    return _grain(rng, _bgr(rgb), 0.2)
 
 
 def stone(rng):
@@ -229,7 +234,7 @@ def stone(rng):
     colours = _palette(rng, 4)[rng.integers(4, size=len(points))] * rng.uniform(0.8, 1.15, (len(points), 3))
     rgb = colours[nearest[..., 0]].astype(np.float32)
     rgb *= np.clip((d2 - d1) / rng.uniform(1.5, 5), 0.3, 1.0)[..., None]   # the joint between two cells
-    return _grain(rng, np.clip(rgb[..., ::-1] * 255, 0, 255), 0.25)
+    return _grain(rng, _bgr(rgb), 0.25)
 
 
 def fractal(rng):
